@@ -1,0 +1,74 @@
+"""Argument checks shared by the public functions (internal)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
+
+FloatArray = NDArray[np.float64]
+
+
+def as_finite_array(name: str, value: Any) -> FloatArray:
+    """Convert ``value`` to a float64 array, rejecting NaN/inf and non-numbers."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
+    if not np.all(np.isfinite(arr)):
+        raise NonFiniteError(name, "contains NaN or infinity")
+    return arr
+
+
+def check_shape(name: str, arr: FloatArray, shape: tuple[int | None, ...]) -> None:
+    """Raise :class:`InvalidShapeError` unless ``arr`` matches ``shape``.
+
+    ``None`` in ``shape`` matches any length on that axis.
+    """
+    ok = arr.ndim == len(shape) and all(
+        want is None or have == want
+        for have, want in zip(arr.shape, shape, strict=True)
+    )
+    if not ok:
+        pretty = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise InvalidShapeError(name, f"expected shape {pretty}, got {arr.shape}")
+
+
+def positive_scalar(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a float, requiring it finite and > 0 (or >= 0)."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(name, f"expected a number, got {value!r}") from None
+    if not np.isfinite(x):
+        raise NonFiniteError(name, f"must be finite, got {x}")
+    if x < 0 or (x == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise InvalidArgumentError(name, f"must be {bound}, got {x}")
+    return x
+
+
+def check_eta(value: Any) -> float:
+    """Return the confidence level ``eta``, required in the open interval (0.5, 1)."""
+    try:
+        eta = float(value)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError("eta", f"expected a number, got {value!r}") from None
+    if not (0.5 < eta < 1.0):
+        raise InvalidArgumentError("eta", f"must lie in (0.5, 1), got {eta}")
+    return eta
+
+
+def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
+    """Require each trailing (2, 2) block of ``cov`` symmetric positive semidefinite."""
+    if not np.allclose(cov, np.swapaxes(cov, -1, -2), atol=atol, rtol=1e-7):
+        raise InvalidArgumentError(name, "covariance must be symmetric")
+    eig = np.linalg.eigvalsh(cov)
+    scale = max(1.0, float(np.max(np.abs(cov)))) if cov.size else 1.0
+    if np.any(eig < -atol * scale):
+        raise InvalidArgumentError(
+            name, f"covariance must be positive semidefinite (min eigenvalue {eig.min():.3g})"
+        )

@@ -1,0 +1,300 @@
+"""The safety interface between environments and the filter.
+
+An environment that wants to be filtered exposes ``env.unwrapped.safety_state()``
+returning a :class:`SafetyState`. The filter, the gym wrapper, the VecEnv filter and
+SAPORM read only this, so they work with any env that implements it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ._validation import (
+    FloatArray,
+    as_finite_array,
+    check_covariance,
+    check_eta,
+    check_shape,
+    positive_scalar,
+)
+from .constraints import Mode, NoiseForm, pairwise_constraints, rows_per_vehicle
+from .errors import InvalidArgumentError
+
+__all__ = [
+    "FilterConfig",
+    "SafetyState",
+    "constraints_from_state",
+    "constraints_from_states",
+]
+
+
+def _frozen(arr: FloatArray) -> FloatArray:
+    out = np.array(arr, dtype=np.float64, copy=True)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True)
+class SafetyState:
+    """What the filter needs to know about one environment at one step.
+
+    Parameters
+    ----------
+    p_ego : ndarray, shape (2,), [m]
+        Ego position in the world frame.
+    v_ego : ndarray, shape (2,), [m/s]
+        Ego velocity.
+    p_others : ndarray, shape (k, 2), [m]
+        Positions of the ``k`` other vehicles the filter must keep clear of.
+    v_others : ndarray, shape (k, 2), [m/s]
+        Their velocities.
+    action_matrix : ndarray, shape (2, n_a), [m/s^2 per action unit]
+        ``M`` of the affine action map ``u = M a + u0`` at this state.
+    action_offset : ndarray, shape (2,), [m/s^2]
+        ``u0`` of the affine action map (e.g. the path-following lateral term).
+    action_low, action_high : ndarray, shape (n_a,)
+        Bounds of the agent's action ``a`` (the env's action space).
+    dt : float, [s]
+        The environment's control step (for logging and estimators; the filter's
+        own ``dt`` is :attr:`FilterConfig.dt`).
+    mean_ego : ndarray, shape (2,), [m/s], optional
+        Mean of the ego velocity noise; zero if omitted.
+    cov_ego : ndarray, shape (2, 2), [m^2/s^2], optional
+        Covariance of the ego velocity noise; zero if omitted.
+    mean_others : ndarray, shape (k, 2), [m/s], optional
+        Means of the others' velocity noises; zero if omitted.
+    cov_others : ndarray, shape (k, 2, 2), [m^2/s^2], optional
+        Covariances of the others' velocity noises; zero if omitted.
+
+    Notes
+    -----
+    Arrays are copied and made read-only, so a state is a snapshot.
+    """
+
+    p_ego: FloatArray
+    v_ego: FloatArray
+    p_others: FloatArray
+    v_others: FloatArray
+    action_matrix: FloatArray
+    action_offset: FloatArray
+    action_low: FloatArray
+    action_high: FloatArray
+    dt: float
+    mean_ego: FloatArray = field(default_factory=lambda: np.zeros(2))
+    cov_ego: FloatArray = field(default_factory=lambda: np.zeros((2, 2)))
+    mean_others: FloatArray | None = None
+    cov_others: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        def put(name: str, value: Any, shape: tuple[int | None, ...]) -> FloatArray:
+            arr = as_finite_array(name, value)
+            check_shape(name, arr, shape)
+            arr = _frozen(arr)
+            object.__setattr__(self, name, arr)
+            return arr
+
+        put("p_ego", self.p_ego, (2,))
+        put("v_ego", self.v_ego, (2,))
+        po = as_finite_array("p_others", self.p_others)
+        if po.ndim == 1 and po.size == 0:
+            po = po.reshape(0, 2)
+        k = po.shape[0] if po.ndim == 2 else -1
+        put("p_others", po, (None, 2))
+        vo = as_finite_array("v_others", self.v_others)
+        put("v_others", vo.reshape(0, 2) if vo.size == 0 else vo, (k, 2))
+        M = put("action_matrix", self.action_matrix, (2, None))
+        n_a = M.shape[1]
+        if n_a < 1:
+            raise InvalidArgumentError("action_matrix", "needs at least one column")
+        put("action_offset", self.action_offset, (2,))
+        low = put("action_low", self.action_low, (n_a,))
+        high = put("action_high", self.action_high, (n_a,))
+        if np.any(low > high):
+            raise InvalidArgumentError("action_low", "must be <= action_high elementwise")
+        object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
+        put("mean_ego", self.mean_ego, (2,))
+        check_covariance("cov_ego", put("cov_ego", self.cov_ego, (2, 2)))
+        mo = np.zeros((k, 2)) if self.mean_others is None else self.mean_others
+        put("mean_others", mo, (k, 2))
+        co = np.zeros((k, 2, 2)) if self.cov_others is None else self.cov_others
+        co_arr = put("cov_others", co, (k, 2, 2))
+        if k:
+            check_covariance("cov_others", co_arr)
+
+    @property
+    def n_others(self) -> int:
+        """Number of other vehicles ``k``."""
+        return int(self.p_others.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        """Dimension ``n_a`` of the agent's action."""
+        return int(self.action_matrix.shape[1])
+
+    def distances(self) -> FloatArray:
+        """Centre distances to the other vehicles, shape (k,), [m]."""
+        return np.asarray(np.linalg.norm(self.p_others - self.p_ego, axis=-1))
+
+
+_CONFIG_FIELDS: tuple[str, ...] = ("r_safe", "alpha", "eta", "dt", "mode", "noise_form")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Parameters of the probabilistic CBF rows (paper symbols).
+
+    Parameters
+    ----------
+    r_safe : float, default 8.0
+        Safety radius R_safe [m] (paper sec. 4.1.2).
+    alpha : float, default 0.75
+        CBF gain [1/s] (paper app. C).
+    eta : float, default 0.99
+        Confidence level of the chance constraint (paper app. C).
+    dt : float, default 0.01
+        Time unit of the one-step velocity approximation [s] (paper app. C). It sets
+        the control authority in the rows (``A = -2 dt dp``): with ``dt = 0.01`` the
+        filter acts mostly by saturating the brake when the condition is violated;
+        a larger ``dt`` (a look-ahead of a few tenths of a second) lets it act
+        earlier and more smoothly.
+    mode : {"coupled", "decoupled"}, default "coupled"
+        See :func:`pcbf_filter.pairwise_constraints`.
+    noise_form : {"exact", "paper"}, default "exact"
+        See :func:`pcbf_filter.noise_quantile`.
+    """
+
+    r_safe: float = 8.0
+    alpha: float = 0.75
+    eta: float = 0.99
+    dt: float = 0.01
+    mode: Mode = "coupled"
+    noise_form: NoiseForm = "exact"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "r_safe", positive_scalar("r_safe", self.r_safe, allow_zero=True))
+        object.__setattr__(self, "alpha", positive_scalar("alpha", self.alpha))
+        object.__setattr__(self, "eta", check_eta(self.eta))
+        object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
+        rows_per_vehicle(self.mode)
+        if self.noise_form not in ("exact", "paper"):
+            raise InvalidArgumentError(
+                "noise_form", f"must be 'exact' or 'paper', got {self.noise_form!r}"
+            )
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> FilterConfig:
+        """Build a config from a mapping, rejecting unknown (e.g. misspelt) keys."""
+        unknown = sorted(set(values) - set(_CONFIG_FIELDS))
+        if unknown:
+            raise InvalidArgumentError(
+                unknown[0], f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}"
+            )
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> FilterConfig:
+        """A copy with ``changes`` applied (validated; unknown keys raise)."""
+        unknown = sorted(set(changes) - set(_CONFIG_FIELDS))
+        if unknown:
+            raise InvalidArgumentError(
+                unknown[0], f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}"
+            )
+        return dataclasses.replace(self, **changes)
+
+
+def constraints_from_state(
+    state: SafetyState, config: FilterConfig
+) -> tuple[FloatArray, FloatArray]:
+    """Rows ``A a <= b`` in the agent's action space for one :class:`SafetyState`.
+
+    This is the single place the wrapper, the VecEnv filter and SAPORM build rows.
+
+    Returns
+    -------
+    A : ndarray, shape (rows, n_a)
+    b : ndarray, shape (rows,)
+    """
+    return pairwise_constraints(
+        state.p_ego,
+        state.v_ego,
+        state.p_others,
+        state.v_others,
+        r_safe=config.r_safe,
+        alpha=config.alpha,
+        eta=config.eta,
+        dt=config.dt,
+        mean_ego=state.mean_ego,
+        cov_ego=state.cov_ego,
+        mean_others=state.mean_others,
+        cov_others=state.cov_others,
+        mode=config.mode,
+        action_map=(state.action_matrix, state.action_offset),
+        noise_form=config.noise_form,
+    )
+
+
+def constraints_from_states(
+    states: Sequence[SafetyState], config: FilterConfig
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Batched rows for ``N`` states in one vectorized call.
+
+    States may see different numbers of other vehicles; the batch is padded to the
+    largest ``k`` with inactive rows (``0 a <= 1``) and a mask says which rows are
+    real. All states must share ``n_a``.
+
+    Returns
+    -------
+    A : ndarray, shape (N, rows, n_a)
+    b : ndarray, shape (N, rows)
+    valid : ndarray of bool, shape (N, rows)
+        ``False`` on padding rows.
+    """
+    if len(states) == 0:
+        raise InvalidArgumentError("states", "needs at least one SafetyState")
+    n_a = states[0].n_actions
+    if any(s.n_actions != n_a for s in states):
+        raise InvalidArgumentError("states", "all states must share the action dimension")
+    n = len(states)
+    k_max = max(s.n_others for s in states)
+    p_o = np.empty((n, k_max, 2))
+    v_o = np.zeros((n, k_max, 2))
+    m_o = np.zeros((n, k_max, 2))
+    c_o = np.zeros((n, k_max, 2, 2))
+    present = np.zeros((n, k_max), dtype=bool)
+    for i, s in enumerate(states):
+        k = s.n_others
+        # Padding vehicles sit far away; their rows are overwritten below.
+        p_o[i] = s.p_ego + 1e4
+        p_o[i, :k] = s.p_others
+        v_o[i, :k] = s.v_others
+        m_o[i, :k] = s.mean_others
+        c_o[i, :k] = s.cov_others
+        present[i, :k] = True
+    A, b = pairwise_constraints(
+        np.stack([s.p_ego for s in states]),
+        np.stack([s.v_ego for s in states]),
+        p_o,
+        v_o,
+        r_safe=config.r_safe,
+        alpha=config.alpha,
+        eta=config.eta,
+        dt=config.dt,
+        mean_ego=np.stack([s.mean_ego for s in states]),
+        cov_ego=np.stack([s.cov_ego for s in states]),
+        mean_others=m_o,
+        cov_others=c_o,
+        mode=config.mode,
+        action_map=(
+            np.stack([s.action_matrix for s in states]),
+            np.stack([s.action_offset for s in states]),
+        ),
+        noise_form=config.noise_form,
+    )
+    valid = np.tile(present, (1, rows_per_vehicle(config.mode)))
+    A[~valid] = 0.0
+    b[~valid] = 1.0
+    return A, b, valid
