@@ -21,7 +21,12 @@ from .errors import (
     PCBFError,
 )
 from .qp import CBFQP, BatchFilterResult, FilterResult, FilterStatus
-from .state import FilterConfig, SafetyState, constraints_from_state, constraints_from_states
+from .state import (
+    FilterConfig,
+    SafetyState,
+    constraints_from_state,
+    constraints_from_states,
+)
 
 __all__ = [
     "CBFQP",

@@ -70,5 +70,6 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
     scale = max(1.0, float(np.max(np.abs(cov)))) if cov.size else 1.0
     if np.any(eig < -atol * scale):
         raise InvalidArgumentError(
-            name, f"covariance must be positive semidefinite (min eigenvalue {eig.min():.3g})"
+            name,
+            f"covariance must be positive semidefinite (min eigenvalue {eig.min():.3g})",
         )

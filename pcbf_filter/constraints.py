@@ -38,7 +38,13 @@ from ._validation import (
 )
 from .errors import InvalidArgumentError, InvalidShapeError
 
-__all__ = ["Mode", "NoiseForm", "noise_quantile", "pairwise_constraints", "rows_per_vehicle"]
+__all__ = [
+    "Mode",
+    "NoiseForm",
+    "noise_quantile",
+    "pairwise_constraints",
+    "rows_per_vehicle",
+]
 
 Mode = Literal["coupled", "decoupled"]
 NoiseForm = Literal["exact", "paper"]
@@ -85,7 +91,9 @@ def noise_quantile(eta: float, noise_form: str = "exact") -> float:
     return 2.0 * z if noise_form == "exact" else z
 
 
-def _broadcast_vec(name: str, value: Any, lead: tuple[int, ...], k: int | None) -> FloatArray:
+def _broadcast_vec(
+    name: str, value: Any, lead: tuple[int, ...], k: int | None
+) -> FloatArray:
     """Validate a per-vehicle vector argument and broadcast to ``lead + (k?, 2)``."""
     target = (*lead, 2) if k is None else (*lead, k, 2)
     if value is None:
@@ -93,11 +101,15 @@ def _broadcast_vec(name: str, value: Any, lead: tuple[int, ...], k: int | None) 
     arr = as_finite_array(name, value)
     base = (2,) if k is None else (k, 2)
     if arr.shape != base and arr.shape != target:
-        raise InvalidShapeError(name, f"expected shape {base} or {target}, got {arr.shape}")
+        raise InvalidShapeError(
+            name, f"expected shape {base} or {target}, got {arr.shape}"
+        )
     return np.broadcast_to(arr, target)
 
 
-def _broadcast_cov(name: str, value: Any, lead: tuple[int, ...], k: int | None) -> FloatArray:
+def _broadcast_cov(
+    name: str, value: Any, lead: tuple[int, ...], k: int | None
+) -> FloatArray:
     """Validate a covariance argument and broadcast to ``lead + (k?, 2, 2)``."""
     target = (*lead, 2, 2) if k is None else (*lead, k, 2, 2)
     if value is None:
@@ -105,7 +117,9 @@ def _broadcast_cov(name: str, value: Any, lead: tuple[int, ...], k: int | None) 
     arr = as_finite_array(name, value)
     base = (2, 2) if k is None else (k, 2, 2)
     if arr.shape != base and arr.shape != target:
-        raise InvalidShapeError(name, f"expected shape {base} or {target}, got {arr.shape}")
+        raise InvalidShapeError(
+            name, f"expected shape {base} or {target}, got {arr.shape}"
+        )
     if arr.size:
         check_covariance(name, arr)
     return np.broadcast_to(arr, target)
@@ -206,7 +220,9 @@ def pairwise_constraints(
 
     pe = as_finite_array("p_ego", p_ego)
     if pe.ndim not in (1, 2) or pe.shape[-1] != 2:
-        raise InvalidShapeError("p_ego", f"expected shape (2,) or (N, 2), got {pe.shape}")
+        raise InvalidShapeError(
+            "p_ego", f"expected shape (2,) or (N, 2), got {pe.shape}"
+        )
     lead: tuple[int, ...] = pe.shape[:-1]
     ve = as_finite_array("v_ego", v_ego)
     check_shape("v_ego", ve, (*lead, 2))
@@ -266,7 +282,8 @@ def _project(
         pass
     else:
         raise InvalidShapeError(
-            "action_map[0] (M)", f"expected shape (2, n_a) or (N, 2, n_a), got {M.shape}"
+            "action_map[0] (M)",
+            f"expected shape (2, n_a) or (N, 2, n_a), got {M.shape}",
         )
     if M.shape[-1] < 1:
         raise InvalidShapeError("action_map[0] (M)", "needs at least one action column")

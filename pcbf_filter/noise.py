@@ -38,7 +38,9 @@ class NoiseModel:
         check_shape("cov", cov, (2, 2))
         check_covariance("cov", cov)
         if int(self.n_samples) < 0:
-            raise InvalidArgumentError("n_samples", f"must be >= 0, got {self.n_samples}")
+            raise InvalidArgumentError(
+                "n_samples", f"must be >= 0, got {self.n_samples}"
+            )
         for name, arr in (("mean", mean), ("cov", cov)):
             arr = arr.copy()
             arr.setflags(write=False)
@@ -55,4 +57,6 @@ class NoiseModel:
 
     def sample(self, rng: np.random.Generator, size: int | None = None) -> FloatArray:
         """Draw ``eps`` samples, shape (2,) or (size, 2), with ``rng``."""
-        return np.asarray(rng.multivariate_normal(self.mean, self.cov, size=size, method="cholesky"))
+        return np.asarray(
+            rng.multivariate_normal(self.mean, self.cov, size=size, method="cholesky")
+        )

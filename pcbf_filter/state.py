@@ -115,7 +115,9 @@ class SafetyState:
         low = put("action_low", self.action_low, (n_a,))
         high = put("action_high", self.action_high, (n_a,))
         if np.any(low > high):
-            raise InvalidArgumentError("action_low", "must be <= action_high elementwise")
+            raise InvalidArgumentError(
+                "action_low", "must be <= action_high elementwise"
+            )
         object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
         put("mean_ego", self.mean_ego, (2,))
         check_covariance("cov_ego", put("cov_ego", self.cov_ego, (2, 2)))
@@ -176,7 +178,9 @@ class FilterConfig:
     noise_form: NoiseForm = "exact"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "r_safe", positive_scalar("r_safe", self.r_safe, allow_zero=True))
+        object.__setattr__(
+            self, "r_safe", positive_scalar("r_safe", self.r_safe, allow_zero=True)
+        )
         object.__setattr__(self, "alpha", positive_scalar("alpha", self.alpha))
         object.__setattr__(self, "eta", check_eta(self.eta))
         object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
@@ -192,7 +196,8 @@ class FilterConfig:
         unknown = sorted(set(values) - set(_CONFIG_FIELDS))
         if unknown:
             raise InvalidArgumentError(
-                unknown[0], f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}"
+                unknown[0],
+                f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}",
             )
         return cls(**values)
 
@@ -201,7 +206,8 @@ class FilterConfig:
         unknown = sorted(set(changes) - set(_CONFIG_FIELDS))
         if unknown:
             raise InvalidArgumentError(
-                unknown[0], f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}"
+                unknown[0],
+                f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}",
             )
         return dataclasses.replace(self, **changes)
 
@@ -257,7 +263,9 @@ def constraints_from_states(
         raise InvalidArgumentError("states", "needs at least one SafetyState")
     n_a = states[0].n_actions
     if any(s.n_actions != n_a for s in states):
-        raise InvalidArgumentError("states", "all states must share the action dimension")
+        raise InvalidArgumentError(
+            "states", "all states must share the action dimension"
+        )
     n = len(states)
     k_max = max(s.n_others for s in states)
     p_o = np.empty((n, k_max, 2))

@@ -1,0 +1,645 @@
+"""The CBF-QP of paper App. A Eq. 5 and its least-violation fallback.
+
+Problem, in the agent's action space ``a`` (n_a = n)::
+
+    min_a |a - a_nom|^2   s.t.   a_min <= a <= a_max,   A a <= b.
+
+When the rows and the bounds cannot all hold, the filter returns the
+least-violating action within bounds, the solution of the slack-relaxed QP::
+
+    min_{a, s} |a - a_nom|^2 + rho |s|^2   s.t.   A_n a - s <= b_n,  s >= 0,  bounds,
+
+on rows normalised to unit length (``A_n = A_i / |A_i|``), so ``s`` is the
+distance in action space by which each half-space is missed. Its status is
+``infeasible_relaxed`` and the violation is reported; ``strict=True`` raises
+instead. Rows whose ``A_i`` is numerically zero cannot be influenced by the
+action: they are dropped from the optimisation, and if they are violated
+(``b_i < 0``) the result is flagged infeasible with that violation.
+
+Two backends solve it:
+
+``"osqp"``
+    One OSQP workspace per row count, set up once with a fixed (dense, explicit
+    zeros kept) sparsity pattern; each call only ``update``\\ s the vectors and
+    matrix values and warm-starts ``solve``.
+``"exact"``
+    Active-set enumeration for ``n <= 2`` and a few rows, vectorised over a
+    batch with numpy. For a strictly convex QP the optimum is the feasible
+    candidate of least objective among the projections of ``a_nom`` onto every
+    face of the feasible set, so the enumeration is exact.
+``"auto"``
+    ``"exact"`` when it applies (``n <= 2``, at most :data:`EXACT_MAX_ROWS` rows),
+    else ``"osqp"``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from enum import Enum
+from functools import lru_cache
+from typing import Any, Literal
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from ._validation import FloatArray, as_finite_array, check_shape
+from .errors import InfeasibleSafetyError, InvalidArgumentError
+
+__all__ = [
+    "CBFQP",
+    "EXACT_MAX_ROWS",
+    "BatchFilterResult",
+    "FilterResult",
+    "FilterStatus",
+]
+
+EXACT_MAX_ROWS = 6
+"""Largest row count the exact backend accepts (its cost grows like 2^rows)."""
+
+Backend = Literal["auto", "osqp", "exact"]
+BoolArray = NDArray[np.bool_]
+
+# Feasibility tolerance on unit-normalised rows, i.e. in action units.
+_FEAS_TOL = 1e-9
+# Rows with |A_i| below this (relative to 1) are treated as action-independent.
+_ZERO_ROW = 1e-12
+_INTERVENTION_TOL = 1e-9
+
+
+class FilterStatus(str, Enum):
+    """Outcome of one filter call."""
+
+    OPTIMAL = "optimal"
+    """The QP was feasible and solved to tolerance."""
+    INFEASIBLE_RELAXED = "infeasible_relaxed"
+    """No action satisfies every row within bounds; the least-violating one is returned."""
+    INACCURATE = "inaccurate"
+    """OSQP stopped before full accuracy; the action is within bounds but may miss rows."""
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """Result of filtering one action (compare qpsolvers' ``Solution``).
+
+    Attributes
+    ----------
+    action : ndarray, shape (n,)
+        The safe action, always within ``[a_min, a_max]`` and finite.
+    nominal : ndarray, shape (n,)
+        The action that was asked for.
+    intervened : bool
+        Whether ``action`` differs from ``nominal``.
+    status : FilterStatus
+        ``optimal``, ``infeasible_relaxed`` or ``inaccurate``.
+    violation : float
+        ``max_i (A_i action - b_i)^+`` in row units (0 when every row holds).
+    slack : ndarray, shape (m,)
+        ``(A action - b)^+`` per row, in row units.
+    active : ndarray of bool, shape (m,)
+        Rows that bind (hold with equality) or are violated at ``action``.
+    backend : str
+        ``"osqp"`` or ``"exact"``.
+    """
+
+    action: FloatArray
+    nominal: FloatArray
+    intervened: bool
+    status: FilterStatus
+    violation: float
+    slack: FloatArray
+    active: BoolArray
+    backend: str
+
+    @property
+    def infeasible(self) -> bool:
+        """True when the rows and bounds could not all hold."""
+        return self.status is FilterStatus.INFEASIBLE_RELAXED
+
+
+@dataclass(frozen=True)
+class BatchFilterResult:
+    """Results of filtering ``N`` actions at once; fields as in :class:`FilterResult`.
+
+    Attributes
+    ----------
+    action, nominal : ndarray, shape (N, n)
+    intervened : ndarray of bool, shape (N,)
+    status : ndarray of str, shape (N,)
+        :class:`FilterStatus` values.
+    violation : ndarray, shape (N,)
+    slack : ndarray, shape (N, m)
+    active : ndarray of bool, shape (N, m)
+    backend : str
+    """
+
+    action: FloatArray
+    nominal: FloatArray
+    intervened: BoolArray
+    status: NDArray[np.str_]
+    violation: FloatArray
+    slack: FloatArray
+    active: BoolArray
+    backend: str
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+    @property
+    def infeasible(self) -> BoolArray:
+        """Per problem, whether the rows and bounds could not all hold."""
+        return np.asarray(self.status == FilterStatus.INFEASIBLE_RELAXED.value)
+
+    def __getitem__(self, i: int) -> FilterResult:
+        return FilterResult(
+            action=self.action[i],
+            nominal=self.nominal[i],
+            intervened=bool(self.intervened[i]),
+            status=FilterStatus(str(self.status[i])),
+            violation=float(self.violation[i]),
+            slack=self.slack[i],
+            active=self.active[i],
+            backend=self.backend,
+        )
+
+
+@dataclass
+class _Normalised:
+    """Rows scaled to unit length; action-independent rows neutralised."""
+
+    An: FloatArray  # (N, m, n)
+    bn: FloatArray  # (N, m)
+    const_violation: FloatArray  # (N,) violation of rows the action cannot change
+
+
+def _normalise(A: FloatArray, b: FloatArray) -> _Normalised:
+    norms = np.linalg.norm(A, axis=-1)  # (N, m)
+    ctrl = norms > _ZERO_ROW
+    safe_norms = np.where(ctrl, norms, 1.0)
+    An = np.where(ctrl[..., None], A / safe_norms[..., None], 0.0)
+    bn = np.where(ctrl, b / safe_norms, 1.0)
+    const = np.where(ctrl, 0.0, np.maximum(-b, 0.0))
+    const_violation = const.max(axis=-1) if const.shape[-1] else np.zeros(A.shape[0])
+    return _Normalised(An, bn, const_violation)
+
+
+@lru_cache(maxsize=64)
+def _subsets(c: int, size: int) -> NDArray[np.intp]:
+    combos = list(itertools.combinations(range(c), size))
+    return np.array(combos, dtype=np.intp).reshape(len(combos), size)
+
+
+@lru_cache(maxsize=64)
+def _relaxed_patterns(m: int, n: int) -> tuple[BoolArray, NDArray[np.int8]]:
+    """All (penalised-row subset, box-face pattern) pairs of the relaxed problem."""
+    rows = np.array(list(itertools.product((False, True), repeat=m)), dtype=bool)
+    rows = rows.reshape(2**m, m)
+    faces = np.array(list(itertools.product((0, -1, 1), repeat=n)), dtype=np.int8)
+    P = np.repeat(rows, len(faces), axis=0)
+    F = np.tile(faces, (len(rows), 1))
+    return P, F
+
+
+class CBFQP:
+    """Safety filter QP ``min |a - a_nom|^2 s.t. a_min <= a <= a_max, A a <= b``.
+
+    Parameters
+    ----------
+    n_actions : int
+        Action dimension ``n``.
+    a_min, a_max : float or array_like, shape (n,)
+        Action bounds (the env's action space, e.g. -1 and 1).
+    backend : {"auto", "osqp", "exact"}, default "auto"
+        Solver; see the module docstring.
+    strict : bool, default False
+        Raise :class:`~pcbf_filter.errors.InfeasibleSafetyError` on infeasible
+        problems instead of returning the least-violating action.
+    slack_weight : float, default 1e3
+        ``rho`` of the relaxed QP (rows are unit-normalised, so a miss of 0.01
+        action units costs as much as moving the action by ``0.01 sqrt(rho)``).
+        Larger values favour least violation over closeness to the nominal
+        action; beyond ~1e4 OSQP's relaxed solve loses accuracy.
+
+    Examples
+    --------
+    >>> qp = CBFQP(1, -1.0, 1.0)
+    >>> res = qp.solve([0.8], A=[[2.0]], b=[1.0])  # 2 a <= 1
+    >>> float(res.action[0]), res.intervened, str(res.status)
+    (0.5, True, 'optimal')
+    """
+
+    def __init__(
+        self,
+        n_actions: int,
+        a_min: Any,
+        a_max: Any,
+        backend: Backend = "auto",
+        strict: bool = False,
+        slack_weight: float = 1e3,
+    ) -> None:
+        if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)):
+            raise InvalidArgumentError(
+                "n_actions", f"expected an int, got {n_actions!r}"
+            )
+        if n_actions < 1:
+            raise InvalidArgumentError("n_actions", f"must be >= 1, got {n_actions}")
+        self.n = int(n_actions)
+        self.a_min = self._bound("a_min", a_min)
+        self.a_max = self._bound("a_max", a_max)
+        if np.any(self.a_min > self.a_max):
+            raise InvalidArgumentError("a_min", "must be <= a_max elementwise")
+        if backend not in ("auto", "osqp", "exact"):
+            raise InvalidArgumentError(
+                "backend", f"must be 'auto', 'osqp' or 'exact', got {backend!r}"
+            )
+        if backend == "exact" and self.n > 2:
+            raise InvalidArgumentError(
+                "backend", f"'exact' supports n_actions <= 2, got {self.n}"
+            )
+        self.backend: Backend = backend
+        self.strict = bool(strict)
+        rho = float(slack_weight)
+        if not np.isfinite(rho) or rho <= 0:
+            raise InvalidArgumentError(
+                "slack_weight", f"must be > 0, got {slack_weight}"
+            )
+        self.slack_weight = rho
+        self._workspaces: dict[int, _OSQPWorkspace] = {}
+
+    def _bound(self, name: str, value: Any) -> FloatArray:
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = np.full(self.n, float(arr))
+        arr = as_finite_array(name, arr)
+        check_shape(name, arr, (self.n,))
+        return arr
+
+    @property
+    def n_setups(self) -> int:
+        """Number of OSQP workspaces set up so far (one per row count)."""
+        return sum(ws.n_setups for ws in self._workspaces.values())
+
+    def backend_for(self, n_rows: int) -> Literal["osqp", "exact"]:
+        """The backend used for problems with ``n_rows`` rows."""
+        if self.backend == "auto":
+            exact_ok = self.n <= 2 and n_rows <= EXACT_MAX_ROWS
+            return "exact" if exact_ok else "osqp"
+        if self.backend == "exact" and n_rows > EXACT_MAX_ROWS:
+            raise InvalidArgumentError(
+                "A",
+                f"backend 'exact' supports at most {EXACT_MAX_ROWS} rows, got {n_rows}",
+            )
+        return self.backend
+
+    # ------------------------------------------------------------------ public
+    def solve(self, a_nom: Any, A: Any, b: Any) -> FilterResult:
+        """Filter one action.
+
+        Parameters
+        ----------
+        a_nom : array_like, shape (n,)
+            Nominal action.
+        A : array_like, shape (m, n)
+            Constraint rows in action space.
+        b : array_like, shape (m,)
+            Right-hand sides.
+
+        Returns
+        -------
+        FilterResult
+        """
+        a = as_finite_array("a_nom", a_nom)
+        check_shape("a_nom", a, (self.n,))
+        A_arr = as_finite_array("A", A)
+        if A_arr.ndim == 1 and A_arr.size == 0:
+            A_arr = A_arr.reshape(0, self.n)
+        check_shape("A", A_arr, (None, self.n))
+        b_arr = as_finite_array("b", b)
+        check_shape("b", b_arr, (A_arr.shape[0],))
+        return self._solve(a[None], A_arr[None], b_arr[None])[0]
+
+    def solve_batch(self, a_nom: Any, A: Any, b: Any) -> BatchFilterResult:
+        """Filter ``N`` actions; vectorised on the exact backend.
+
+        Parameters
+        ----------
+        a_nom : array_like, shape (N, n)
+        A : array_like, shape (N, m, n)
+        b : array_like, shape (N, m)
+
+        Returns
+        -------
+        BatchFilterResult
+        """
+        a = as_finite_array("a_nom", a_nom)
+        check_shape("a_nom", a, (None, self.n))
+        N = a.shape[0]
+        A_arr = as_finite_array("A", A)
+        check_shape("A", A_arr, (N, None, self.n))
+        b_arr = as_finite_array("b", b)
+        check_shape("b", b_arr, (N, A_arr.shape[1]))
+        return self._solve(a, A_arr, b_arr)
+
+    # ---------------------------------------------------------------- internal
+    def _solve(
+        self, a_nom: FloatArray, A: FloatArray, b: FloatArray
+    ) -> BatchFilterResult:
+        N, m = b.shape
+        backend = self.backend_for(m)
+        norm = _normalise(A, b)
+        clipped = np.clip(a_nom, self.a_min, self.a_max)
+        action = clipped.copy()
+        relaxed = norm.const_violation > 0.0
+        inaccurate = np.zeros(N, dtype=bool)
+
+        # Most steps the nominal action is already safe: no solve needed.
+        if m:
+            nominal_ok = np.all(
+                np.einsum("kmn,kn->km", norm.An, clipped) <= norm.bn + _FEAS_TOL, axis=1
+            )
+            todo = np.flatnonzero(~nominal_ok)
+        else:
+            todo = np.zeros(0, dtype=np.intp)
+
+        if todo.size:
+            An, bn, an = norm.An[todo], norm.bn[todo], a_nom[todo]
+            if backend == "exact":
+                x, feasible = _exact_hard(an, An, bn, self.a_min, self.a_max)
+                bad = np.flatnonzero(~feasible)
+                if bad.size:
+                    x[bad] = _exact_relaxed(
+                        an[bad],
+                        An[bad],
+                        bn[bad],
+                        self.a_min,
+                        self.a_max,
+                        self.slack_weight,
+                    )
+                inacc = np.zeros(todo.size, dtype=bool)
+            else:
+                ws = self._workspace(m)
+                x = np.empty((todo.size, self.n))
+                feasible = np.empty(todo.size, dtype=bool)
+                inacc = np.empty(todo.size, dtype=bool)
+                for j in range(todo.size):
+                    x[j], feasible[j], inacc[j] = ws.solve(an[j], An[j], bn[j])
+            action[todo] = np.clip(x, self.a_min, self.a_max)
+            relaxed[todo] |= ~feasible
+            inaccurate[todo] = inacc & feasible
+
+        resid = np.einsum("kmn,kn->km", A, action) - b
+        slack = np.maximum(resid, 0.0)
+        violation = slack.max(axis=1) if m else np.zeros(N)
+        resid_n = np.einsum("kmn,kn->km", norm.An, action) - norm.bn
+        active = resid_n >= -1e-7
+        if m:
+            active &= np.linalg.norm(A, axis=-1) > _ZERO_ROW
+            active |= slack > 0.0
+        status = np.full(N, FilterStatus.OPTIMAL.value, dtype="<U18")
+        status[inaccurate] = FilterStatus.INACCURATE.value
+        status[relaxed] = FilterStatus.INFEASIBLE_RELAXED.value
+        intervened = np.any(np.abs(action - a_nom) > _INTERVENTION_TOL, axis=1)
+
+        if self.strict and np.any(relaxed):
+            worst = float(violation[relaxed].max())
+            raise InfeasibleSafetyError(
+                f"safety QP infeasible for {int(relaxed.sum())} of {N} problem(s); "
+                f"least violation {worst:.4g}",
+                violation=worst,
+            )
+        return BatchFilterResult(
+            action=action,
+            nominal=a_nom.copy(),
+            intervened=intervened,
+            status=status,
+            violation=violation,
+            slack=slack,
+            active=active,
+            backend=backend,
+        )
+
+    def _workspace(self, m: int) -> _OSQPWorkspace:
+        ws = self._workspaces.get(m)
+        if ws is None:
+            ws = _OSQPWorkspace(self.n, m, self.a_min, self.a_max, self.slack_weight)
+            self._workspaces[m] = ws
+        return ws
+
+
+# ---------------------------------------------------------------------- exact
+def _exact_hard(
+    a_nom: FloatArray, An: FloatArray, bn: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, BoolArray]:
+    """Exact solution of the hard QP for n <= 2; returns (x, feasible)."""
+    N, _, n = An.shape
+    eye = np.eye(n)
+    # All constraints G a <= h: the rows, then a <= hi, then -a <= -lo.
+    G = np.concatenate(
+        [An, np.broadcast_to(eye, (N, n, n)), np.broadcast_to(-eye, (N, n, n))], 1
+    )
+    h = np.concatenate(
+        [bn, np.broadcast_to(hi, (N, n)), np.broadcast_to(-lo, (N, n))], 1
+    )
+    c = G.shape[1]
+    cands = [a_nom[:, None, :]]
+    valid = [np.ones((N, 1), dtype=bool)]
+    # Projections onto single constraint boundaries.
+    gg = np.einsum("kci,kci->kc", G, G)
+    ok1 = gg > _ZERO_ROW
+    step = (np.einsum("kci,ki->kc", G, a_nom) - h) / np.where(ok1, gg, 1.0)
+    cands.append(a_nom[:, None, :] - step[..., None] * G)
+    valid.append(ok1)
+    if n == 2:
+        pairs = _subsets(c, 2)
+        g1, g2 = G[:, pairs[:, 0]], G[:, pairs[:, 1]]
+        h1, h2 = h[:, pairs[:, 0]], h[:, pairs[:, 1]]
+        det = g1[..., 0] * g2[..., 1] - g1[..., 1] * g2[..., 0]
+        ok2 = np.abs(det) > 1e-12
+        d = np.where(ok2, det, 1.0)
+        x0 = (h1 * g2[..., 1] - h2 * g1[..., 1]) / d
+        x1 = (g1[..., 0] * h2 - g2[..., 0] * h1) / d
+        cands.append(np.stack([x0, x1], axis=-1))
+        valid.append(ok2)
+    X = np.concatenate(cands, axis=1)  # (N, K, n)
+    V = np.concatenate(valid, axis=1)
+    feas = (
+        np.all(np.einsum("kci,kji->kjc", G, X) <= h[:, None, :] + _FEAS_TOL, axis=2) & V
+    )
+    obj = np.where(feas, np.sum((X - a_nom[:, None, :]) ** 2, axis=2), np.inf)
+    best = np.argmin(obj, axis=1)
+    x = X[np.arange(N), best]
+    return x, feas.any(axis=1)
+
+
+def _exact_relaxed(
+    a_nom: FloatArray,
+    An: FloatArray,
+    bn: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    rho: float,
+) -> FloatArray:
+    """Exact minimiser over the box of |a - a_nom|^2 + rho sum (An a - bn)_+^2.
+
+    Enumerates which rows are penalised (P) and which bounds are active (F): the
+    optimum is the stationary point of the quadratic of its own pattern, so the
+    consistent candidate of least true objective is the solution.
+    """
+    N, m, n = An.shape
+    P, F = _relaxed_patterns(m, n)  # (K, m), (K, n)
+    Pf = P.astype(np.float64)
+    # Q = I + rho An_P^T An_P, r = a_nom + rho An_P^T bn_P, per (problem, pattern).
+    AtA = np.einsum("kmi,pm,kmj->kpij", An, Pf, An)
+    Atb = np.einsum("kmi,pm,km->kpi", An, Pf, bn)
+    Q = np.eye(n) + rho * AtA
+    r = a_nom[:, None, :] + rho * Atb
+    fixed = F != 0  # (K, n)
+    target = np.where(F < 0, lo, hi)  # (K, n)
+    Q = np.where(fixed[None, :, :, None], np.eye(n)[None, None], Q)
+    r = np.where(fixed[None], target[None], r)
+    X = np.linalg.solve(Q, r[..., None])[..., 0]  # (N, K, n)
+    resid = np.einsum("kmi,kpi->kpm", An, X) - bn[:, None, :]
+    tol = 1e-9
+    consistent = np.all(np.where(P[None], resid >= -tol, resid <= tol), axis=2)
+    in_box = np.all((X >= lo - tol) & (X <= hi + tol), axis=2)
+    Xc = np.clip(X, lo, hi)
+    resid_c = np.einsum("kmi,kpi->kpm", An, Xc) - bn[:, None, :]
+    f = np.sum((Xc - a_nom[:, None, :]) ** 2, axis=2) + rho * np.sum(
+        np.maximum(resid_c, 0.0) ** 2, axis=2
+    )
+    ok = consistent & in_box
+    # Every problem has a consistent pattern in exact arithmetic; if round-off
+    # removed it, fall back to the best clipped candidate (still within bounds).
+    f_sel = np.where(ok.any(axis=1, keepdims=True), np.where(ok, f, np.inf), f)
+    best = np.argmin(f_sel, axis=1)
+    return np.asarray(Xc[np.arange(N), best])
+
+
+# ----------------------------------------------------------------------- osqp
+_OSQP_SETTINGS: dict[str, Any] = {
+    "verbose": False,
+    "eps_abs": 1e-8,
+    "eps_rel": 1e-8,
+    "eps_prim_inf": 1e-7,
+    "eps_dual_inf": 1e-7,
+    "polishing": True,
+    "polish_refine_iter": 5,
+    "max_iter": 20000,
+    "warm_starting": True,
+}
+_SOLVED = {osqp.SolverStatus.OSQP_SOLVED}
+_INACCURATE = {
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+}
+_INFEASIBLE = {
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+}
+
+
+def _dense_csc(block: FloatArray) -> sp.csc_matrix:
+    """CSC matrix storing every entry of ``block``, zeros included, so later
+    value updates keep the same sparsity pattern."""
+    rows, cols = block.shape
+    indptr = np.arange(0, rows * cols + 1, rows, dtype=np.int64)
+    indices = np.tile(np.arange(rows, dtype=np.int64), cols)
+    return sp.csc_matrix(
+        (block.T.reshape(-1).copy(), indices, indptr), shape=block.shape
+    )
+
+
+class _OSQPWorkspace:
+    """The hard and the relaxed QP for a fixed (n, m), each set up once."""
+
+    def __init__(
+        self, n: int, m: int, lo: FloatArray, hi: FloatArray, rho: float
+    ) -> None:
+        self.n, self.m = n, m
+        self.n_setups = 0
+        inf = np.inf
+        # Hard QP: x = a; constraint matrix [An; I] (dense pattern).
+        self._hard = osqp.OSQP()
+        C = np.vstack([np.ones((m, n)), np.eye(n)])
+        self._hard_template = C
+        self._hard.setup(
+            P=sp.csc_matrix(2.0 * np.eye(n)),
+            q=np.zeros(n),
+            A=_dense_csc(C),
+            l=np.concatenate([np.full(m, -inf), lo]),
+            u=np.concatenate([np.ones(m), hi]),
+            **_OSQP_SETTINGS,
+        )
+        self.n_setups += 1
+        # Relaxed QP: x = [a, s]; rows [An, -I; 0, I; I, 0].
+        self._relaxed = osqp.OSQP()
+        R = np.block(
+            [
+                [np.ones((m, n)), -np.eye(m)],
+                [np.zeros((m, n)), np.eye(m)],
+                [np.eye(n), np.zeros((n, m))],
+            ]
+        )
+        self._relaxed_template = R
+        self._relaxed.setup(
+            P=sp.csc_matrix(
+                np.diag(np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * rho)]))
+            ),
+            q=np.zeros(n + m),
+            A=_dense_csc(R),
+            l=np.concatenate([np.full(m, -inf), np.zeros(m), lo]),
+            u=np.concatenate([np.ones(m), np.full(m, inf), hi]),
+            **_OSQP_SETTINGS,
+        )
+        self.n_setups += 1
+        self._lo, self._hi, self._rho = lo, hi, rho
+
+    def solve(
+        self, a_nom: FloatArray, An: FloatArray, bn: FloatArray
+    ) -> tuple[FloatArray, bool, bool]:
+        """Returns (x, feasible, inaccurate)."""
+        n, m = self.n, self.m
+        C = self._hard_template.copy()
+        C[:m] = An
+        self._hard.update(
+            q=-2.0 * a_nom, u=np.concatenate([bn, self._hi]), Ax=C.T.reshape(-1)
+        )
+        res = self._hard.solve(raise_error=False)
+        status = res.info.status_val
+        x = np.asarray(res.x, dtype=np.float64)
+        if status in _SOLVED and np.all(np.isfinite(x)):
+            return x, True, False
+        if status in _INACCURATE and np.all(np.isfinite(x)):
+            xc = np.clip(x, self._lo, self._hi)
+            if np.all(An @ xc <= bn + 1e-6):
+                return xc, True, True
+        # Infeasible (or unreliable): the least-violating action.
+        R = self._relaxed_template.copy()
+        R[:m, :n] = An
+        self._relaxed.update(
+            q=np.concatenate([-2.0 * a_nom, np.zeros(m)]),
+            u=np.concatenate([bn, np.full(m, np.inf), self._hi]),
+            Ax=R.T.reshape(-1),
+        )
+        rr = self._relaxed.solve(raise_error=False)
+        xr = np.asarray(rr.x[:n], dtype=np.float64)
+        if not np.all(np.isfinite(xr)):
+            # OSQP failed outright: fall back to the exact enumeration when it
+            # applies, else the bound-clipped nominal (flagged infeasible).
+            if n <= 2 and m <= EXACT_MAX_ROWS:
+                xr = _exact_relaxed(
+                    a_nom[None], An[None], bn[None], self._lo, self._hi, self._rho
+                )[0]
+            else:
+                xr = np.clip(a_nom, self._lo, self._hi)
+        feasible = bool(np.all(An @ np.clip(xr, self._lo, self._hi) <= bn + 1e-7)) and (
+            status not in _INFEASIBLE
+        )
+        # Reaching here with rows satisfied means OSQP was unsure, not infeasible.
+        return xr, feasible, feasible

@@ -1,0 +1,347 @@
+"""Experiment configuration: the algorithm registry and frozen run configs.
+
+Everything here is plain data (no torch import at module level) so the CLI can
+validate arguments before anything heavy is imported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from pcbf_filter.errors import InvalidArgumentError
+
+__all__ = [
+    "ALGOS",
+    "EVAL_SEED_BASE",
+    "AlgoSpec",
+    "EvalConfig",
+    "FilterSettings",
+    "TrainConfig",
+    "algo_spec",
+    "check_env_id",
+]
+
+#: Evaluation episodes use env seeds ``EVAL_SEED_BASE + i``, shared by every run,
+#: so filtered and unfiltered agents face the same initial states.
+EVAL_SEED_BASE = 10_000
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """How to build one algorithm.
+
+    Parameters
+    ----------
+    name : str
+        Registry key (``--algo``).
+    target : str
+        ``"module:Class"`` of the SB3-style algorithm.
+    defaults : dict
+        Constructor keywords used unless the caller overrides them; chosen for
+        the short budgets of the ramp-merge comparisons (the SB3 defaults assume
+        millions of steps).
+    filter_in_training : bool
+        True if ``--filter`` trains through :class:`sb3_ext.PCBFWrapper`. SAPORM
+        builds the safety rows itself, so it is trained once, unwrapped, and only
+        its deployment is evaluated with and without the wrapper.
+    """
+
+    name: str
+    target: str
+    defaults: Mapping[str, Any] = field(default_factory=dict)
+    filter_in_training: bool = True
+
+    def load(self) -> type:
+        """Import and return the algorithm class."""
+        module, _, attr = self.target.partition(":")
+        return getattr(importlib.import_module(module), attr)
+
+
+ALGOS: dict[str, AlgoSpec] = {
+    spec.name: spec
+    for spec in (
+        AlgoSpec("ppo", "stable_baselines3:PPO", {"n_steps": 512, "batch_size": 64}),
+        AlgoSpec("a2c", "stable_baselines3:A2C", {}),
+        AlgoSpec(
+            "sac",
+            "stable_baselines3:SAC",
+            {"learning_starts": 256, "buffer_size": 100_000},
+        ),
+        AlgoSpec(
+            "td3",
+            "stable_baselines3:TD3",
+            {"learning_starts": 256, "buffer_size": 100_000},
+        ),
+        AlgoSpec("trpo", "sb3_contrib:TRPO", {"n_steps": 512, "batch_size": 128}),
+        AlgoSpec("saporm", "sb3_ext.saporm:SAPORM", {}, filter_in_training=False),
+    )
+}
+
+
+def algo_spec(name: str) -> AlgoSpec:
+    """Return the registry entry for ``name`` (case-insensitive).
+
+    Raises
+    ------
+    InvalidArgumentError
+        If ``name`` is not a registered algorithm.
+    """
+    key = str(name).strip().lower()
+    if key not in ALGOS:
+        raise InvalidArgumentError(
+            "algo", f"unknown algorithm {name!r}; choose from {', '.join(ALGOS)}"
+        )
+    return ALGOS[key]
+
+
+def check_env_id(env_id: str) -> str:
+    """Validate that ``env_id`` is a registered Gymnasium id.
+
+    ``"module:Env-v0"`` ids import ``module`` first, as :func:`gymnasium.make`
+    does. Importing :mod:`envs` registers the project's environments.
+
+    Raises
+    ------
+    InvalidArgumentError
+        If the id is not registered (the message lists the project's envs).
+    """
+    import gymnasium as gym
+
+    import envs
+
+    if not isinstance(env_id, str) or not env_id:
+        raise InvalidArgumentError("env", f"must be a non-empty string, got {env_id!r}")
+    name = env_id
+    if ":" in env_id:
+        module, _, name = env_id.partition(":")
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise InvalidArgumentError(
+                "env", f"cannot import {module!r} for {env_id!r}: {exc}"
+            ) from exc
+    if name not in gym.registry:
+        raise InvalidArgumentError(
+            "env",
+            f"unknown environment {env_id!r}; project envs: {', '.join(envs.ENV_IDS)}",
+        )
+    return env_id
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """Keywords of :class:`sb3_ext.PCBFWrapper` (paper symbols, app. C).
+
+    Parameters
+    ----------
+    alpha : float, [1/s]
+    eta : float
+        Chance-constraint confidence level, in (0, 1).
+    dt : float, [s]
+        The filter's one-step time unit.
+    r_safe : float, [m]
+    mode : {"coupled", "decoupled"}
+    backend : {"auto", "osqp", "exact"}
+    """
+
+    alpha: float = 0.75
+    eta: float = 0.99
+    dt: float = 0.01
+    r_safe: float = 8.0
+    mode: str = "coupled"
+    backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        from pcbf_filter import FilterConfig
+
+        # FilterConfig owns the domain checks; building one validates ours.
+        FilterConfig(
+            r_safe=self.r_safe,
+            alpha=self.alpha,
+            eta=self.eta,
+            dt=self.dt,
+            mode=self.mode,
+        )
+        if self.backend not in ("auto", "osqp", "exact"):
+            raise InvalidArgumentError(
+                "backend", f"must be 'auto', 'osqp' or 'exact', got {self.backend!r}"
+            )
+
+    def as_kwargs(self) -> dict[str, Any]:
+        """Keywords for ``PCBFWrapper(env, **kwargs)``."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> FilterSettings:
+        """Build from a mapping; misspelt keys raise :class:`InvalidArgumentError`."""
+        return cls(**_checked_keys(cls, d, "filter"))
+
+
+def _checked_keys(cls: type, d: Mapping[str, Any], argument: str) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise InvalidArgumentError(
+            argument, f"unknown key(s) {unknown}; expected a subset of {sorted(names)}"
+        )
+    return dict(d)
+
+
+def _positive_int(argument: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise InvalidArgumentError(
+            argument, f"must be a positive integer, got {value!r}"
+        )
+    return int(value)
+
+
+def _json_mapping(argument: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, Mapping):
+        raise InvalidArgumentError(argument, f"must be a mapping, got {type(value)!r}")
+    out = dict(value)
+    try:
+        json.dumps(out, sort_keys=True)
+    except TypeError as exc:
+        raise InvalidArgumentError(
+            argument, f"must be JSON-serialisable: {exc}"
+        ) from exc
+    return out
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    Parameters
+    ----------
+    algo : str
+        Key of :data:`ALGOS`.
+    env_id : str
+        Gymnasium id (e.g. ``"RampMerge-v0"``).
+    filter : bool
+        Train through :class:`sb3_ext.PCBFWrapper` (ignored by algorithms with
+        ``filter_in_training=False``: they are never wrapped during training).
+    seed : int
+        Seeds numpy/torch/random, the training env and the action space.
+    timesteps : int
+        Environment steps of training.
+    env_kwargs : dict
+        Extra keywords for :func:`gymnasium.make`.
+    filter_settings : FilterSettings
+    algo_kwargs : dict
+        Overrides of the algorithm's constructor keywords (merged over the
+        registry defaults).
+    policy_kwargs : dict
+        ``policy_kwargs`` of the algorithm (e.g. ``{"net_arch": [16]}``).
+    """
+
+    algo: str
+    env_id: str = "RampMerge-v0"
+    filter: bool = False
+    seed: int = 0
+    timesteps: int = 10_000
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    filter_settings: FilterSettings = field(default_factory=FilterSettings)
+    algo_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    policy_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "algo", algo_spec(self.algo).name)
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, int)
+            or self.seed < 0
+        ):
+            raise InvalidArgumentError(
+                "seed", f"must be an int >= 0, got {self.seed!r}"
+            )
+        _positive_int("timesteps", self.timesteps)
+        if not isinstance(self.filter, bool):
+            raise InvalidArgumentError("filter", f"must be a bool, got {self.filter!r}")
+        if not isinstance(self.filter_settings, FilterSettings):
+            raise InvalidArgumentError(
+                "filter_settings",
+                f"must be FilterSettings, got {self.filter_settings!r}",
+            )
+        for name in ("env_kwargs", "algo_kwargs", "policy_kwargs"):
+            object.__setattr__(self, name, _json_mapping(name, getattr(self, name)))
+
+    @property
+    def spec(self) -> AlgoSpec:
+        return ALGOS[self.algo]
+
+    @property
+    def train_filtered(self) -> bool:
+        """Whether training actually goes through the wrapper."""
+        return self.filter and self.spec.filter_in_training
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["env_kwargs"] = dict(self.env_kwargs)
+        d["algo_kwargs"] = dict(self.algo_kwargs)
+        d["policy_kwargs"] = dict(self.policy_kwargs)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`; misspelt keys raise."""
+        kw = _checked_keys(cls, d, "train config")
+        if "filter_settings" in kw and not isinstance(
+            kw["filter_settings"], FilterSettings
+        ):
+            kw["filter_settings"] = FilterSettings.from_dict(kw["filter_settings"])
+        return cls(**kw)
+
+    def digest(self) -> str:
+        """Short stable hash of the config (used to validate resumed runs)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol, shared by every run of a comparison.
+
+    Parameters
+    ----------
+    episodes : int
+        Number of evaluation episodes; episode ``i`` resets with seed
+        ``seed_base + i``.
+    seed_base : int
+    deterministic : bool
+        Use the policy's deterministic action.
+    record_episodes : int
+        How many of the first episodes keep a per-step trace (for plots).
+    """
+
+    episodes: int = 10
+    seed_base: int = EVAL_SEED_BASE
+    deterministic: bool = True
+    record_episodes: int = 1
+
+    def __post_init__(self) -> None:
+        _positive_int("episodes", self.episodes)
+        if not isinstance(self.seed_base, int) or self.seed_base < 0:
+            raise InvalidArgumentError(
+                "seed_base", f"must be an int >= 0, got {self.seed_base!r}"
+            )
+        if not isinstance(self.record_episodes, int) or self.record_episodes < 0:
+            raise InvalidArgumentError(
+                "record_episodes", f"must be an int >= 0, got {self.record_episodes!r}"
+            )
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> EvalConfig:
+        return cls(**_checked_keys(cls, d, "eval config"))
+
+
+def is_nan(x: Any) -> bool:
+    """True for float NaN (and None), used when formatting missing metrics."""
+    return x is None or (isinstance(x, float) and math.isnan(x))

@@ -1,0 +1,256 @@
+"""Evaluation metrics of a policy on fixed, shared episode seeds."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .config import EvalConfig, FilterSettings
+
+__all__ = [
+    "METRIC_DESCRIPTIONS",
+    "METRICS",
+    "EvalResult",
+    "evaluate_policy",
+    "metrics_from_episodes",
+]
+
+#: Metric columns, in table order, with what they mean.
+METRIC_DESCRIPTIONS: dict[str, str] = {
+    "mean_return": "mean episode return",
+    "collision_rate": "fraction of episodes with info['collision']",
+    "cost_rate": "fraction of steps with info['cost'] > 0 (inside R_safe)",
+    "min_distance": "smallest info['min_distance'] over all steps [m]",
+    "success_rate": "fraction of episodes with info['is_success']",
+    "time_to_merge_s": "mean time of the first step with info['merged'], merged episodes [s]",
+    "mean_speed": "mean ego speed over all steps [m/s]",
+    "intervention_rate": "fraction of steps the filter changed the action (filtered only)",
+    "qp_infeasible_rate": "fraction of steps the QP was infeasible (filtered only)",
+}
+METRICS: tuple[str, ...] = tuple(METRIC_DESCRIPTIONS)
+
+
+@dataclass
+class EpisodeTrace:
+    """Per-step record of one evaluated episode (all lists have one entry per step).
+
+    Units: ``t`` [s], ``distance`` [m] (info["min_distance"]), ``ego_speed`` and
+    ``host_speed`` [m/s], ``gap`` [m] (host x minus ego x: > 0 means the host is
+    ahead), actions in the env's action units.
+    """
+
+    seed: int
+    t: list[float] = field(default_factory=list)
+    distance: list[float] = field(default_factory=list)
+    ego_speed: list[float] = field(default_factory=list)
+    host_speed: list[float] = field(default_factory=list)
+    gap: list[float] = field(default_factory=list)
+    nominal: list[list[float]] = field(default_factory=list)
+    action: list[list[float]] = field(default_factory=list)
+    intervened: list[bool] = field(default_factory=list)
+    cost: list[float] = field(default_factory=list)
+    merged: list[bool] = field(default_factory=list)
+    ego_xy: list[list[float]] = field(default_factory=list)
+    host_xy: list[list[float]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class _EpisodeStats:
+    ret: float = 0.0
+    steps: int = 0
+    cost_steps: int = 0
+    collision: bool = False
+    success: bool = False
+    first_merge_step: int | None = None
+    min_distance: float = math.inf
+    speed_sum: float = 0.0
+    interventions: int = 0
+    infeasible: int = 0
+    dt: float = float("nan")
+
+
+def _status_value(status: Any) -> str:
+    return str(getattr(status, "value", status))
+
+
+def metrics_from_episodes(
+    episodes: Sequence[_EpisodeStats], filtered: bool
+) -> dict[str, float]:
+    """Aggregate per-episode statistics into :data:`METRICS`.
+
+    ``time_to_merge_s`` is NaN if no episode merged; the filter rates are NaN
+    for unfiltered runs (there is no filter to intervene), never 0.
+    """
+    n_steps = sum(e.steps for e in episodes)
+    merged = [e for e in episodes if e.first_merge_step is not None]
+    nan = float("nan")
+    return {
+        "mean_return": float(np.mean([e.ret for e in episodes])),
+        "collision_rate": float(np.mean([e.collision for e in episodes])),
+        "cost_rate": sum(e.cost_steps for e in episodes) / n_steps,
+        "min_distance": float(min(e.min_distance for e in episodes)),
+        "success_rate": float(np.mean([e.success for e in episodes])),
+        "time_to_merge_s": (
+            float(np.mean([(e.first_merge_step + 1) * e.dt for e in merged]))  # type: ignore[operator]
+            if merged
+            else nan
+        ),
+        "mean_speed": sum(e.speed_sum for e in episodes) / n_steps,
+        "intervention_rate": (
+            sum(e.interventions for e in episodes) / n_steps if filtered else nan
+        ),
+        "qp_infeasible_rate": (
+            sum(e.infeasible for e in episodes) / n_steps if filtered else nan
+        ),
+    }
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Output of :func:`evaluate_policy`.
+
+    Attributes
+    ----------
+    metrics : dict
+        :data:`METRICS` plus ``episodes``, ``steps`` and ``eval_wall_time_s``.
+    traces : list of dict
+        :class:`EpisodeTrace` dicts of the first ``record_episodes`` episodes.
+    """
+
+    metrics: dict[str, float]
+    traces: list[dict[str, Any]]
+
+
+def evaluate_policy(
+    model: Any,
+    env_id: str,
+    *,
+    filtered: bool = False,
+    filter_settings: FilterSettings | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    eval_config: EvalConfig | None = None,
+) -> EvalResult:
+    """Run ``eval_config.episodes`` episodes and compute the safety metrics.
+
+    Parameters
+    ----------
+    model : object with ``predict(obs, deterministic=...) -> (action, state)``
+        An SB3 model (or anything with the same ``predict``).
+    env_id : str
+    filtered : bool
+        Deploy through :class:`sb3_ext.PCBFWrapper`.
+    filter_settings : FilterSettings, optional
+    env_kwargs : dict, optional
+    eval_config : EvalConfig, optional
+        Episode ``i`` is reset with seed ``seed_base + i`` so every run faces the
+        same initial states.
+
+    Returns
+    -------
+    EvalResult
+    """
+    from .train import make_env
+
+    cfg = eval_config or EvalConfig()
+    env = make_env(
+        env_id,
+        env_kwargs=env_kwargs,
+        filtered=filtered,
+        filter_settings=filter_settings,
+    )
+    base = env.unwrapped
+    if not hasattr(base, "safety_state"):
+        env.close()
+        raise TypeError(
+            f"env: {env_id!r} has no safety_state(); cannot evaluate safety"
+        )
+    stats: list[_EpisodeStats] = []
+    traces: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    for i in range(cfg.episodes):
+        seed = cfg.seed_base + i
+        obs, _ = env.reset(seed=seed)
+        ep = _EpisodeStats()
+        trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
+        done = False
+        while not done:
+            action, _ = model.predict(obs, deterministic=cfg.deterministic)
+            obs, reward, terminated, truncated, info = env.step(action)
+            done = bool(terminated or truncated)
+            state = base.safety_state()
+            ep.dt = float(state.dt)
+            ep.ret += float(reward)
+            ep.cost_steps += float(info.get("cost", 0.0)) > 0.0
+            ep.collision |= bool(info.get("collision", False))
+            ep.success |= bool(info.get("is_success", False))
+            if ep.first_merge_step is None and bool(info.get("merged", False)):
+                ep.first_merge_step = ep.steps
+            dist = float(info.get("min_distance", math.inf))
+            ep.min_distance = min(ep.min_distance, dist)
+            speed = float(np.linalg.norm(state.v_ego))
+            ep.speed_sum += speed
+            pcbf = info.get("pcbf")
+            if filtered and pcbf is not None:
+                ep.interventions += bool(pcbf["intervened"])
+                ep.infeasible += _status_value(pcbf["status"]) == "infeasible_relaxed"
+            ep.steps += 1
+            if trace is not None:
+                _record(trace, ep, state, info, action, pcbf, dist, speed)
+        stats.append(ep)
+        if trace is not None:
+            traces.append(trace.to_dict())
+    env.close()
+    metrics = metrics_from_episodes(stats, filtered)
+    metrics["episodes"] = float(cfg.episodes)
+    metrics["steps"] = float(sum(e.steps for e in stats))
+    metrics["eval_wall_time_s"] = time.perf_counter() - t0
+    return EvalResult(metrics, traces)
+
+
+def _record(
+    trace: EpisodeTrace,
+    ep: _EpisodeStats,
+    state: Any,
+    info: Mapping[str, Any],
+    action: Any,
+    pcbf: Mapping[str, Any] | None,
+    dist: float,
+    speed: float,
+) -> None:
+    trace.t.append(ep.steps * ep.dt)
+    trace.distance.append(dist)
+    trace.ego_speed.append(speed)
+    has_host = state.n_others > 0
+    trace.host_speed.append(
+        float(np.linalg.norm(state.v_others[0])) if has_host else math.nan
+    )
+    trace.gap.append(
+        float(state.p_others[0, 0] - state.p_ego[0]) if has_host else math.nan
+    )
+    trace.ego_xy.append([float(v) for v in state.p_ego])
+    trace.host_xy.append(
+        [float(v) for v in state.p_others[0]] if has_host else [math.nan] * 2
+    )
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if pcbf is not None:
+        trace.nominal.append(
+            [float(v) for v in np.asarray(pcbf["nominal_action"]).reshape(-1)]
+        )
+        trace.action.append(
+            [float(v) for v in np.asarray(pcbf["safe_action"]).reshape(-1)]
+        )
+        trace.intervened.append(bool(pcbf["intervened"]))
+    else:
+        trace.nominal.append([float(v) for v in a])
+        trace.action.append([float(v) for v in a])
+        trace.intervened.append(False)
+    trace.cost.append(float(info.get("cost", 0.0)))
+    trace.merged.append(bool(info.get("merged", False)))

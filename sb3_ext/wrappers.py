@@ -1,0 +1,299 @@
+"""Safety filtering for Gymnasium envs and SB3 VecEnvs.
+
+:class:`PCBFWrapper` filters one env's actions; :class:`PCBFVecEnvFilter` filters
+all sub-envs of a VecEnv in one batched QP call. Both read only
+``env.unwrapped.safety_state()`` and build rows with
+:func:`pcbf_filter.constraints_from_state` / ``constraints_from_states``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+from pcbf_filter import (
+    CBFQP,
+    BatchFilterResult,
+    FilterConfig,
+    FilterResult,
+    SafetyState,
+    constraints_from_state,
+    constraints_from_states,
+)
+from pcbf_filter.noise import NoiseModel
+
+__all__ = ["PCBFVecEnvFilter", "PCBFWrapper", "apply_noise_model"]
+
+
+def _check_box(space: gym.Space[Any], what: str) -> gym.spaces.Box:
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise TypeError(
+            f"{what}: PCBF filtering needs a 1-D Box action space, got {space!r}"
+        )
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        raise TypeError(f"{what}: the Box action space must have finite bounds")
+    return space
+
+
+def apply_noise_model(state: SafetyState, model: NoiseModel | None) -> SafetyState:
+    """The state with every other vehicle's noise replaced by ``model``."""
+    if model is None:
+        return state
+    k = state.n_others
+    return SafetyState(
+        p_ego=state.p_ego,
+        v_ego=state.v_ego,
+        p_others=state.p_others,
+        v_others=state.v_others,
+        action_matrix=state.action_matrix,
+        action_offset=state.action_offset,
+        action_low=state.action_low,
+        action_high=state.action_high,
+        dt=state.dt,
+        mean_ego=state.mean_ego,
+        cov_ego=state.cov_ego,
+        mean_others=np.broadcast_to(model.mean, (k, 2)),
+        cov_others=np.broadcast_to(model.cov, (k, 2, 2)),
+    )
+
+
+class _OnlineNoise:
+    """Per-env online estimate of the others' velocity noise (``noise_model="online"``).
+
+    Starts from the noise the env declares and adapts from the hosts' observed
+    motion, through :class:`pcbf_filter.noise.OnlineNoiseEstimator`.
+    """
+
+    def __init__(self) -> None:
+        self._est: Any = None
+
+    def reset(self) -> None:
+        self._est = None
+
+    def apply(self, state: SafetyState) -> SafetyState:
+        from pcbf_filter.noise import OnlineNoiseEstimator
+
+        k = state.n_others
+        if self._est is None or self._est.n_vehicles != k:
+            prior = NoiseModel(
+                mean=state.mean_others.mean(axis=0) if k else np.zeros(2),
+                cov=state.cov_others.mean(axis=0) if k else np.zeros((2, 2)),
+            )
+            self._est = OnlineNoiseEstimator(prior, n_vehicles=k)
+        self._est.update(state.p_others, state.v_others, state.dt)
+        return SafetyState(
+            p_ego=state.p_ego,
+            v_ego=state.v_ego,
+            p_others=state.p_others,
+            v_others=state.v_others,
+            action_matrix=state.action_matrix,
+            action_offset=state.action_offset,
+            action_low=state.action_low,
+            action_high=state.action_high,
+            dt=state.dt,
+            mean_ego=state.mean_ego,
+            cov_ego=state.cov_ego,
+            mean_others=self._est.means(),
+            cov_others=self._est.covs(),
+        )
+
+
+def _noise_handler(noise_model: Any) -> tuple[NoiseModel | None, bool]:
+    """Validate ``noise_model``: returns (fixed model or None, online?)."""
+    if noise_model is None:
+        return None, False
+    if isinstance(noise_model, NoiseModel):
+        return noise_model, False
+    if noise_model == "online":
+        return None, True
+    raise ValueError(
+        "noise_model: expected None (use the env's), a NoiseModel or 'online', "
+        f"got {noise_model!r}"
+    )
+
+
+def _info_entry(res: FilterResult) -> dict[str, Any]:
+    return {
+        "nominal_action": res.nominal.copy(),
+        "safe_action": res.action.copy(),
+        "intervened": res.intervened,
+        "status": res.status.value,
+        "violation": res.violation,
+    }
+
+
+class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """Filter every action through the chance-constrained CBF-QP.
+
+    Parameters
+    ----------
+    env : gym.Env
+        An env whose ``unwrapped`` exposes ``safety_state() -> SafetyState`` and
+        whose action space is a finite 1-D ``Box``.
+    alpha, eta, dt, r_safe, mode, noise_form
+        Filter parameters (:class:`pcbf_filter.FilterConfig`); defaults are the
+        paper's: ``alpha=0.75`` [1/s], ``eta=0.99``, ``dt=0.01`` [s], ``r_safe=8``
+        [m]. ``dt`` is the CBF's time unit (how far ahead the velocity change of
+        ``u`` is taken into account), not the env step.
+    backend : {"auto", "osqp", "exact"}
+        QP solver, see :class:`pcbf_filter.CBFQP`.
+    strict : bool
+        Raise on an infeasible safety problem instead of applying the
+        least-violating action.
+    noise_model : None, NoiseModel or "online"
+        ``None`` uses the noise the env declares; a ``NoiseModel`` replaces every
+        other vehicle's; ``"online"`` estimates it from the observed hosts.
+
+    Notes
+    -----
+    ``info["pcbf"]`` carries ``nominal_action``, ``safe_action``, ``intervened``,
+    ``status`` and ``violation`` for the step; :attr:`last_result` the full
+    :class:`pcbf_filter.FilterResult`.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        *,
+        alpha: float = 0.75,
+        eta: float = 0.99,
+        dt: float = 0.01,
+        r_safe: float = 8.0,
+        mode: str = "coupled",
+        noise_form: str = "exact",
+        backend: str = "auto",
+        strict: bool = False,
+        noise_model: Any = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            alpha=alpha,
+            eta=eta,
+            dt=dt,
+            r_safe=r_safe,
+            mode=mode,
+            noise_form=noise_form,
+            backend=backend,
+            strict=strict,
+            noise_model=noise_model,
+        )
+        gym.ActionWrapper.__init__(self, env)
+        box = _check_box(env.action_space, "env.action_space")
+        if not callable(getattr(env.unwrapped, "safety_state", None)):
+            raise TypeError(
+                f"env: {type(env.unwrapped).__name__} has no safety_state() method; "
+                "PCBFWrapper needs it to build the CBF rows"
+            )
+        self.config = FilterConfig(
+            r_safe=r_safe, alpha=alpha, eta=eta, dt=dt, mode=mode, noise_form=noise_form
+        )  # type: ignore[arg-type]
+        self.qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
+        self._fixed_noise, online = _noise_handler(noise_model)
+        self._online = _OnlineNoise() if online else None
+        self.last_result: FilterResult | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        if self._online is not None:
+            self._online.reset()
+        self.last_result = None
+        return self.env.reset(**kwargs)
+
+    def current_state(self) -> SafetyState:
+        """The env's safety state with this wrapper's noise model applied."""
+        state: SafetyState = self.env.unwrapped.safety_state()  # type: ignore[attr-defined]
+        if self._online is not None:
+            return self._online.apply(state)
+        return apply_noise_model(state, self._fixed_noise)
+
+    def filter(self, action: Any) -> FilterResult:
+        """Filter ``action`` at the current state without stepping."""
+        A, b = constraints_from_state(self.current_state(), self.config)
+        return self.qp.solve(np.asarray(action, dtype=np.float64).reshape(-1), A, b)
+
+    def action(self, action: Any) -> Any:
+        res = self.filter(action)
+        self.last_result = res
+        return res.action.astype(self.action_space.dtype, copy=False)
+
+    def step(
+        self, action: Any
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        res = self.filter(action)
+        self.last_result = res
+        safe = res.action.astype(self.action_space.dtype, copy=False)
+        obs, reward, terminated, truncated, info = self.env.step(safe)
+        info = dict(info)
+        info["pcbf"] = _info_entry(res)
+        return obs, reward, terminated, truncated, info
+
+
+class PCBFVecEnvFilter(VecEnvWrapper):
+    """Filter all sub-envs' actions in one batched QP call per vector step.
+
+    Works with ``DummyVecEnv`` and ``SubprocVecEnv``: the states are fetched with
+    ``env_method("safety_state")``. Parameters are those of :class:`PCBFWrapper`;
+    results equal the per-env wrapper's (padding rows for envs that see fewer
+    vehicles are inactive).
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        *,
+        alpha: float = 0.75,
+        eta: float = 0.99,
+        dt: float = 0.01,
+        r_safe: float = 8.0,
+        mode: str = "coupled",
+        noise_form: str = "exact",
+        backend: str = "auto",
+        strict: bool = False,
+        noise_model: Any = None,
+    ) -> None:
+        super().__init__(venv)
+        box = _check_box(venv.action_space, "venv.action_space")
+        if not all(venv.has_attr("safety_state")):
+            raise TypeError("venv: every sub-env must expose safety_state()")
+        self.config = FilterConfig(
+            r_safe=r_safe, alpha=alpha, eta=eta, dt=dt, mode=mode, noise_form=noise_form
+        )  # type: ignore[arg-type]
+        self.qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
+        self._fixed_noise, online = _noise_handler(noise_model)
+        self._online = (
+            [_OnlineNoise() for _ in range(self.num_envs)] if online else None
+        )
+        self.last_result: BatchFilterResult | None = None
+
+    def _states(self) -> list[SafetyState]:
+        states: list[SafetyState] = self.venv.env_method("safety_state")
+        if self._online is not None:
+            return [est.apply(s) for est, s in zip(self._online, states, strict=True)]
+        return [apply_noise_model(s, self._fixed_noise) for s in states]
+
+    def reset(self) -> Any:
+        if self._online is not None:
+            for est in self._online:
+                est.reset()
+        return self.venv.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        A, b, _ = constraints_from_states(self._states(), self.config)
+        nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        self.last_result = self.qp.solve_batch(nominal, A, b)
+        safe = self.last_result.action.astype(self.action_space.dtype, copy=False)
+        self.venv.step_async(safe.reshape(np.shape(actions)))
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        res = self.last_result
+        if res is None:
+            raise RuntimeError("step_wait called before step_async")
+        for i, info in enumerate(infos):
+            info["pcbf"] = _info_entry(res[i])
+            if dones[i] and self._online is not None:
+                self._online[i].reset()
+        return obs, rewards, dones, infos
