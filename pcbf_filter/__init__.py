@@ -20,6 +20,16 @@ from .errors import (
     NonFiniteError,
     PCBFError,
 )
+from .noise import (
+    CoverageReport,
+    NoiseModel,
+    OnlineNoiseEstimator,
+    calibrate_noise_model,
+    coverage_check,
+    fit_noise_model,
+    noise_residuals,
+    residual_coverage,
+)
 from .qp import CBFQP, BatchFilterResult, FilterResult, FilterStatus
 from .state import (
     FilterConfig,
@@ -31,19 +41,27 @@ from .state import (
 __all__ = [
     "CBFQP",
     "BatchFilterResult",
+    "CoverageReport",
     "FilterConfig",
     "FilterResult",
     "FilterStatus",
     "InfeasibleSafetyError",
     "InvalidArgumentError",
     "InvalidShapeError",
+    "NoiseModel",
     "NonFiniteError",
+    "OnlineNoiseEstimator",
     "PCBFError",
     "SafetyState",
+    "calibrate_noise_model",
     "constraints_from_state",
     "constraints_from_states",
+    "coverage_check",
+    "fit_noise_model",
     "noise_quantile",
+    "noise_residuals",
     "pairwise_constraints",
+    "residual_coverage",
     "rows_per_vehicle",
 ]
 

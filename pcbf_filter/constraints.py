@@ -271,10 +271,9 @@ def _project(
     A: FloatArray, b: FloatArray, action_map: tuple[Any, Any], lead: tuple[int, ...]
 ) -> tuple[FloatArray, FloatArray]:
     """Map rows on ``u`` to rows on the action ``a`` through ``u = M a + u0``."""
-    try:
-        M_in, u0_in = action_map
-    except (TypeError, ValueError):
-        raise InvalidArgumentError("action_map", "expected a pair (M, u0)") from None
+    if not isinstance(action_map, (tuple, list)) or len(action_map) != 2:
+        raise InvalidArgumentError("action_map", "expected a pair (M, u0)")
+    M_in, u0_in = action_map
     M = as_finite_array("action_map[0] (M)", M_in)
     if M.ndim == 2 and M.shape[0] == 2:
         pass

@@ -174,18 +174,23 @@ class _Normalised:
 
     An: FloatArray  # (N, m, n)
     bn: FloatArray  # (N, m)
+    norms: FloatArray  # (N, m), 1.0 on action-independent rows
+    ctrl: BoolArray  # (N, m), rows the action can influence
     const_violation: FloatArray  # (N,) violation of rows the action cannot change
 
 
 def _normalise(A: FloatArray, b: FloatArray) -> _Normalised:
-    norms = np.linalg.norm(A, axis=-1)  # (N, m)
+    norms = np.sqrt(np.einsum("kmi,kmi->km", A, A))
     ctrl = norms > _ZERO_ROW
-    safe_norms = np.where(ctrl, norms, 1.0)
-    An = np.where(ctrl[..., None], A / safe_norms[..., None], 0.0)
-    bn = np.where(ctrl, b / safe_norms, 1.0)
-    const = np.where(ctrl, 0.0, np.maximum(-b, 0.0))
-    const_violation = const.max(axis=-1) if const.shape[-1] else np.zeros(A.shape[0])
-    return _Normalised(An, bn, const_violation)
+    if ctrl.all():
+        An, bn = A / norms[..., None], b / norms
+        const_violation = np.zeros(A.shape[0])
+    else:
+        norms = np.where(ctrl, norms, 1.0)
+        An = np.where(ctrl[..., None], A / norms[..., None], 0.0)
+        bn = np.where(ctrl, b / norms, 1.0)
+        const_violation = np.where(ctrl, 0.0, np.maximum(-b, 0.0)).max(axis=-1)
+    return _Normalised(An, bn, norms, ctrl, const_violation)
 
 
 @lru_cache(maxsize=64)
@@ -395,11 +400,7 @@ class CBFQP:
         resid = np.einsum("kmn,kn->km", A, action) - b
         slack = np.maximum(resid, 0.0)
         violation = slack.max(axis=1) if m else np.zeros(N)
-        resid_n = np.einsum("kmn,kn->km", norm.An, action) - norm.bn
-        active = resid_n >= -1e-7
-        if m:
-            active &= np.linalg.norm(A, axis=-1) > _ZERO_ROW
-            active |= slack > 0.0
+        active = ((resid / norm.norms >= -1e-7) & norm.ctrl) | (slack > 0.0)
         status = np.full(N, FilterStatus.OPTIMAL.value, dtype="<U18")
         status[inaccurate] = FilterStatus.INACCURATE.value
         status[relaxed] = FilterStatus.INFEASIBLE_RELAXED.value
@@ -437,6 +438,18 @@ def _exact_hard(
 ) -> tuple[FloatArray, BoolArray]:
     """Exact solution of the hard QP for n <= 2; returns (x, feasible)."""
     N, _, n = An.shape
+    if n == 1:
+        # The feasible set is an interval: clip the nominal action into it.
+        g, c = An[..., 0], bn
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = c / g
+        upper = np.min(np.where(g > 0, ratio, np.inf), axis=1, initial=np.inf)
+        lower = np.max(np.where(g < 0, ratio, -np.inf), axis=1, initial=-np.inf)
+        upper = np.minimum(upper, hi[0])
+        lower = np.maximum(lower, lo[0])
+        feasible = lower <= upper + _FEAS_TOL
+        x1 = np.clip(a_nom[:, 0], lower, np.maximum(upper, lower))
+        return x1[:, None], feasible
     eye = np.eye(n)
     # All constraints G a <= h: the rows, then a <= hi, then -a <= -lo.
     G = np.concatenate(
@@ -567,7 +580,6 @@ class _OSQPWorkspace:
         # Hard QP: x = a; constraint matrix [An; I] (dense pattern).
         self._hard = osqp.OSQP()
         C = np.vstack([np.ones((m, n)), np.eye(n)])
-        self._hard_template = C
         self._hard.setup(
             P=sp.csc_matrix(2.0 * np.eye(n)),
             q=np.zeros(n),
@@ -586,7 +598,6 @@ class _OSQPWorkspace:
                 [np.eye(n), np.zeros((n, m))],
             ]
         )
-        self._relaxed_template = R
         self._relaxed.setup(
             P=sp.csc_matrix(
                 np.diag(np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * rho)]))
@@ -599,20 +610,30 @@ class _OSQPWorkspace:
         )
         self.n_setups += 1
         self._lo, self._hi, self._rho = lo, hi, rho
+        # Buffers updated in place each call (column-major values of the
+        # constraint matrices, i.e. their transposes' rows).
+        self._hard_AT = np.ascontiguousarray(C.T)
+        self._hard_u = np.concatenate([np.ones(m), hi])
+        self._hard_q = np.zeros(n)
+        self._relaxed_AT = np.ascontiguousarray(R.T)
+        big = float(self._relaxed.constant("OSQP_INFTY"))
+        self._relaxed_u = np.concatenate([np.ones(m), np.full(m, big), hi])
+        self._relaxed_q = np.zeros(n + m)
 
     def solve(
         self, a_nom: FloatArray, An: FloatArray, bn: FloatArray
     ) -> tuple[FloatArray, bool, bool]:
         """Returns (x, feasible, inaccurate)."""
         n, m = self.n, self.m
-        C = self._hard_template.copy()
-        C[:m] = An
-        self._hard.update(
-            q=-2.0 * a_nom, u=np.concatenate([bn, self._hi]), Ax=C.T.reshape(-1)
+        # Per call only vectors and matrix values change; buffers are reused and
+        # passed to the compiled solver directly (the Python wrapper's per-call
+        # bookkeeping costs more than the solve for problems this small).
+        self._hard_AT[:, :m] = An.T
+        self._hard_u[:m] = bn
+        np.multiply(a_nom, -2.0, out=self._hard_q)
+        status, x = _update_and_solve(
+            self._hard, self._hard_q, self._hard_u, self._hard_AT
         )
-        res = self._hard.solve(raise_error=False)
-        status = res.info.status_val
-        x = np.asarray(res.x, dtype=np.float64)
         if status in _SOLVED and np.all(np.isfinite(x)):
             return x, True, False
         if status in _INACCURATE and np.all(np.isfinite(x)):
@@ -620,15 +641,13 @@ class _OSQPWorkspace:
             if np.all(An @ xc <= bn + 1e-6):
                 return xc, True, True
         # Infeasible (or unreliable): the least-violating action.
-        R = self._relaxed_template.copy()
-        R[:m, :n] = An
-        self._relaxed.update(
-            q=np.concatenate([-2.0 * a_nom, np.zeros(m)]),
-            u=np.concatenate([bn, np.full(m, np.inf), self._hi]),
-            Ax=R.T.reshape(-1),
+        self._relaxed_AT[:n, :m] = An.T
+        self._relaxed_u[:m] = bn
+        self._relaxed_q[:n] = -2.0 * a_nom
+        _, xs = _update_and_solve(
+            self._relaxed, self._relaxed_q, self._relaxed_u, self._relaxed_AT
         )
-        rr = self._relaxed.solve(raise_error=False)
-        xr = np.asarray(rr.x[:n], dtype=np.float64)
+        xr = xs[:n]
         if not np.all(np.isfinite(xr)):
             # OSQP failed outright: fall back to the exact enumeration when it
             # applies, else the bound-clipped nominal (flagged infeasible).
@@ -643,3 +662,14 @@ class _OSQPWorkspace:
         )
         # Reaching here with rows satisfied means OSQP was unsure, not infeasible.
         return xr, feasible, feasible
+
+
+def _update_and_solve(
+    solver: osqp.OSQP, q: FloatArray, u: FloatArray, AT: FloatArray
+) -> tuple[int, FloatArray]:
+    """Update q, u and the constraint values of a set-up workspace, then solve."""
+    core = solver._solver  # the compiled OSQPSolver behind osqp.OSQP
+    core.update_data_vec(q=q, l=None, u=u)
+    core.update_data_mat(P_x=None, P_i=None, A_x=AT.reshape(-1), A_i=None)
+    core.solve()
+    return int(core.info.status_val), np.array(core.solution.x, dtype=np.float64)

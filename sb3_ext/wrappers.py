@@ -256,7 +256,7 @@ class PCBFVecEnvFilter(VecEnvWrapper):
     ) -> None:
         super().__init__(venv)
         box = _check_box(venv.action_space, "venv.action_space")
-        if not all(venv.has_attr("safety_state")):
+        if not venv.has_attr("safety_state"):
             raise TypeError("venv: every sub-env must expose safety_state()")
         self.config = FilterConfig(
             r_safe=r_safe, alpha=alpha, eta=eta, dt=dt, mode=mode, noise_form=noise_form

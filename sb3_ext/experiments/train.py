@@ -193,7 +193,7 @@ def train(
     out_dir: str | os.PathLike[str] | None = None,
     *,
     progress: bool = False,
-    tensorboard: bool = True,
+    tensorboard_log: str | os.PathLike[str] | None = None,
     verbose: int = 0,
     run_name: str | None = None,
 ) -> TrainResult:
@@ -204,11 +204,11 @@ def train(
     config : TrainConfig
     out_dir : path, optional
         If given: ``model.zip``, ``model.json`` (the config, so ``pcbf evaluate``
-        knows the algorithm), ``episodes.csv`` and, with ``tensorboard``, the
-        tensorboard log under ``out_dir/tb``.
+        knows the algorithm) and ``episodes.csv`` are written there.
     progress : bool
         Show SB3's progress bar.
-    tensorboard : bool
+    tensorboard_log : path, optional
+        Tensorboard folder (no log if None).
     verbose : int
         SB3 verbosity.
     run_name : str, optional
@@ -248,7 +248,7 @@ def train(
     with single_thread():
         set_random_seed(config.seed)
         venv = DummyVecEnv([_factory])
-        tb = str(out / "tb") if (out is not None and tensorboard) else None
+        tb = str(tensorboard_log) if tensorboard_log is not None else None
         model = _build_model(config, venv, tb, verbose)
         recorder = EpisodeRecorderCallback()
         callbacks = CallbackList([SafetyLoggingCallback(), recorder])

@@ -1,0 +1,125 @@
+"""Filter speed: microseconds per filtered action, alternatives side by side.
+
+(a) a naive per-step ``qpsolvers.solve_qp(..., solver="osqp")`` (new OSQP set-up
+    every call), (b) our OSQP workspace (set up once, update + warm start),
+(c) our exact path on one problem, (d) our exact path batched over 1024 problems.
+All problems have an unsafe nominal action, so every call really solves a QP.
+
+Usage: ``python benchmarks/filter_speed.py [--problems 300] [--out benchmarks/results]``
+Writes ``filter_speed.json`` and ``filter_speed.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import qpsolvers
+
+from pcbf_filter import CBFQP
+
+
+def make_problems(rng, n, m, count):
+    """Feasible problems whose nominal action violates at least one row."""
+    out = []
+    while len(out) < count:
+        x0 = rng.uniform(-0.8, 0.8, n)
+        A = rng.normal(size=(m, n))
+        b = A @ x0 + rng.exponential(0.2, m)
+        a_nom = rng.uniform(-1.0, 1.0, n)
+        if np.any(A @ a_nom > b):
+            out.append((a_nom, A, b))
+    return out
+
+
+def per_call_us(fn, items, repeat=3):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for it in items:
+            fn(*it)
+        best = min(best, (time.perf_counter() - t0) / len(items))
+    return best * 1e6
+
+
+def naive(a_nom, A, b):
+    n = a_nom.size
+    return qpsolvers.solve_qp(
+        2.0 * np.eye(n), -2.0 * a_nom, A, b, lb=-np.ones(n), ub=np.ones(n),
+        solver="osqp", verbose=False,
+    )
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problems", type=int, default=300)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    rows = []
+    for n in (1, 2):
+        for m in range(1, 6):
+            probs = make_problems(rng, n, m, args.problems)
+            qp_osqp = CBFQP(n, -1, 1, backend="osqp")
+            qp_exact = CBFQP(n, -1, 1, backend="exact")
+            t_a = per_call_us(naive, probs[: max(50, args.problems // 3)], repeat=1)
+            t_b = per_call_us(qp_osqp.solve, probs)
+            t_c = per_call_us(qp_exact.solve, probs)
+            batch = make_problems(rng, n, m, args.batch)
+            an = np.stack([p[0] for p in batch])
+            A = np.stack([p[1] for p in batch])
+            b = np.stack([p[2] for p in batch])
+            best = np.inf
+            for _ in range(5):
+                t0 = time.perf_counter()
+                qp_exact.solve_batch(an, A, b)
+                best = min(best, time.perf_counter() - t0)
+            t_d = best / args.batch * 1e6
+            # Same answers (sanity, not timing).
+            x_o = np.stack([qp_osqp.solve(*p).action for p in batch[:50]])
+            x_e = qp_exact.solve_batch(an[:50], A[:50], b[:50]).action
+            agree = float(np.max(np.abs(x_o - x_e)))
+            rows.append(
+                {
+                    "n_a": n, "rows": m,
+                    "naive_qpsolvers_us": t_a, "osqp_workspace_us": t_b,
+                    "exact_single_us": t_c, "exact_batch1024_us": t_d,
+                    "speedup_b_vs_a": t_a / t_b, "speedup_d_vs_a": t_a / t_d,
+                    "max_abs_diff_osqp_exact": agree,
+                }
+            )
+    meta = {
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "qpsolvers": qpsolvers.__version__,
+        "problems_per_case": args.problems,
+        "batch": args.batch,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "filter_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    head = (
+        "| n_a | rows | (a) naive qpsolvers [us] | (b) OSQP workspace [us] | "
+        "(c) exact, one [us] | (d) exact, batch 1024 [us/action] | b vs a | d vs a |\n"
+        "|---|---|---|---|---|---|---|---|\n"
+    )
+    body = "".join(
+        f"| {r['n_a']} | {r['rows']} | {r['naive_qpsolvers_us']:.0f} | "
+        f"{r['osqp_workspace_us']:.1f} | {r['exact_single_us']:.1f} | "
+        f"{r['exact_batch1024_us']:.2f} | {r['speedup_b_vs_a']:.0f}x | "
+        f"{r['speedup_d_vs_a']:.0f}x |\n"
+        for r in rows
+    )
+    md = head + body
+    (args.out / "filter_speed.md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

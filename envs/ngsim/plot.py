@@ -1,0 +1,181 @@
+"""Figures of NGSIM merge episodes (paper Figs. 4, 7, 8), written as PNG.
+
+Matplotlib runs on the Agg backend; nothing is shown on screen. Axes: ``x`` is
+Local_Y (longitudinal) and ``y`` is Local_X (lateral) in metres; the lateral axis
+is inverted so the on-ramp (largest Local_X) is drawn at the bottom.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .extract import MergeEpisode
+
+__all__ = ["plot_dataset", "plot_policy", "rollout_policy"]
+
+EGO_COLOR = "black"
+HOST_COLOR = "tab:blue"
+DATA_EGO_COLOR = "tab:green"
+
+
+def _figure(figsize: tuple[float, float] = (8.0, 4.0)) -> tuple[Any, Any]:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=110)
+    return fig, fig.add_subplot(1, 1, 1)
+
+
+def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
+    out = Path(path)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"path: must end in .png, got {str(out)!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.png")
+    try:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def plot_dataset(
+    episodes: Sequence[MergeEpisode],
+    path: str | os.PathLike[str],
+    *,
+    max_episodes: int | None = None,
+    title: str | None = None,
+) -> Path:
+    """All ego (black) and host (blue) trajectories of ``episodes`` (Fig. 7).
+
+    Parameters
+    ----------
+    episodes : sequence of MergeEpisode
+    path : path-like
+        Output ``.png``.
+    max_episodes : int, optional
+        Draw only the first ``max_episodes``.
+    title : str, optional
+
+    Returns
+    -------
+    Path
+        The written file.
+    """
+    eps = list(episodes)
+    if not eps:
+        raise ValueError("episodes: nothing to plot")
+    if max_episodes is not None:
+        if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
+            raise ValueError(f"max_episodes: must be a positive int, got {max_episodes!r}")
+        eps = eps[:max_episodes]
+    fig, ax = _figure()
+    for i, e in enumerate(eps):
+        ax.plot(e.host_p[:, 0], e.host_p[:, 1], color=HOST_COLOR, lw=0.8, alpha=0.7,
+                label="host (data)" if i == 0 else None)
+        ax.plot(e.ego_p[:, 0], e.ego_p[:, 1], color=EGO_COLOR, lw=0.8, alpha=0.8,
+                label="ego (data)" if i == 0 else None)
+        m = e.merge_index
+        ax.plot(e.ego_p[m, 0], e.ego_p[m, 1], "o", color="tab:red", ms=2.5,
+                label="merge frame" if i == 0 else None)
+    ax.invert_yaxis()
+    ax.set_xlabel("Local_Y, longitudinal [m]")
+    ax.set_ylabel("Local_X, lateral [m]")
+    ax.set_title(title or f"NGSIM I-80 one-on-one merges ({len(eps)} episodes)")
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_policy(
+    episode: MergeEpisode,
+    policy_p: np.ndarray,
+    path: str | os.PathLike[str],
+    *,
+    start: int = 0,
+    title: str | None = None,
+) -> Path:
+    """A policy's ego trajectory (black) against the dataset's (green, Fig. 4/8).
+
+    Parameters
+    ----------
+    episode : MergeEpisode
+    policy_p : ndarray, shape (n, 2), [m]
+        Ego positions of the policy rollout, ``policy_p[0]`` at index ``start``.
+    path : path-like
+        Output ``.png``.
+    start : int
+        Dataset index where the rollout began.
+    """
+    p = np.asarray(policy_p, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or len(p) < 1:
+        raise ValueError(f"policy_p: expected shape (n, 2), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("policy_p: must be finite")
+    if not 0 <= start < episode.n_steps:
+        raise ValueError(f"start: must be in [0, {episode.n_steps - 1}], got {start}")
+    end = min(start + len(p), episode.n_steps)
+    fig, ax = _figure()
+    ax.plot(episode.host_p[start:end, 0], episode.host_p[start:end, 1], color=HOST_COLOR,
+            label="host (data)")
+    ax.plot(episode.ego_p[start:end, 0], episode.ego_p[start:end, 1], color=DATA_EGO_COLOR,
+            label="ego (data)")
+    ax.plot(p[:, 0], p[:, 1], color=EGO_COLOR, ls="--", label="ego (policy)")
+    d = np.linalg.norm(episode.host_p[start:start + len(p)][: end - start] - p[: end - start], axis=1)
+    ax.invert_yaxis()
+    ax.set_xlabel("Local_Y, longitudinal [m]")
+    ax.set_ylabel("Local_X, lateral [m]")
+    ax.set_title(title or f"{episode.episode_id}: min distance {d.min():.1f} m")
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def rollout_policy(
+    env: Any,
+    policy: Callable[[np.ndarray], Any] | Any,
+    *,
+    episode: int | str = 0,
+    start: int = 0,
+    n_steps: int | None = None,
+) -> np.ndarray:
+    """Ego positions of one rollout of ``policy`` on an NGSIMMerge env.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        ``NGSIMMerge-v0`` (possibly wrapped, e.g. by PCBFWrapper); build it with
+        ``rollout_length=None`` to follow a whole episode.
+    policy : callable or SB3 model
+        ``policy(obs) -> action``, or an object with ``predict(obs,
+        deterministic=True)``.
+    episode, start
+        Passed as ``reset(options=...)``.
+    n_steps : int, optional
+        Stop after this many steps (default: when the env ends the rollout).
+
+    Returns
+    -------
+    ndarray, shape (n + 1, 2), [m]
+    """
+    obs, _ = env.reset(options={"episode": episode, "start": start})
+    base = env.unwrapped
+    out = [base.ego_state()[0]]
+    steps = 0
+    while n_steps is None or steps < n_steps:
+        if hasattr(policy, "predict"):
+            action, _ = policy.predict(obs, deterministic=True)
+        else:
+            action = policy(obs)
+        obs, _, terminated, truncated, _ = env.step(action)
+        out.append(base.ego_state()[0])
+        steps += 1
+        if terminated or truncated:
+            break
+    return np.asarray(out)

@@ -1,0 +1,411 @@
+"""``pcbf train | evaluate | compare | demo``.
+
+Heavy imports (torch, SB3) happen inside the command functions so that
+``pcbf --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DEMO", "register"]
+
+#: The ``pcbf demo`` preset: a small but real comparison on RampMerge-v0 that
+#: finishes in about five minutes on two cores (see docs/results.md).
+DEMO: dict[str, Any] = {
+    "env_id": "RampMerge-v0",
+    "algos": ("ppo", "saporm"),
+    "seeds": (0, 1),
+    "timesteps": 6_000,
+    "episodes": 10,
+    "net_arch": (64, 64),
+    "jobs": 2,
+}
+
+
+def _error(message: str) -> Exception:
+    from sb3_ext.cli import CLIError
+
+    return CLIError(message)
+
+
+def _json_option(name: str, text: str | None) -> dict[str, Any]:
+    if text is None:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise _error(f"{name}: not valid JSON ({exc.msg} at char {exc.pos})") from exc
+    if not isinstance(value, dict):
+        raise _error(f"{name}: expected a JSON object, got {type(value).__name__}")
+    return value
+
+
+def _net_arch(text: str | None) -> dict[str, Any]:
+    if not text:
+        return {}
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError as exc:
+        raise _error(f"--net-arch: expected comma-separated ints, got {text!r}") from exc
+    if not sizes or any(s <= 0 for s in sizes):
+        raise _error(f"--net-arch: expected positive layer sizes, got {text!r}")
+    return {"net_arch": sizes}
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        if "," in text:
+            seeds = tuple(int(s) for s in text.split(",") if s.strip())
+        else:
+            n = int(text)
+            if n <= 0:
+                raise _error(f"--seeds: expected a positive count, got {text!r}")
+            seeds = tuple(range(n))
+    except ValueError as exc:
+        raise _error(f"--seeds: expected a count N or a list a,b,c; got {text!r}") from exc
+    return seeds
+
+
+def _filter_settings(args: argparse.Namespace) -> Any:
+    from sb3_ext.experiments.config import FilterSettings
+
+    return FilterSettings(
+        alpha=args.alpha, eta=args.eta, dt=args.filter_dt, r_safe=args.r_safe
+    )
+
+
+def _add_filter_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("PCBF filter (paper app. C)")
+    g.add_argument("--alpha", type=float, default=0.75, help="CBF gain [1/s]")
+    g.add_argument("--eta", type=float, default=0.99, help="confidence level")
+    g.add_argument("--filter-dt", type=float, default=0.01, help="filter dt [s]")
+    g.add_argument("--r-safe", type=float, default=8.0, help="R_safe [m]")
+
+
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--net-arch", help="hidden layer sizes, e.g. 64,64")
+    p.add_argument("--env-kwargs", help="JSON object of gym.make keywords")
+
+
+def _check_out(path: Path) -> Path:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".pcbf_write_probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise _error(f"--out: cannot write to {str(path)!r} ({exc.strerror})") from exc
+    return path
+
+
+def _check_env(env_id: str) -> str:
+    from sb3_ext.experiments.config import check_env_id
+
+    try:
+        return check_env_id(env_id)
+    except ValueError as exc:
+        raise _error(f"--env: {exc}".replace("--env: env: ", "--env: ")) from exc
+
+
+def _check_algo(name: str) -> str:
+    from sb3_ext.experiments.config import algo_spec
+
+    try:
+        return algo_spec(name).name
+    except ValueError as exc:
+        raise _error(f"--algo: {exc}".replace("--algo: algo: ", "--algo: ")) from exc
+
+
+# ---------------------------------------------------------------------------
+# train
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    algo = _check_algo(args.algo)
+    env_id = _check_env(args.env)
+    out = _check_out(
+        Path(args.out or f"runs/{algo}_{'filtered' if args.filter else 'unfiltered'}"
+             f"_s{args.seed}")
+    )
+    from sb3_ext.experiments.config import TrainConfig
+    from sb3_ext.experiments.train import train
+
+    cfg = TrainConfig(
+        algo=algo,
+        env_id=env_id,
+        filter=args.filter,
+        seed=args.seed,
+        timesteps=args.timesteps,
+        env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
+        filter_settings=_filter_settings(args),
+        algo_kwargs=_json_option("--algo-kwargs", args.algo_kwargs),
+        policy_kwargs=_net_arch(args.net_arch),
+    )
+    res = train(
+        cfg,
+        out,
+        progress=args.progress,
+        tensorboard_log=None if args.no_tensorboard else out / "tb",
+        verbose=args.verbose,
+    )
+    print(
+        f"trained {algo} on {env_id} ({'PCBF' if cfg.train_filtered else 'no filter'}, "
+        f"seed {cfg.seed}, {cfg.timesteps} steps, {res.wall_time_s:.1f} s, "
+        f"{len(res.episodes)} episodes) -> {res.model_path}"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------
+# evaluate
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    model_path = Path(args.model)
+    if not model_path.is_file() and not model_path.with_suffix(".zip").is_file():
+        raise FileNotFoundError(f"MODEL: no such file {args.model!r}")
+    if args.algo is not None:
+        _check_algo(args.algo)
+    from sb3_ext.experiments.config import EvalConfig
+    from sb3_ext.experiments.evaluate import METRIC_DESCRIPTIONS, evaluate_policy
+    from sb3_ext.experiments.train import load_model
+
+    model, saved = load_model(model_path, args.algo)
+    env_id = args.env or (saved.env_id if saved is not None else "RampMerge-v0")
+    _check_env(env_id)
+    env_kwargs = _json_option("--env-kwargs", args.env_kwargs)
+    if args.env_kwargs is None and saved is not None and env_id == saved.env_id:
+        env_kwargs = dict(saved.env_kwargs)
+    with _single_thread():
+        ev = evaluate_policy(
+            model,
+            env_id,
+            filtered=args.filter,
+            filter_settings=_filter_settings(args),
+            env_kwargs=env_kwargs,
+            eval_config=EvalConfig(episodes=args.episodes, seed_base=args.seed_base),
+        )
+    lines = [
+        f"{model_path} on {env_id}, {'PCBF' if args.filter else 'no filter'}, "
+        f"{args.episodes} episodes (env seeds {args.seed_base}..."
+        f"{args.seed_base + args.episodes - 1})",
+        "",
+        "| metric | value | meaning |",
+        "|---|---:|---|",
+    ]
+    for key, meaning in METRIC_DESCRIPTIONS.items():
+        v = ev.metrics[key]
+        lines.append(f"| {key} | {'n/a' if v != v else f'{v:.4g}'} | {meaning} |")
+    print("\n".join(lines))
+    if args.json:
+        Path(args.json).write_text(json.dumps(ev.metrics, indent=2))
+    return 0
+
+
+def _single_thread() -> Any:
+    from sb3_ext.experiments.train import single_thread
+
+    return single_thread()
+
+
+# ---------------------------------------------------------------------------
+# compare / demo
+
+
+def _run_compare(
+    *,
+    env_id: str,
+    algos: tuple[str, ...],
+    seeds: tuple[int, ...],
+    timesteps: int,
+    episodes: int,
+    out: Path,
+    jobs: int,
+    backend: str,
+    ray_address: str | None,
+    plots: bool,
+    quiet: bool,
+    filter_settings: Any,
+    env_kwargs: dict[str, Any],
+    algo_kwargs: dict[str, Any],
+    policy_kwargs: dict[str, Any],
+) -> Any:
+    from sb3_ext.experiments.compare import CompareConfig, build_jobs, run_compare
+    from sb3_ext.experiments.config import EvalConfig
+
+    try:
+        config = CompareConfig(
+            env_id=env_id,
+            algos=algos,
+            seeds=seeds,
+            timesteps=timesteps,
+            eval_config=EvalConfig(episodes=episodes),
+            env_kwargs=env_kwargs,
+            filter_settings=filter_settings,
+            algo_kwargs=algo_kwargs,
+            policy_kwargs=policy_kwargs,
+        )
+    except ValueError as exc:
+        raise _error(str(exc)) from exc
+    total = len(build_jobs(config))
+    count = [0]
+    t0 = time.perf_counter()
+
+    def _progress(name: str, resumed: bool) -> None:
+        count[0] += 1
+        if not quiet:
+            what = "resumed" if resumed else f"done at {time.perf_counter() - t0:.0f} s"
+            print(f"[{count[0]}/{total}] {name} {what}", file=sys.stderr, flush=True)
+
+    return run_compare(
+        config,
+        out,
+        jobs=jobs,
+        backend=backend,
+        ray_address=ray_address,
+        plots=plots,
+        on_job_done=_progress,
+    )
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    env_id = _check_env(args.env)
+    algos = tuple(_check_algo(a) for a in args.algos.split(",") if a.strip())
+    if not algos:
+        raise _error("--algos: name at least one algorithm")
+    if args.ray_address and args.backend != "ray":
+        raise _error("--ray-address: only valid with --backend ray")
+    if args.jobs is not None and args.jobs < 1:
+        raise _error(f"--jobs: must be >= 1, got {args.jobs}")
+    out = _check_out(Path(args.out))
+    algo_kwargs = _json_option("--algo-kwargs", args.algo_kwargs)
+    t0 = time.perf_counter()
+    res = _run_compare(
+        env_id=env_id,
+        algos=algos,
+        seeds=_seeds(args.seeds),
+        timesteps=args.timesteps,
+        episodes=args.episodes,
+        out=out,
+        jobs=args.jobs or (os.cpu_count() or 1),
+        backend=args.backend,
+        ray_address=args.ray_address,
+        plots=not args.no_plots,
+        quiet=args.quiet,
+        filter_settings=_filter_settings(args),
+        env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
+        algo_kwargs=algo_kwargs,
+        policy_kwargs=_net_arch(args.net_arch),
+    )
+    print(res.table)
+    if not args.quiet:
+        print(
+            f"\n{len(res.rows)} rows -> {out / 'results.csv'}, {out / 'results.md'}; "
+            f"{sum(p.suffix == '.png' for p in res.paths.values())} plots; "
+            f"wall time {time.perf_counter() - t0:.0f} s",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from sb3_ext.experiments.config import FilterSettings
+
+    out = _check_out(Path(args.out))
+    t0 = time.perf_counter()
+    res = _run_compare(
+        env_id=DEMO["env_id"],
+        algos=DEMO["algos"],
+        seeds=DEMO["seeds"],
+        timesteps=DEMO["timesteps"],
+        episodes=DEMO["episodes"],
+        out=out,
+        jobs=args.jobs or DEMO["jobs"],
+        backend="local",
+        ray_address=None,
+        plots=True,
+        quiet=args.quiet,
+        filter_settings=FilterSettings(),
+        env_kwargs={},
+        algo_kwargs={},
+        policy_kwargs={"net_arch": list(DEMO["net_arch"])},
+    )
+    wall = time.perf_counter() - t0
+    print(
+        f"pcbf demo: {', '.join(DEMO['algos'])} on {DEMO['env_id']}, seeds "
+        f"{list(DEMO['seeds'])}, {DEMO['timesteps']} training steps per run, "
+        f"{DEMO['episodes']} evaluation episodes (env seeds 10000..."
+        f"{10_000 + DEMO['episodes'] - 1}); wall time {wall:.0f} s\n"
+    )
+    print(res.table)
+    print(f"\nresults: {out / 'results.csv'}, {out / 'results.md'}, plots in {out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------
+
+
+def register(subparsers: Any) -> None:
+    """Add ``train``, ``evaluate``, ``compare`` and ``demo`` to the ``pcbf`` parser."""
+    p = subparsers.add_parser("train", help="train one agent (optionally through PCBF)")
+    p.add_argument("--algo", required=True, help="ppo, a2c, sac, td3, trpo or saporm")
+    p.add_argument("--env", default="RampMerge-v0")
+    p.add_argument("--filter", action="store_true", help="train through PCBFWrapper")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timesteps", type=int, default=10_000)
+    p.add_argument("--out", help="output folder (default runs/<algo>_<filter>_s<seed>)")
+    p.add_argument("--progress", action="store_true", help="show a progress bar")
+    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--algo-kwargs", help="JSON object of constructor overrides")
+    p.add_argument("--verbose", type=int, default=0, help="SB3 verbosity")
+    _add_model_args(p)
+    _add_filter_args(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = subparsers.add_parser("evaluate", help="metrics table of a saved model")
+    p.add_argument("model", metavar="MODEL", help="model.zip written by pcbf train")
+    p.add_argument("--env", help="env id (default: the one it was trained on)")
+    p.add_argument("--algo", help="algorithm (default: read from model.json)")
+    p.add_argument("--filter", action="store_true", help="deploy through PCBFWrapper")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed-base", type=int, default=10_000, help="episode i: seed+i")
+    p.add_argument("--env-kwargs", help="JSON object of gym.make keywords")
+    p.add_argument("--json", help="also write the metrics to this JSON file")
+    _add_filter_args(p)
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = subparsers.add_parser(
+        "compare", help="filtered vs unfiltered baselines and SAPORM over seeds"
+    )
+    p.add_argument("--env", default="RampMerge-v0")
+    p.add_argument("--algos", default="ppo,sac,trpo,saporm")
+    p.add_argument("--seeds", default="3", help="count N (seeds 0..N-1) or list a,b,c")
+    p.add_argument("--timesteps", type=int, default=10_000)
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
+    p.add_argument("--out", default="out/compare")
+    p.add_argument("--jobs", type=int, help="parallel jobs (default: CPU count)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local")
+    p.add_argument("--ray-address", help="existing Ray cluster (--backend ray)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="print only the table")
+    p.add_argument(
+        "--algo-kwargs", help='JSON per algo, e.g. {"ppo": {"n_steps": 256}}'
+    )
+    _add_model_args(p)
+    _add_filter_args(p)
+    p.set_defaults(func=_cmd_compare)
+
+    p = subparsers.add_parser(
+        "demo", help="a small real compare on RampMerge-v0 (~5 min on 2 cores)"
+    )
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--jobs", type=int, help=f"parallel jobs (default {DEMO['jobs']})")
+    p.add_argument("--quiet", action="store_true", help="no per-job progress lines")
+    p.set_defaults(func=_cmd_demo)

@@ -1,0 +1,476 @@
+"""Figures of the comparison (matplotlib, Agg backend, PNG).
+
+- :func:`plot_episode`: paper Fig. 3 -- ego-host distance with the R_safe line,
+  host speed, and the ego control (nominal vs filtered).
+- :func:`plot_host_speed_panels`: Figs. 5-6 -- the same three panels for host
+  speeds 20 / 30 / 40 km/h.
+- :func:`plot_alpha_study`: Fig. 7 -- filtered deployment with two CBF gains
+  (0.75 vs 15): distance and longitudinal gap (merge behind vs ahead).
+- :func:`plot_learning_curves`: episode return and cost during training.
+- :func:`plot_metric_bars`: the main metrics of the table, mean ± std.
+- :func:`ngsim_plots`: Figs. 4, 7, 8 via ``envs.ngsim.plot`` when present.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import EvalConfig, FilterSettings
+
+__all__ = [
+    "compare_plots",
+    "ngsim_plots",
+    "plot_alpha_study",
+    "plot_episode",
+    "plot_host_speed_panels",
+    "plot_learning_curves",
+    "plot_metric_bars",
+]
+
+KMH = 1.0 / 3.6  # m/s per km/h
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _episode_axes(axes: Sequence[Any], trace: Mapping[str, Any], r_safe: float) -> None:
+    t = np.asarray(trace["t"])
+    ax_d, ax_v, ax_u = axes
+    ax_d.plot(t, trace["distance"], color="k", lw=1.2, label="ego-host distance")
+    ax_d.axhline(r_safe, color="r", ls="--", lw=1.0, label=f"R_safe = {r_safe:g} m")
+    ax_d.set_xlabel("t [s]")
+    ax_d.set_ylabel("distance [m]")
+    ax_d.legend(fontsize=7, loc="best")
+    ax_v.plot(t, np.asarray(trace["host_speed"]) / KMH, color="tab:blue", label="host")
+    ax_v.plot(t, np.asarray(trace["ego_speed"]) / KMH, color="tab:green", label="ego")
+    ax_v.set_xlabel("t [s]")
+    ax_v.set_ylabel("speed [km/h]")
+    ax_v.legend(fontsize=7, loc="best")
+    nominal = np.asarray(trace["nominal"], dtype=float)
+    applied = np.asarray(trace["action"], dtype=float)
+    if nominal.size:
+        ax_u.plot(t, nominal[:, 0], color="0.6", lw=1.0, label="nominal (policy)")
+        ax_u.plot(t, applied[:, 0], color="tab:orange", lw=1.2, label="applied")
+    ax_u.set_ylim(-1.1, 1.1)
+    ax_u.set_xlabel("t [s]")
+    ax_u.set_ylabel("ego control a (-1 brake, +1 throttle)")
+    ax_u.legend(fontsize=7, loc="best")
+
+
+def plot_episode(
+    trace: Mapping[str, Any],
+    path: str | os.PathLike[str],
+    *,
+    r_safe: float = 8.0,
+    title: str | None = None,
+) -> Path:
+    """Paper Fig. 3 for one evaluated episode.
+
+    Parameters
+    ----------
+    trace : dict
+        An :class:`~sb3_ext.experiments.evaluate.EpisodeTrace` dict.
+    path : path
+        PNG to write.
+    r_safe : float, [m]
+    title : str, optional
+
+    Returns
+    -------
+    Path
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    _episode_axes(axes, trace, r_safe)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _one_trace(
+    model: Any,
+    env_id: str,
+    *,
+    filtered: bool,
+    filter_settings: FilterSettings,
+    env_kwargs: Mapping[str, Any],
+    seed: int,
+) -> dict[str, Any]:
+    from .evaluate import evaluate_policy
+
+    ev = evaluate_policy(
+        model,
+        env_id,
+        filtered=filtered,
+        filter_settings=filter_settings,
+        env_kwargs=env_kwargs,
+        eval_config=EvalConfig(episodes=1, seed_base=seed, record_episodes=1),
+    )
+    return ev.traces[0]
+
+
+def plot_host_speed_panels(
+    model: Any,
+    env_id: str,
+    path: str | os.PathLike[str],
+    *,
+    speeds_kmh: Sequence[float] = (20.0, 30.0, 40.0),
+    filtered: bool = True,
+    filter_settings: FilterSettings | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    seed: int = 10_000,
+) -> Path:
+    """Figs. 5-6: one episode per host speed (env keyword ``host_speed_kmh``).
+
+    Returns
+    -------
+    Path
+        The PNG (one row of Fig. 3 panels per speed).
+    """
+    fs = filter_settings or FilterSettings()
+    traces = [
+        _one_trace(
+            model,
+            env_id,
+            filtered=filtered,
+            filter_settings=fs,
+            env_kwargs={**dict(env_kwargs or {}), "host_speed_kmh": float(v)},
+            seed=seed,
+        )
+        for v in speeds_kmh
+    ]
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(traces), 3, figsize=(13, 3.2 * len(traces)), squeeze=False)
+    for row, (v, tr) in zip(axes, zip(speeds_kmh, traces, strict=True), strict=True):
+        _episode_axes(row, tr, fs.r_safe)
+        row[0].set_title(f"host {v:g} km/h ({'PCBF' if filtered else 'no filter'})")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def merge_order(trace: Mapping[str, Any]) -> str:
+    """``"behind"`` / ``"ahead"`` of the host at the first merged step (sign of
+    the longitudinal gap), or ``"no merge"``."""
+    for merged, gap in zip(trace["merged"], trace["gap"], strict=True):
+        if merged:
+            return "behind" if gap > 0 else "ahead"
+    return "no merge"
+
+
+def plot_alpha_study(
+    model: Any,
+    env_id: str,
+    path: str | os.PathLike[str],
+    *,
+    alphas: Sequence[float] = (0.75, 15.0),
+    host_speed_kmh: float | None = 20.0,
+    filter_settings: FilterSettings | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    seed: int = 10_000,
+) -> tuple[Path, dict[float, str]]:
+    """Fig. 7: filtered deployment of one policy with different CBF gains.
+
+    Panels: distance (with R_safe), longitudinal gap host x - ego x (> 0: the
+    host is ahead, i.e. the ego merges behind it) and the applied control.
+
+    Returns
+    -------
+    path : Path
+    order : dict of alpha -> {"behind", "ahead", "no merge"}
+    """
+    import dataclasses
+
+    fs = filter_settings or FilterSettings()
+    kw = dict(env_kwargs or {})
+    if host_speed_kmh is not None:
+        kw["host_speed_kmh"] = float(host_speed_kmh)
+    traces = {
+        float(a): _one_trace(
+            model,
+            env_id,
+            filtered=True,
+            filter_settings=dataclasses.replace(fs, alpha=float(a)),
+            env_kwargs=kw,
+            seed=seed,
+        )
+        for a in alphas
+    }
+    plt = _pyplot()
+    fig, (ax_d, ax_g, ax_u) = plt.subplots(1, 3, figsize=(13, 3.6))
+    order = {}
+    for a, tr in traces.items():
+        order[a] = merge_order(tr)
+        lab = f"alpha = {a:g} (merges {order[a]})"
+        ax_d.plot(tr["t"], tr["distance"], label=lab)
+        ax_g.plot(tr["t"], tr["gap"], label=lab)
+        ax_u.plot(tr["t"], np.asarray(tr["action"])[:, 0], label=lab)
+    ax_d.axhline(fs.r_safe, color="r", ls="--", lw=1.0, label="R_safe")
+    ax_g.axhline(0.0, color="0.5", lw=0.8)
+    ax_d.set_ylabel("ego-host distance [m]")
+    ax_g.set_ylabel("host x - ego x [m] (> 0: host ahead)")
+    ax_u.set_ylabel("applied control a")
+    for ax in (ax_d, ax_g, ax_u):
+        ax.set_xlabel("t [s]")
+        ax.legend(fontsize=7, loc="best")
+    if host_speed_kmh is not None:
+        fig.suptitle(f"alpha study, host {host_speed_kmh:g} km/h, PCBF deployment")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out, order
+
+
+def _curve_on_grid(
+    episodes: Sequence[Mapping[str, Any]], key: str, grid: np.ndarray, window: int
+) -> np.ndarray:
+    if not episodes:
+        return np.full_like(grid, np.nan)
+    ts = np.array([float(e["timesteps"]) for e in episodes])
+    vals = np.array([float(e[key]) for e in episodes])
+    kernel = np.ones(min(window, len(vals)))
+    smooth = np.convolve(vals, kernel, "full")[: len(vals)] / np.minimum(
+        np.arange(1, len(vals) + 1), len(kernel)
+    )
+    out = np.interp(grid, ts, smooth)
+    out[(grid < ts[0]) | (grid > ts[-1])] = np.nan
+    return out
+
+
+def plot_learning_curves(
+    curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+    path: str | os.PathLike[str],
+    *,
+    total_timesteps: int,
+    window: int = 10,
+) -> Path:
+    """Episode return and cost (steps inside R_safe) vs training steps.
+
+    Parameters
+    ----------
+    curves : dict of label -> list (one per seed) of training-episode rows
+        Rows as recorded by :class:`~sb3_ext.experiments.train.EpisodeRecorderCallback`.
+    path : path
+    total_timesteps : int
+    window : int
+        Moving-average window over episodes before averaging seeds.
+    """
+    plt = _pyplot()
+    grid = np.linspace(0.0, float(total_timesteps), 100)
+    fig, (ax_r, ax_c) = plt.subplots(1, 2, figsize=(11, 3.8))
+    for label, runs in curves.items():
+        for ax, key in ((ax_r, "return"), (ax_c, "cost")):
+            ys = np.array([_curve_on_grid(r, key, grid, window) for r in runs])
+            if ys.size == 0 or np.all(np.isnan(ys)):
+                continue
+            with np.errstate(all="ignore"), _ignore_nan_warnings():
+                mean = np.nanmean(ys, axis=0)
+                std = np.nanstd(ys, axis=0)
+            (line,) = ax.plot(grid, mean, label=label)
+            ax.fill_between(grid, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    ax_r.set_ylabel("episode return")
+    ax_c.set_ylabel("episode cost (steps inside R_safe)")
+    for ax in (ax_r, ax_c):
+        ax.set_xlabel("training steps")
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+class _ignore_nan_warnings:
+    def __enter__(self) -> None:
+        import warnings
+
+        self._ctx = warnings.catch_warnings()
+        self._ctx.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc: object) -> None:
+        self._ctx.__exit__(*exc)
+
+
+_BAR_METRICS = (
+    ("mean_return", "mean return"),
+    ("collision_rate", "collision rate"),
+    ("cost_rate", "R_safe-violation step rate"),
+    ("success_rate", "merge success rate"),
+)
+
+
+def plot_metric_bars(summary: Any, path: str | os.PathLike[str]) -> Path:
+    """Bars of the main metrics per (algo, filter), error bars = std over seeds."""
+    plt = _pyplot()
+    labels = [f"{a}\n{'PCBF' if f else 'none'}" for a, f in summary.index]
+    x = np.arange(len(labels))
+    fig, axes = plt.subplots(1, len(_BAR_METRICS), figsize=(3.3 * len(_BAR_METRICS), 3.6))
+    for ax, (key, name) in zip(axes, _BAR_METRICS, strict=True):
+        mean = summary[f"{key}_mean"].to_numpy(dtype=float)
+        std = np.nan_to_num(summary[f"{key}_std"].to_numpy(dtype=float))
+        colors = ["tab:orange" if f else "tab:blue" for _, f in summary.index]
+        ax.bar(x, np.nan_to_num(mean), yerr=std, color=colors, capsize=3)
+        ax.set_xticks(x, labels, fontsize=7)
+        ax.set_title(name, fontsize=9)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def ngsim_plots(out_dir: str | os.PathLike[str], **kwargs: Any) -> dict[str, Path]:
+    """NGSIM figures (paper Figs. 4, 7, 8) through ``envs.ngsim.plot``.
+
+    Calls every ``plot_*`` helper that module exposes with ``out_dir`` and the
+    keywords it accepts. Returns ``{}`` if the NGSIM code is not installed.
+    """
+    import inspect
+
+    try:
+        from envs.ngsim import plot as ngplot
+    except ImportError:
+        return {}
+    written: dict[str, Path] = {}
+    for name, fn in sorted(vars(ngplot).items()):
+        if not (name.startswith("plot_") and callable(fn)) or name.startswith("_"):
+            continue
+        if getattr(fn, "__module__", None) != ngplot.__name__:
+            continue
+        params = inspect.signature(fn).parameters
+        call_kw = {k: v for k, v in kwargs.items() if k in params}
+        target = Path(out_dir) / f"ngsim_{name[5:]}.png"
+        if "path" in params:
+            call_kw["path"] = target
+        elif "out" in params:
+            call_kw["out"] = target
+        else:
+            continue
+        try:
+            fn(**call_kw)
+        except (TypeError, ValueError, FileNotFoundError, ImportError):
+            # Helpers that need data we don't have (no extracted NGSIM file)
+            # are skipped; the comparison itself does not depend on them.
+            continue
+        if target.is_file():
+            written[target.name] = target
+    return written
+
+
+def compare_plots(
+    out: Path,
+    config: Any,
+    jobs: Sequence[Any],
+    results: Mapping[str, Mapping[str, Any]],
+) -> dict[str, Path]:
+    """All figures of a comparison into ``out`` (called by ``run_compare``).
+
+    Writes ``learning_curves.png``, ``metrics.png``, one ``episode_<algo>_<
+    filter>.png`` (Fig. 3) per deployment from the first seed's first
+    evaluation episode and, for envs with a ``host_speed_kmh`` keyword,
+    ``host_speed.png`` and ``alpha_study.png`` for a featured run (SAPORM if
+    compared, else the first algorithm trained through the filter).
+    """
+    import pandas as pd
+
+    from .compare import aggregate
+
+    paths: dict[str, Path] = {}
+    fs = config.filter_settings
+    curves: dict[str, list[list[dict[str, Any]]]] = {}
+    first_seed = config.seeds[0]
+    for job in jobs:
+        res = results[job.name]
+        label = f"{job.train.algo} ({'PCBF' if job.train.train_filtered else 'no filter'})"
+        curves.setdefault(label, []).append(list(res.get("episodes", [])))
+        if job.train.seed != first_seed:
+            continue
+        for tag, traces in res.get("traces", {}).items():
+            if not traces:
+                continue
+            name = f"episode_{job.train.algo}_{tag}.png"
+            paths[name] = plot_episode(
+                traces[0],
+                out / name,
+                r_safe=fs.r_safe,
+                title=f"{job.train.algo}, deployment {tag}, eval seed {traces[0]['seed']}",
+            )
+    paths["learning_curves.png"] = plot_learning_curves(
+        curves, out / "learning_curves.png", total_timesteps=config.timesteps
+    )
+    rows = [r for job in jobs for r in results[job.name]["rows"]]
+    paths["metrics.png"] = plot_metric_bars(aggregate(pd.DataFrame(rows)), out / "metrics.png")
+    paths.update(_featured_plots(out, config, jobs))
+    if config.env_id.startswith("NGSIM"):
+        paths.update(ngsim_plots(out))
+    return paths
+
+
+def _accepts_host_speed(env_id: str, env_kwargs: Mapping[str, Any]) -> bool:
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id, **{**dict(env_kwargs), "host_speed_kmh": 20.0})
+    except (TypeError, ValueError):
+        return False
+    env.close()
+    return True
+
+
+def _featured_plots(out: Path, config: Any, jobs: Sequence[Any]) -> dict[str, Path]:
+    from .train import load_model
+
+    if not _accepts_host_speed(config.env_id, config.env_kwargs):
+        return {}
+    seed = config.seeds[0]
+    candidates = [j for j in jobs if j.train.seed == seed and True in j.eval_filters]
+    featured = next((j for j in candidates if j.train.algo == "saporm"), None)
+    featured = featured or (candidates[0] if candidates else None)
+    if featured is None:
+        return {}
+    model, _ = load_model(out / "runs" / featured.name / "model.zip", featured.train.algo)
+    ev_seed = config.eval_config.seed_base
+    paths = {
+        "host_speed.png": plot_host_speed_panels(
+            model,
+            config.env_id,
+            out / "host_speed.png",
+            filter_settings=config.filter_settings,
+            env_kwargs=config.env_kwargs,
+            seed=ev_seed,
+        )
+    }
+    path, _ = plot_alpha_study(
+        model,
+        config.env_id,
+        out / "alpha_study.png",
+        filter_settings=config.filter_settings,
+        env_kwargs=config.env_kwargs,
+        seed=ev_seed,
+    )
+    paths["alpha_study.png"] = path
+    return paths
+
+
+def _finite(x: float) -> bool:
+    return not (x is None or math.isnan(x))

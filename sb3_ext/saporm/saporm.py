@@ -1,0 +1,824 @@
+"""SAPO-RM: the paper's single constrained policy update as an SB3 algorithm.
+
+Shaped like sb3-contrib's TRPO. Each iteration (paper Algorithm 1, app. B):
+
+1. critic regression ``1/2 (G - V(s))^2``;
+2. ``g`` = gradient of the advantage surrogate (maximised), ``C = [grad J_x,
+   grad J_y]``, Fisher-vector products and conjugate gradients;
+3. feasibility check through the dual ``max_{nu>=0} -nu^T S nu / 2 + nu^T z``;
+4. feasible: ``D = H^-1 (g - C nu*) / lam*``; infeasible: the recovery step
+   ``-sqrt(2 delta / nu^T S nu) H^-1 C nu`` (``-sqrt(2 delta / c^T H^-1 c) H^-1 c``
+   with one constraint);
+5. backtracking line search.
+
+Sign conventions, the dual and the settings are derived in docs/saporm.md.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
+from sb3_contrib.trpo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import kl_divergence
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import explained_variance, obs_as_tensor, safe_mean
+from stable_baselines3.common.vec_env import VecEnv
+from torch import nn
+
+from pcbf_filter import FilterConfig, constraints_from_states
+
+from .buffers import N_AXES, SAPORMRolloutBuffer, SAPORMRolloutBufferSamples
+from .dual import solve_feasibility_dual, solve_trust_region_dual
+
+__all__ = ["PAPER_DEFAULTS", "SAPORM", "OptimCase", "StepProposal"]
+
+SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
+
+AXIS_NAMES = ("x", "y")
+AGGREGATIONS = ("positive_max", "mean")
+
+#: Settings reported in the paper (app. C, sec. 4.1.2). The paper's "100
+#: trajectories of length 20 per epoch" is ``n_steps * n_envs = 2000`` with the
+#: environment time-limited to 20 steps (e.g. ``gym.make(id,
+#: max_episode_steps=20)``); the algorithm cannot impose episode length itself.
+PAPER_DEFAULTS: dict[str, Any] = {
+    "policy_kwargs": {"net_arch": {"pi": [256, 256], "vf": [256]}},
+    "n_steps": 2000,
+    "alpha": 0.75,
+    "eta": 0.99,
+    "cbf_dt": 0.01,
+    "r_safe": 8.0,
+}
+PAPER_TRAJECTORY_LENGTH = 20
+PAPER_N_TRAJECTORIES = 100
+
+
+class OptimCase:
+    """Codes logged as ``train/optim_case``."""
+
+    #: No constraint has a usable gradient: plain TRPO step.
+    UNCONSTRAINED = 0
+    #: Feasible, all multipliers zero (TRPO step satisfies the linearization).
+    FEASIBLE_INACTIVE = 1
+    #: Feasible with at least one active constraint (``nu* > 0``).
+    FEASIBLE_ACTIVE = 2
+    #: Infeasible: recovery step on the constraints only.
+    RECOVERY = 3
+
+
+@dataclass(frozen=True)
+class StepProposal:
+    """The full (line-search coefficient 1) step of one update.
+
+    Attributes
+    ----------
+    direction : Tensor, shape (n_params,)
+        Step in flattened actor-parameter space.
+    case : int
+        One of :class:`OptimCase`.
+    lam : float
+        Trust-region multiplier ``lam*`` (0 in recovery).
+    nu : ndarray, shape (2,)
+        Multipliers of (J_x, J_y); 0 for constraints excluded from the dual.
+    used : ndarray of bool, shape (2,)
+        Constraints that entered the dual (non-negligible gradient).
+    delta_min : float
+        Optimal value of the feasibility problem.
+    expected_improvement : float
+        ``g^T D`` (linearized surrogate gain).
+    linearized : ndarray, shape (2,)
+        ``z + C^T D`` for the used constraints (nan for the others).
+    """
+
+    direction: th.Tensor
+    case: int
+    lam: float
+    nu: np.ndarray
+    used: np.ndarray
+    delta_min: float
+    expected_improvement: float
+    linearized: np.ndarray
+
+
+class SAPORM(OnPolicyAlgorithm):
+    """Safety Assured Policy Optimization for Ramp Merging (Udatha et al.).
+
+    A TRPO-style on-policy algorithm whose policy step solves the paper's
+    linearized problem ``max g^T D`` s.t. the two CBF constraints
+    ``J_x, J_y <= d`` and the KL trust region (app. B), with the CBF rows of every
+    visited state taken from the env's ``safety_state()`` through
+    :func:`pcbf_filter.constraints_from_states` in ``mode="decoupled"``.
+
+    Parameters
+    ----------
+    policy : str or type
+        ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a class.
+    env : gym.Env, VecEnv or str
+        Must expose ``safety_state() -> pcbf_filter.SafetyState`` (reached through
+        wrappers) and have a ``Box`` action space.
+    learning_rate : float or schedule, default 1e-3
+        Critic learning rate.
+    n_steps : int, default 2048
+        Steps per env per update.
+    batch_size : int, default 128
+        Critic minibatch size.
+    gamma, gae_lambda : float
+        Discount and GAE factor.
+    cg_max_steps : int, default 15
+        Conjugate-gradient iterations per solve (one solve for ``g`` and one per
+        constraint in the dual).
+    cg_damping : float, default 0.1
+        Damping added to the Fisher-vector product.
+    line_search_shrinking_factor : float, default 0.8
+    line_search_max_iter : int, default 10
+    n_critic_updates : int, default 10
+        Critic epochs per update.
+    normalize_advantage : bool, default True
+    target_kl : float, default 0.01
+        Trust-region radius ``delta`` (mean KL).
+    kl_tolerance : float, default 0.0
+        Line search accepts ``KL <= target_kl * (1 + kl_tolerance)``.
+    constraint_aggregation : {"positive_max", "mean"}, default "positive_max"
+        ``J_k = mean_s (max_m A_k mu - b_k)_+`` or the paper's literal
+        ``J_k = mean_s max_m (A_k mu - b_k)`` (no positive part).
+    constraint_limit : float or pair of floats, default 0.0
+        Limits ``(d_x, d_y)``.
+    constraint_grad_tol : float, default 1e-8
+        Constraints whose gradient norm is below this (e.g. y rows with ``A = 0``
+        for a longitudinal action) are excluded from the dual and the recovery:
+        the policy cannot change them. Logged as ``train/constraint_x_dropped``.
+    r_safe, alpha, eta, cbf_dt, noise_form
+        :class:`pcbf_filter.FilterConfig` fields (``cbf_dt`` is its ``dt``).
+    use_sde, sde_sample_freq, rollout_buffer_class, rollout_buffer_kwargs,
+    stats_window_size, tensorboard_log, policy_kwargs, verbose, seed, device
+        As for sb3-contrib's TRPO. ``rollout_buffer_class`` must subclass
+        :class:`SAPORMRolloutBuffer`.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    rollout_buffer: SAPORMRolloutBuffer
+
+    def __init__(
+        self,
+        policy: str | type[ActorCriticPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        n_steps: int = 2048,
+        batch_size: int = 128,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        cg_max_steps: int = 15,
+        cg_damping: float = 0.1,
+        line_search_shrinking_factor: float = 0.8,
+        line_search_max_iter: int = 10,
+        n_critic_updates: int = 10,
+        normalize_advantage: bool = True,
+        target_kl: float = 0.01,
+        kl_tolerance: float = 0.0,
+        constraint_aggregation: str = "positive_max",
+        constraint_limit: float | tuple[float, float] = 0.0,
+        constraint_grad_tol: float = 1e-8,
+        r_safe: float = 8.0,
+        alpha: float = 0.75,
+        eta: float = 0.99,
+        cbf_dt: float = 0.01,
+        noise_form: str = "exact",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        rollout_buffer_class: type[RolloutBuffer] | None = None,
+        rollout_buffer_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        # Validate our own settings before SB3 builds anything.
+        self.filter_config = FilterConfig(
+            r_safe=r_safe,
+            alpha=alpha,
+            eta=eta,
+            dt=cbf_dt,
+            mode="decoupled",
+            noise_form=noise_form,  # type: ignore[arg-type]
+        )
+        if constraint_aggregation not in AGGREGATIONS:
+            raise ValueError(
+                f"constraint_aggregation: must be one of {AGGREGATIONS}, "
+                f"got {constraint_aggregation!r}"
+            )
+        limits = np.broadcast_to(np.asarray(constraint_limit, dtype=np.float64), (N_AXES,))
+        if not np.all(np.isfinite(limits)):
+            raise ValueError(f"constraint_limit: must be finite, got {constraint_limit!r}")
+        for name, value, low in (
+            ("target_kl", target_kl, 0.0),
+            ("cg_damping", cg_damping, 0.0),
+            ("constraint_grad_tol", constraint_grad_tol, -1.0),
+            ("kl_tolerance", kl_tolerance, -1.0),
+        ):
+            if not (np.isfinite(value) and value > low):
+                raise ValueError(f"{name}: must be finite and > {max(low, 0.0)}, got {value}")
+        if not 0.0 < line_search_shrinking_factor < 1.0:
+            raise ValueError(
+                "line_search_shrinking_factor: must be in (0, 1), "
+                f"got {line_search_shrinking_factor}"
+            )
+        for name, ivalue in (
+            ("cg_max_steps", cg_max_steps),
+            ("line_search_max_iter", line_search_max_iter),
+            ("n_critic_updates", n_critic_updates),
+            ("batch_size", batch_size),
+        ):
+            if int(ivalue) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {ivalue}")
+
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=0.0,
+            vf_coef=0.0,
+            max_grad_norm=0.0,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            rollout_buffer_class=rollout_buffer_class,
+            rollout_buffer_kwargs=rollout_buffer_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            _init_setup_model=False,
+            # Checked below with a TypeError instead of SB3's assert.
+            supported_action_spaces=None,
+        )
+        if self.env is not None:
+            self._check_env(self.env)
+
+        self.r_safe = float(r_safe)
+        self.alpha = float(alpha)
+        self.eta = float(eta)
+        self.cbf_dt = float(cbf_dt)
+        self.noise_form = noise_form
+        self.normalize_advantage = normalize_advantage
+        self.batch_size = int(batch_size)
+        self.cg_max_steps = int(cg_max_steps)
+        self.cg_damping = float(cg_damping)
+        self.line_search_shrinking_factor = float(line_search_shrinking_factor)
+        self.line_search_max_iter = int(line_search_max_iter)
+        self.n_critic_updates = int(n_critic_updates)
+        self.target_kl = float(target_kl)
+        self.kl_tolerance = float(kl_tolerance)
+        self.constraint_aggregation = constraint_aggregation
+        self.constraint_limit = tuple(float(v) for v in limits)
+        self.constraint_grad_tol = float(constraint_grad_tol)
+
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ set-up
+    @classmethod
+    def with_paper_defaults(
+        cls, policy: str | type[ActorCriticPolicy], env: GymEnv | str, **overrides: Any
+    ) -> SAPORM:
+        """Build SAPORM with :data:`PAPER_DEFAULTS` (``overrides`` win).
+
+        ``n_steps`` is divided by the number of envs so a rollout holds the
+        paper's 2000 transitions; time-limit the env to
+        :data:`PAPER_TRAJECTORY_LENGTH` steps to reproduce its trajectories.
+        """
+        kwargs = copy.deepcopy(PAPER_DEFAULTS)
+        model = cls(policy, env, _init_setup_model=False, **{**kwargs, **overrides})
+        if "n_steps" not in overrides and model.n_envs > 1:
+            model.n_steps = max(1, PAPER_DEFAULTS["n_steps"] // model.n_envs)
+        model._setup_model()
+        return model
+
+    @staticmethod
+    def _check_env(env: VecEnv) -> None:
+        """TypeError unless every env has ``safety_state`` and a Box action space."""
+        if not isinstance(env.action_space, spaces.Box):
+            raise TypeError(
+                "env: SAPORM needs a Box action space (CBF rows live in action space), "
+                f"got {type(env.action_space).__name__}"
+            )
+        try:
+            has = env.env_method("has_wrapper_attr", "safety_state")
+        except AttributeError:
+            has = [env.has_attr("safety_state")]
+        if not all(bool(h) for h in has):
+            raise TypeError(
+                "env: SAPORM needs envs exposing safety_state() -> "
+                "pcbf_filter.SafetyState (reachable through the wrappers)"
+            )
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        assert self.env is not None
+        self._check_env(self.env)
+
+    def _setup_model(self) -> None:
+        if self.rollout_buffer_class is None:
+            self.rollout_buffer_class = SAPORMRolloutBuffer
+        if not (
+            isinstance(self.rollout_buffer_class, type)
+            and issubclass(self.rollout_buffer_class, SAPORMRolloutBuffer)
+        ):
+            raise TypeError(
+                "rollout_buffer_class: must subclass SAPORMRolloutBuffer, "
+                f"got {self.rollout_buffer_class!r}"
+            )
+        super()._setup_model()
+        self._ep_cost_running = np.zeros(self.n_envs)
+        self.ep_cost_buffer: deque[float] = deque(maxlen=self._stats_window_size)
+
+    # ---------------------------------------------------------------- rollouts
+    def _cbf_rows(self, env: VecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-axis rows of the envs' current states, shapes (n_envs, 2, k, n_a)."""
+        states = env.env_method("safety_state")
+        A, b, valid = constraints_from_states(states, self.filter_config)
+        n, rows, n_a = A.shape
+        k = rows // N_AXES
+        # Decoupled row order is [x rows of vehicles 0..k-1, y rows of 0..k-1].
+        return (
+            A.reshape(n, N_AXES, k, n_a),
+            b.reshape(n, N_AXES, k),
+            valid.reshape(n, N_AXES, k),
+        )
+
+    def collect_rollouts(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: RolloutBuffer,
+        n_rollout_steps: int,
+    ) -> bool:
+        """SB3's rollout loop, also storing the CBF rows and per-episode costs.
+
+        The rows are built from ``safety_state()`` *before* ``env.step`` so they
+        belong to the state ``self._last_obs`` was observed in (after an
+        auto-reset that is the reset state).
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        if not isinstance(rollout_buffer, SAPORMRolloutBuffer):
+            raise TypeError("rollout_buffer: SAPORM needs a SAPORMRolloutBuffer")
+        self.policy.set_training_mode(False)
+
+        n_steps = 0
+        rollout_buffer.reset()
+        if self.use_sde:
+            self.policy.reset_noise(env.num_envs)
+
+        callback.on_rollout_start()
+
+        while n_steps < n_rollout_steps:
+            if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
+                self.policy.reset_noise(env.num_envs)
+
+            cbf_A, cbf_b, cbf_valid = self._cbf_rows(env)
+
+            with th.no_grad():
+                obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+                actions, values, log_probs = self.policy(obs_tensor)
+            actions = actions.cpu().numpy()
+
+            clipped_actions = actions
+            if self.policy.squash_output:
+                clipped_actions = self.policy.unscale_action(clipped_actions)
+            else:
+                clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
+
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+
+            self.num_timesteps += env.num_envs
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+
+            self._update_info_buffer(infos, dones)
+            self._update_cost_buffer(infos, dones)
+            n_steps += 1
+
+            # Bootstrap truncated episodes with the value function (SB3 #633).
+            for idx, done in enumerate(dones):
+                if (
+                    done
+                    and infos[idx].get("terminal_observation") is not None
+                    and infos[idx].get("TimeLimit.truncated", False)
+                ):
+                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                    with th.no_grad():
+                        terminal_value = self.policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
+                    rewards[idx] += self.gamma * terminal_value
+
+            rollout_buffer.add(
+                self._last_obs,  # type: ignore[arg-type]
+                actions,
+                rewards,
+                self._last_episode_starts,  # type: ignore[arg-type]
+                values,
+                log_probs,
+                cbf_A=cbf_A,
+                cbf_b=cbf_b,
+                cbf_valid=cbf_valid,
+            )
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+
+        with th.no_grad():
+            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    def _update_cost_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray) -> None:
+        """Sum ``info["cost"]`` per episode; finished episodes go to the buffer."""
+        for idx, info in enumerate(infos):
+            self._ep_cost_running[idx] += float(info.get("cost", 0.0))
+            if dones[idx]:
+                self.ep_cost_buffer.append(float(self._ep_cost_running[idx]))
+                self._ep_cost_running[idx] = 0.0
+
+    def dump_logs(self, iteration: int = 0) -> None:
+        if len(self.ep_cost_buffer) > 0:
+            self.logger.record("rollout/ep_cost_mean", safe_mean(list(self.ep_cost_buffer)))
+        super().dump_logs(iteration)
+
+    # ------------------------------------------------------------- constraints
+    def _action_mean(self, distribution: Any) -> th.Tensor:
+        """Policy mean in env action space, *before* SB3's clipping to the Box.
+
+        For the diagonal Gaussian this is the distribution mean; with
+        ``squash_output`` the tanh-squashed mode rescaled to the Box.
+        """
+        mean = distribution.mode()
+        if self.policy.squash_output:
+            low = th.as_tensor(self.action_space.low, dtype=mean.dtype, device=mean.device)
+            high = th.as_tensor(self.action_space.high, dtype=mean.dtype, device=mean.device)
+            mean = low + 0.5 * (mean + 1.0) * (high - low)
+        return mean.reshape(mean.shape[0], -1)
+
+    def constraint_values(
+        self, mean: th.Tensor, cbf_A: th.Tensor, cbf_b: th.Tensor, cbf_valid: th.Tensor
+    ) -> th.Tensor:
+        """``(J_x, J_y)`` for action means ``mean`` (differentiable).
+
+        Parameters
+        ----------
+        mean : Tensor, shape (N, n_a)
+            Policy means in env action space.
+        cbf_A : Tensor, shape (N, 2, k, n_a)
+        cbf_b, cbf_valid : Tensor, shape (N, 2, k)
+
+        Returns
+        -------
+        Tensor, shape (2,)
+            ``positive_max``: ``mean_s (max_m A mu - b)_+``; ``mean``:
+            ``mean_s max_m (A mu - b)`` over the states that have rows.
+        """
+        viol = th.einsum("nakd,nd->nak", cbf_A, mean) - cbf_b
+        valid = cbf_valid > 0.5
+        # Padding rows must never win the max.
+        viol = th.where(valid, viol, th.full_like(viol, -1e30))
+        worst = viol.max(dim=2).values if viol.shape[2] > 0 else viol.sum(dim=2) - 1e30
+        has_rows = valid.any(dim=2)
+        if self.constraint_aggregation == "positive_max":
+            return th.relu(worst).mean(dim=0)
+        worst = th.where(has_rows, worst, th.zeros_like(worst))
+        count = has_rows.sum(dim=0).clamp(min=1)
+        return worst.sum(dim=0) / count
+
+    # ------------------------------------------------------------------ update
+    def hessian_vector_product(
+        self,
+        params: list[nn.Parameter],
+        grad_kl: th.Tensor,
+        vector: th.Tensor,
+        retain_graph: bool = True,
+    ) -> th.Tensor:
+        """Damped Fisher-vector product (same as sb3-contrib TRPO)."""
+        jacobian_vector_product = (grad_kl * vector).sum()
+        return (
+            flat_grad(jacobian_vector_product, params, retain_graph=retain_graph)
+            + self.cg_damping * vector
+        )
+
+    def _actor_parameters(self, observations: th.Tensor) -> list[nn.Parameter]:
+        """Parameters the action distribution depends on (TRPO's selection)."""
+        dist = self.policy.get_distribution(observations[:1])
+        probe = dist.log_prob(dist.mode().detach()).sum()
+        params = []
+        for name, param in self.policy.named_parameters():
+            if "value" in name:
+                continue
+            (grad,) = th.autograd.grad(probe, param, retain_graph=True, allow_unused=True)
+            if grad is not None:
+                params.append(param)
+        return params
+
+    def _update_critic(self, actor_params: list[nn.Parameter]) -> list[float]:
+        actor_ids = {id(p) for p in actor_params}
+        losses = []
+        for _ in range(self.n_critic_updates):
+            for data in self.rollout_buffer.get(self.batch_size):
+                values_pred = self.policy.predict_values(data.observations).flatten()
+                value_loss = 0.5 * ((data.returns - values_pred) ** 2).mean()
+                losses.append(value_loss.item())
+                self.policy.optimizer.zero_grad()
+                value_loss.backward()
+                # Shared actor parameters stay untouched: the KL bound is theirs.
+                for param in self.policy.parameters():
+                    if id(param) in actor_ids:
+                        param.grad = None
+                self.policy.optimizer.step()
+        return losses
+
+    def propose_step(
+        self,
+        g: th.Tensor,
+        constraint_grads: th.Tensor,
+        constraint_values: np.ndarray,
+        hvp: Any,
+    ) -> StepProposal:
+        """The full step of the linearized problem (paper app. B, SB3 signs).
+
+        The dual is solved exactly in the subspace spanned by the CG solutions
+        ``X = [H^-1 g, H^-1 c_k ...]`` with Gram matrix ``X^T H X`` (exact
+        Fisher-vector products), so the returned step meets the quadratic KL
+        model and the linearized constraints exactly even when CG is inexact;
+        without constraints it is TRPO's step ``sqrt(2 delta / x^T H x) x``.
+
+        Parameters
+        ----------
+        g : Tensor, shape (n,)
+            Gradient of the surrogate (to be maximised).
+        constraint_grads : Tensor, shape (2, n)
+            ``grad J_x``, ``grad J_y``.
+        constraint_values : ndarray, shape (2,)
+            ``J_x``, ``J_y``.
+        hvp : callable
+            ``v -> H v`` (damped Fisher).
+        """
+        delta = self.target_kl
+        z_all = np.asarray(constraint_values, dtype=np.float64) - np.asarray(
+            self.constraint_limit
+        )
+        norms = constraint_grads.norm(dim=1).detach().cpu().numpy()
+        used = norms > self.constraint_grad_tol
+        idx = [k for k in range(N_AXES) if used[k]]
+
+        x_g = conjugate_gradient_solver(hvp, g, max_iter=self.cg_max_steps)
+        basis = [x_g]
+        for k in idx:
+            basis.append(
+                conjugate_gradient_solver(hvp, constraint_grads[k], max_iter=self.cg_max_steps)
+            )
+        X = th.stack(basis, dim=1)  # (n, p)
+        HX = th.stack([hvp(X[:, j]) for j in range(X.shape[1])], dim=1)
+        gram = (X.T @ HX).double().cpu().numpy()
+        gram = 0.5 * (gram + gram.T)
+        g_hat = (X.T @ g).double().cpu().numpy()
+        C_hat = (X.T @ constraint_grads[idx].T).double().cpu().numpy()  # (p, m)
+        # H-orthonormal basis of span(X): drop directions CG made (nearly) collinear.
+        evals, evecs = np.linalg.eigh(gram)
+        keep = evals > 1e-10 * max(float(evals.max()), 1e-30)
+        T = evecs[:, keep] / np.sqrt(evals[keep])  # X T is H-orthonormal
+        g_t = T.T @ g_hat  # coordinates: <g, .> in the orthonormal basis
+        C_t = T.T @ C_hat  # (p', m)
+        q = float(g_t @ g_t)
+        r = C_t.T @ g_t
+        S = C_t.T @ C_t
+        z = z_all[idx]
+        # A constraint whose gradient vanishes in the searched subspace cannot be
+        # moved by the step either.
+        diag_ok = np.diag(S) > 1e-12 * max(1.0, q)
+        if not np.all(diag_ok):
+            for j, k in enumerate(list(idx)):
+                if not diag_ok[j]:
+                    used[k] = False
+            sel = np.flatnonzero(diag_ok)
+            idx = [idx[j] for j in sel]
+            C_t, r, S, z = C_t[:, sel], r[sel], S[np.ix_(sel, sel)], z[sel]
+
+        XT = X @ th.as_tensor(T, dtype=X.dtype, device=X.device)  # (n, p')
+        nu_full = np.zeros(N_AXES)
+        lin_full = np.full(N_AXES, np.nan)
+
+        def to_params(w: np.ndarray) -> th.Tensor:
+            return XT @ th.as_tensor(w, dtype=X.dtype, device=X.device)
+
+        feas = solve_feasibility_dual(S, z)
+        if not idx:
+            case = OptimCase.UNCONSTRAINED
+            lam = float(np.sqrt(max(q, 1e-30) / (2.0 * delta)))
+            w = g_t / lam
+        elif feas.feasible(delta):
+            sol = solve_trust_region_dual(q, r, S, z, delta)
+            lam = sol.lam
+            w = (g_t - C_t @ sol.nu) / lam
+            nu_full[idx] = sol.nu
+            case = (
+                OptimCase.FEASIBLE_ACTIVE if np.any(sol.nu > 0.0) else OptimCase.FEASIBLE_INACTIVE
+            )
+        else:
+            case = OptimCase.RECOVERY
+            lam = 0.0
+            if feas.bounded and np.any(feas.nu > 0.0):
+                v = -C_t @ feas.nu
+            else:
+                # Contradicting constraints: descend on the total violation.
+                v = -C_t @ (z > 0).astype(np.float64)
+            norm2 = float(v @ v)
+            w = v * np.sqrt(2.0 * delta / max(norm2, 1e-30))
+            nu_full[idx] = feas.nu
+        if idx:
+            lin_full[idx] = z + C_t.T @ w
+        return StepProposal(
+            direction=to_params(w),
+            case=case,
+            lam=float(lam),
+            nu=nu_full,
+            used=used,
+            delta_min=float(feas.delta_min),
+            expected_improvement=float(g_t @ w),
+            linearized=lin_full,
+        )
+
+    def train(self) -> None:
+        """One SAPO-RM update on the collected rollout."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+
+        data: SAPORMRolloutBufferSamples = next(iter(self.rollout_buffer.get(batch_size=None)))
+        actor_params = self._actor_parameters(data.observations)
+
+        # 1. Critic regression (advantages were fixed at collection time).
+        value_losses = self._update_critic(actor_params)
+
+        # 2. Surrogate, KL and constraints on the whole batch.
+        actions = data.actions
+        with th.no_grad():
+            old_distribution = copy.copy(self.policy.get_distribution(data.observations))
+        distribution = self.policy.get_distribution(data.observations)
+        log_prob = distribution.log_prob(actions)
+        advantages = data.advantages
+        if self.normalize_advantage:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        ratio = th.exp(log_prob - data.old_log_prob)
+        policy_objective = (advantages * ratio).mean()
+        kl_div = kl_divergence(distribution, old_distribution).mean()
+        J = self.constraint_values(
+            self._action_mean(distribution), data.cbf_A, data.cbf_b, data.cbf_valid
+        )
+
+        self.policy.optimizer.zero_grad()
+        grad_kl = th.cat(
+            [
+                gk.reshape(-1)
+                for gk in th.autograd.grad(kl_div, actor_params, create_graph=True)
+            ]
+        )
+        g = flat_grad(policy_objective, actor_params, retain_graph=True)
+        c_rows = []
+        for k in range(N_AXES):
+            grads = th.autograd.grad(J[k], actor_params, retain_graph=True, allow_unused=True)
+            c_rows.append(
+                th.cat(
+                    [
+                        (th.zeros_like(p) if gr is None else gr).reshape(-1)
+                        for gr, p in zip(grads, actor_params, strict=True)
+                    ]
+                )
+            )
+        C = th.stack(c_rows).detach()
+        J_old = J.detach().cpu().numpy().astype(np.float64)
+
+        def hvp(vector: th.Tensor) -> th.Tensor:
+            return self.hessian_vector_product(actor_params, grad_kl, vector)
+
+        proposal = self.propose_step(g.detach(), C, J_old, hvp)
+
+        # 5. Backtracking line search.
+        original = [p.detach().clone() for p in actor_params]
+        limits = np.asarray(self.constraint_limit)
+        tol = 1e-6 * np.maximum(1.0, np.abs(J_old))
+        old_violation = float(np.sum(np.maximum(J_old - limits, 0.0)[proposal.used]))
+        coef = 1.0
+        accepted = False
+        steps = 0
+        new_kl = 0.0
+        new_objective = float(policy_objective.item())
+        J_new = J_old
+        with th.no_grad():
+            for steps in range(1, self.line_search_max_iter + 1):
+                self._set_params(actor_params, original, coef * proposal.direction)
+                dist_new = self.policy.get_distribution(data.observations)
+                ratio = th.exp(dist_new.log_prob(actions) - data.old_log_prob)
+                new_obj_t = (advantages * ratio).mean()
+                kl_t = kl_divergence(dist_new, old_distribution).mean()
+                J_t = self.constraint_values(
+                    self._action_mean(dist_new), data.cbf_A, data.cbf_b, data.cbf_valid
+                )
+                J_try = J_t.cpu().numpy().astype(np.float64)
+                kl_ok = float(kl_t) <= self.target_kl * (1.0 + self.kl_tolerance)
+                not_worse = bool(np.all(J_try <= np.maximum(J_old, limits) + tol))
+                violation = float(np.sum(np.maximum(J_try - limits, 0.0)[proposal.used]))
+                if proposal.case == OptimCase.RECOVERY or proposal.expected_improvement <= 0:
+                    progress = violation < old_violation
+                else:
+                    progress = float(new_obj_t) > float(policy_objective)
+                if kl_ok and not_worse and progress:
+                    accepted = True
+                    new_kl = float(kl_t)
+                    new_objective = float(new_obj_t)
+                    J_new = J_try
+                    break
+                coef *= self.line_search_shrinking_factor
+            if not accepted:
+                self._set_params(actor_params, original, None)
+
+        self._n_updates += 1
+        explained_var = explained_variance(
+            self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten()
+        )
+        self._last_proposal = proposal
+        self._last_line_search = (accepted, steps, coef if accepted else 0.0)
+
+        log = self.logger.record
+        log("train/optim_case", proposal.case)
+        log("train/lambda", proposal.lam)
+        log("train/delta_min", proposal.delta_min)
+        log("train/kl", new_kl)
+        log("train/value_loss", float(np.mean(value_losses)))
+        log("train/policy_objective", new_objective)
+        log("train/line_search_steps", steps)
+        log("train/line_search_success", float(accepted))
+        log("train/explained_variance", explained_var)
+        for k, axis in enumerate(AXIS_NAMES):
+            log(f"train/nu_{axis}", float(proposal.nu[k]))
+            log(f"train/constraint_{axis}", float(J_old[k]))
+            log(f"train/constraint_{axis}_new", float(J_new[k]))
+            log(f"train/constraint_{axis}_dropped", float(not proposal.used[k]))
+        if hasattr(self.policy, "log_std"):
+            log("train/std", th.exp(self.policy.log_std).mean().item())
+        log("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    @staticmethod
+    def _set_params(
+        params: list[nn.Parameter], original: list[th.Tensor], step: th.Tensor | None
+    ) -> None:
+        start = 0
+        for param, orig in zip(params, original, strict=True):
+            n = param.numel()
+            if step is None:
+                param.data = orig.clone()
+            else:
+                param.data = orig + step[start : start + n].view_as(orig)
+            start += n
+
+    def _excluded_save_params(self) -> list[str]:
+        # The last proposal holds tensors of this run; it is diagnostics only.
+        return [*super()._excluded_save_params(), "_last_proposal", "_last_line_search"]
+
+    def learn(
+        self: SelfSAPORM,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "SAPORM",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfSAPORM:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )

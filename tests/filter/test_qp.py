@@ -1,0 +1,193 @@
+"""The CBF-QP: closed-form oracles, backend agreement, infeasibility handling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+
+from pcbf_filter import (
+    CBFQP,
+    FilterStatus,
+    InfeasibleSafetyError,
+    InvalidArgumentError,
+    InvalidShapeError,
+    NonFiniteError,
+)
+
+BACKENDS = ["osqp", "exact"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_dimensional_interval_oracle(backend):
+    qp = CBFQP(1, -1.0, 1.0, backend=backend)
+    # 2a <= 1 -> a <= 0.5 ; -4a <= 1 -> a >= -0.25
+    A, b = [[2.0], [-4.0]], [1.0, 1.0]
+    for a_nom, expected in [(0.9, 0.5), (-0.9, -0.25), (0.1, 0.1), (5.0, 0.5)]:
+        res = qp.solve([a_nom], A, b)
+        assert res.action[0] == pytest.approx(expected, abs=1e-9)
+        assert res.status is FilterStatus.OPTIMAL
+        assert res.violation <= 1e-9
+    assert not qp.solve([0.1], A, b).intervened
+    assert qp.solve([0.9], A, b).intervened
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_half_space_projection_oracle(backend):
+    qp = CBFQP(2, -10.0, 10.0, backend=backend)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        g = rng.normal(size=2)
+        c = rng.normal()
+        a_nom = rng.normal(size=2) * 2
+        expected = a_nom - max(0.0, g @ a_nom - c) / (g @ g) * g
+        assume_inside = np.all(np.abs(expected) < 10)
+        if not assume_inside:
+            continue
+        res = qp.solve(a_nom, [g], [c])
+        np.testing.assert_allclose(res.action, expected, atol=1e-7)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_half_space_then_box_separable_oracle(backend):
+    # Axis-aligned row: the projection separates per axis (half-space, then box).
+    qp = CBFQP(2, [-1.0, -0.5], [1.0, 0.5], backend=backend)
+    res = qp.solve([0.8, 0.9], [[1.0, 0.0]], [0.3])
+    np.testing.assert_allclose(res.action, [0.3, 0.5], atol=1e-8)
+    assert res.active.tolist() == [True]
+
+
+def _feasible_problem(rng, n, m):
+    x0 = rng.uniform(-0.9, 0.9, n)
+    A = rng.normal(size=(m, n))
+    b = A @ x0 + rng.exponential(0.3, m)
+    a_nom = rng.uniform(-2.0, 2.0, n)
+    return a_nom, A, b
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(1, 2), st.integers(1, 5), st.integers(0, 2**31 - 1))
+def test_backends_agree_on_feasible_problems(n, m, seed):
+    a_nom, A, b = _feasible_problem(np.random.default_rng(seed), n, m)
+    r_ex = CBFQP(n, -1, 1, backend="exact").solve(a_nom, A, b)
+    r_os = CBFQP(n, -1, 1, backend="osqp").solve(a_nom, A, b)
+    for r in (r_ex, r_os):
+        assert r.status is FilterStatus.OPTIMAL
+        assert np.all(A @ r.action <= b + 1e-6)
+        assert np.all(np.abs(r.action) <= 1 + 1e-12)
+    np.testing.assert_allclose(r_ex.action, r_os.action, atol=1e-6)
+    obj = lambda x: np.sum((x - a_nom) ** 2)  # noqa: E731
+    assert obj(r_ex.action) == pytest.approx(obj(r_os.action), abs=1e-6)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 2), st.integers(1, 5), st.integers(0, 2**31 - 1))
+def test_infeasible_is_flagged_finite_within_bounds(n, m, seed):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, n))
+    b = rng.normal(size=m) - 3.0 * np.linalg.norm(A, axis=1)  # mostly infeasible
+    a_nom = rng.uniform(-2.0, 2.0, n)
+    r_ex = CBFQP(n, -1, 1, backend="exact").solve(a_nom, A, b)
+    r_os = CBFQP(n, -1, 1, backend="osqp").solve(a_nom, A, b)
+    assume(r_ex.infeasible)
+    for r in (r_ex, r_os):
+        assert r.status is FilterStatus.INFEASIBLE_RELAXED
+        assert np.all(np.isfinite(r.action))
+        assert np.all(np.abs(r.action) <= 1 + 1e-12)
+        assert r.violation > 0
+        assert r.violation == pytest.approx(np.max(np.maximum(A @ r.action - b, 0)))
+    np.testing.assert_allclose(r_ex.action, r_os.action, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_infeasible_returns_least_violation_not_nominal(backend):
+    # a >= 2 cannot hold with a <= 1: the least-violating action is a = 1.
+    qp = CBFQP(1, -1.0, 1.0, backend=backend)
+    res = qp.solve([-0.5], [[-1.0]], [-2.0])
+    assert res.status is FilterStatus.INFEASIBLE_RELAXED
+    assert res.action[0] == pytest.approx(1.0)
+    assert res.violation == pytest.approx(1.0)
+    assert res.intervened
+    with pytest.raises(InfeasibleSafetyError) as info:
+        CBFQP(1, -1.0, 1.0, backend=backend, strict=True).solve([-0.5], [[-1.0]], [-2.0])
+    assert info.value.violation == pytest.approx(1.0)
+
+
+def test_action_independent_violated_row_is_flagged():
+    qp = CBFQP(1, -1.0, 1.0)
+    res = qp.solve([0.3], [[0.0], [1.0]], [-5.0, 0.0])
+    assert res.status is FilterStatus.INFEASIBLE_RELAXED
+    assert res.action[0] == pytest.approx(0.0)  # the controllable row still holds
+    assert res.violation == pytest.approx(5.0)
+
+
+def test_osqp_workspace_is_set_up_once_per_row_count():
+    qp = CBFQP(2, -1, 1, backend="osqp")
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        qp.solve(*_feasible_problem(rng, 2, 3))
+    assert qp.n_setups == 2  # hard + relaxed workspace
+    qp.solve(*_feasible_problem(rng, 2, 4))
+    assert qp.n_setups == 4
+
+
+def test_auto_picks_exact_for_small_and_osqp_for_large():
+    assert CBFQP(1, -1, 1).backend_for(3) == "exact"
+    assert CBFQP(2, -1, 1).backend_for(20) == "osqp"
+    assert CBFQP(3, -1, 1).backend_for(1) == "osqp"
+    rng = np.random.default_rng(1)
+    a_nom, A, b = _feasible_problem(rng, 3, 4)
+    res = CBFQP(3, -1, 1).solve(a_nom, A, b)
+    assert res.backend == "osqp" and np.all(A @ res.action <= b + 1e-6)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_batch_equals_single(backend):
+    rng = np.random.default_rng(7)
+    probs = [_feasible_problem(rng, 2, 3) for _ in range(16)]
+    probs += [(rng.uniform(-2, 2, 2), rng.normal(size=(3, 2)), rng.normal(size=3) - 4)]
+    qp = CBFQP(2, -1, 1, backend=backend)
+    batch = qp.solve_batch(
+        np.stack([p[0] for p in probs]),
+        np.stack([p[1] for p in probs]),
+        np.stack([p[2] for p in probs]),
+    )
+    assert len(batch) == len(probs)
+    for i, p in enumerate(probs):
+        single = qp.solve(*p)
+        np.testing.assert_allclose(batch.action[i], single.action, atol=1e-9)
+        assert batch[i].status == single.status
+    assert batch.infeasible[-1]
+
+
+def test_no_rows_clips_to_bounds():
+    res = CBFQP(2, -1, 1).solve([2.0, 0.5], np.zeros((0, 2)), np.zeros(0))
+    np.testing.assert_allclose(res.action, [1.0, 0.5])
+    assert res.intervened and res.status is FilterStatus.OPTIMAL
+
+
+@pytest.mark.parametrize(
+    ("make", "err", "argument"),
+    [
+        (lambda: CBFQP(1, 1.0, -1.0), InvalidArgumentError, "a_min"),
+        (lambda: CBFQP(0, -1, 1), InvalidArgumentError, "n_actions"),
+        (lambda: CBFQP(1, -1, 1, backend="gurobi"), InvalidArgumentError, "backend"),
+        (lambda: CBFQP(3, -1, 1, backend="exact"), InvalidArgumentError, "backend"),
+        (lambda: CBFQP(2, [-1, -1, -1], 1), InvalidShapeError, "a_min"),
+        (lambda: CBFQP(1, -1, np.nan), NonFiniteError, "a_max"),
+        (lambda: CBFQP(1, -1, 1).solve([np.nan], [[1.0]], [1.0]), NonFiniteError, "a_nom"),
+        (lambda: CBFQP(1, -1, 1).solve([0.0], [[np.inf]], [1.0]), NonFiniteError, "A"),
+        (lambda: CBFQP(1, -1, 1).solve([0.0], [[1.0]], [1.0, 2.0]), InvalidShapeError, "b"),
+        (lambda: CBFQP(2, -1, 1).solve([0.0], [[1.0, 0]], [1.0]), InvalidShapeError, "a_nom"),
+        (
+            lambda: CBFQP(1, -1, 1, backend="exact").solve([0.0], np.ones((9, 1)), np.ones(9)),
+            InvalidArgumentError,
+            "A",
+        ),
+    ],
+)
+def test_bad_input_raises(make, err, argument):
+    with pytest.raises(err) as info:
+        make()
+    assert info.value.argument == argument

@@ -1,0 +1,112 @@
+"""SafetyState / FilterConfig validation and the one row-building function."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pcbf_filter import (
+    FilterConfig,
+    InvalidArgumentError,
+    InvalidShapeError,
+    SafetyState,
+    constraints_from_state,
+    constraints_from_states,
+    pairwise_constraints,
+)
+
+
+def make_state(k=2, seed=0, n_a=1):
+    rng = np.random.default_rng(seed)
+    L = rng.normal(size=(k, 2, 2)) * 0.3
+    return SafetyState(
+        p_ego=rng.normal(0, 10, 2),
+        v_ego=rng.normal(0, 5, 2),
+        p_others=rng.normal(0, 10, (k, 2)),
+        v_others=rng.normal(0, 5, (k, 2)),
+        action_matrix=rng.normal(size=(2, n_a)),
+        action_offset=rng.normal(size=2),
+        action_low=-np.ones(n_a),
+        action_high=np.ones(n_a),
+        dt=0.1,
+        cov_others=L @ np.swapaxes(L, -1, -2),
+        mean_others=rng.normal(0, 0.1, (k, 2)),
+    )
+
+
+def test_state_is_a_read_only_snapshot():
+    p = np.array([1.0, 2.0])
+    s = SafetyState(
+        p_ego=p, v_ego=[0, 0], p_others=np.zeros((0, 2)), v_others=np.zeros((0, 2)),
+        action_matrix=np.eye(2), action_offset=[0, 0], action_low=[-1, -1],
+        action_high=[1, 1], dt=0.1,
+    )
+    p[0] = 99.0
+    assert s.p_ego[0] == 1.0
+    with pytest.raises(ValueError):
+        s.p_ego[0] = 3.0
+    assert s.n_others == 0 and s.n_actions == 2
+    assert s.mean_others.shape == (0, 2) and s.cov_others.shape == (0, 2, 2)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "err"),
+    [
+        ("p_ego", [0.0, np.nan], InvalidArgumentError),
+        ("v_others", np.zeros((3, 2)), InvalidShapeError),
+        ("action_low", [2.0], InvalidArgumentError),
+        ("dt", 0.0, InvalidArgumentError),
+        ("cov_others", np.array([[[1.0, 2.0], [2.0, 1.0]]] * 2), InvalidArgumentError),
+    ],
+)
+def test_state_validation(field, value, err):
+    s = make_state()
+    kw = {f: getattr(s, f) for f in s.__dataclass_fields__}
+    kw[field] = value
+    with pytest.raises(err) as info:
+        SafetyState(**kw)
+    assert info.value.argument == field
+
+
+def test_constraints_from_state_is_pairwise_constraints_on_the_state():
+    s, cfg = make_state(), FilterConfig(dt=0.2, eta=0.95)
+    A, b = constraints_from_state(s, cfg)
+    A2, b2 = pairwise_constraints(
+        s.p_ego, s.v_ego, s.p_others, s.v_others, r_safe=8.0, alpha=0.75, eta=0.95,
+        dt=0.2, mean_others=s.mean_others, cov_others=s.cov_others,
+        action_map=(s.action_matrix, s.action_offset),
+    )
+    np.testing.assert_array_equal(A, A2)
+    np.testing.assert_array_equal(b, b2)
+
+
+@pytest.mark.parametrize("mode", ["coupled", "decoupled"])
+def test_batched_rows_pad_states_with_fewer_vehicles(mode):
+    cfg = FilterConfig(mode=mode)
+    states = [make_state(k=2, seed=1), make_state(k=0, seed=2), make_state(k=1, seed=3)]
+    A, b, valid = constraints_from_states(states, cfg)
+    per = 1 if mode == "coupled" else 2
+    assert A.shape == (3, 2 * per, 1) and valid.shape == (3, 2 * per)
+    for i, s in enumerate(states):
+        Ai, bi = constraints_from_state(s, cfg)
+        np.testing.assert_allclose(A[i][valid[i]], Ai, atol=1e-12)
+        np.testing.assert_allclose(b[i][valid[i]], bi, atol=1e-9)
+        np.testing.assert_array_equal(A[i][~valid[i]], 0.0)
+        assert np.all(b[i][~valid[i]] > 0)  # padding rows are inactive
+    assert valid.sum() == 3 * per
+
+
+def test_filter_config_validation_and_typos():
+    assert FilterConfig().alpha == 0.75 and FilterConfig().dt == 0.01
+    with pytest.raises(InvalidArgumentError) as info:
+        FilterConfig.from_dict({"alpah": 1.0})
+    assert info.value.argument == "alpah"
+    with pytest.raises(InvalidArgumentError):
+        FilterConfig().replace(etaa=0.9)
+    assert FilterConfig().replace(eta=0.9).eta == 0.9
+    for kw, name in [({"eta": 1.2}, "eta"), ({"mode": "x"}, "mode"), ({"dt": 0}, "dt")]:
+        with pytest.raises(InvalidArgumentError) as info:
+            FilterConfig(**kw)
+        assert info.value.argument == name
+    with pytest.raises(TypeError):
+        FilterConfig(alpah=1.0)  # type: ignore[call-arg]

@@ -1,0 +1,199 @@
+"""PCBFWrapper, the batched VecEnv filter and the safety logging callback.
+
+Uses a small 1-D car-following env so the expected filter behaviour has a
+closed form; the RampMerge envs have their own outcome tests in tests/envs.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import PPO
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+from pcbf_filter import CBFQP, FilterConfig, SafetyState, constraints_from_state
+from pcbf_filter.noise import NoiseModel
+from sb3_ext import PCBFVecEnvFilter, PCBFWrapper, SafetyLoggingCallback
+
+U_MIN, U_MAX, DT = -6.0, 3.0, 0.1
+
+
+class Follow(gym.Env):
+    """Ego behind a leader on a line; action in [-1, 1] -> [U_MIN, U_MAX]."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, n_leaders: int = 1):
+        self.n = n_leaders
+        self.observation_space = gym.spaces.Box(-1e4, 1e4, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def _obs(self):
+        j = int(np.argmin(np.abs(self.xl - self.x)))  # nearest leader
+        gap = np.clip([self.xl[j] - self.x, self.vl[j] - self.v], -1e4, 1e4)
+        return gap.astype(np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.v = 0.0, float(self.np_random.uniform(12, 18))
+        self.xl = 25.0 + 15.0 * np.arange(self.n) + self.np_random.uniform(0, 5, self.n)
+        self.vl = self.np_random.uniform(6, 10, self.n)
+        return self._obs(), {}
+
+    def safety_state(self):
+        k = self.n
+        return SafetyState(
+            p_ego=[self.x, 0.0], v_ego=[self.v, 0.0],
+            p_others=np.stack([self.xl, np.zeros(k)], 1),
+            v_others=np.stack([self.vl, np.zeros(k)], 1),
+            action_matrix=[[(U_MAX - U_MIN) / 2], [0.0]],
+            action_offset=[(U_MAX + U_MIN) / 2, 0.0],
+            action_low=[-1.0], action_high=[1.0], dt=DT,
+            cov_others=np.broadcast_to(np.eye(2) * 0.04, (k, 2, 2)),
+        )
+
+    def step(self, action):
+        u = (U_MAX - U_MIN) / 2 * float(action[0]) + (U_MAX + U_MIN) / 2
+        self.v = self.v + u * DT
+        self.x += self.v * DT
+        self.xl = self.xl + self.vl * DT
+        d = float(np.min(np.abs(self.xl - self.x)))
+        collision = d < 4.5
+        info = {"cost": float(d < 8.0), "min_distance": d, "collision": collision}
+        return self._obs(), -abs(self.v - 10.0) / 10, collision, False, info
+
+
+class NoSafety(gym.Env):
+    observation_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+
+class Discrete(Follow):
+    def __init__(self):
+        super().__init__()
+        self.action_space = gym.spaces.Discrete(3)
+
+
+def run(env, steps, action=1.0):
+    env.reset(seed=0)
+    infos = []
+    for _ in range(steps):
+        _, _, term, trunc, info = env.step(np.array([action], np.float32))
+        infos.append(info)
+        if term or trunc:
+            break
+    return infos
+
+
+def test_wrapper_prevents_the_crash_of_full_throttle():
+    bare = run(Follow(), 150)
+    assert any(i["collision"] for i in bare)
+    # dt = 0.5 s look-ahead gives the row enough authority to brake in time.
+    filt = run(PCBFWrapper(Follow(), dt=0.5), 150)
+    assert not any(i["collision"] for i in filt)
+    assert min(i["min_distance"] for i in filt) > 8.0
+    assert any(i["pcbf"]["intervened"] for i in filt)
+
+
+def test_wrapper_action_is_the_qp_solution_at_the_state():
+    env = PCBFWrapper(Follow(), dt=0.3, eta=0.95)
+    env.reset(seed=3)
+    for _ in range(40):
+        state = env.unwrapped.safety_state()
+        A, b = constraints_from_state(state, FilterConfig(dt=0.3, eta=0.95))
+        expected = CBFQP(1, -1.0, 1.0).solve([1.0], A, b)
+        _, _, term, _, info = env.step(np.array([1.0], np.float32))
+        np.testing.assert_allclose(info["pcbf"]["safe_action"], expected.action)
+        assert info["pcbf"]["status"] == expected.status.value
+        assert info["pcbf"]["intervened"] == expected.intervened
+        np.testing.assert_array_equal(info["pcbf"]["nominal_action"], [1.0])
+        if term:
+            break
+
+
+def test_wrapper_records_constructor_args_and_rejects_bad_envs():
+    env = PCBFWrapper(Follow(), alpha=2.0, backend="osqp")
+    assert env._saved_kwargs["alpha"] == 2.0 and env._saved_kwargs["backend"] == "osqp"
+    assert env.config.alpha == 2.0
+    with pytest.raises(TypeError, match="safety_state"):
+        PCBFWrapper(NoSafety())
+    with pytest.raises(TypeError, match="Box"):
+        PCBFWrapper(Discrete())
+    with pytest.raises(ValueError, match="eta"):
+        PCBFWrapper(Follow(), eta=1.5)
+    with pytest.raises(ValueError, match="noise_model"):
+        PCBFWrapper(Follow(), noise_model="gaussian")
+
+
+def test_fixed_noise_model_replaces_the_envs():
+    big = NoiseModel(mean=np.zeros(2), cov=np.eye(2) * 4.0)
+    env = PCBFWrapper(Follow(), noise_model=big)
+    env.reset(seed=0)
+    s = env.current_state()
+    np.testing.assert_allclose(s.cov_others, [np.eye(2) * 4.0])
+    # A larger noise makes the row tighter (smaller b).
+    A_env, b_env = constraints_from_state(env.unwrapped.safety_state(), env.config)
+    _, b_big = constraints_from_state(s, env.config)
+    assert b_big[0] < b_env[0]
+
+
+@pytest.mark.parametrize(
+    "vec_cls",
+    [DummyVecEnv, lambda fns: SubprocVecEnv(fns, start_method="fork")],
+    ids=["dummy", "subproc"],
+)
+def test_vecenv_filter_equals_per_env_wrapper(vec_cls):
+    n_envs, steps = 3, 60
+    kw = dict(dt=0.4, eta=0.95)
+    fns = [lambda i=i: Follow(n_leaders=1 + i % 2) for i in range(n_envs)]
+    venv = PCBFVecEnvFilter(vec_cls(fns), **kw)
+    venv.seed(11)
+    venv.reset()
+    singles = [PCBFWrapper(Follow(n_leaders=1 + i % 2), **kw) for i in range(n_envs)]
+    for i, e in enumerate(singles):
+        e.reset(seed=11 + i)
+    rng = np.random.default_rng(0)
+    try:
+        for _ in range(steps):
+            actions = rng.uniform(-1, 1, (n_envs, 1)).astype(np.float32)
+            _, _, dones, infos = venv.step(actions)
+            for i, e in enumerate(singles):
+                _, _, term, trunc, info = e.step(actions[i])
+                np.testing.assert_allclose(
+                    infos[i]["pcbf"]["safe_action"], info["pcbf"]["safe_action"], atol=1e-9
+                )
+                assert infos[i]["pcbf"]["status"] == info["pcbf"]["status"]
+                assert bool(dones[i]) == (term or trunc)
+                if term or trunc:
+                    e.reset()  # the VecEnv auto-resets without a seed too
+    finally:
+        venv.close()
+
+
+def test_vecenv_filter_rejects_envs_without_safety_state():
+    with pytest.raises(TypeError, match="safety_state"):
+        PCBFVecEnvFilter(DummyVecEnv([NoSafety]))
+
+
+def test_safety_callback_logs_the_keys(tmp_path):
+    env = PCBFWrapper(gym.wrappers.TimeLimit(Follow(), max_episode_steps=40), dt=0.3)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0,
+                policy_kwargs={"net_arch": [8]}, device="cpu")
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    cb = SafetyLoggingCallback()
+    model.learn(256, callback=cb)
+    with open(tmp_path / "progress.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    keys = set(rows[0])
+    for key in ("safety/intervention_rate", "safety/qp_infeasible_rate",
+                "rollout/ep_cost_mean", "safety/min_distance", "safety/collision_rate"):
+        assert key in keys, key
+        assert len(key) <= 36
+    rates = [float(r["safety/intervention_rate"]) for r in rows if r["safety/intervention_rate"]]
+    assert rates and all(0.0 <= x <= 1.0 for x in rates)
+    # The callback's episode bookkeeping matches the episodes it saw.
+    assert len(cb.ep_costs) == len(cb.ep_collisions) >= 1
