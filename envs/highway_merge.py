@@ -29,25 +29,25 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 # pygame prints a banner on import unless told not to ("nothing prints unless asked").
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
-import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-from highway_env.envs.common.action import ActionType  # noqa: E402
-from highway_env.envs.common.observation import ObservationType  # noqa: E402
-from highway_env.envs.merge_env import MergeGenericEnv  # noqa: E402
-from highway_env.road.lane import StraightLane  # noqa: E402
-from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
-from highway_env.vehicle.controller import ControlledVehicle  # noqa: E402
-from highway_env.vehicle.kinematics import Vehicle  # noqa: E402
+import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.action import ActionType
+from highway_env.envs.common.observation import ObservationType
+from highway_env.envs.merge_env import MergeGenericEnv
+from highway_env.road.lane import StraightLane
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
 
-from envs.noise_presets import resolve_noise  # noqa: E402
-from pcbf_filter import SafetyState  # noqa: E402
-from pcbf_filter.errors import InvalidArgumentError  # noqa: E402
-from pcbf_filter.noise import NoiseModel  # noqa: E402
+from envs.noise_presets import resolve_noise
+from pcbf_filter import SafetyState
+from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.noise import NoiseModel
 
 __all__ = ["HighwayRampMergeConfig", "HighwayRampMergeEnv"]
 
@@ -78,7 +78,9 @@ def _pair(name: str, value: Any, *, low: float | None = None) -> tuple[float, fl
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
-        raise InvalidArgumentError(name, f"expected a (low, high) pair, got {value!r}")
+        raise InvalidArgumentError(
+            name, f"expected a (low, high) pair, got {value!r}"
+        ) from None
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
         raise InvalidArgumentError(name, f"needs finite low <= high, got {value!r}")
     if low is not None and lo < low:
@@ -90,8 +92,13 @@ def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError):
-        raise InvalidArgumentError(name, f"expected a number, got {value!r}")
-    if isinstance(value, bool) or not math.isfinite(x) or x < 0 or (x == 0 and not allow_zero):
+        raise InvalidArgumentError(name, f"expected a number, got {value!r}") from None
+    if (
+        isinstance(value, bool)
+        or not math.isfinite(x)
+        or x < 0
+        or (x == 0 and not allow_zero)
+    ):
         bound = ">= 0" if allow_zero else "> 0"
         raise InvalidArgumentError(name, f"must be finite and {bound}, got {value!r}")
     return x
@@ -233,14 +240,17 @@ class HighwayRampMergeConfig:
             raise InvalidArgumentError("ego_speed_range", "must be <= ego_max_speed")
         put("ego_speed_range", ego_speed)
         put("host_spawn_range", _pair("host_spawn_range", self.host_spawn_range))
-        put("host_speed_range", _pair("host_speed_range", self.host_speed_range, low=0.0))
+        put(
+            "host_speed_range",
+            _pair("host_speed_range", self.host_speed_range, low=0.0),
+        )
         put("host_min_gap", _positive("host_min_gap", self.host_min_gap))
         try:
             lanes = tuple(int(lane) for lane in self.host_lanes)
         except (TypeError, ValueError):
             raise InvalidArgumentError(
                 "host_lanes", f"expected a tuple of lane ids, got {self.host_lanes!r}"
-            )
+            ) from None
         if not lanes or any(lane not in range(_LANES) for lane in lanes):
             raise InvalidArgumentError(
                 "host_lanes", f"needs ids in {list(range(_LANES))}, got {lanes!r}"
@@ -422,7 +432,10 @@ class HighwayRampMergeEnv(MergeGenericEnv):
     parallel lane (x = 310 m); truncates after ``duration``.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array"],
+        "render_fps": 5,
+    }
 
     def __init__(
         self,
@@ -559,9 +572,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         self._prev_x = float(self.vehicle.position[0])
         return obs, info
 
-    def step(
-        self, action: Any
-    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance one policy step (``simulation_frequency / policy_frequency``
         highway-env frames with the acceleration held)."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -613,15 +624,23 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         p = np.array([h.position for h in self.hosts])
         return np.linalg.norm(p - self.vehicle.position, axis=1)
 
-    def _reward(self, action: Any) -> float:
+    def _rewards(self, action: Any) -> dict[str, float]:
         c = self.cfg
         dx = float(self.vehicle.position[0]) - self._prev_x
-        progress = dx / (c.desired_speed * c.dt)
-        speed_error = abs(self.vehicle.speed - c.desired_speed) / c.desired_speed
-        reward = c.w_progress * progress - c.w_speed * speed_error
-        if self.vehicle.crashed:
-            reward -= c.collision_penalty
-        return float(reward)
+        return {
+            "progress": dx / (c.desired_speed * c.dt),
+            "speed_error": abs(self.vehicle.speed - c.desired_speed) / c.desired_speed,
+            "collision": float(self.vehicle.crashed),
+        }
+
+    def _reward(self, action: Any) -> float:
+        c = self.cfg
+        r = self._rewards(action)
+        return float(
+            c.w_progress * r["progress"]
+            - c.w_speed * r["speed_error"]
+            - c.collision_penalty * r["collision"]
+        )
 
     def _is_terminated(self) -> bool:
         self._reached_end = bool(self.vehicle.position[0] >= _X_END)
@@ -644,9 +663,6 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             "speed": float(self.vehicle.speed),
             "x": float(self.vehicle.position[0]),
         }
-
-    def _rewards(self, action: Any) -> dict[str, float]:
-        raise NotImplementedError
 
     # ------------------------------------------------------------- views
     def _observation(self) -> np.ndarray:

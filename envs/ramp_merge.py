@@ -105,11 +105,11 @@ class RampMergeConfig:
         crashing would stop the negative per-step reward and pay off.
     r_safe : float, default 8.0, [m]
         Safety radius of ``info["cost"]``.
-    ramp_radius : float, default 120.0, [m]
+    ramp_radius : float, default 60.0, [m]
         Radius of the ramp's arc.
-    ramp_angle_deg : float, default 25.0, [deg]
+    ramp_angle_deg : float, default 30.0, [deg]
         Heading of the ramp's entry straight relative to the lane.
-    ramp_entry_length : float, default 25.0, [m]
+    ramp_entry_length : float, default 60.0, [m]
         Length of the entry straight before the arc.
     dest_after_merge : float, default 60.0, [m]
         Destination distance after the merge point.
@@ -158,9 +158,9 @@ class RampMergeConfig:
     w_speed: float = 1.0
     collision_penalty: float = 100.0
     r_safe: float = 8.0
-    ramp_radius: float = 120.0
-    ramp_angle_deg: float = 25.0
-    ramp_entry_length: float = 25.0
+    ramp_radius: float = 60.0
+    ramp_angle_deg: float = 30.0
+    ramp_entry_length: float = 60.0
     dest_after_merge: float = 60.0
     lane_width: float = 3.6
     vehicle_length: float = 4.5
@@ -503,6 +503,49 @@ class RampMergeEnv(gym.Env):
         self._update_path()
         self._draw_noise()
         return self._observation(), self._info()
+
+    def set_state(
+        self, p_ego: Any, v_ego: Any, p_hosts: Any, v_hosts: Any
+    ) -> np.ndarray:
+        """Overwrite the vehicles' state (e.g. to replay a saved initial state).
+
+        Call after :meth:`reset` (which seeds the noise). The hosts' PI integrators
+        are reset; episode flags (collision, merged) are cleared.
+
+        Parameters
+        ----------
+        p_ego, v_ego : array_like, shape (2,), [m], [m/s]
+        p_hosts, v_hosts : array_like, shape (n_hosts, 2), [m], [m/s]
+
+        Returns
+        -------
+        ndarray
+            The observation of the new state.
+        """
+        k = self._k
+        arrays = {}
+        for name, value, shape in (
+            ("p_ego", p_ego, (2,)),
+            ("v_ego", v_ego, (2,)),
+            ("p_hosts", p_hosts, (k, 2)),
+            ("v_hosts", v_hosts, (k, 2)),
+        ):
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.shape != shape:
+                raise InvalidArgumentError(name, f"expected shape {shape}, got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise InvalidArgumentError(name, "must be finite")
+            arrays[name] = arr
+        self._ex, self._ey = (float(v) for v in arrays["p_ego"])
+        self._evx, self._evy = (float(v) for v in arrays["v_ego"])
+        self._hx = [float(v) for v in arrays["p_hosts"][:, 0]]
+        self._hy = [float(v) for v in arrays["p_hosts"][:, 1]]
+        self._hvx = [float(v) for v in arrays["v_hosts"][:, 0]]
+        self._hvy = [float(v) for v in arrays["v_hosts"][:, 1]]
+        self._hint = [0.0] * k
+        self._collided = self._merged = False
+        self._update_path()
+        return self._observation()
 
     def _respawn(self, j: int) -> None:
         """Put host ``j`` back upstream with a random offset, behind the others."""

@@ -18,7 +18,7 @@ def as_finite_array(name: str, value: Any) -> FloatArray:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise NonFiniteError(name, "contains NaN or infinity")
     return arr
 

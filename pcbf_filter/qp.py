@@ -326,7 +326,7 @@ class CBFQP:
         check_shape("A", A_arr, (None, self.n))
         b_arr = as_finite_array("b", b)
         check_shape("b", b_arr, (A_arr.shape[0],))
-        return self._solve(a[None], A_arr[None], b_arr[None])[0]
+        return self._solve_one(a, A_arr, b_arr)
 
     def solve_batch(self, a_nom: Any, A: Any, b: Any) -> BatchFilterResult:
         """Filter ``N`` actions; vectorised on the exact backend.
@@ -351,6 +351,88 @@ class CBFQP:
         return self._solve(a, A_arr, b_arr)
 
     # ---------------------------------------------------------------- internal
+    def _solve_one(
+        self, a_nom: FloatArray, A: FloatArray, b: FloatArray
+    ) -> FilterResult:
+        """Single-problem path of :meth:`_solve` with less array bookkeeping (the
+        per-step cost inside an env wrapper is dominated by it)."""
+        m = b.shape[0]
+        backend = self.backend_for(m)
+        lo, hi = self.a_min, self.a_max
+        clipped = np.minimum(np.maximum(a_nom, lo), hi)
+        relaxed = inaccurate = False
+        if m == 0:
+            return self._result_one(
+                a_nom, clipped, A, b, None, None, False, False, backend
+            )
+        norms = np.sqrt(np.einsum("mi,mi->m", A, A))
+        ctrl = norms > _ZERO_ROW
+        if ctrl.all():
+            An, bn = A / norms[:, None], b / norms
+        else:
+            norms = np.where(ctrl, norms, 1.0)
+            An = np.where(ctrl[:, None], A / norms[:, None], 0.0)
+            bn = np.where(ctrl, b / norms, 1.0)
+            relaxed = bool((b[~ctrl] < 0.0).any())
+        action = clipped
+        if not (An @ clipped <= bn + _FEAS_TOL).all():
+            if backend == "exact":
+                x, feasible = _exact_hard(a_nom[None], An[None], bn[None], lo, hi)
+                if not feasible[0]:
+                    x = _exact_relaxed(
+                        a_nom[None], An[None], bn[None], lo, hi, self.slack_weight
+                    )
+                xs, feas = x[0], bool(feasible[0])
+            else:
+                xs, feas, inaccurate = self._workspace(m).solve(a_nom, An, bn)
+                inaccurate = inaccurate and feas
+            action = np.minimum(np.maximum(xs, lo), hi)
+            relaxed = relaxed or not feas
+        return self._result_one(
+            a_nom, action, A, b, norms, ctrl, relaxed, inaccurate, backend
+        )
+
+    def _result_one(
+        self,
+        a_nom: FloatArray,
+        action: FloatArray,
+        A: FloatArray,
+        b: FloatArray,
+        norms: FloatArray | None,
+        ctrl: BoolArray | None,
+        relaxed: bool,
+        inaccurate: bool,
+        backend: str,
+    ) -> FilterResult:
+        resid = A @ action - b
+        slack = np.maximum(resid, 0.0)
+        violation = float(slack.max()) if b.shape[0] else 0.0
+        if norms is None or ctrl is None:
+            active = np.zeros(0, dtype=bool)
+        else:
+            active = ((resid / norms >= -1e-7) & ctrl) | (slack > 0.0)
+        if relaxed:
+            status = FilterStatus.INFEASIBLE_RELAXED
+            if self.strict:
+                raise InfeasibleSafetyError(
+                    f"safety QP infeasible; least violation {violation:.4g}",
+                    violation=violation,
+                )
+        elif inaccurate:
+            status = FilterStatus.INACCURATE
+        else:
+            status = FilterStatus.OPTIMAL
+        return FilterResult(
+            action=action,
+            nominal=a_nom,
+            intervened=bool((np.abs(action - a_nom) > _INTERVENTION_TOL).any()),
+            status=status,
+            violation=violation,
+            slack=slack,
+            active=active,
+            backend=backend,
+        )
+
     def _solve(
         self, a_nom: FloatArray, A: FloatArray, b: FloatArray
     ) -> BatchFilterResult:
@@ -450,43 +532,50 @@ def _exact_hard(
         feasible = lower <= upper + _FEAS_TOL
         x1 = np.clip(a_nom[:, 0], lower, np.maximum(upper, lower))
         return x1[:, None], feasible
-    eye = np.eye(n)
-    # All constraints G a <= h: the rows, then a <= hi, then -a <= -lo.
-    G = np.concatenate(
-        [An, np.broadcast_to(eye, (N, n, n)), np.broadcast_to(-eye, (N, n, n))], 1
-    )
-    h = np.concatenate(
-        [bn, np.broadcast_to(hi, (N, n)), np.broadcast_to(-lo, (N, n))], 1
-    )
-    c = G.shape[1]
-    cands = [a_nom[:, None, :]]
-    valid = [np.ones((N, 1), dtype=bool)]
-    # Projections onto single constraint boundaries.
-    gg = np.einsum("kci,kci->kc", G, G)
-    ok1 = gg > _ZERO_ROW
-    step = (np.einsum("kci,ki->kc", G, a_nom) - h) / np.where(ok1, gg, 1.0)
-    cands.append(a_nom[:, None, :] - step[..., None] * G)
-    valid.append(ok1)
-    if n == 2:
-        pairs = _subsets(c, 2)
-        g1, g2 = G[:, pairs[:, 0]], G[:, pairs[:, 1]]
-        h1, h2 = h[:, pairs[:, 0]], h[:, pairs[:, 1]]
-        det = g1[..., 0] * g2[..., 1] - g1[..., 1] * g2[..., 0]
-        ok2 = np.abs(det) > 1e-12
-        d = np.where(ok2, det, 1.0)
-        x0 = (h1 * g2[..., 1] - h2 * g1[..., 1]) / d
-        x1 = (g1[..., 0] * h2 - g2[..., 0] * h1) / d
-        cands.append(np.stack([x0, x1], axis=-1))
-        valid.append(ok2)
-    X = np.concatenate(cands, axis=1)  # (N, K, n)
-    V = np.concatenate(valid, axis=1)
-    feas = (
-        np.all(np.einsum("kci,kji->kjc", G, X) <= h[:, None, :] + _FEAS_TOL, axis=2) & V
-    )
-    obj = np.where(feas, np.sum((X - a_nom[:, None, :]) ** 2, axis=2), np.inf)
-    best = np.argmin(obj, axis=1)
-    x = X[np.arange(N), best]
-    return x, feas.any(axis=1)
+    # n == 2. All constraints G a <= h: the rows, then a <= hi, then -a <= -lo;
+    # kept as separate x / y components so every step is elementwise.
+    gx = np.concatenate([An[..., 0], np.tile([1.0, 0.0, -1.0, 0.0], (N, 1))], 1)
+    gy = np.concatenate([An[..., 1], np.tile([0.0, 1.0, 0.0, -1.0], (N, 1))], 1)
+    h = np.concatenate([bn, np.tile([hi[0], hi[1], -lo[0], -lo[1]], (N, 1))], 1)
+    ax, ay = a_nom[:, :1], a_nom[:, 1:]
+
+    def best_feasible(X: FloatArray, Y: FloatArray) -> tuple[FloatArray, BoolArray]:
+        """Feasible candidate of least objective per problem (X, Y: (N', K))."""
+        lhs = gx[:, None, :] * X[..., None] + gy[:, None, :] * Y[..., None]
+        feas = np.all(lhs <= h[:, None, :] + _FEAS_TOL, axis=2)
+        obj = np.where(feas, (X - ax[: len(X)]) ** 2 + (Y - ay[: len(X)]) ** 2, np.inf)
+        j = np.argmin(obj, axis=1)
+        rows = np.arange(len(X))
+        return np.stack([X[rows, j], Y[rows, j]], axis=1), feas.any(axis=1)
+
+    # Stage 1: the projections onto single half-spaces. If one is feasible it is
+    # the optimum (the feasible set lies inside that half-space), so most
+    # problems stop here.
+    gg = gx * gx + gy * gy
+    step = np.maximum(gx * ax + gy * ay - h, 0.0) / np.where(gg > _ZERO_ROW, gg, 1.0)
+    X1, Y1 = ax - step * gx, ay - step * gy
+    x, feasible = best_feasible(X1, Y1)
+    rest = np.flatnonzero(~feasible)
+    if rest.size:
+        # Stage 2: vertices (pairs of active constraints) for the others.
+        pairs = _subsets(h.shape[1], 2)
+        i1, i2 = pairs[:, 0], pairs[:, 1]
+        g1x, g1y, g2x, g2y = (
+            gx[rest][:, i1],
+            gy[rest][:, i1],
+            gx[rest][:, i2],
+            gy[rest][:, i2],
+        )
+        h1, h2 = h[rest][:, i1], h[rest][:, i2]
+        det = g1x * g2y - g1y * g2x
+        ok = np.abs(det) > 1e-12
+        d = np.where(ok, det, 1.0)
+        X2 = np.where(ok, (h1 * g2y - h2 * g1y) / d, 1e30)
+        Y2 = np.where(ok, (g1x * h2 - g2x * h1) / d, 1e30)  # parallel: never feasible
+        gx, gy, h, ax, ay = gx[rest], gy[rest], h[rest], ax[rest], ay[rest]
+        x2, f2 = best_feasible(X2, Y2)
+        x[rest], feasible[rest] = x2, f2
+    return x, feasible
 
 
 def _exact_relaxed(
@@ -536,13 +625,13 @@ def _exact_relaxed(
 # ----------------------------------------------------------------------- osqp
 _OSQP_SETTINGS: dict[str, Any] = {
     "verbose": False,
-    "eps_abs": 1e-8,
-    "eps_rel": 1e-8,
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
     "eps_prim_inf": 1e-7,
     "eps_dual_inf": 1e-7,
     "polishing": True,
     "polish_refine_iter": 5,
-    "max_iter": 20000,
+    "max_iter": 1000,
     "warm_starting": True,
 }
 _SOLVED = {osqp.SolverStatus.OSQP_SOLVED}
@@ -606,7 +695,7 @@ class _OSQPWorkspace:
             A=_dense_csc(R),
             l=np.concatenate([np.full(m, -inf), np.zeros(m), lo]),
             u=np.concatenate([np.ones(m), np.full(m, inf), hi]),
-            **_OSQP_SETTINGS,
+            **{**_OSQP_SETTINGS, "max_iter": 20000},
         )
         self.n_setups += 1
         self._lo, self._hi, self._rho = lo, hi, rho
@@ -672,4 +761,11 @@ def _update_and_solve(
     core.update_data_vec(q=q, l=None, u=u)
     core.update_data_mat(P_x=None, P_i=None, A_x=AT.reshape(-1), A_i=None)
     core.solve()
-    return int(core.info.status_val), np.array(core.solution.x, dtype=np.float64)
+    status = int(core.info.status_val)
+    if status in _INACCURATE:
+        # A warm start from an unrelated previous problem can stall ADMM; a
+        # cold start converges in a few dozen iterations on these sizes.
+        core.warm_start(np.zeros(AT.shape[0]), np.zeros(AT.shape[1]))
+        core.solve()
+        status = int(core.info.status_val)
+    return status, np.array(core.solution.x, dtype=np.float64)

@@ -251,7 +251,7 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
                     src = col
                 raw = chunk[src]
                 num = pd.to_numeric(raw, errors="coerce")
-                bad = num.isna().to_numpy()
+                bad = num.isna().to_numpy().copy()
                 if col in _INT_COLUMNS:
                     finite = num.notna().to_numpy()
                     vals = num.to_numpy(dtype=float, na_value=np.nan)

@@ -26,11 +26,11 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "collision_rate": "fraction of episodes with info['collision']",
     "cost_rate": "fraction of steps with info['cost'] > 0 (inside R_safe)",
     "min_distance": "smallest info['min_distance'] over all steps [m]",
-    "success_rate": "fraction of episodes with info['is_success']",
-    "time_to_merge_s": "mean time of the first step with info['merged'], merged episodes [s]",
+    "success_rate": "fraction of episodes ending with info['is_success']",
+    "time_to_merge_s": "mean time of the first step with info['merged'] [s]",
     "mean_speed": "mean ego speed over all steps [m/s]",
-    "intervention_rate": "fraction of steps the filter changed the action (filtered only)",
-    "qp_infeasible_rate": "fraction of steps the QP was infeasible (filtered only)",
+    "intervention_rate": "fraction of steps the filter changed the action",
+    "qp_infeasible_rate": "fraction of steps the QP was infeasible",
 }
 METRICS: tuple[str, ...] = tuple(METRIC_DESCRIPTIONS)
 
@@ -190,7 +190,8 @@ def evaluate_policy(
             ep.ret += float(reward)
             ep.cost_steps += float(info.get("cost", 0.0)) > 0.0
             ep.collision |= bool(info.get("collision", False))
-            ep.success |= bool(info.get("is_success", False))
+            # As SB3's Monitor/EvalCallback: success is read from the last step.
+            ep.success = bool(info.get("is_success", False))
             if ep.first_merge_step is None and bool(info.get("merged", False)):
                 ep.first_merge_step = ep.steps
             dist = float(info.get("min_distance", math.inf))

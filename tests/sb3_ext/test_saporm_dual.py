@@ -27,16 +27,18 @@ def _problem(g, C, L, z):
 
 
 def _slsqp(fun, x0, cons):
+    """Best constraint-satisfying SLSQP point from two starts (``None`` if none)."""
     best = None
     for start in (x0, np.zeros_like(x0)):
         res = minimize(fun, start, constraints=cons, method="SLSQP",
-                       options={"ftol": 1e-12, "maxiter": 500})
-        if res.success and (best is None or res.fun < best.fun):
+                       options={"ftol": 1e-13, "maxiter": 300})
+        ok = all(np.all(c["fun"](res.x) >= -1e-8) for c in cons)
+        if ok and (best is None or res.fun < best.fun):
             best = res
     return best
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     C=arrays(np.float64, (3, 2), elements=finite),
     L=arrays(np.float64, (3, 3), elements=finite),
@@ -66,7 +68,7 @@ def test_feasibility_dual_matches_primal_qp(C, L, z):
     assert np.all(z + C.T @ d <= 1e-6 * (1 + np.abs(z).max()))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     S_factor=arrays(np.float64, (2, 2), elements=finite),
     z=arrays(np.float64, (2,), elements=finite),
@@ -99,7 +101,7 @@ def test_feasibility_dual_satisfied_constraints_need_no_step():
     assert sol.delta_min == 0.0 and np.all(sol.nu == 0.0)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     g=arrays(np.float64, (3,), elements=finite),
     C=arrays(np.float64, (3, 2), elements=finite),

@@ -1,0 +1,365 @@
+"""Tests of HighwayRampMerge-v0 (envs/highway_merge.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import warnings
+
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs  # noqa: F401
+from envs.highway_merge import HighwayRampMergeConfig, HighwayRampMergeEnv
+from pcbf_filter import SafetyState
+from pcbf_filter.noise import NoiseModel
+
+FULL = np.array([1.0], dtype=np.float32)
+
+
+def run_episode(env: gym.Env, seed: int, action: np.ndarray = FULL) -> tuple:
+    """Constant-action episode; returns (steps, last info, list of infos)."""
+    env.reset(seed=seed)
+    infos = []
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        done = terminated or truncated
+    return len(infos), infos[-1], infos
+
+
+# ---------------------------------------------------------------- config
+def test_misspelt_keyword_raises_type_error_naming_it() -> None:
+    with pytest.raises(TypeError, match="n_host"):
+        HighwayRampMergeEnv(n_host=2)
+    with pytest.raises(TypeError, match="polcy_frequency"):
+        HighwayRampMergeEnv(config={"polcy_frequency": 5})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("n_hosts", -1),
+        ("n_hosts", 2.5),
+        ("policy_frequency", 4),  # does not divide 15 Hz
+        ("duration", 0.0),
+        ("u_min", 1.0),
+        ("u_max", float("nan")),
+        ("ego_start_range", (80.0, 40.0)),
+        ("ego_start_range", (0.0, 200.0)),
+        ("ego_speed_range", (10.0, 39.0)),
+        ("host_lanes", (2,)),
+        ("host_spawn_range", (0.0, 30.0)),  # too short for 3 hosts 20 m apart
+        ("host_perturbation_sigma", -0.1),
+        ("host_noise", "no-such-preset"),
+        ("merge_offset", 75.0),
+        ("ego_max_speed", 45.0),
+    ],
+)
+def test_invalid_config_raises_value_error_naming_field(field: str, value) -> None:
+    with pytest.raises(ValueError, match=field):
+        HighwayRampMergeConfig(**{field: value})
+
+
+def test_config_is_frozen_and_noise_resolved() -> None:
+    cfg = HighwayRampMergeConfig(host_perturbation_sigma=0.4)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.n_hosts = 5  # type: ignore[misc]
+    assert isinstance(cfg.host_noise, NoiseModel)
+    np.testing.assert_allclose(cfg.host_noise.cov, 0.16 * np.eye(2))
+    np.testing.assert_allclose(
+        HighwayRampMergeConfig(host_noise=1.5).host_noise.cov, 2.25 * np.eye(2)
+    )
+
+
+def test_bad_reset_options_and_actions_raise() -> None:
+    env = HighwayRampMergeEnv(n_hosts=1)
+    with pytest.raises(ValueError, match="options"):
+        env.reset(seed=0, options={"config": {}})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.zeros(2))
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.array([np.nan]))
+    with pytest.raises(ValueError, match="render_mode"):
+        HighwayRampMergeEnv(render_mode="human")
+
+
+# ---------------------------------------------------------------- checkers
+def test_gymnasium_and_sb3_check_env() -> None:
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make("HighwayRampMerge-v0", render_mode="rgb_array")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(HighwayRampMergeEnv(), warn=True)
+    env.close()
+
+
+def test_registered_defaults_and_spaces() -> None:
+    env = gym.make("HighwayRampMerge-v0")
+    assert env.spec is not None and env.spec.max_episode_steps is None
+    u = env.unwrapped
+    assert isinstance(u, HighwayRampMergeEnv)
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    assert env.observation_space.shape == (7 + 4 * 3,)
+    obs, info = env.reset(seed=0)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
+    assert set(info) >= {"cost", "min_distance", "collision", "merged", "is_success"}
+
+
+def test_render_gives_an_image() -> None:
+    env = gym.make("HighwayRampMerge-v0", render_mode="rgb_array")
+    env.reset(seed=1)
+    env.step(FULL)
+    img = env.render()
+    assert isinstance(img, np.ndarray) and img.dtype == np.uint8
+    assert img.shape == (150, 600, 3)
+    # Road, lane markings and vehicles: not a blank frame.
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 3
+    env.close()
+
+
+# ---------------------------------------------------------------- dynamics
+def test_ego_starts_on_ramp_and_lane_keeping_reaches_main_lane() -> None:
+    env = HighwayRampMergeEnv(n_hosts=0)
+    env.reset(seed=7)
+    assert env.vehicle.lane_index == ("j", "k", 0)
+    assert env.vehicle.position[1] == pytest.approx(14.5)
+    lanes = []
+    moderate = np.array([0.5], dtype=np.float32)  # +1 m/s^2
+    done = False
+    info: dict = {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(moderate)
+        lanes.append(env.vehicle.lane_index[:2])
+        done = terminated or truncated
+        # The lane keeping controller never leaves the ramp/road corridor.
+        assert -0.5 <= env.vehicle.position[1] <= 15.0
+    assert terminated and not truncated
+    assert ("k", "b") in lanes and ("b", "c") in lanes
+    assert info["merged"] and info["is_success"] and not info["collision"]
+    assert env.vehicle.lane_index[2] == 1
+    assert env.vehicle.position[1] == pytest.approx(4.0, abs=0.3)
+
+
+def test_acceleration_matches_action_map() -> None:
+    """On the straight ramp the speed changes by (M a + u0) . t per second."""
+    env = HighwayRampMergeEnv(
+        n_hosts=0, ego_start_range=(20.0, 20.0), ego_speed_range=(20.0, 20.0)
+    )
+    for a in (-1.0, -0.25, 0.0, 1.0):
+        env.reset(seed=0)
+        s = env.safety_state()
+        t = np.array([math.cos(env.vehicle.heading), math.sin(env.vehicle.heading)])
+        u = s.action_matrix @ np.array([a]) + s.action_offset
+        expected = 20.0 + float(u @ t) * env.cfg.dt
+        env.step(np.array([a], dtype=np.float32))
+        assert env.vehicle.speed == pytest.approx(expected, abs=1e-9)
+        assert float(u @ t) == pytest.approx(-1.0 + 4.0 * a)  # u_min=-5, u_max=3
+
+
+def test_speed_never_negative_under_full_brake() -> None:
+    env = HighwayRampMergeEnv(n_hosts=0, duration=6.0, ego_speed_range=(5.0, 5.0))
+    env.reset(seed=0)
+    speeds = []
+    truncated = False
+    while not truncated:
+        _, _, terminated, truncated, _ = env.step(np.array([-1.0], dtype=np.float32))
+        assert not terminated
+        speeds.append(env.vehicle.speed)
+    assert min(speeds) >= 0.0 and speeds[-1] == 0.0
+    assert len(speeds) == 30  # duration * policy_frequency: env truncates itself
+
+
+def test_safety_state_mirrors_highway_env_state() -> None:
+    env = HighwayRampMergeEnv(host_perturbation_sigma=0.3)
+    env.reset(seed=3)
+    for _ in range(25):
+        _, _, _, _, info = env.step(np.array([0.2], dtype=np.float32))
+    s = env.safety_state()
+    assert isinstance(s, SafetyState) and s.n_others == 3 and s.n_actions == 1
+    np.testing.assert_allclose(s.p_ego, env.vehicle.position)
+    for i, host in enumerate(env.hosts):
+        np.testing.assert_allclose(s.p_others[i], host.position)
+        h = host.heading
+        np.testing.assert_allclose(
+            s.v_others[i], host.speed * np.array([math.cos(h), math.sin(h)])
+        )
+        np.testing.assert_allclose(s.cov_others[i], 0.09 * np.eye(2))
+    assert s.dt == pytest.approx(0.2)
+    assert info["min_distance"] == pytest.approx(float(s.distances().min()))
+    assert info["cost"] == float(s.distances().min() < 8.0)
+    heading = np.array([math.cos(env.vehicle.heading), math.sin(env.vehicle.heading)])
+    np.testing.assert_allclose(s.action_matrix[:, 0], 4.0 * heading)
+    np.testing.assert_allclose(s.action_offset, -1.0 * heading)
+
+
+def test_host_noise_override_reaches_safety_state() -> None:
+    env = HighwayRampMergeEnv(
+        host_noise=NoiseModel(np.array([0.1, 0.0]), np.diag([0.5, 0.2]))
+    )
+    env.reset(seed=0)
+    s = env.safety_state()
+    np.testing.assert_allclose(s.mean_others, np.tile([0.1, 0.0], (3, 1)))
+    np.testing.assert_allclose(s.cov_others[2], np.diag([0.5, 0.2]))
+
+
+def test_host_perturbation_moves_hosts_by_drawn_noise() -> None:
+    """With sigma > 0 the hosts' positions differ from the unperturbed run by
+    eps * step duration (the first policy step, before any interaction)."""
+    runs = {}
+    for sigma in (0.0, 2.0):
+        env = HighwayRampMergeEnv(host_perturbation_sigma=sigma, host_noise=0.0)
+        env.reset(seed=11)
+        env.step(FULL)
+        runs[sigma] = (np.array([h.position for h in env.hosts]), env._host_eps)
+    diff = runs[2.0][0] - runs[0.0][0]
+    drift = runs[2.0][1] * 0.2  # eps [m/s] held over one 0.2 s step
+    # Longitudinally IDM barely reacts within one step; laterally the lane
+    # keeping controller already steers back, so the offset is only shrunk.
+    np.testing.assert_allclose(diff[:, 0], drift[:, 0], atol=2e-3)
+    assert np.all(np.sign(diff[:, 1]) == np.sign(drift[:, 1]))
+    assert np.all(np.abs(diff[:, 1]) <= np.abs(drift[:, 1]) + 1e-9)
+    assert np.abs(diff).max() > 0.01
+
+
+def test_hosts_spawn_on_main_lanes_with_min_gap() -> None:
+    env = HighwayRampMergeEnv(n_hosts=5, host_lanes=(0, 1), host_spawn_range=(0, 150))
+    for seed in range(10):
+        env.reset(seed=seed)
+        assert len(env.hosts) == 5
+        by_lane: dict[int, list[float]] = {}
+        for h in env.hosts:
+            assert h.lane_index[:2] == ("a", "b") and h.lane_index[2] in (0, 1)
+            by_lane.setdefault(h.lane_index[2], []).append(h.position[0])
+            assert 0.0 <= h.position[0] <= 150.0 + 1e-9
+        for xs in by_lane.values():
+            assert np.all(np.diff(np.sort(xs)) >= 20.0 - 1e-9)
+
+
+def test_seeded_runs_are_reproducible() -> None:
+    def trace(seed: int) -> list:
+        env = HighwayRampMergeEnv(host_perturbation_sigma=0.5)
+        obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        out = [obs]
+        for _ in range(30):
+            obs, r, term, trunc, info = env.step(env.action_space.sample())
+            out += [obs, r, info["min_distance"], info["cost"]]
+            if term or trunc:
+                break
+        return out
+
+    a, b, c = trace(5), trace(5), trace(6)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_crash_terminates_with_collision_and_penalty() -> None:
+    env = gym.make("HighwayRampMerge-v0")
+    _, info, _ = run_episode(env, seed=1003)  # a seed where full throttle crashes
+    assert info["collision"] and not info["is_success"]
+    assert info["min_distance"] < 5.0 and info["cost"] == 1.0
+
+
+# ---------------------------------------------------------------- filter
+def _collisions(n: int, seed0: int, filtered: bool, **filter_kw) -> dict:
+    from sb3_ext import PCBFWrapper
+
+    env = gym.make("HighwayRampMerge-v0")
+    if filtered:
+        env = PCBFWrapper(env, **filter_kw)
+    collisions = steps = violated = 0
+    for ep in range(n):
+        k, info, infos = run_episode(env, seed=seed0 + ep)
+        steps += k
+        collisions += int(info["collision"])
+        if filtered:
+            violated += sum(i["pcbf"]["violation"] > 0.0 for i in infos)
+    return {
+        "collisions": collisions,
+        "steps": steps,
+        "violation_rate": violated / steps,
+    }
+
+
+def test_filter_prevents_collisions_10_episodes() -> None:
+    """Full throttle crashes in some of these seeds; the default filter in none."""
+    raw = _collisions(10, 1000, filtered=False)
+    safe = _collisions(10, 1000, filtered=True)
+    assert raw["collisions"] >= 2
+    assert safe["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_filter_prevents_collisions_50_episodes() -> None:
+    raw = _collisions(50, 1000, filtered=False)
+    safe = _collisions(50, 1000, filtered=True)
+    assert raw["collisions"] >= 5
+    assert safe["collisions"] == 0
+    # The default dt = 0.01 gives the rows little authority: the filter works by
+    # saturating the action where the CBF condition cannot hold.
+    assert 0.0 < safe["violation_rate"] < 0.5
+
+
+def test_ppo_with_filter_learns_a_few_hundred_steps() -> None:
+    import torch
+    from stable_baselines3 import PPO
+
+    from sb3_ext import PCBFWrapper
+
+    torch.set_num_threads(1)
+    env = PCBFWrapper(gym.make("HighwayRampMerge-v0"))
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=32,
+        n_epochs=1,
+        policy_kwargs={"net_arch": [16]},
+        seed=0,
+        device="cpu",
+    )
+    model.learn(total_timesteps=192)
+    assert model.num_timesteps >= 192
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    _, _, _, _, info = env.step(action)
+    assert env.action_space.contains(
+        np.asarray(info["pcbf"]["safe_action"], np.float32)
+    )
+
+
+def test_reward_and_observation_closed_form() -> None:
+    env = HighwayRampMergeEnv(n_hosts=2, host_perturbation_sigma=0.0)
+    env.reset(seed=4)
+    x0 = env.vehicle.position[0]
+    obs, reward, _, _, info = env.step(np.array([0.25], dtype=np.float32))
+    ego = env.vehicle
+    x, y = ego.position
+    progress = (x - x0) / (25.0 * 0.2)
+    assert reward == pytest.approx(progress - 0.5 * abs(ego.speed - 25.0) / 25.0)
+    expected_ego = [
+        (310.0 - x) / 310.0,
+        (x - 240.0) / 310.0,
+        (y - 4.0) / 20.0,
+        ego.speed / 40.0,
+        math.sin(ego.heading),
+        0.0,
+        1 / 100,
+    ]
+    np.testing.assert_allclose(obs[:7], expected_ego, rtol=1e-6, atol=1e-6)
+    d = [np.linalg.norm(h.position - ego.position) for h in env.hosts]
+    near = env.hosts[int(np.argmin(d))]
+    dp, dv = near.position - ego.position, near.velocity - ego.velocity
+    expected_host = np.clip([dp[0] / 100, dp[1] / 20, dv[0] / 20, dv[1] / 20], -1, 1)
+    np.testing.assert_allclose(obs[7:11], expected_host, rtol=1e-6, atol=1e-6)
+    assert info["min_distance"] == pytest.approx(min(d))
