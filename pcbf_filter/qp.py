@@ -75,9 +75,11 @@ class FilterStatus(str, Enum):
     OPTIMAL = "optimal"
     """The QP was feasible and solved to tolerance."""
     INFEASIBLE_RELAXED = "infeasible_relaxed"
-    """No action satisfies every row within bounds; the least-violating one is returned."""
+    """No action satisfies every row within bounds; the least-violating one is
+    returned."""
     INACCURATE = "inaccurate"
-    """OSQP stopped before full accuracy; the action is within bounds but may miss rows."""
+    """OSQP stopped before full accuracy; the action is within bounds but may
+    miss rows."""
 
     def __str__(self) -> str:
         return self.value

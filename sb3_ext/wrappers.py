@@ -74,7 +74,7 @@ class _OnlineNoise:
     def reset(self) -> None:
         self._est = None
 
-    def apply(self, state: SafetyState) -> SafetyState:
+    def _estimator(self, state: SafetyState) -> Any:
         from pcbf_filter.noise import OnlineNoiseEstimator
 
         k = state.n_others
@@ -84,7 +84,15 @@ class _OnlineNoise:
                 cov=state.cov_others.mean(axis=0) if k else np.zeros((2, 2)),
             )
             self._est = OnlineNoiseEstimator(prior, n_vehicles=k)
-        self._est.update(state.p_others, state.v_others, state.dt)
+        return self._est
+
+    def observe(self, state: SafetyState) -> None:
+        """Consume the hosts' positions and velocities of one (new) step."""
+        self._estimator(state).update(state.p_others, state.v_others, state.dt)
+
+    def apply(self, state: SafetyState) -> SafetyState:
+        """``state`` with the current estimates as the others' noise."""
+        est = self._estimator(state)
         return SafetyState(
             p_ego=state.p_ego,
             v_ego=state.v_ego,
@@ -97,8 +105,8 @@ class _OnlineNoise:
             dt=state.dt,
             mean_ego=state.mean_ego,
             cov_ego=state.cov_ego,
-            mean_others=self._est.means(),
-            cov_others=self._est.covs(),
+            mean_others=est.means(),
+            cov_others=est.covs(),
         )
 
 
@@ -222,6 +230,9 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
     def step(
         self, action: Any
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._online is not None:
+            # One observation per step: the state this action is taken in.
+            self._online.observe(self.env.unwrapped.safety_state())  # type: ignore[attr-defined]
         res = self.filter(action)
         self.last_result = res
         safe = res.action.astype(self.action_space.dtype, copy=False)
@@ -271,6 +282,8 @@ class PCBFVecEnvFilter(VecEnvWrapper):
     def _states(self) -> list[SafetyState]:
         states: list[SafetyState] = self.venv.env_method("safety_state")
         if self._online is not None:
+            for est, s in zip(self._online, states, strict=True):
+                est.observe(s)
             return [est.apply(s) for est, s in zip(self._online, states, strict=True)]
         return [apply_noise_model(s, self._fixed_noise) for s in states]
 

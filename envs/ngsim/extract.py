@@ -247,12 +247,18 @@ class MergeDataset:
 
 
 def _smooth(a: np.ndarray, w: int) -> np.ndarray:
-    if w == 1 or len(a) < 2:
+    """Centred moving average whose window shrinks symmetrically at the ends.
+
+    A symmetric window keeps straight constant-speed motion exact up to the
+    boundary (edge padding would bias the end speeds towards zero).
+    """
+    n = len(a)
+    if w == 1 or n < 3:
         return a.copy()
-    h = w // 2
-    padded = np.pad(a, ((h, h), (0, 0)), mode="edge")
-    kernel = np.ones(w) / w
-    return np.column_stack([np.convolve(padded[:, j], kernel, mode="valid") for j in range(a.shape[1])])
+    idx = np.arange(n)
+    hw = np.minimum(w // 2, np.minimum(idx, n - 1 - idx))
+    c = np.vstack([np.zeros((1, a.shape[1])), np.cumsum(a, axis=0)])
+    return (c[idx + hw + 1] - c[idx - hw]) / (2 * hw + 1)[:, None]
 
 
 def _kinematics(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -273,13 +279,19 @@ def _kinematics(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _track(rows: pd.DataFrame, grid: np.ndarray, w: int) -> dict[str, np.ndarray]:
     f = rows["frame_id"].to_numpy()
-    x = np.interp(grid, f, rows["local_y"].to_numpy())
-    y = np.interp(grid, f, rows["local_x"].to_numpy())
+    # derive kinematics on a grid extended by the smoothing half-width (where the
+    # vehicle is recorded), so the window's end points are interior points
+    margin = w // 2 + 1
+    lo = max(int(grid[0]) - margin, int(f[0]))
+    hi = min(int(grid[-1]) + margin, int(f[-1]))
+    ext = np.arange(lo, hi + 1)
+    x = np.interp(ext, f, rows["local_y"].to_numpy())
+    y = np.interp(ext, f, rows["local_x"].to_numpy())
+    v, psi = _kinematics(np.column_stack([x, y]), w)
+    sel = slice(int(grid[0]) - lo, int(grid[0]) - lo + len(grid))
     lanes = rows["lane_id"].to_numpy()
     lane = lanes[np.clip(np.searchsorted(f, grid, side="right") - 1, 0, len(f) - 1)]
-    p = np.column_stack([x, y])
-    v, psi = _kinematics(p, w)
-    return {"p": p, "v": v, "psi": psi, "lane": lane}
+    return {"p": np.column_stack([x, y])[sel], "v": v[sel], "psi": psi[sel], "lane": lane}
 
 
 def extract_merges(

@@ -80,7 +80,12 @@ ALGOS: dict[str, AlgoSpec] = {
             {"learning_starts": 256, "buffer_size": 100_000},
         ),
         AlgoSpec("trpo", "sb3_contrib:TRPO", {"n_steps": 512, "batch_size": 128}),
-        AlgoSpec("saporm", "sb3_ext.saporm:SAPORM", {}, filter_in_training=False),
+        AlgoSpec(
+            "saporm",
+            "sb3_ext.saporm:SAPORM",
+            {"n_steps": 512, "batch_size": 128},
+            filter_in_training=False,
+        ),
     )
 }
 

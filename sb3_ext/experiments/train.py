@@ -175,8 +175,13 @@ def _build_model(
         # SAPORM builds the same CBF rows as the wrapper; give it the same
         # paper parameters unless the caller set them explicitly.
         fs = config.filter_settings
-        for key in ("alpha", "eta", "dt", "r_safe"):
-            kwargs.setdefault(key, getattr(fs, key))
+        for key, value in (
+            ("alpha", fs.alpha),
+            ("eta", fs.eta),
+            ("cbf_dt", fs.dt),
+            ("r_safe", fs.r_safe),
+        ):
+            kwargs.setdefault(key, value)
     return cls(
         "MlpPolicy",
         venv,

@@ -16,7 +16,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
-__all__ = ["SAPORMRolloutBuffer", "SAPORMRolloutBufferSamples", "N_AXES"]
+__all__ = ["N_AXES", "SAPORMRolloutBuffer", "SAPORMRolloutBufferSamples"]
 
 #: The two decoupled CBF axes (paper's J_x, J_y).
 N_AXES = 2
@@ -80,7 +80,13 @@ class SAPORMRolloutBuffer(RolloutBuffer):
             raise ValueError(f"n_vehicles: must be >= 0, got {n_vehicles}")
         self.n_vehicles = int(n_vehicles)
         super().__init__(
-            buffer_size, observation_space, action_space, device, gae_lambda, gamma, n_envs
+            buffer_size,
+            observation_space,
+            action_space,
+            device,
+            gae_lambda,
+            gamma,
+            n_envs,
         )
 
     def reset(self) -> None:
@@ -124,7 +130,11 @@ class SAPORMRolloutBuffer(RolloutBuffer):
         A = np.asarray(cbf_A)
         b = np.asarray(cbf_b)
         valid = np.asarray(cbf_valid)
-        if A.ndim != 4 or A.shape[:2] != (self.n_envs, N_AXES) or A.shape[3] != self.action_dim:
+        if (
+            A.ndim != 4
+            or A.shape[:2] != (self.n_envs, N_AXES)
+            or A.shape[3] != self.action_dim
+        ):
             raise ValueError(
                 f"cbf_A: expected shape ({self.n_envs}, {N_AXES}, k, {self.action_dim}), "
                 f"got {A.shape}"
@@ -133,7 +143,9 @@ class SAPORMRolloutBuffer(RolloutBuffer):
         if b.shape != A.shape[:3]:
             raise ValueError(f"cbf_b: expected shape {A.shape[:3]}, got {b.shape}")
         if valid.shape != A.shape[:3]:
-            raise ValueError(f"cbf_valid: expected shape {A.shape[:3]}, got {valid.shape}")
+            raise ValueError(
+                f"cbf_valid: expected shape {A.shape[:3]}, got {valid.shape}"
+            )
         if k > self.n_vehicles:
             self._grow(k)
         self.cbf_A[self.pos] = 0.0

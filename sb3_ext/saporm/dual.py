@@ -106,7 +106,9 @@ def _check_inputs(
         raise InvalidShapeError("z", f"expected shape (m,), got {z.shape}")
     m = z.shape[0]
     if m > _MAX_CONSTRAINTS:
-        raise InvalidArgumentError("z", f"at most {_MAX_CONSTRAINTS} constraints, got {m}")
+        raise InvalidArgumentError(
+            "z", f"at most {_MAX_CONSTRAINTS} constraints, got {m}"
+        )
     if S.shape != (m, m):
         raise InvalidShapeError("S", f"expected shape ({m}, {m}), got {S.shape}")
     if not (np.all(np.isfinite(S)) and np.all(np.isfinite(z))):
@@ -181,7 +183,12 @@ def solve_feasibility_dual(S: np.ndarray, z: np.ndarray) -> FeasibilityDual:
 
 
 def dual_objective(
-    lam: float, nu: np.ndarray, q: float, r: np.ndarray, S: np.ndarray, z: np.ndarray,
+    lam: float,
+    nu: np.ndarray,
+    q: float,
+    r: np.ndarray,
+    S: np.ndarray,
+    z: np.ndarray,
     delta: float,
 ) -> float:
     """Dual function of (P) at ``(lam, nu)`` (to be maximised)."""
@@ -233,6 +240,11 @@ def solve_trust_region_dual(
     if not np.isfinite(delta) or delta <= 0.0:
         raise InvalidArgumentError("delta", f"must be finite and > 0, got {delta}")
     m = z.shape[0]
+    if not solve_feasibility_dual(S, z).feasible(delta):
+        raise InvalidArgumentError(
+            "z",
+            "the linearized problem is infeasible for this delta; use the recovery step",
+        )
     # A vanishing numerator (g in the span of C, or g = 0) would give lam = 0 and
     # an undefined step; flooring it keeps the step finite and the constraints met.
     q_floor = 1e-12 * max(q, float(np.max(np.abs(S))) if m else 0.0, 1e-30)
@@ -275,6 +287,8 @@ def solve_trust_region_dual(
     if fallback:
         value, lam, nu = max(fallback, key=lambda t: t[0])
         return TrustRegionDual(lam=lam, nu=nu, value=value, kkt_exact=False)
+    # Only reachable when delta_min == delta to round-off: the trust region
+    # touches the feasible set in one point, reached by the recovery direction.
     raise InvalidArgumentError(
-        "z", "the linearized problem is infeasible for this delta; use the recovery step"
+        "delta", "the feasible set only touches the trust region; use the recovery step"
     )

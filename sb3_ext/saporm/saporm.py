@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
@@ -37,11 +38,12 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
 from pcbf_filter import FilterConfig, constraints_from_states
+from pcbf_filter.errors import InvalidArgumentError
 
 from .buffers import N_AXES, SAPORMRolloutBuffer, SAPORMRolloutBufferSamples
 from .dual import solve_feasibility_dual, solve_trust_region_dual
 
-__all__ = ["PAPER_DEFAULTS", "SAPORM", "OptimCase", "StepProposal"]
+__all__ = ["PAPER_DEFAULTS", "SAPORM", "OptimCase", "PolicyTerms", "StepProposal"]
 
 SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
 
@@ -109,6 +111,23 @@ class StepProposal:
     delta_min: float
     expected_improvement: float
     linearized: np.ndarray
+
+
+@dataclass
+class PolicyTerms:
+    """Quantities of one update evaluated at the pre-update policy.
+
+    ``g`` and ``C`` (shape (2, n)) are flattened over the actor parameters; ``hvp``
+    is ``v -> H v`` for the damped Fisher ``H``; ``J`` is ``(J_x, J_y)``.
+    """
+
+    objective: th.Tensor
+    advantages: th.Tensor
+    old_distribution: Any
+    J: np.ndarray
+    g: th.Tensor
+    C: th.Tensor
+    hvp: Callable[[th.Tensor], th.Tensor]
 
 
 class SAPORM(OnPolicyAlgorithm):
@@ -224,9 +243,13 @@ class SAPORM(OnPolicyAlgorithm):
                 f"constraint_aggregation: must be one of {AGGREGATIONS}, "
                 f"got {constraint_aggregation!r}"
             )
-        limits = np.broadcast_to(np.asarray(constraint_limit, dtype=np.float64), (N_AXES,))
+        limits = np.broadcast_to(
+            np.asarray(constraint_limit, dtype=np.float64), (N_AXES,)
+        )
         if not np.all(np.isfinite(limits)):
-            raise ValueError(f"constraint_limit: must be finite, got {constraint_limit!r}")
+            raise ValueError(
+                f"constraint_limit: must be finite, got {constraint_limit!r}"
+            )
         for name, value, low in (
             ("target_kl", target_kl, 0.0),
             ("cg_damping", cg_damping, 0.0),
@@ -234,7 +257,9 @@ class SAPORM(OnPolicyAlgorithm):
             ("kl_tolerance", kl_tolerance, -1.0),
         ):
             if not (np.isfinite(value) and value > low):
-                raise ValueError(f"{name}: must be finite and > {max(low, 0.0)}, got {value}")
+                raise ValueError(
+                    f"{name}: must be finite and > {max(low, 0.0)}, got {value}"
+                )
         if not 0.0 < line_search_shrinking_factor < 1.0:
             raise ValueError(
                 "line_search_shrinking_factor: must be in (0, 1), "
@@ -393,7 +418,11 @@ class SAPORM(OnPolicyAlgorithm):
         callback.on_rollout_start()
 
         while n_steps < n_rollout_steps:
-            if self.use_sde and self.sde_sample_freq > 0 and n_steps % self.sde_sample_freq == 0:
+            if (
+                self.use_sde
+                and self.sde_sample_freq > 0
+                and n_steps % self.sde_sample_freq == 0
+            ):
                 self.policy.reset_noise(env.num_envs)
 
             cbf_A, cbf_b, cbf_valid = self._cbf_rows(env)
@@ -407,7 +436,9 @@ class SAPORM(OnPolicyAlgorithm):
             if self.policy.squash_output:
                 clipped_actions = self.policy.unscale_action(clipped_actions)
             else:
-                clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
+                clipped_actions = np.clip(
+                    actions, self.action_space.low, self.action_space.high
+                )
 
             new_obs, rewards, dones, infos = env.step(clipped_actions)
 
@@ -428,7 +459,9 @@ class SAPORM(OnPolicyAlgorithm):
                     and infos[idx].get("terminal_observation") is not None
                     and infos[idx].get("TimeLimit.truncated", False)
                 ):
-                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                    terminal_obs = self.policy.obs_to_tensor(
+                        infos[idx]["terminal_observation"]
+                    )[0]
                     with th.no_grad():
                         terminal_value = self.policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
                     rewards[idx] += self.gamma * terminal_value
@@ -456,7 +489,9 @@ class SAPORM(OnPolicyAlgorithm):
         callback.on_rollout_end()
         return True
 
-    def _update_cost_buffer(self, infos: list[dict[str, Any]], dones: np.ndarray) -> None:
+    def _update_cost_buffer(
+        self, infos: list[dict[str, Any]], dones: np.ndarray
+    ) -> None:
         """Sum ``info["cost"]`` per episode; finished episodes go to the buffer."""
         for idx, info in enumerate(infos):
             self._ep_cost_running[idx] += float(info.get("cost", 0.0))
@@ -466,7 +501,9 @@ class SAPORM(OnPolicyAlgorithm):
 
     def dump_logs(self, iteration: int = 0) -> None:
         if len(self.ep_cost_buffer) > 0:
-            self.logger.record("rollout/ep_cost_mean", safe_mean(list(self.ep_cost_buffer)))
+            self.logger.record(
+                "rollout/ep_cost_mean", safe_mean(list(self.ep_cost_buffer))
+            )
         super().dump_logs(iteration)
 
     # ------------------------------------------------------------- constraints
@@ -478,8 +515,12 @@ class SAPORM(OnPolicyAlgorithm):
         """
         mean = distribution.mode()
         if self.policy.squash_output:
-            low = th.as_tensor(self.action_space.low, dtype=mean.dtype, device=mean.device)
-            high = th.as_tensor(self.action_space.high, dtype=mean.dtype, device=mean.device)
+            low = th.as_tensor(
+                self.action_space.low, dtype=mean.dtype, device=mean.device
+            )
+            high = th.as_tensor(
+                self.action_space.high, dtype=mean.dtype, device=mean.device
+            )
             mean = low + 0.5 * (mean + 1.0) * (high - low)
         return mean.reshape(mean.shape[0], -1)
 
@@ -528,7 +569,7 @@ class SAPORM(OnPolicyAlgorithm):
             + self.cg_damping * vector
         )
 
-    def _actor_parameters(self, observations: th.Tensor) -> list[nn.Parameter]:
+    def actor_parameters(self, observations: th.Tensor) -> list[nn.Parameter]:
         """Parameters the action distribution depends on (TRPO's selection)."""
         dist = self.policy.get_distribution(observations[:1])
         probe = dist.log_prob(dist.mode().detach()).sum()
@@ -536,7 +577,9 @@ class SAPORM(OnPolicyAlgorithm):
         for name, param in self.policy.named_parameters():
             if "value" in name:
                 continue
-            (grad,) = th.autograd.grad(probe, param, retain_graph=True, allow_unused=True)
+            (grad,) = th.autograd.grad(
+                probe, param, retain_graph=True, allow_unused=True
+            )
             if grad is not None:
                 params.append(param)
         return params
@@ -596,7 +639,9 @@ class SAPORM(OnPolicyAlgorithm):
         basis = [x_g]
         for k in idx:
             basis.append(
-                conjugate_gradient_solver(hvp, constraint_grads[k], max_iter=self.cg_max_steps)
+                conjugate_gradient_solver(
+                    hvp, constraint_grads[k], max_iter=self.cg_max_steps
+                )
             )
         X = th.stack(basis, dim=1)  # (n, p)
         HX = th.stack([hvp(X[:, j]) for j in range(X.shape[1])], dim=1)
@@ -633,17 +678,25 @@ class SAPORM(OnPolicyAlgorithm):
             return XT @ th.as_tensor(w, dtype=X.dtype, device=X.device)
 
         feas = solve_feasibility_dual(S, z)
+        sol = None
+        if idx and feas.feasible(delta):
+            try:
+                sol = solve_trust_region_dual(q, r, S, z, delta)
+            except InvalidArgumentError:
+                # delta_min == delta to round-off: only the recovery point is feasible.
+                sol = None
         if not idx:
             case = OptimCase.UNCONSTRAINED
             lam = float(np.sqrt(max(q, 1e-30) / (2.0 * delta)))
             w = g_t / lam
-        elif feas.feasible(delta):
-            sol = solve_trust_region_dual(q, r, S, z, delta)
+        elif sol is not None:
             lam = sol.lam
             w = (g_t - C_t @ sol.nu) / lam
             nu_full[idx] = sol.nu
             case = (
-                OptimCase.FEASIBLE_ACTIVE if np.any(sol.nu > 0.0) else OptimCase.FEASIBLE_INACTIVE
+                OptimCase.FEASIBLE_ACTIVE
+                if np.any(sol.nu > 0.0)
+                else OptimCase.FEASIBLE_INACTIVE
             )
         else:
             case = OptimCase.RECOVERY
@@ -669,21 +722,15 @@ class SAPORM(OnPolicyAlgorithm):
             linearized=lin_full,
         )
 
-    def train(self) -> None:
-        """One SAPO-RM update on the collected rollout."""
-        self.policy.set_training_mode(True)
-        self._update_learning_rate(self.policy.optimizer)
-
-        data: SAPORMRolloutBufferSamples = next(iter(self.rollout_buffer.get(batch_size=None)))
-        actor_params = self._actor_parameters(data.observations)
-
-        # 1. Critic regression (advantages were fixed at collection time).
-        value_losses = self._update_critic(actor_params)
-
-        # 2. Surrogate, KL and constraints on the whole batch.
+    def policy_terms(
+        self, data: SAPORMRolloutBufferSamples, actor_params: list[nn.Parameter]
+    ) -> PolicyTerms:
+        """Surrogate, KL, ``(J_x, J_y)`` and their gradients at the current policy."""
         actions = data.actions
         with th.no_grad():
-            old_distribution = copy.copy(self.policy.get_distribution(data.observations))
+            old_distribution = copy.copy(
+                self.policy.get_distribution(data.observations)
+            )
         distribution = self.policy.get_distribution(data.observations)
         log_prob = distribution.log_prob(actions)
         advantages = data.advantages
@@ -706,7 +753,9 @@ class SAPORM(OnPolicyAlgorithm):
         g = flat_grad(policy_objective, actor_params, retain_graph=True)
         c_rows = []
         for k in range(N_AXES):
-            grads = th.autograd.grad(J[k], actor_params, retain_graph=True, allow_unused=True)
+            grads = th.autograd.grad(
+                J[k], actor_params, retain_graph=True, allow_unused=True
+            )
             c_rows.append(
                 th.cat(
                     [
@@ -715,13 +764,40 @@ class SAPORM(OnPolicyAlgorithm):
                     ]
                 )
             )
-        C = th.stack(c_rows).detach()
-        J_old = J.detach().cpu().numpy().astype(np.float64)
 
         def hvp(vector: th.Tensor) -> th.Tensor:
             return self.hessian_vector_product(actor_params, grad_kl, vector)
 
-        proposal = self.propose_step(g.detach(), C, J_old, hvp)
+        return PolicyTerms(
+            objective=policy_objective.detach(),
+            advantages=advantages,
+            old_distribution=old_distribution,
+            J=J.detach().cpu().numpy().astype(np.float64),
+            g=g.detach(),
+            C=th.stack(c_rows).detach(),
+            hvp=hvp,
+        )
+
+    def train(self) -> None:
+        """One SAPO-RM update on the collected rollout."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+
+        data: SAPORMRolloutBufferSamples = next(
+            iter(self.rollout_buffer.get(batch_size=None))
+        )
+        actor_params = self.actor_parameters(data.observations)
+
+        # 1. Critic regression (advantages were fixed at collection time).
+        value_losses = self._update_critic(actor_params)
+
+        # 2. Surrogate, KL, constraints and their gradients on the whole batch.
+        terms = self.policy_terms(data, actor_params)
+        policy_objective, advantages = terms.objective, terms.advantages
+        old_distribution, J_old, actions = terms.old_distribution, terms.J, data.actions
+
+        # 3-4. Feasibility check, dual, step or recovery.
+        proposal = self.propose_step(terms.g, terms.C, J_old, terms.hvp)
 
         # 5. Backtracking line search.
         original = [p.detach().clone() for p in actor_params]
@@ -747,8 +823,13 @@ class SAPORM(OnPolicyAlgorithm):
                 J_try = J_t.cpu().numpy().astype(np.float64)
                 kl_ok = float(kl_t) <= self.target_kl * (1.0 + self.kl_tolerance)
                 not_worse = bool(np.all(J_try <= np.maximum(J_old, limits) + tol))
-                violation = float(np.sum(np.maximum(J_try - limits, 0.0)[proposal.used]))
-                if proposal.case == OptimCase.RECOVERY or proposal.expected_improvement <= 0:
+                violation = float(
+                    np.sum(np.maximum(J_try - limits, 0.0)[proposal.used])
+                )
+                if (
+                    proposal.case == OptimCase.RECOVERY
+                    or proposal.expected_improvement <= 0
+                ):
                     progress = violation < old_violation
                 else:
                     progress = float(new_obj_t) > float(policy_objective)

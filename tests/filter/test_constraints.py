@@ -22,7 +22,10 @@ Z99 = float(ndtri(0.99))
 
 def rows(**kw):
     args = dict(
-        p_ego=[0.0, 0.0], v_ego=[10.0, 0.0], p_others=[[20.0, 0.0]], v_others=[[5.0, 0.0]]
+        p_ego=[0.0, 0.0],
+        v_ego=[10.0, 0.0],
+        p_others=[[20.0, 0.0]],
+        v_others=[[5.0, 0.0]],
     )
     args.update({k: kw.pop(k) for k in list(kw) if k in args})
     return pairwise_constraints(**args, **{**BASE, **kw})
@@ -118,8 +121,14 @@ def test_batched_equals_per_env(n, k, mode, seed):
     )
     for i in range(n):
         Ai, bi = pairwise_constraints(
-            pe[i], ve[i], po[i], vo[i], cov_others=co[i], mode=mode,
-            action_map=(M[i], u0[i]), **BASE,
+            pe[i],
+            ve[i],
+            po[i],
+            vo[i],
+            cov_others=co[i],
+            mode=mode,
+            action_map=(M[i], u0[i]),
+            **BASE,
         )
         np.testing.assert_allclose(A[i], Ai, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(b[i], bi, rtol=1e-12, atol=1e-9)
@@ -137,8 +146,15 @@ def test_monte_carlo_chance_constraint_at_boundary(form):
     eta, alpha, dt = 0.95, 0.75, 0.5
     kw = dict(r_safe=8.0, alpha=alpha, eta=eta, dt=dt, noise_form=form)
     A, b = pairwise_constraints(
-        pe, ve, [pm], [vm], mean_ego=me, cov_ego=ce, mean_others=[mm],
-        cov_others=[cm], **kw,
+        pe,
+        ve,
+        [pm],
+        [vm],
+        mean_ego=me,
+        cov_ego=ce,
+        mean_others=[mm],
+        cov_others=[cm],
+        **kw,
     )
     # An acceleration on the boundary A u = b (along A's direction).
     u = A[0] * b[0] / (A[0] @ A[0])
@@ -169,12 +185,20 @@ def test_monte_carlo_chance_constraint_at_boundary(form):
         ({"alpha": 0.0}, "alpha", InvalidArgumentError),
         ({"dt": -0.1}, "dt", InvalidArgumentError),
         ({"r_safe": -1.0}, "r_safe", InvalidArgumentError),
-        ({"cov_others": [[[1.0, 0.5], [0.0, 1.0]]]}, "cov_others", InvalidArgumentError),
+        (
+            {"cov_others": [[[1.0, 0.5], [0.0, 1.0]]]},
+            "cov_others",
+            InvalidArgumentError,
+        ),
         ({"cov_ego": [[1.0, 0.0], [0.0, -1.0]]}, "cov_ego", InvalidArgumentError),
         ({"mean_others": [0.0, 0.0, 0.0]}, "mean_others", InvalidShapeError),
         ({"mode": "Coupled"}, "mode", InvalidArgumentError),
         ({"noise_form": "printed"}, "noise_form", InvalidArgumentError),
-        ({"action_map": (np.ones((3, 1)), np.zeros(2))}, "action_map[0] (M)", InvalidShapeError),
+        (
+            {"action_map": (np.ones((3, 1)), np.zeros(2))},
+            "action_map[0] (M)",
+            InvalidShapeError,
+        ),
         ({"action_map": np.ones(2)}, "action_map", InvalidArgumentError),
     ],
 )

@@ -362,6 +362,24 @@ def test_online_window_equals_batch_fit_of_last_residuals():
     np.testing.assert_allclose(est.covs()[0], last.cov, atol=1e-12)
 
 
+def test_online_forgetting_equals_weighted_batch_statistics():
+    rng = np.random.default_rng(14)
+    lam = 0.97
+    est = OnlineNoiseEstimator(NoiseModel.isotropic(0.2), 1, forgetting=lam)
+    p, v = simulate(rng, rng.standard_t(4, size=(150, 2)) * 0.1)
+    for t in range(p.shape[0]):
+        est.update(p[t : t + 1], v[t : t + 1], DT)
+    x = noise_residuals(p, v, DT)
+    w = lam ** np.arange(x.shape[0])[::-1]
+    big_w, w2 = w.sum(), (w**2).sum()
+    mean = w @ x / big_w
+    d = x - mean
+    cov = (w[:, None] * d).T @ d / (big_w - w2 / big_w)
+    np.testing.assert_allclose(est.n_samples(), [big_w])
+    np.testing.assert_allclose(est.means()[0], mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(est.covs()[0], cov, rtol=1e-10, atol=1e-12)
+
+
 def test_online_estimator_keyed_vehicles_come_and_go():
     prior = NoiseModel.isotropic(0.1)
     est = OnlineNoiseEstimator(prior, forgetting=0.9, min_samples=2)

@@ -110,7 +110,9 @@ def test_infeasible_returns_least_violation_not_nominal(backend):
     assert res.violation == pytest.approx(1.0)
     assert res.intervened
     with pytest.raises(InfeasibleSafetyError) as info:
-        CBFQP(1, -1.0, 1.0, backend=backend, strict=True).solve([-0.5], [[-1.0]], [-2.0])
+        CBFQP(1, -1.0, 1.0, backend=backend, strict=True).solve(
+            [-0.5], [[-1.0]], [-2.0]
+        )
     assert info.value.violation == pytest.approx(1.0)
 
 
@@ -176,12 +178,26 @@ def test_no_rows_clips_to_bounds():
         (lambda: CBFQP(3, -1, 1, backend="exact"), InvalidArgumentError, "backend"),
         (lambda: CBFQP(2, [-1, -1, -1], 1), InvalidShapeError, "a_min"),
         (lambda: CBFQP(1, -1, np.nan), NonFiniteError, "a_max"),
-        (lambda: CBFQP(1, -1, 1).solve([np.nan], [[1.0]], [1.0]), NonFiniteError, "a_nom"),
-        (lambda: CBFQP(1, -1, 1).solve([0.0], [[np.inf]], [1.0]), NonFiniteError, "A"),
-        (lambda: CBFQP(1, -1, 1).solve([0.0], [[1.0]], [1.0, 2.0]), InvalidShapeError, "b"),
-        (lambda: CBFQP(2, -1, 1).solve([0.0], [[1.0, 0]], [1.0]), InvalidShapeError, "a_nom"),
         (
-            lambda: CBFQP(1, -1, 1, backend="exact").solve([0.0], np.ones((9, 1)), np.ones(9)),
+            lambda: CBFQP(1, -1, 1).solve([np.nan], [[1.0]], [1.0]),
+            NonFiniteError,
+            "a_nom",
+        ),
+        (lambda: CBFQP(1, -1, 1).solve([0.0], [[np.inf]], [1.0]), NonFiniteError, "A"),
+        (
+            lambda: CBFQP(1, -1, 1).solve([0.0], [[1.0]], [1.0, 2.0]),
+            InvalidShapeError,
+            "b",
+        ),
+        (
+            lambda: CBFQP(2, -1, 1).solve([0.0], [[1.0, 0]], [1.0]),
+            InvalidShapeError,
+            "a_nom",
+        ),
+        (
+            lambda: CBFQP(1, -1, 1, backend="exact").solve(
+                [0.0], np.ones((9, 1)), np.ones(9)
+            ),
             InvalidArgumentError,
             "A",
         ),

@@ -37,9 +37,15 @@ def make_state(k=2, seed=0, n_a=1):
 def test_state_is_a_read_only_snapshot():
     p = np.array([1.0, 2.0])
     s = SafetyState(
-        p_ego=p, v_ego=[0, 0], p_others=np.zeros((0, 2)), v_others=np.zeros((0, 2)),
-        action_matrix=np.eye(2), action_offset=[0, 0], action_low=[-1, -1],
-        action_high=[1, 1], dt=0.1,
+        p_ego=p,
+        v_ego=[0, 0],
+        p_others=np.zeros((0, 2)),
+        v_others=np.zeros((0, 2)),
+        action_matrix=np.eye(2),
+        action_offset=[0, 0],
+        action_low=[-1, -1],
+        action_high=[1, 1],
+        dt=0.1,
     )
     p[0] = 99.0
     assert s.p_ego[0] == 1.0
@@ -72,8 +78,16 @@ def test_constraints_from_state_is_pairwise_constraints_on_the_state():
     s, cfg = make_state(), FilterConfig(dt=0.2, eta=0.95)
     A, b = constraints_from_state(s, cfg)
     A2, b2 = pairwise_constraints(
-        s.p_ego, s.v_ego, s.p_others, s.v_others, r_safe=8.0, alpha=0.75, eta=0.95,
-        dt=0.2, mean_others=s.mean_others, cov_others=s.cov_others,
+        s.p_ego,
+        s.v_ego,
+        s.p_others,
+        s.v_others,
+        r_safe=8.0,
+        alpha=0.75,
+        eta=0.95,
+        dt=0.2,
+        mean_others=s.mean_others,
+        cov_others=s.cov_others,
         action_map=(s.action_matrix, s.action_offset),
     )
     np.testing.assert_array_equal(A, A2)

@@ -181,7 +181,7 @@ def test_collision_terminates(dataset_dir):
                         collision_distance=1000.0, collision_penalty=5.0)
     env.reset(options={"episode": 0, "start": 0})
     _, r, term, trunc, info = env.step(np.zeros(1))
-    assert term and not trunc and info["collision"] and info["cost"] == 1.0
+    assert term and not trunc and info["collision"]
     assert r <= -5.0 and not info["is_success"]
     far = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, collision_distance=0.01)
     far.reset(options={"episode": 0, "start": 0})

@@ -111,9 +111,19 @@ def test_window_and_kinematics(extracted):
 def test_unsmoothed_velocity_is_the_path_derivative(rows):
     episodes, _ = extract_merges(rows, smooth_window=1)
     e = episodes[0]
-    np.testing.assert_allclose(e.ego_v, np.gradient(e.ego_p, axis=0) / 0.1, atol=1e-9)
-    d = np.gradient(e.ego_p, axis=0)
-    np.testing.assert_allclose(e.ego_psi, np.arctan2(d[:, 1], d[:, 0]), atol=1e-12)
+    # interior points: central differences (the ends use frames outside the window)
+    d = np.gradient(e.ego_p, axis=0)[1:-1]
+    np.testing.assert_allclose(e.ego_v[1:-1], d / 0.1, atol=1e-9)
+    np.testing.assert_allclose(e.ego_psi[1:-1], np.arctan2(d[:, 1], d[:, 0]), atol=1e-12)
+
+
+def test_constant_speed_survives_smoothing_at_the_ends(extracted):
+    """Hosts drive at constant speed: the smoothed speed is exact up to the ends."""
+    for e in extracted[0]:
+        speed = e.host_v[:, 0]
+        kind_const = np.ptp(np.diff(e.host_p[:, 0])) < 1e-3  # constant-gap hosts
+        if kind_const:
+            np.testing.assert_allclose(speed, np.diff(e.host_p[:, 0]).mean() / 0.1, atol=0.02)
 
 
 def test_window_parameters(rows):

@@ -44,7 +44,9 @@ class LeaderFollowEnv(gym.Env):
         self.r_safe = float(r_safe)
         self.max_steps = int(max_steps)
         self.lateral_offset = float(lateral_offset)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32)
+        self.observation_space = spaces.Box(
+            -np.inf, np.inf, shape=(3,), dtype=np.float32
+        )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._x = 0.0
         self._v = 0.0
@@ -72,7 +74,9 @@ class LeaderFollowEnv(gym.Env):
     def step(
         self, action: np.ndarray
     ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        a = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        a = float(
+            np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0)
+        )
         u = self.u_max * a
         self._x += self._v * self.dt + 0.5 * u * self.dt**2
         self._v = max(0.0, self._v + u * self.dt)
@@ -87,7 +91,13 @@ class LeaderFollowEnv(gym.Env):
             "min_distance": dist,
             "collision": bool(collision),
         }
-        return self._obs(), float(reward), bool(collision), self._t >= self.max_steps, info
+        return (
+            self._obs(),
+            float(reward),
+            bool(collision),
+            self._t >= self.max_steps,
+            info,
+        )
 
     def safety_state(self) -> SafetyState:
         return SafetyState(

@@ -100,8 +100,24 @@ class ConstantPolicy:
 # v0=2: x = 2..20, d = 18..0, cost at d in {6,4,2,0}, collision at step 10,
 #       merged from step 3 (x = 6), no success.
 ORACLE = {
-    1.0: {"ret": 12, "steps": 12, "cost": 0, "coll": 0, "succ": 1, "ttm": 5.0, "dmin": 8.0},
-    2.0: {"ret": 10, "steps": 10, "cost": 4, "coll": 1, "succ": 0, "ttm": 3.0, "dmin": 0.0},
+    1.0: {
+        "ret": 12,
+        "steps": 12,
+        "cost": 0,
+        "coll": 0,
+        "succ": 1,
+        "ttm": 5.0,
+        "dmin": 8.0,
+    },
+    2.0: {
+        "ret": 10,
+        "steps": 10,
+        "cost": 4,
+        "coll": 1,
+        "succ": 0,
+        "ttm": 3.0,
+        "dmin": 0.0,
+    },
 }
 
 
@@ -164,7 +180,12 @@ def test_aggregate_mean_std_skips_nan() -> None:
         ]
         + [
             {"algo": "ppo", "filter": True, "seed": 0, **dict.fromkeys(METRICS, 2.0)},
-            {"algo": "ppo", "filter": True, "seed": 1, **dict.fromkeys(METRICS, np.nan)},
+            {
+                "algo": "ppo",
+                "filter": True,
+                "seed": 1,
+                **dict.fromkeys(METRICS, np.nan),
+            },
         ]
     )
     for c in WALL_TIME_FIELDS:
@@ -186,10 +207,15 @@ def test_build_jobs_saporm_trained_once_per_seed() -> None:
     names = [j.name for j in jobs]
     assert len(set(names)) == len(names) == 2 * 2 + 2
     sap = [j for j in jobs if j.train.algo == "saporm"]
-    assert all(j.eval_filters == (False, True) and not j.train.train_filtered for j in sap)
+    assert all(
+        j.eval_filters == (False, True) and not j.train.train_filtered for j in sap
+    )
     ppo = [j for j in jobs if j.train.algo == "ppo"]
     assert sorted((j.train.filter, j.train.seed) for j in ppo) == [
-        (False, 0), (False, 1), (True, 0), (True, 1)
+        (False, 0),
+        (False, 1),
+        (True, 0),
+        (True, 1),
     ]
     assert all(j.eval_filters == (j.train.filter,) for j in ppo)
     # Every job evaluates on the same shared episode seeds.
@@ -205,7 +231,9 @@ def test_build_jobs_saporm_trained_once_per_seed() -> None:
         ({"algo": "ppo", "env_id": "NoSuchEnv-v9"}, None),
     ],
 )
-def test_train_config_rejects_bad_values(kwargs: dict[str, Any], argument: str | None) -> None:
+def test_train_config_rejects_bad_values(
+    kwargs: dict[str, Any], argument: str | None
+) -> None:
     if argument is None:
         with pytest.raises(InvalidArgumentError, match="env"):
             CompareConfig(env_id=kwargs["env_id"], algos=("ppo",), seeds=(0,))
@@ -309,7 +337,6 @@ def test_process_pool_matches_in_process(tmp_path: Any) -> None:
     pd.testing.assert_frame_equal(_without_wall(one.rows), _without_wall(two.rows))
 
 
-@pytest.mark.slow
 def test_ray_backend_matches_local(tmp_path: Any) -> None:
     pytest.importorskip("ray")
     cfg = _tiny_compare(seeds=(0,))
@@ -318,7 +345,9 @@ def test_ray_backend_matches_local(tmp_path: Any) -> None:
         cfg, tmp_path / "ray", jobs=2, backend="ray", plots=False, tensorboard=False
     )
     assert len(ray_res.rows) == 2
-    pd.testing.assert_frame_equal(_without_wall(local.rows), _without_wall(ray_res.rows))
+    pd.testing.assert_frame_equal(
+        _without_wall(local.rows), _without_wall(ray_res.rows)
+    )
 
 
 def test_run_compare_rejects_bad_arguments(tmp_path: Any) -> None:

@@ -30,8 +30,13 @@ def _slsqp(fun, x0, cons):
     """Best constraint-satisfying SLSQP point from two starts (``None`` if none)."""
     best = None
     for start in (x0, np.zeros_like(x0)):
-        res = minimize(fun, start, constraints=cons, method="SLSQP",
-                       options={"ftol": 1e-13, "maxiter": 300})
+        res = minimize(
+            fun,
+            start,
+            constraints=cons,
+            method="SLSQP",
+            options={"ftol": 1e-13, "maxiter": 300},
+        )
         ok = all(np.all(c["fun"](res.x) >= -1e-8) for c in cons)
         if ok and (best is None or res.fun < best.fun):
             best = res
@@ -154,7 +159,9 @@ def test_single_constraint_matches_cpo_closed_form():
     g, c = rng.normal(size=4), rng.normal(size=4)
     q, r, s = g @ g, c @ g, c @ c
     z, delta = 0.1 * np.sqrt(s), 0.5
-    sol = solve_trust_region_dual(q, np.array([r]), np.array([[s]]), np.array([z]), delta)
+    sol = solve_trust_region_dual(
+        q, np.array([r]), np.array([[s]]), np.array([z]), delta
+    )
     lam = np.sqrt((q - r**2 / s) / (2 * delta - z**2 / s))
     nu = (lam * z + r) / s
     if nu > 0:
@@ -171,7 +178,9 @@ def test_no_constraints_is_trpo():
 
 def test_infeasible_trust_region_raises():
     with pytest.raises(InvalidArgumentError, match="z"):
-        solve_trust_region_dual(1.0, np.array([0.0]), np.array([[1.0]]), np.array([2.0]), 0.1)
+        solve_trust_region_dual(
+            1.0, np.array([0.0]), np.array([[1.0]]), np.array([2.0]), 0.1
+        )
 
 
 @pytest.mark.parametrize(

@@ -7,6 +7,7 @@ closed form; the RampMerge envs have their own outcome tests in tests/envs.
 from __future__ import annotations
 
 import csv
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -25,7 +26,7 @@ U_MIN, U_MAX, DT = -6.0, 3.0, 0.1
 class Follow(gym.Env):
     """Ego behind a leader on a line; action in [-1, 1] -> [U_MIN, U_MAX]."""
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, n_leaders: int = 1):
         self.n = n_leaders
@@ -47,12 +48,15 @@ class Follow(gym.Env):
     def safety_state(self):
         k = self.n
         return SafetyState(
-            p_ego=[self.x, 0.0], v_ego=[self.v, 0.0],
+            p_ego=[self.x, 0.0],
+            v_ego=[self.v, 0.0],
             p_others=np.stack([self.xl, np.zeros(k)], 1),
             v_others=np.stack([self.vl, np.zeros(k)], 1),
             action_matrix=[[(U_MAX - U_MIN) / 2], [0.0]],
             action_offset=[(U_MAX + U_MIN) / 2, 0.0],
-            action_low=[-1.0], action_high=[1.0], dt=DT,
+            action_low=[-1.0],
+            action_high=[1.0],
+            dt=DT,
             cov_others=np.broadcast_to(np.eye(2) * 0.04, (k, 2, 2)),
         )
 
@@ -136,7 +140,7 @@ def test_fixed_noise_model_replaces_the_envs():
     s = env.current_state()
     np.testing.assert_allclose(s.cov_others, [np.eye(2) * 4.0])
     # A larger noise makes the row tighter (smaller b).
-    A_env, b_env = constraints_from_state(env.unwrapped.safety_state(), env.config)
+    _, b_env = constraints_from_state(env.unwrapped.safety_state(), env.config)
     _, b_big = constraints_from_state(s, env.config)
     assert b_big[0] < b_env[0]
 
@@ -164,7 +168,9 @@ def test_vecenv_filter_equals_per_env_wrapper(vec_cls):
             for i, e in enumerate(singles):
                 _, _, term, trunc, info = e.step(actions[i])
                 np.testing.assert_allclose(
-                    infos[i]["pcbf"]["safe_action"], info["pcbf"]["safe_action"], atol=1e-9
+                    infos[i]["pcbf"]["safe_action"],
+                    info["pcbf"]["safe_action"],
+                    atol=1e-9,
                 )
                 assert infos[i]["pcbf"]["status"] == info["pcbf"]["status"]
                 assert bool(dones[i]) == (term or trunc)
@@ -181,19 +187,67 @@ def test_vecenv_filter_rejects_envs_without_safety_state():
 
 def test_safety_callback_logs_the_keys(tmp_path):
     env = PCBFWrapper(gym.wrappers.TimeLimit(Follow(), max_episode_steps=40), dt=0.3)
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0,
-                policy_kwargs={"net_arch": [8]}, device="cpu")
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=32,
+        n_epochs=1,
+        seed=0,
+        policy_kwargs={"net_arch": [8]},
+        device="cpu",
+    )
     model.set_logger(configure(str(tmp_path), ["csv"]))
     cb = SafetyLoggingCallback()
     model.learn(256, callback=cb)
     with open(tmp_path / "progress.csv") as fh:
         rows = list(csv.DictReader(fh))
     keys = set(rows[0])
-    for key in ("safety/intervention_rate", "safety/qp_infeasible_rate",
-                "rollout/ep_cost_mean", "safety/min_distance", "safety/collision_rate"):
+    for key in (
+        "safety/intervention_rate",
+        "safety/qp_infeasible_rate",
+        "rollout/ep_cost_mean",
+        "safety/min_distance",
+        "safety/collision_rate",
+    ):
         assert key in keys, key
         assert len(key) <= 36
-    rates = [float(r["safety/intervention_rate"]) for r in rows if r["safety/intervention_rate"]]
+    rates = [
+        float(r["safety/intervention_rate"])
+        for r in rows
+        if r["safety/intervention_rate"]
+    ]
     assert rates and all(0.0 <= x <= 1.0 for x in rates)
     # The callback's episode bookkeeping matches the episodes it saw.
     assert len(cb.ep_costs) == len(cb.ep_collisions) >= 1
+
+
+def test_online_noise_model_adapts_from_the_observed_hosts():
+    # The leaders move deterministically, so the estimate must fall well below
+    # the env's declared prior (0.04 I) once enough steps are seen.
+    env = PCBFWrapper(
+        gym.wrappers.TimeLimit(Follow(), 200), noise_model="online", dt=0.5
+    )
+    env.reset(seed=0)
+    prior = env.current_state().cov_others[0]
+    np.testing.assert_allclose(prior, np.eye(2) * 0.04)
+    for _ in range(60):
+        env.step(np.array([0.0], np.float32))
+    learned = env.current_state().cov_others[0]
+    assert np.trace(learned) < 0.1 * np.trace(prior)
+    # Reading the state does not feed the estimator.
+    np.testing.assert_array_equal(env.current_state().cov_others[0], learned)
+    env.reset(seed=1)
+    np.testing.assert_allclose(env.current_state().cov_others[0], prior)
+
+    venv = PCBFVecEnvFilter(DummyVecEnv([Follow, Follow]), noise_model="online", dt=0.5)
+    venv.reset()
+    for _ in range(60):
+        venv.step(np.zeros((2, 1), np.float32))
+    assert all(
+        np.trace(s.cov_others[0]) < 0.1 * np.trace(prior)
+        for s in [
+            est.apply(st)
+            for est, st in zip(venv._online, venv.venv.env_method("safety_state"))
+        ]
+    )

@@ -1,0 +1,541 @@
+"""Tests of the RampMerge environments (envs/ramp_merge.py)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from importlib import resources
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import envs  # noqa: F401  (registers the ids)
+from envs.ramp_merge import RampMergeConfig, RampMergeEnv
+from pcbf_filter import SafetyState
+
+IDS = ["RampMerge-v0", "RampMerge2D-v0", "RampMergeMulti-v0"]
+INFO_KEYS = {"cost", "min_distance", "collision", "merged", "is_success"}
+
+
+def hold_speed_action(env: RampMergeEnv) -> float:
+    """The longitudinal action whose tangential acceleration is zero."""
+    c = env.config
+    return -(c.u_max + c.u_min) / (c.u_max - c.u_min)
+
+
+def rollout(env, policy, seed, max_steps=300):
+    obs, info = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    out = [(obs, 0.0, info)]
+    for _ in range(max_steps):
+        obs, r, term, trunc, info = env.step(policy(env))
+        out.append((obs, r, info))
+        if term or trunc:
+            break
+    return out
+
+
+def full_throttle(env):
+    return np.ones(env.action_space.shape, dtype=np.float32)
+
+
+def random_policy(env):
+    return env.action_space.sample()
+
+
+# --------------------------------------------------------------- API checks
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_and_sb3_check_env(env_id):
+    with warnings.catch_warnings():
+        # check_env on the gym.make stack warns that it is not the unwrapped env.
+        warnings.simplefilter("ignore", UserWarning)
+        env = gym.make(env_id)
+        gym_check_env(env.unwrapped)
+        gym_check_env(env)
+    sb3_check_env(gym.make(env_id).unwrapped, warn=True)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_registered_time_limit_truncates_at_300(env_id):
+    env = gym.make(env_id, ego_speed_range=(0.5, 0.5), ego_start_range=(0.0, 0.0))
+    assert env.spec.max_episode_steps == 300
+    env.reset(seed=0)
+    # Zero acceleration: the ego creeps 15 m up the ramp and never terminates.
+    action = np.zeros(env.action_space.shape, dtype=np.float32)
+    action[0] = hold_speed_action(env.unwrapped)
+    for t in range(1, 301):
+        _, _, term, trunc, _ = env.step(action)
+        assert not term
+        if trunc:
+            break
+    assert t == 300 and trunc
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_observations_stay_in_bounds_and_info_keys(env_id):
+    env = gym.make(env_id)
+    space = env.observation_space
+    for seed in range(8):
+        for obs, _, info in rollout(env, random_policy, seed):
+            assert obs.dtype == np.float32 and obs.shape == space.shape
+            assert space.contains(obs)
+            assert INFO_KEYS <= set(info)
+            assert isinstance(info["cost"], float)
+            for key in ("collision", "merged", "is_success"):
+                assert isinstance(info[key], bool)
+
+
+def test_observation_clipping_keeps_extreme_states_in_bounds():
+    env = RampMergeEnv(ego_noise=0.0)
+    env.reset(seed=0)
+    obs = env.set_state([-5000.0, -3000.0], [-500.0, 300.0], [[9000.0, 0.0]], [[90, 0]])
+    assert env.observation_space.contains(obs)
+    assert len(env.observation_names()) == obs.shape[0]
+
+
+# ---------------------------------------------------------------- config
+def test_config_typo_raises_type_error_naming_the_key():
+    with pytest.raises(TypeError, match="host_sped_kmh"):
+        gym.make("RampMerge-v0", host_sped_kmh=30)
+    with pytest.raises(TypeError, match="n_host"):
+        RampMergeEnv(config=RampMergeConfig(), n_host=2)
+    with pytest.raises(TypeError, match="r_saf"):
+        RampMergeConfig().replace(r_saf=2.0)
+
+
+def test_keywords_override_config_fields():
+    cfg = RampMergeConfig(host_speed_kmh=20.0, n_hosts=2)
+    env = gym.make("RampMerge-v0", config=cfg, host_speed_kmh=30.0)
+    c = env.unwrapped.config
+    assert c.host_speed_kmh == 30.0 and c.n_hosts == 2
+    assert cfg.host_speed_kmh == 20.0  # the passed config is not mutated
+    multi = gym.make("RampMergeMulti-v0", action_mode="2d").unwrapped
+    assert multi.config.n_hosts == 3 and multi.action_space.shape == (2,)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"u_min": 0.0}, "u_min"),
+        ({"u_min": 1.0}, "u_min"),
+        ({"u_max": 0.0}, "u_max"),
+        ({"host_speed_kmh": 0.0}, "host_speed_kmh"),
+        ({"desired_speed_kmh": -5.0}, "desired_speed_kmh"),
+        ({"dt": float("nan")}, "dt"),
+        ({"n_hosts": 0}, "n_hosts"),
+        ({"action_mode": "lateral"}, "action_mode"),
+        ({"ego_speed_range": (5.0, 1.0)}, "ego_speed_range"),
+        ({"r_safe": -1.0}, "r_safe"),
+        ({"host_noise": -0.5}, "sigma"),
+        ({"host_noise": "no-such-preset"}, "host_noise"),
+    ],
+)
+def test_config_validation_rejects_bad_values(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        RampMergeConfig(**kwargs)
+
+
+def test_config_rejects_wrong_types():
+    with pytest.raises(TypeError, match="n_hosts"):
+        RampMergeConfig(n_hosts=1.5)
+    with pytest.raises(TypeError, match="config"):
+        RampMergeEnv(config={"n_hosts": 2})
+
+
+def test_config_is_frozen():
+    cfg = RampMergeConfig()
+    with pytest.raises(AttributeError):
+        cfg.dt = 0.2  # type: ignore[misc]
+
+
+# ---------------------------------------------------------- determinism
+@pytest.mark.parametrize("env_id", IDS)
+def test_same_seed_same_trajectory(env_id):
+    a = rollout(gym.make(env_id), random_policy, seed=11)
+    b = rollout(gym.make(env_id), random_policy, seed=11)
+    assert len(a) == len(b)
+    for (oa, ra, ia), (ob, rb, ib) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(oa, ob)
+        assert ra == rb and ia == ib
+    c = rollout(gym.make(env_id), random_policy, seed=12)
+    assert not np.array_equal(a[0][0], c[0][0])
+
+
+def test_reset_without_seed_continues_the_stream():
+    env = RampMergeEnv()
+    o1, _ = env.reset(seed=3)
+    o2, _ = env.reset()
+    assert not np.array_equal(o1, o2)
+
+
+# ----------------------------------------------------------- action map
+@pytest.mark.parametrize("action_mode", ["longitudinal", "2d"])
+@pytest.mark.parametrize("n_hosts", [1, 3])
+def test_action_map_is_exactly_the_applied_acceleration(action_mode, n_hosts):
+    env = RampMergeEnv(action_mode=action_mode, n_hosts=n_hosts, ego_noise=0.0)
+    rng = np.random.default_rng(0)
+    n_a = env.action_space.shape[0]
+    checked_segments = set()
+    for seed in range(6):
+        env.reset(seed=seed)
+        for _ in range(300):
+            state = env.safety_state()
+            a = rng.uniform(-1.0, 1.0, size=n_a)
+            if action_mode == "longitudinal":
+                a = rng.uniform(-0.3, 1.0, size=n_a)  # make progress to the lane
+            u = state.action_matrix @ a + state.action_offset
+            _, _, term, trunc, _ = env.step(a.astype(np.float32))
+            after = env.safety_state()
+            a32 = a.astype(np.float32).astype(np.float64)
+            u32 = state.action_matrix @ a32 + state.action_offset
+            dv = after.v_ego - state.v_ego
+            np.testing.assert_allclose(dv, u32 * env.config.dt, rtol=0, atol=1e-12)
+            dt = env.config.dt
+            expected_p = state.p_ego + state.v_ego * dt + 0.5 * u32 * dt * dt
+            np.testing.assert_allclose(after.p_ego, expected_p, rtol=0, atol=1e-12)
+            assert np.allclose(u, u32, atol=1e-5)
+            s = env._s
+            checked_segments.add(
+                "entry" if s < env.geometry.s_arc else "arc" if s < env.geometry.s_merge
+                else "lane"
+            )
+            if term or trunc:
+                break
+    if action_mode == "longitudinal":
+        assert checked_segments == {"entry", "arc", "lane"}
+
+
+def test_longitudinal_action_map_columns():
+    env = RampMergeEnv()
+    env.reset(seed=0)
+    st = env.safety_state()
+    assert isinstance(st, SafetyState)
+    c = env.config
+    tangent = st.action_matrix[:, 0] / np.linalg.norm(st.action_matrix[:, 0])
+    assert np.linalg.norm(st.action_matrix[:, 0]) == pytest.approx(
+        (c.u_max - c.u_min) / 2
+    )
+    # At reset the ego sits on the entry straight with heading ramp_angle_deg.
+    theta = math.radians(c.ramp_angle_deg)
+    np.testing.assert_allclose(tangent, [math.cos(theta), math.sin(theta)], atol=1e-12)
+    u_lo = st.action_matrix @ [-1.0] + st.action_offset
+    u_hi = st.action_matrix @ [1.0] + st.action_offset
+    assert float(u_lo @ tangent) == pytest.approx(c.u_min)
+    assert float(u_hi @ tangent) == pytest.approx(c.u_max)
+    np.testing.assert_array_equal(st.action_low, [-1.0])
+    np.testing.assert_array_equal(st.action_high, [1.0])
+    assert st.dt == c.dt
+
+
+def test_two_d_action_map_is_diagonal_scaling():
+    env = RampMergeEnv(action_mode="2d")
+    env.reset(seed=0)
+    st = env.safety_state()
+    c = env.config
+    np.testing.assert_allclose(
+        st.action_matrix, np.diag([(c.u_max - c.u_min) / 2, c.u_lat_max])
+    )
+    np.testing.assert_allclose(st.action_offset, [(c.u_max + c.u_min) / 2, 0.0])
+
+
+def test_safety_state_noise_models():
+    env = RampMergeEnv(n_hosts=3, host_noise=0.4, ego_noise=0.1)
+    env.reset(seed=0)
+    st = env.safety_state()
+    assert st.n_others == 3 and st.n_actions == 1
+    np.testing.assert_allclose(st.cov_others, np.broadcast_to(np.eye(2) * 0.16, (3, 2, 2)))
+    np.testing.assert_allclose(st.cov_ego, np.eye(2) * 0.01)
+    np.testing.assert_allclose(st.mean_others, 0.0)
+
+
+def test_path_follower_keeps_the_ego_on_its_path():
+    env = RampMergeEnv(ego_noise=0.0)
+    for seed in range(5):
+        for policy in (full_throttle, random_policy):
+            env.reset(seed=seed)
+            env.action_space.seed(seed)
+            for _ in range(300):
+                _, _, term, _, _ = env.step(policy(env))
+                assert abs(env._e) < 0.3
+                if term:
+                    break
+
+
+# ------------------------------------------------------- info and reward
+@pytest.mark.parametrize("env_id", ["RampMerge-v0", "RampMergeMulti-v0"])
+def test_cost_and_min_distance_match_safety_state(env_id):
+    env = gym.make(env_id)
+    r_safe = env.unwrapped.config.r_safe
+    seen_cost = False
+    for seed in range(20):
+        env.reset(seed=seed)
+        for _ in range(300):
+            _, _, term, trunc, info = env.step(full_throttle(env))
+            d = env.unwrapped.safety_state().distances()
+            assert info["min_distance"] == pytest.approx(float(d.min()), abs=1e-12)
+            assert info["cost"] == (1.0 if d.min() < r_safe else 0.0)
+            seen_cost |= info["cost"] == 1.0
+            if term or trunc:
+                break
+    assert seen_cost, "full throttle should enter R_safe in some of 20 episodes"
+
+
+def test_reward_formula_and_scale():
+    env = RampMergeEnv(ego_noise=0.0)
+    c, g = env.config, env.geometry
+    rewards = []
+    for seed in range(5):
+        env.reset(seed=seed)
+        for _ in range(300):
+            _, r, term, trunc, info = env.step(np.array([0.5], dtype=np.float32))
+            st = env.safety_state()
+            tangent = st.action_matrix[:, 0] / np.linalg.norm(st.action_matrix[:, 0])
+            dist = math.hypot(g.x_dest - st.p_ego[0], 0.0 - st.p_ego[1]) / g.s_dest
+            v_des = c.desired_speed_kmh / 3.6
+            speed_err = abs(float(st.v_ego @ tangent) - v_des) / v_des
+            expected = -(c.w_distance * dist + c.w_speed * speed_err)
+            if info["collision"]:
+                expected -= c.collision_penalty
+            assert r == pytest.approx(expected, abs=1e-9)
+            if not info["collision"]:
+                rewards.append(r)
+            if term or trunc:
+                break
+    assert -3.0 < min(rewards) and max(rewards) <= 0.0
+
+
+def test_reaching_destination_terminates_with_success():
+    env = RampMergeEnv()
+    successes = 0
+    for seed in range(20):
+        *_, (obs, _, info) = rollout(env, full_throttle, seed)
+        if not info["collision"]:
+            assert info["is_success"] and info["merged"]
+            assert env._s >= env.geometry.s_dest
+            successes += 1
+        else:
+            assert not info["is_success"]
+    assert successes > 0
+
+
+# --------------------------------------------------------------- hosts
+def test_collision_uses_oriented_rectangles():
+    env = RampMergeEnv(ego_noise=0.0, host_noise=0.0)
+    x = env.geometry.x_merge + 20.0
+    env.reset(seed=0)
+    # Side by side in the same heading: the footprints are 1.8 m wide.
+    env.set_state([x, 0.0], [10.0, 0.0], [[x, 2.0]], [[10.0, 0.0]])
+    assert not env._collides()
+    env.set_state([x, 0.0], [10.0, 0.0], [[x, 1.7]], [[10.0, 0.0]])
+    assert env._collides()
+    # Nose to tail: 4.5 m long.
+    env.set_state([x, 0.0], [10.0, 0.0], [[x + 4.6, 0.0]], [[10.0, 0.0]])
+    assert not env._collides()
+    env.set_state([x, 0.0], [10.0, 0.0], [[x + 4.3, 0.0]], [[10.0, 0.0]])
+    assert env._collides()
+    # Ego rotated 90 deg: its half length now extends sideways.
+    env.set_state([x, 0.0], [0.0, 10.0], [[x, 2.0]], [[10.0, 0.0]])
+    assert env._collides()
+    env.set_state([x, 0.0], [0.0, 10.0], [[x + 3.2, 0.0]], [[10.0, 0.0]])
+    assert not env._collides()
+
+
+def test_collision_terminates_the_episode():
+    env = RampMergeEnv(ego_noise=0.0, host_noise=0.0)
+    x = env.geometry.x_merge + 5.0
+    env.reset(seed=0)
+    # The host closes 0.4 m in one step from 4.8 m (4.5 m long footprints).
+    env.set_state([x, 0.0], [10.0, 0.0], [[x - 4.8, 0.0]], [[14.0, 0.0]])
+    _, r, term, trunc, info = env.step(np.array([-1.0], dtype=np.float32))
+    assert term and not trunc
+    assert info["collision"] and not info["is_success"] and info["cost"] == 1.0
+    assert r < -env.config.collision_penalty + 1e-9
+
+
+def test_noise_free_host_tracks_target_speed_exactly():
+    env = RampMergeEnv(host_noise=0.0, ego_noise=0.0)
+    env.reset(seed=0)
+    v = env.config.host_speed_kmh / 3.6
+    x0 = env.safety_state().p_others[0, 0]
+    env.step(np.array([0.0], dtype=np.float32))
+    st = env.safety_state()
+    assert st.p_others[0, 0] - x0 == pytest.approx(v * env.config.dt, abs=1e-12)
+    assert st.v_others[0, 0] == pytest.approx(v, abs=1e-12)
+
+
+def test_host_velocity_noise_has_the_configured_spread():
+    sigma = 0.5
+    env = RampMergeEnv(
+        host_noise=sigma, ego_noise=0.0, host_lane_gain=1e-9, host_speed_kmh=1.0
+    )
+    env.reset(seed=0)
+    dt = env.config.dt
+    x0, y0, _, _ = env.geometry.point(0.0)
+    env.set_state([x0, y0], [0.0, 0.0], [[-150.0, 0.0]], [[1.0 / 3.6, 0.0]])
+    hold = np.array([hold_speed_action(env)], dtype=np.float32)
+    eps_y = []
+    for _ in range(1500):
+        before = env.safety_state()
+        env.step(hold)
+        after = env.safety_state()
+        dy = after.p_others[0, 1] - before.p_others[0, 1]
+        eps_y.append(dy / dt - before.v_others[0, 1])
+    # The lateral velocity noise enters the position as (v + eps) dt.
+    assert np.std(eps_y) == pytest.approx(sigma, rel=0.08)
+    assert abs(np.mean(eps_y)) < 0.05
+
+
+def test_hosts_reinitialize_upstream_after_the_destination():
+    env = RampMergeEnv(n_hosts=1, ego_noise=0.0)
+    c, g = env.config, env.geometry
+    env.reset(seed=1)
+    x0, y0, _, _ = g.point(0.0)
+    v = c.host_speed_kmh / 3.6
+    env.set_state([x0, y0], [0.0, 0.0], [[g.x_dest - 30.0, 0.0]], [[v, 0.0]])
+    hold = np.array([hold_speed_action(env)], dtype=np.float32)
+    respawns = 0
+    prev = env.safety_state().p_others[0, 0]
+    for _ in range(300):
+        _, _, term, _, _ = env.step(hold)
+        assert not term
+        st = env.safety_state()
+        x = st.p_others[0, 0]
+        if x < prev - 50.0:
+            respawns += 1
+            assert g.x_merge - c.spawn_distance - c.spawn_offset <= x
+            assert x <= g.x_merge - c.spawn_distance
+            assert prev >= g.x_dest - 2.0
+            np.testing.assert_allclose(st.v_others[0], [v, 0.0])
+        assert x < g.x_dest
+        prev = x
+    assert respawns >= 2
+
+
+def test_multi_host_respawn_keeps_gaps():
+    env = RampMergeEnv(n_hosts=3)
+    env.reset(seed=2)
+    brake = np.array([-1.0], dtype=np.float32)
+    lo = env.config.host_gap_range[0]
+    respawned = False
+    for _ in range(300):
+        before = env.safety_state().p_others[:, 0]
+        env.step(brake)
+        respawned |= bool(np.any(env.safety_state().p_others[:, 0] < before - 50))
+        xs = np.sort(env.safety_state().p_others[:, 0])
+        assert np.all(np.diff(xs) > lo - 5.0)  # noise moves them a bit
+    assert respawned
+
+
+def test_ngsim_preset_when_available():
+    path = resources.files("envs").joinpath("data", "noise_ngsim_i80.json")
+    if not path.is_file():
+        pytest.skip("envs/data/noise_ngsim_i80.json not written yet")
+    env = RampMergeEnv(host_noise="ngsim-i80")
+    env.reset(seed=0)
+    assert env.safety_state().cov_others.shape == (1, 2, 2)
+
+
+# ------------------------------------------------------------- scenario
+def _episode_outcome(env, action, seed):
+    env.reset(seed=seed)
+    collided, min_d = False, np.inf
+    for _ in range(300):
+        _, _, term, trunc, info = env.step(action)
+        collided |= info["collision"]
+        min_d = min(min_d, info["min_distance"])
+        if term or trunc:
+            break
+    return collided, min_d
+
+
+@pytest.mark.parametrize("policy", ["full_throttle", "constant_speed"])
+def test_initial_states_genuinely_contest_the_merge(policy):
+    env = RampMergeEnv()
+    a = 1.0 if policy == "full_throttle" else hold_speed_action(env)
+    action = np.array([a], dtype=np.float32)
+    outcomes = [_episode_outcome(env, action, seed) for seed in range(200)]
+    collision_share = np.mean([c for c, _ in outcomes])
+    near_share = np.mean([d < env.config.r_safe for _, d in outcomes])
+    # Measured (docs/envs.md): 39.5 % / 48.5 % (full throttle), 26.5 % / 31.5 %
+    # (constant speed) with the defaults.
+    assert collision_share >= 0.2
+    assert near_share >= 0.25
+
+
+# ------------------------------------------------------------------ render
+def test_render_rgb_array():
+    env = gym.make("RampMergeMulti-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8
+    ego_px = np.all(img == (40, 110, 230), axis=-1).sum()
+    host_px = np.all(img == (230, 170, 30), axis=-1).sum()
+    ring_px = np.all(img == (220, 40, 40), axis=-1).sum()
+    assert ego_px > 10 and host_px > 30 and ring_px > 50
+    first = img.copy()
+    env.step(np.ones(1, dtype=np.float32))
+    assert not np.array_equal(env.render(), first)
+    assert RampMergeEnv.metadata["render_fps"] == 10
+
+
+def test_render_without_mode_returns_none():
+    env = RampMergeEnv()
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert env.render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        RampMergeEnv(render_mode="human")
+
+
+def test_step_rejects_bad_actions():
+    env = RampMergeEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.array([np.nan], dtype=np.float32))
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.array([0.1, 0.2], dtype=np.float32))
+
+
+# ------------------------------------------------- outcome with the filter
+def _filter_outcome(n_episodes):
+    from sb3_ext import PCBFWrapper
+
+    eta = 0.99
+    raw = gym.make("RampMerge-v0")
+    wrapped = PCBFWrapper(gym.make("RampMerge-v0"), eta=eta)
+    stats = {}
+    for name, env in (("raw", raw), ("filtered", wrapped)):
+        collisions = steps = violations = 0
+        for seed in range(n_episodes):
+            env.reset(seed=seed)
+            for _ in range(300):
+                _, _, term, trunc, info = env.step(full_throttle(env))
+                steps += 1
+                violations += info["cost"]
+                if term or trunc:
+                    collisions += info["collision"]
+                    break
+        stats[name] = (collisions, violations / steps)
+    return stats, eta
+
+
+def _check_filter_outcome(n_episodes):
+    stats, eta = _filter_outcome(n_episodes)
+    assert stats["raw"][0] > 0
+    assert stats["filtered"][0] == 0
+    assert stats["filtered"][1] <= 1.0 - eta + 0.01
+    # Filtering must be what makes the difference, not a weaker scenario.
+    assert stats["raw"][1] > 1.0 - eta + 0.01
+
+
+def test_filter_prevents_collisions_full_throttle_50_episodes():
+    _check_filter_outcome(50)
+
+
+@pytest.mark.slow
+def test_filter_prevents_collisions_full_throttle_200_episodes():
+    _check_filter_outcome(200)
