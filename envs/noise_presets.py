@@ -6,8 +6,13 @@
 - a ``NoiseModel`` is used as is;
 - ``None`` gives the env's default;
 - a ``float`` is an isotropic standard deviation [m/s];
-- ``"ngsim-i80"`` is the model fitted on the real NGSIM I-80 sample
-  (``envs/data/noise_ngsim_i80.json``, written by ``pcbf noise fit``).
+- ``"ngsim-i80"`` is the Gaussian fitted on the real NGSIM I-80 sample
+  (``envs/data/noise_ngsim_i80.json``, written by ``pcbf noise fit``);
+- ``"ngsim-i80-calibrated"`` is the same model with Sigma inflated so the chance
+  constraint's coverage reaches eta out of sample (real drivers are heavy-tailed).
+
+Presets are returned in the road frame the envs use: x along the road
+(longitudinal), y across it (lateral).
 """
 
 from __future__ import annotations
@@ -22,17 +27,29 @@ from pcbf_filter.noise import NoiseModel
 
 __all__ = ["PRESETS", "resolve_noise"]
 
-PRESETS: dict[str, str] = {"ngsim-i80": "noise_ngsim_i80.json"}
+PRESETS: dict[str, tuple[str, bool]] = {
+    "ngsim-i80": ("noise_ngsim_i80.json", False),
+    "ngsim-i80-calibrated": ("noise_ngsim_i80.json", True),
+}
 
 
 def _load_preset(name: str) -> NoiseModel:
-    path = resources.files("envs").joinpath("data", PRESETS[name])
-    data = json.loads(path.read_text())
-    return NoiseModel(
-        mean=np.asarray(data["mean"], dtype=float),
-        cov=np.asarray(data["cov"], dtype=float),
-        n_samples=int(data.get("n_samples", 0)),
-    )
+    filename, calibrated = PRESETS[name]
+    path = resources.files("envs").joinpath("data", filename)
+    with resources.as_file(path) as real_path:
+        model = NoiseModel.from_json(real_path, calibrated=calibrated)
+        axes = json.loads(real_path.read_text()).get("axes", [])
+    if axes and str(axes[0]).startswith("lateral"):
+        # The fit is stored (lateral, longitudinal); the envs use (x along the
+        # road, y across it).
+        swap = np.array([1, 0])
+        model = NoiseModel(
+            mean=model.mean[swap],
+            cov=model.cov[np.ix_(swap, swap)],
+            n_samples=model.n_samples,
+            inflation=model.inflation,
+        )
+    return model
 
 
 def resolve_noise(spec: Any, default: NoiseModel) -> NoiseModel:
@@ -58,7 +75,9 @@ def resolve_noise(spec: Any, default: NoiseModel) -> NoiseModel:
         return spec
     if isinstance(spec, str):
         if spec not in PRESETS:
-            raise ValueError(f"host_noise: unknown preset {spec!r}; known: {sorted(PRESETS)}")
+            raise ValueError(
+                f"host_noise: unknown preset {spec!r}; known: {sorted(PRESETS)}"
+            )
         return _load_preset(spec)
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
         return NoiseModel.isotropic(float(spec))

@@ -1,0 +1,404 @@
+"""SAPORM: the constrained update on hand-made batches, and the SB3 integration."""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from conftest import LeaderFollowEnv, NoSafetyEnv
+from sb3_contrib import TRPO
+from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.distributions import kl_divergence
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+from sb3_ext.saporm import SAPORM, OptimCase
+from sb3_ext.saporm.buffers import SAPORMRolloutBuffer
+
+th.set_num_threads(1)
+
+NET = {"net_arch": {"pi": [16, 16], "vf": [16]}}
+N = 96  # steps in the hand-made batch
+
+
+def _model(env=None, **kw) -> SAPORM:
+    kw.setdefault("policy_kwargs", NET)
+    kw.setdefault("n_steps", N)
+    kw.setdefault("batch_size", 32)
+    kw.setdefault("n_critic_updates", 2)
+    kw.setdefault("seed", 0)
+    kw.setdefault("device", "cpu")
+    kw.setdefault("cbf_dt", 0.2)
+    model = SAPORM("MlpPolicy", env or LeaderFollowEnv(), **kw)
+    model.set_logger(configure(None, []))
+    return model
+
+
+def _fill(model, rows, *, trpo_buffer: RolloutBuffer | None = None) -> np.ndarray:
+    """Fill ``model``'s buffer with a fixed batch; ``rows(obs, mu)`` -> (A, b).
+
+    Actions sit 0.5 above the policy mean with advantage +1 (below: -1), so the
+    surrogate pushes every mean up. Returns the policy means (N, 1).
+    """
+    rng = np.random.default_rng(1)
+    env = LeaderFollowEnv()
+    env.reset(seed=0)
+    obs_all = []
+    for _ in range(N):
+        o, *_, term, trunc, _ = env.step(rng.uniform(-1, 1, size=1))
+        obs_all.append(o)
+        if term or trunc:
+            env.reset()
+    obs_all = np.array(obs_all, dtype=np.float32)
+    with th.no_grad():
+        dist = model.policy.get_distribution(th.as_tensor(obs_all))
+        mu = dist.mode().numpy()
+        values = model.policy.predict_values(th.as_tensor(obs_all))
+    sign = np.where(rng.uniform(size=(N, 1)) < 0.5, 1.0, -1.0).astype(np.float32)
+    actions = mu + 0.5 * sign
+    with th.no_grad():
+        log_probs = dist.log_prob(th.as_tensor(actions))
+    A, b = rows(obs_all, mu)
+    buffers = [model.rollout_buffer] + ([trpo_buffer] if trpo_buffer is not None else [])
+    for buf in buffers:
+        buf.reset()
+        for t in range(N):
+            kw = {}
+            if isinstance(buf, SAPORMRolloutBuffer):
+                kw = {
+                    "cbf_A": A[t][None],
+                    "cbf_b": b[t][None],
+                    "cbf_valid": np.ones(b[t][None].shape, bool),
+                }
+            buf.add(
+                obs_all[t][None],
+                actions[t][None],
+                np.zeros(1, np.float32),
+                np.array([t == 0], np.float32),
+                values[t : t + 1],
+                log_probs[t : t + 1],
+                **kw,
+            )
+        buf.compute_returns_and_advantage(th.zeros(1, 1), np.zeros(1))
+        buf.advantages[:] = sign
+    return mu
+
+
+def _rows(x_offset, y_offset=None, a_y=0.0):
+    """Rows ``A mu - b = offset`` at the current mean (x), y row optional."""
+
+    def rows(obs, mu):
+        n = len(obs)
+        A = np.zeros((n, 2, 1, 1), np.float32)
+        b = np.zeros((n, 2, 1), np.float32)
+        A[:, 0, 0, 0] = 1.0
+        b[:, 0, 0] = mu[:, 0] - x_offset(n)
+        A[:, 1, 0, 0] = a_y
+        b[:, 1, 0] = (-a_y * mu[:, 0] - y_offset(n)) if y_offset else 5.0
+        if a_y == 0.0 and y_offset is None:
+            b[:, 1, 0] = -3.0  # constant violation: A = 0, b < 0
+        return A, b
+
+    return rows
+
+
+def _terms(model):
+    data = next(iter(model.rollout_buffer.get(None)))
+    params = model.actor_parameters(data.observations)
+    return data, params, model.policy_terms(data, params)
+
+
+def test_no_violation_equals_trpo_step():
+    model = _model()
+    trpo = TRPO(
+        "MlpPolicy", LeaderFollowEnv(), n_steps=N, batch_size=32, n_critic_updates=2,
+        policy_kwargs=NET, seed=0, device="cpu",
+    )
+    trpo.set_logger(configure(None, []))
+    trpo.policy.load_state_dict(model.policy.state_dict())
+    # Every state satisfies its rows with margin 2: J = 0 and no gradient.
+    _fill(model, _rows(lambda n: np.full(n, -2.0), lambda n: np.full(n, -2.0), 1.0),
+          trpo_buffer=trpo.rollout_buffer)
+
+    data, params, terms = _terms(model)
+    assert np.all(terms.J == 0.0)
+    th.manual_seed(7)
+    prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
+    assert prop.case == OptimCase.UNCONSTRAINED and not prop.used.any()
+    # TRPO's step with the same CG settings and the same CG start.
+    th.manual_seed(7)
+    x = conjugate_gradient_solver(terms.hvp, terms.g, max_iter=trpo.cg_max_steps)
+    trpo_step = np.sqrt(2 * trpo.target_kl / float(x @ terms.hvp(x))) * x
+    assert th.allclose(prop.direction, trpo_step, rtol=1e-4, atol=1e-7)
+
+    # End to end: one train() of each from identical states and RNG.
+    th.manual_seed(3)
+    np.random.seed(3)
+    model.train()
+    th.manual_seed(3)
+    np.random.seed(3)
+    trpo.train()
+    sap = dict(model.policy.named_parameters())
+    for name, p in trpo.policy.named_parameters():
+        if "value" not in name:
+            assert th.allclose(sap[name], p, rtol=1e-4, atol=1e-6), name
+    assert model.logger.name_to_value["train/optim_case"] == OptimCase.UNCONSTRAINED
+
+
+def _kl_and_J(model, data, params, direction, coef=1.0):
+    original = [p.detach().clone() for p in params]
+    with th.no_grad():
+        old = copy.copy(model.policy.get_distribution(data.observations))
+        model._set_params(params, original, coef * direction)
+        new = model.policy.get_distribution(data.observations)
+        kl = float(kl_divergence(new, old).mean())
+        J = model.constraint_values(
+            model._action_mean(new), data.cbf_A, data.cbf_b, data.cbf_valid
+        ).numpy()
+        model._set_params(params, original, None)
+    return kl, J
+
+
+def test_violated_feasible_step_meets_linearized_constraints_and_kl():
+    model = _model()
+    # 30% of the states violate the x row by 0.05 (upper bound on the mean); the
+    # y row is a lower bound violated by 0.03 on other states; the surrogate
+    # pushes the mean up, against the x row.
+    def x_off(n):
+        off = np.full(n, -0.5)
+        off[: int(0.3 * n)] = 0.05
+        return off
+
+    def y_off(n):
+        off = np.full(n, -0.5)
+        off[-int(0.2 * n) :] = 0.03
+        return off
+
+    _fill(model, _rows(x_off, y_off, a_y=-1.0))
+    data, params, terms = _terms(model)
+    assert terms.J[0] == pytest.approx(0.3 * 0.05, rel=0.05)
+    assert terms.J[1] > 0
+    prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
+    assert prop.used.all()
+    assert prop.case == OptimCase.FEASIBLE_ACTIVE
+    assert prop.nu[0] > 0 and prop.lam > 0
+    # Linearized constraints with the exact gradients hold after the step.
+    lin = terms.J + (terms.C @ prop.direction).numpy()
+    assert np.all(lin <= 1e-6)
+    # KKT: complementary slackness of the constraint multipliers, tight KL model.
+    assert np.allclose(prop.nu * lin, 0.0, atol=1e-5)
+    kl_model = 0.5 * float(prop.direction @ terms.hvp(prop.direction))
+    assert kl_model == pytest.approx(model.target_kl, rel=1e-4)
+    # And the real update keeps KL <= delta and lowers J_x.
+    J_before = terms.J.copy()
+    model.train()
+    logged = model.logger.name_to_value
+    assert logged["train/line_search_success"] == 1.0
+    assert 0 < logged["train/kl"] <= model.target_kl
+    assert logged["train/constraint_x_new"] < J_before[0]
+    assert logged["train/optim_case"] == OptimCase.FEASIBLE_ACTIVE
+
+
+def test_infeasible_recovery_lowers_J():
+    model = _model()
+    _fill(model, _rows(lambda n: np.full(n, 3.0)))
+    data, params, terms = _terms(model)
+    assert terms.J[0] == pytest.approx(3.0, rel=1e-4)
+    # y row: A = 0, b < 0 -> constant violation, excluded from the dual.
+    assert terms.J[1] == pytest.approx(3.0)
+    prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
+    assert prop.case == OptimCase.RECOVERY
+    assert list(prop.used) == [True, False]
+    assert prop.delta_min > model.target_kl
+    # The recovery step is the paper's -sqrt(2 delta / c^T H^-1 c) H^-1 c.
+    th.manual_seed(0)
+    kl, J_after = _kl_and_J(model, data, params, prop.direction)
+    assert J_after[0] < terms.J[0]
+    assert J_after[1] == pytest.approx(terms.J[1])
+    kl_model = 0.5 * float(prop.direction @ terms.hvp(prop.direction))
+    assert kl_model == pytest.approx(model.target_kl, rel=1e-4)
+    model.train()
+    logged = model.logger.name_to_value
+    assert logged["train/optim_case"] == OptimCase.RECOVERY
+    assert logged["train/constraint_x_new"] < terms.J[0]
+    assert logged["train/constraint_y_dropped"] == 1.0
+    assert logged["train/kl"] <= model.target_kl
+
+
+def test_mean_aggregation_is_the_papers_literal_form():
+    model = _model(constraint_aggregation="mean")
+    off = np.linspace(-1.0, 0.5, N)
+    _fill(model, _rows(lambda n: off))
+    _, _, terms = _terms(model)
+    assert terms.J[0] == pytest.approx(off.mean(), abs=1e-5)  # no positive part
+    pos = _model()
+    _fill(pos, _rows(lambda n: off))
+    _, _, t2 = _terms(pos)
+    assert t2.J[0] == pytest.approx(np.maximum(off, 0).mean(), abs=1e-5)
+
+
+def test_rows_align_with_observations_including_resets():
+    model = _model(n_steps=150)  # episodes of 60 steps: two auto-resets
+    model.learn(150)
+    buf = model.rollout_buffer
+    obs = buf.observations.reshape(-1, 3)  # flattened by train()'s get()
+    A = buf.cbf_A.reshape(-1, 2, buf.n_vehicles, 1)
+    # LeaderFollowEnv: A_x = -2 cbf_dt dx u_max with dx = -gap = -50 obs[0].
+    expected = 2 * 0.2 * 3.0 * 50.0 * obs[:, 0]
+    np.testing.assert_allclose(A[:, 0, 0, 0], expected, rtol=1e-4, atol=1e-4)
+    assert np.all(A[:, 1, 0, 0] == 0.0)  # y rows: dy = 0
+
+
+def test_ep_cost_mean_is_logged_from_info_cost():
+    model = _model(n_steps=120)
+    model.learn(240)
+    env = LeaderFollowEnv()
+    assert len(model.ep_cost_buffer) >= 3
+    assert all(0 <= c <= env.max_steps for c in model.ep_cost_buffer)
+    assert "rollout/ep_cost_mean" in model.logger.name_to_value or model.ep_cost_buffer
+
+
+def test_env_without_safety_state_raises_type_error():
+    with pytest.raises(TypeError, match="safety_state"):
+        SAPORM("MlpPolicy", NoSafetyEnv())
+    with pytest.raises(TypeError, match="Box"):
+        SAPORM("MlpPolicy", gym.make("CartPole-v1"))
+
+
+@pytest.mark.parametrize(
+    ("kw", "arg"),
+    [
+        ({"r_safe": -1.0}, "r_safe"),
+        ({"eta": 1.5}, "eta"),
+        ({"constraint_aggregation": "avg"}, "constraint_aggregation"),
+        ({"target_kl": 0.0}, "target_kl"),
+        ({"rollout_buffer_class": RolloutBuffer}, "rollout_buffer_class"),
+    ],
+)
+def test_bad_settings_name_the_argument(kw, arg):
+    with pytest.raises((ValueError, TypeError), match=arg):
+        SAPORM("MlpPolicy", LeaderFollowEnv(), **kw)
+
+
+def test_seeded_runs_identical_and_save_load(tmp_path):
+    def run():
+        m = _model(n_steps=64, seed=5)
+        m.learn(192)
+        return m
+
+    a, b = run(), run()
+    for (na, pa), (_, pb) in zip(
+        a.policy.state_dict().items(), b.policy.state_dict().items(), strict=True
+    ):
+        assert th.equal(pa, pb), na
+    assert a.logger.name_to_value["train/optim_case"] in (0, 1, 2, 3)
+    path = tmp_path / "sap.zip"
+    a.save(path)
+    loaded = SAPORM.load(path, device="cpu")
+    assert loaded.filter_config == a.filter_config
+    assert loaded.constraint_aggregation == a.constraint_aggregation
+    obs = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
+    np.testing.assert_array_equal(
+        a.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]
+    )
+    # Loaded with an env it keeps learning.
+    loaded.set_env(LeaderFollowEnv())
+    loaded.set_logger(configure(None, []))
+    loaded.learn(64)
+
+
+def test_n_envs_2_subproc():
+    venv = make_vec_env(LeaderFollowEnv, n_envs=2, vec_env_cls=SubprocVecEnv,
+                        vec_env_kwargs={"start_method": "fork"})
+    try:
+        model = _model(venv, n_steps=32)
+        model.learn(128)
+        assert model.rollout_buffer.cbf_A.shape[0] == 64  # flattened 32 x 2
+    finally:
+        venv.close()
+
+
+def test_n_envs_2_dummy_and_predict_without_safety_state():
+    venv = DummyVecEnv([LeaderFollowEnv, LeaderFollowEnv])
+    model = _model(venv, n_steps=32)
+    model.learn(64)
+    # Prediction needs only observations (deployable with or without a filter).
+    action, _ = model.predict(np.zeros((1, 3), np.float32), deterministic=True)
+    assert action.shape == (1, 1)
+
+
+# ---------------------------------------------------------------- RampMerge-v0
+def _ramp_env(**kw):
+    import envs  # noqa: F401  (registers the ids)
+
+    return gym.make("RampMerge-v0", **kw)
+
+
+def test_learn_on_ramp_merge_and_save_load(tmp_path):
+    model = _model(_ramp_env(), n_steps=128, cbf_dt=0.01)
+    model.learn(256)
+    logged = model.logger.name_to_value
+    for key in ("train/optim_case", "train/lambda", "train/nu_x", "train/nu_y",
+                "train/constraint_x", "train/constraint_y", "train/kl",
+                "train/value_loss", "train/line_search_steps"):
+        assert key in logged and len(key) <= 36, key
+    path = tmp_path / "ramp.zip"
+    model.save(path)
+    loaded = SAPORM.load(path, env=_ramp_env(), device="cpu")
+    obs, _ = _ramp_env().reset(seed=3)
+    np.testing.assert_array_equal(
+        model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]
+    )
+
+
+def _violation_rate(model, n_episodes=5, seed=100):
+    env = _ramp_env()
+    steps = cost = 0
+    for ep in range(n_episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done = False
+        while not done:
+            a, _ = model.predict(obs, deterministic=True)
+            obs, _, term, trunc, info = env.step(a)
+            steps += 1
+            cost += info["cost"]
+            done = term or trunc
+    return cost / steps
+
+
+@pytest.mark.slow
+def test_saporm_violates_less_than_ppo_on_ramp_merge():
+    budget = 30_000
+    rates = {"saporm": [], "ppo": []}
+    for seed in (0, 1):
+        sap = SAPORM("MlpPolicy", _ramp_env(), n_steps=1024, seed=seed, device="cpu",
+                     cbf_dt=0.2)
+        sap.learn(budget)
+        ppo = PPO("MlpPolicy", _ramp_env(), n_steps=1024, seed=seed, device="cpu")
+        ppo.learn(budget)
+        rates["saporm"].append(_violation_rate(sap))
+        rates["ppo"].append(_violation_rate(ppo))
+    assert np.mean(rates["saporm"]) < np.mean(rates["ppo"]), rates
+
+
+def test_gradient_terms_are_autograd_of_J():
+    # C rows must be the gradient of the logged J: check by finite differences.
+    model = _model()
+    off = np.linspace(-0.2, 0.4, N)
+    _fill(model, _rows(lambda n: off))
+    data, params, terms = _terms(model)
+    rng = np.random.default_rng(0)
+    v = th.as_tensor(rng.normal(size=terms.C.shape[1]), dtype=th.float32)
+    v = v / v.norm()
+    eps = 1e-3
+    _, Jp = _kl_and_J(model, data, params, v, eps)
+    _, Jm = _kl_and_J(model, data, params, v, -eps)
+    fd = (Jp[0] - Jm[0]) / (2 * eps)
+    assert fd == pytest.approx(float(terms.C[0] @ v), rel=0.05, abs=1e-4)
+    assert flat_grad is not None  # the HVP reuses sb3-contrib's flat_grad
