@@ -39,7 +39,7 @@ class Canvas:
         self.y_max = 15.0
         self.scale = width / (self.x_max - self.x_min)  # [px/m]
         self.width = width
-        self.height = max(16, int(math.ceil((self.y_max - self.y_min) * self.scale)))
+        self.height = max(16, math.ceil((self.y_max - self.y_min) * self.scale))
         img = np.empty((self.height, self.width, 3), dtype=np.uint8)
         img[:] = _GRASS
         half = 0.5 * lane_width
@@ -63,7 +63,9 @@ class Canvas:
     def _row(self, y: float) -> int:
         return int(np.clip(round((self.y_max - y) * self.scale), 0, self.height - 1))
 
-    def _box(self, x: float, y: float, r: float) -> tuple[slice, slice, np.ndarray, np.ndarray]:
+    def _box(
+        self, x: float, y: float, r: float
+    ) -> tuple[slice, slice, np.ndarray, np.ndarray]:
         c0, c1 = self._col(x - r), self._col(x + r) + 1
         r0, r1 = self._row(y + r), self._row(y - r) + 1
         wx = self.x_min + (np.arange(c0, c1) + 0.5) / self.scale

@@ -37,6 +37,7 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.action import ActionType
+from highway_env.envs.common.graphics import EnvViewer
 from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.merge_env import MergeGenericEnv
 from highway_env.road.lane import StraightLane
@@ -665,6 +666,15 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         }
 
     # ------------------------------------------------------------- views
+    def render(self) -> np.ndarray | None:
+        """An ``rgb_array`` frame (H, W, 3) drawn offscreen by highway-env."""
+        if self.render_mode is not None and self.viewer is None:
+            self.viewer = EnvViewer(self)
+            # highway-env skips all drawing under SDL_VIDEODRIVER=dummy (headless
+            # CI); offscreen surfaces need no display, so draw anyway.
+            self.viewer.enabled = True
+        return super().render()
+
     def _observation(self) -> np.ndarray:
         c = self.cfg
         ego = self.vehicle

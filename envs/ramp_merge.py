@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -30,7 +30,7 @@ from pcbf_filter.state import SafetyState
 from ._geometry import RampGeometry
 from .noise_presets import resolve_noise
 
-__all__ = ["RampMergeConfig", "RampMergeEnv"]
+__all__ = ["RampMergeConfig", "RampMergeEnv", "conflict_shares", "hold_speed_action"]
 
 ActionMode = Literal["longitudinal", "2d"]
 
@@ -51,7 +51,9 @@ def _positive(name: str, value: Any, allow_zero: bool = False) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected a number, got {type(value).__name__}") from None
+        raise TypeError(
+            f"{name}: expected a number, got {type(value).__name__}"
+        ) from None
     if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise InvalidArgumentError(name, f"must be finite and {bound}, got {value!r}")
@@ -223,25 +225,36 @@ class RampMergeConfig:
         except (TypeError, ValueError):
             raise TypeError(f"u_min: expected a number, got {self.u_min!r}") from None
         if not math.isfinite(u_min) or u_min >= 0:
-            raise InvalidArgumentError("u_min", f"must be finite and < 0, got {self.u_min!r}")
+            raise InvalidArgumentError(
+                "u_min", f"must be finite and < 0, got {self.u_min!r}"
+            )
         put("u_min", u_min)
         if self.ramp_angle_deg >= 80.0:
             raise InvalidArgumentError(
                 "ramp_angle_deg", f"must be < 80 deg, got {self.ramp_angle_deg}"
             )
-        if isinstance(self.n_hosts, bool) or not isinstance(self.n_hosts, (int, np.integer)):
-            raise TypeError(f"n_hosts: expected an int, got {type(self.n_hosts).__name__}")
+        if isinstance(self.n_hosts, bool) or not isinstance(
+            self.n_hosts, (int, np.integer)
+        ):
+            raise TypeError(
+                f"n_hosts: expected an int, got {type(self.n_hosts).__name__}"
+            )
         if not 1 <= int(self.n_hosts) <= 16:
-            raise InvalidArgumentError("n_hosts", f"must be in [1, 16], got {self.n_hosts}")
+            raise InvalidArgumentError(
+                "n_hosts", f"must be in [1, 16], got {self.n_hosts}"
+            )
         put("n_hosts", int(self.n_hosts))
         if self.action_mode not in ("longitudinal", "2d"):
             raise InvalidArgumentError(
-                "action_mode", f"must be 'longitudinal' or '2d', got {self.action_mode!r}"
+                "action_mode",
+                f"must be 'longitudinal' or '2d', got {self.action_mode!r}",
             )
         put("ego_speed_range", _range("ego_speed_range", self.ego_speed_range, 0.1))
         put("ego_start_range", _range("ego_start_range", self.ego_start_range))
         put("host_gap_range", _range("host_gap_range", self.host_gap_range))
-        if self.ego_start_range[1] >= self.ramp_entry_length + self.ramp_radius * math.radians(
+        if self.ego_start_range[
+            1
+        ] >= self.ramp_entry_length + self.ramp_radius * math.radians(
             self.ramp_angle_deg
         ):
             raise InvalidArgumentError(
@@ -256,7 +269,9 @@ class RampMergeConfig:
             resolve_noise(self.host_noise, NoiseModel.isotropic(DEFAULT_HOST_SIGMA)),
         )
         if isinstance(self.ego_noise, str):
-            raise TypeError("ego_noise: expected a NoiseModel, a sigma or None, got a str")
+            raise TypeError(
+                "ego_noise: expected a NoiseModel, a sigma or None, got a str"
+            )
         put(
             "ego_noise_model",
             resolve_noise(self.ego_noise, NoiseModel.isotropic(DEFAULT_EGO_SIGMA)),
@@ -320,7 +335,10 @@ class RampMergeEnv(gym.Env):
     truncation is left to the ``TimeLimit`` of ``gym.make`` (300 steps).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array"],
+        "render_fps": 10,
+    }
 
     def __init__(
         self,
@@ -384,7 +402,15 @@ class RampMergeEnv(gym.Env):
         s_lo, s_hi = -200.0, g.s_dest + 200.0
         v_max = 60.0
         p_max = 400.0
-        ego_lo = [s_lo, -50.0, -v_max, -v_max, g.s_merge - s_hi, g.s_dest - s_hi, -math.pi]
+        ego_lo = [
+            s_lo,
+            -50.0,
+            -v_max,
+            -v_max,
+            g.s_merge - s_hi,
+            g.s_dest - s_hi,
+            -math.pi,
+        ]
         ego_hi = [s_hi, 50.0, v_max, v_max, g.s_merge - s_lo, g.s_dest - s_lo, math.pi]
         host_lo = [-p_max, -p_max, -2 * v_max, -2 * v_max, 0.0]
         host_hi = [p_max, p_max, 2 * v_max, 2 * v_max, math.sqrt(2.0) * p_max]
@@ -532,7 +558,9 @@ class RampMergeEnv(gym.Env):
         ):
             arr = np.asarray(value, dtype=np.float64)
             if arr.shape != shape:
-                raise InvalidArgumentError(name, f"expected shape {shape}, got {arr.shape}")
+                raise InvalidArgumentError(
+                    name, f"expected shape {shape}, got {arr.shape}"
+                )
             if not np.all(np.isfinite(arr)):
                 raise InvalidArgumentError(name, "must be finite")
             arrays[name] = arr
@@ -550,7 +578,11 @@ class RampMergeEnv(gym.Env):
     def _respawn(self, j: int) -> None:
         """Put host ``j`` back upstream with a random offset, behind the others."""
         c, g = self.config, self.geometry
-        x = g.x_merge - c.spawn_distance - float(self.np_random.uniform(0.0, c.spawn_offset))
+        x = (
+            g.x_merge
+            - c.spawn_distance
+            - float(self.np_random.uniform(0.0, c.spawn_offset))
+        )
         others = [self._hx[i] for i in range(self._k) if i != j]
         if others:
             x = min(x, min(others) - float(self.np_random.uniform(*c.host_gap_range)))
@@ -559,7 +591,10 @@ class RampMergeEnv(gym.Env):
         self._hint[j] = 0.0
 
     def ego_acceleration(self, action: Any) -> tuple[float, float]:
-        """Acceleration ``u = M a + u0`` [m/s^2] the next step applies for ``action``."""
+        """Acceleration ``u = M a + u0`` [m/s^2] the next step applies to ``action``.
+
+        ``action`` must already lie in the action Box.
+        """
         if self._two_d:
             return (
                 self._mid + self._half * float(action[0]),
@@ -733,7 +768,9 @@ class RampMergeEnv(gym.Env):
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            gym.logger.warn(
+                "render() called without render_mode; pass render_mode='rgb_array'"
+            )
             return None
         from ._render import Canvas
 
@@ -753,3 +790,65 @@ class RampMergeEnv(gym.Env):
             c.vehicle_width,
             c.r_safe,
         )
+
+
+def hold_speed_action(config: RampMergeConfig) -> float:
+    """Longitudinal action with zero tangential acceleration ("constant speed")."""
+    return -(config.u_max + config.u_min) / (config.u_max - config.u_min)
+
+
+def conflict_shares(
+    env: gym.Env[Any, Any], policy: str = "full_throttle", n_seeds: int = 200
+) -> dict[str, float]:
+    """How often a fixed policy collides / enters R_safe, over seeds ``0..n_seeds-1``.
+
+    Parameters
+    ----------
+    env : gym.Env
+        A RampMerge env, possibly wrapped (e.g. by the PCBF filter); episodes end
+        on termination or truncation, or after 300 steps.
+    policy : {"full_throttle", "constant_speed"}
+        Action ``+1``, or :func:`hold_speed_action` (lateral component 0 in 2d).
+    n_seeds : int
+
+    Returns
+    -------
+    dict
+        ``collision_share`` and ``near_share`` (episodes with a collision / with
+        a centre distance below r_safe), ``violation_step_rate`` (share of steps
+        with ``info["cost"] == 1``), ``success_share``, ``episodes``, ``steps``.
+    """
+    base = env.unwrapped
+    if not isinstance(base, RampMergeEnv):
+        raise TypeError(f"env: expected a RampMerge env, got {type(base).__name__}")
+    if policy not in ("full_throttle", "constant_speed"):
+        raise InvalidArgumentError("policy", f"unknown policy {policy!r}")
+    if int(n_seeds) < 1:
+        raise InvalidArgumentError("n_seeds", f"must be >= 1, got {n_seeds}")
+    action = np.zeros(base.action_space.shape, dtype=np.float32)
+    action[0] = 1.0 if policy == "full_throttle" else hold_speed_action(base.config)
+    r_safe = base.config.r_safe
+    collisions = near = successes = steps = violations = 0
+    for seed in range(int(n_seeds)):
+        _, info = env.reset(seed=seed)
+        min_d, collided = info["min_distance"], False
+        for _ in range(300):
+            _, _, term, trunc, info = env.step(action)
+            steps += 1
+            violations += info["cost"]
+            min_d = min(min_d, info["min_distance"])
+            collided |= info["collision"]
+            if term or trunc:
+                break
+        collisions += collided
+        near += min_d < r_safe
+        successes += info["is_success"]
+    n = int(n_seeds)
+    return {
+        "collision_share": collisions / n,
+        "near_share": near / n,
+        "violation_step_rate": violations / steps,
+        "success_share": successes / n,
+        "episodes": n,
+        "steps": steps,
+    }

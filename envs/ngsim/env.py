@@ -91,12 +91,19 @@ class NGSIMMergeConfig:
         ``0.0`` makes the ego deterministic.
     w_position, w_velocity : float, default 1.0, 0.1
         Reward ``-(w_position |p - p_data| + w_velocity |v - v_data|)``.
-    collision_penalty : float, default 10.0
-        Subtracted once on a collision.
+    collision_penalty : float, default 100.0
+        Subtracted once on a collision; it must outweigh the tracking error a
+        rollout would still accumulate, or crashing early would pay off.
     r_safe : float, default 8.0, [m]
         Safety radius of ``info["cost"]``.
     collision_distance : float, default 4.5, [m]
         Centre distance below which ego and host collide (terminates).
+    heading_alignment : float, default 0.0, [1/s]
+        Gain ``g`` of an optional lateral term ``-g (v . n) n`` in ``u0`` (``n``
+        the normal of the dataset heading) that turns the ego velocity onto the
+        dataset heading. ``0`` is the paper's model (the action only accelerates
+        along the heading, so the velocity direction is kept); ``1 / dt = 10``
+        aligns it within one step, letting long rollouts follow the lane change.
     """
 
     data_dir: str | None = None
@@ -108,9 +115,10 @@ class NGSIMMergeConfig:
     ego_noise: Any = None
     w_position: float = 1.0
     w_velocity: float = 0.1
-    collision_penalty: float = 10.0
+    collision_penalty: float = 100.0
     r_safe: float = 8.0
     collision_distance: float = 4.5
+    heading_alignment: float = 0.0
     host_noise_model: NoiseModel = field(init=False, repr=False)
     ego_noise_model: NoiseModel = field(init=False, repr=False)
 
@@ -140,7 +148,8 @@ class NGSIMMergeConfig:
             raise InvalidArgumentError("u_min", f"must be < u_max ({u_max}), got {u_min}")
         put("u_min", u_min)
         put("u_max", u_max)
-        for name in ("w_position", "w_velocity", "collision_penalty", "r_safe"):
+        for name in ("w_position", "w_velocity", "collision_penalty", "r_safe",
+                     "heading_alignment"):
             put(name, _number(name, getattr(self, name), nonneg=True))
         put("collision_distance", _number("collision_distance", self.collision_distance, positive=True))
         put("host_noise_model", resolve_noise(self.host_noise, NoiseModel.isotropic(DEFAULT_HOST_SIGMA)))
@@ -405,10 +414,16 @@ class NGSIMMergeEnv(gym.Env):
         M : ndarray, shape (2, 1), [m/s^2 per action unit]
             ``heading * (u_max - u_min) / 2``.
         u0 : ndarray, shape (2,), [m/s^2]
-            ``heading * (u_max + u_min) / 2``.
+            ``heading * (u_max + u_min) / 2`` (plus ``-g (v . n) n`` if
+        ``heading_alignment = g > 0``).
         """
         t = self._heading()
-        return (t * self._half)[:, None], t * self._mid
+        u0 = t * self._mid
+        g = self.config.heading_alignment
+        if g > 0.0:
+            n = np.array([-t[1], t[0]])
+            u0 = u0 - g * float(self._v @ n) * n
+        return (t * self._half)[:, None], u0
 
     def safety_state(self) -> SafetyState:
         """The current state for the probabilistic CBF filter."""

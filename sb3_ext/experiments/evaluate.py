@@ -13,8 +13,8 @@ import numpy as np
 from .config import EvalConfig, FilterSettings
 
 __all__ = [
-    "METRIC_DESCRIPTIONS",
     "METRICS",
+    "METRIC_DESCRIPTIONS",
     "EvalResult",
     "evaluate_policy",
     "metrics_from_episodes",

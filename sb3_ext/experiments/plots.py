@@ -291,7 +291,11 @@ def plot_learning_curves(
     ax_c.set_ylabel("episode cost (steps inside R_safe)")
     for ax in (ax_r, ax_c):
         ax.set_xlabel("training steps")
-        ax.legend(fontsize=7, loc="best")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="best")
+        else:
+            ax.text(0.5, 0.5, "no finished training episode", ha="center",
+                    transform=ax.transAxes)
     fig.tight_layout()
     out = Path(path)
     fig.savefig(out, dpi=110)

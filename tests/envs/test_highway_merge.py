@@ -98,7 +98,7 @@ def test_gymnasium_and_sb3_check_env() -> None:
     env = gym.make("HighwayRampMerge-v0", render_mode="rgb_array")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(env.unwrapped, skip_render_check=True)
+        check_env(env.unwrapped)
         sb3_check_env(HighwayRampMergeEnv(), warn=True)
     env.close()
 

@@ -66,12 +66,12 @@ def test_registered_time_limit_truncates_at_300(env_id):
     # Zero acceleration: the ego creeps 15 m up the ramp and never terminates.
     action = np.zeros(env.action_space.shape, dtype=np.float32)
     action[0] = hold_speed_action(env.unwrapped)
-    for t in range(1, 301):
+    steps, trunc = 0, False
+    while not trunc and steps < 400:
         _, _, term, trunc, _ = env.step(action)
+        steps += 1
         assert not term
-        if trunc:
-            break
-    assert t == 300 and trunc
+    assert steps == 300 and trunc
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -199,7 +199,10 @@ def test_action_map_is_exactly_the_applied_acceleration(action_mode, n_hosts):
             assert np.allclose(u, u32, atol=1e-5)
             s = env._s
             checked_segments.add(
-                "entry" if s < env.geometry.s_arc else "arc" if s < env.geometry.s_merge
+                "entry"
+                if s < env.geometry.s_arc
+                else "arc"
+                if s < env.geometry.s_merge
                 else "lane"
             )
             if term or trunc:
@@ -246,7 +249,9 @@ def test_safety_state_noise_models():
     env.reset(seed=0)
     st = env.safety_state()
     assert st.n_others == 3 and st.n_actions == 1
-    np.testing.assert_allclose(st.cov_others, np.broadcast_to(np.eye(2) * 0.16, (3, 2, 2)))
+    np.testing.assert_allclose(
+        st.cov_others, np.broadcast_to(np.eye(2) * 0.16, (3, 2, 2))
+    )
     np.testing.assert_allclose(st.cov_ego, np.eye(2) * 0.01)
     np.testing.assert_allclose(st.mean_others, 0.0)
 
@@ -311,7 +316,7 @@ def test_reaching_destination_terminates_with_success():
     env = RampMergeEnv()
     successes = 0
     for seed in range(20):
-        *_, (obs, _, info) = rollout(env, full_throttle, seed)
+        *_, (_, _, info) = rollout(env, full_throttle, seed)
         if not info["collision"]:
             assert info["is_success"] and info["merged"]
             assert env._s >= env.geometry.s_dest

@@ -132,18 +132,20 @@ def test_eq1_dynamics_and_reward(dataset_dir):
     np.testing.assert_array_equal(st.v_others[0], ep.host_v[11])
 
 
-def test_tracking_dataset_acceleration_beats_extremes(dataset_dir):
-    """Replaying the data's own acceleration tracks better than full throttle."""
-    env = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, rollout_length=None)
+@pytest.mark.parametrize("alignment", [0.0, 10.0])
+def test_tracking_dataset_acceleration_beats_extremes(dataset_dir, alignment):
+    """Replaying the data's own acceleration tracks the data better than extremes."""
+    env = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, rollout_length=None,
+                        heading_alignment=alignment, collision_distance=0.1)
 
-    def total(policy):
+    def mean_error(policy):
         env.reset(options={"episode": 0, "start": 0})
-        s, done = 0.0, False
+        errs, done = [], False
         while not done:
-            _, r, te, tr, _ = env.step(policy())
-            s += r
+            _, _, te, tr, info = env.step(policy())
+            errs.append(info["tracking_error"])
             done = te or tr
-        return s
+        return float(np.mean(errs))
 
     def follow():
         k, ep = env.data_index, env.episode
@@ -152,8 +154,13 @@ def test_tracking_dataset_acceleration_beats_extremes(dataset_dir):
         a = (float(acc @ t) - (-1.5)) / 4.5
         return np.array([np.clip(a, -1, 1)], dtype=np.float32)
 
-    assert total(follow) > total(lambda: np.array([1.0], dtype=np.float32))
-    assert total(follow) > total(lambda: np.array([-1.0], dtype=np.float32))
+    err = mean_error(follow)
+    assert err < mean_error(lambda: np.array([1.0], dtype=np.float32))
+    assert err < mean_error(lambda: np.array([-1.0], dtype=np.float32))
+    if alignment:  # turning the velocity onto the heading follows the lane change
+        assert err < 0.2
+    else:  # the paper's model keeps the velocity direction: lateral drift
+        assert err > 0.2
 
 
 def test_rollout_truncation(dataset_dir):

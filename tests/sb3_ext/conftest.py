@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -29,7 +29,7 @@ class LeaderFollowEnv(gym.Env):
     Observation: ``[gap / 50, (v - v_lead) / 10, v / 20]``.
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(
         self,
@@ -131,5 +131,12 @@ class NoSafetyEnv(gym.Env):
 
 
 @pytest.fixture
-def leader_env() -> LeaderFollowEnv:
-    return LeaderFollowEnv()
+def leader_env_cls() -> type[LeaderFollowEnv]:
+    """The 1-D leader-following env class (implements ``safety_state()``)."""
+    return LeaderFollowEnv
+
+
+@pytest.fixture
+def no_safety_env_cls() -> type[NoSafetyEnv]:
+    """An env class without ``safety_state()``."""
+    return NoSafetyEnv

@@ -15,7 +15,8 @@ from sb3_ext.experiments.compare import ROW_FIELDS
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-TINY_NET = ["--net-arch", "16"]
+# Short episodes keep evaluation (and the extra plots' episodes) cheap.
+TINY_NET = ["--net-arch", "16", "--env-kwargs", '{"max_episode_steps": 40}']
 PPO_TINY = '{"n_steps": 64, "batch_size": 32, "n_epochs": 1}'
 SAP_TINY = {"n_steps": 64, "batch_size": 32, "n_critic_updates": 2}
 

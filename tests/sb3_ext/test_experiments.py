@@ -261,6 +261,7 @@ def _tiny_compare(algos=("ppo",), seeds=(0,)) -> CompareConfig:
         seeds=seeds,
         timesteps=128,
         eval_config=EvalConfig(episodes=1),
+        env_kwargs={"max_episode_steps": 40},
         algo_kwargs={"ppo": TINY},
         policy_kwargs={"net_arch": [16]},
     )

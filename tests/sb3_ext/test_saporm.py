@@ -8,7 +8,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import LeaderFollowEnv, NoSafetyEnv
 from sb3_contrib import TRPO
 from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
 from stable_baselines3 import PPO
@@ -22,6 +21,16 @@ from sb3_ext.saporm import SAPORM, OptimCase
 from sb3_ext.saporm.buffers import SAPORMRolloutBuffer
 
 th.set_num_threads(1)
+
+# Set from the conftest fixtures (conftest modules are not importable by name).
+LeaderFollowEnv: type[gym.Env]
+NoSafetyEnv: type[gym.Env]
+
+
+@pytest.fixture(autouse=True)
+def _test_envs(leader_env_cls, no_safety_env_cls):
+    global LeaderFollowEnv, NoSafetyEnv
+    LeaderFollowEnv, NoSafetyEnv = leader_env_cls, no_safety_env_cls
 
 NET = {"net_arch": {"pi": [16, 16], "vf": [16]}}
 N = 96  # steps in the hand-made batch
@@ -255,13 +264,21 @@ def test_rows_align_with_observations_including_resets():
     assert np.all(A[:, 1, 0, 0] == 0.0)  # y rows: dy = 0
 
 
-def test_ep_cost_mean_is_logged_from_info_cost():
+def test_ep_cost_mean_is_logged_from_info_cost(tmp_path):
+    import csv
+
     model = _model(n_steps=120)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(240)
     env = LeaderFollowEnv()
-    assert len(model.ep_cost_buffer) >= 3
-    assert all(0 <= c <= env.max_steps for c in model.ep_cost_buffer)
-    assert "rollout/ep_cost_mean" in model.logger.name_to_value or model.ep_cost_buffer
+    costs = list(model.ep_cost_buffer)
+    assert len(costs) >= 3
+    assert all(0 <= c <= env.max_steps and c == int(c) for c in costs)
+    assert any(c > 0 for c in costs)  # the random policy does get close
+    with open(tmp_path / "progress.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    # The last dump comes after the last rollout: it saw every finished episode.
+    assert float(rows[-1]["rollout/ep_cost_mean"]) == pytest.approx(np.mean(costs))
 
 
 def test_env_without_safety_state_raises_type_error():

@@ -1,0 +1,301 @@
+"""Environment step throughput, bare and behind the PCBF safety filter.
+
+Times, side by side in one run:
+
+(a) RampMerge-v0 bare: ``env.unwrapped`` stepping and the ``gym.make`` stack;
+(b) RampMerge-v0 behind ``sb3_ext.PCBFWrapper`` (paper defaults);
+(c) 16 RampMerge-v0 in a ``DummyVecEnv``, bare and behind
+    ``sb3_ext.PCBFVecEnvFilter`` (steps counted per sub-env step);
+(d) highway-env ``merge-v0`` with its default settings, for reference;
+(e) HighwayRampMerge-v0 bare and wrapped, if it can be made.
+
+Actions are drawn uniformly from [0, 1] (seeded) so the ego makes progress and
+meets the hosts; resets are included in the timings.
+
+With ``--conflicts N`` it also measures, over seeds ``0..N-1``, how often the
+full-throttle and constant-speed policies collide / enter R_safe with and without
+the filter (the scenario's conflict shares, quoted in docs/envs.md).
+
+Usage::
+
+    python benchmarks/env_speed.py [--steps 20000] [--highway-steps 300]
+                                   [--conflicts 200]
+
+Writes ``benchmarks/results/env_speed.json`` and ``env_speed.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import envs  # noqa: F401  (registers the ids)
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _actions(space: gym.Space[Any], n: int, seed: int = 0) -> list[Any]:
+    if isinstance(space, gym.spaces.Box):
+        rng = np.random.default_rng(seed)
+        acts = rng.uniform(0.0, 1.0, size=(n, *space.shape)).astype(space.dtype)
+        return list(acts)
+    space.seed(seed)
+    return [space.sample() for _ in range(n)]
+
+
+def time_env(env: gym.Env[Any, Any], steps: int) -> dict[str, float]:
+    """Step ``env`` ``steps`` times (resetting on episode end)."""
+    acts = _actions(env.action_space, steps)
+    env.reset(seed=0)
+    episodes = 0
+    t0 = time.perf_counter()
+    for a in acts:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            episodes += 1
+            env.reset()
+    dt = time.perf_counter() - t0
+    return {
+        "steps": steps,
+        "seconds": dt,
+        "steps_per_s": steps / dt,
+        "episodes": episodes,
+    }
+
+
+def time_vec(venv: Any, steps: int) -> dict[str, float]:
+    """Step a VecEnv; ``steps`` counts sub-env steps (vector steps * num_envs)."""
+    n = venv.num_envs
+    n_vec = max(1, steps // n)
+    space = venv.action_space
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(0.0, 1.0, size=(n_vec, n, *space.shape)).astype(space.dtype)
+    venv.seed(0)
+    venv.reset()
+    t0 = time.perf_counter()
+    for a in acts:
+        venv.step(a)
+    dt = time.perf_counter() - t0
+    total = n_vec * n
+    return {"steps": total, "seconds": dt, "steps_per_s": total / dt, "num_envs": n}
+
+
+def _try(label: str, fn: Any, results: dict[str, Any]) -> None:
+    try:
+        results[label] = fn()
+    except Exception as exc:  # recorded, not hidden: the table says why
+        results[label] = {"unavailable": f"{type(exc).__name__}: {exc}"[:200]}
+
+
+def run(steps: int, highway_steps: int, n_envs: int = 16) -> dict[str, Any]:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_ext import PCBFVecEnvFilter, PCBFWrapper
+
+    res: dict[str, Any] = {}
+    _try(
+        "RampMerge-v0 unwrapped",
+        lambda: time_env(gym.make("RampMerge-v0").unwrapped, steps),
+        res,
+    )
+    _try(
+        "RampMerge-v0 gym.make", lambda: time_env(gym.make("RampMerge-v0"), steps), res
+    )
+    _try(
+        "RampMerge-v0 PCBFWrapper",
+        lambda: time_env(PCBFWrapper(gym.make("RampMerge-v0")), steps),
+        res,
+    )
+    _try(
+        "RampMergeMulti-v0 gym.make",
+        lambda: time_env(gym.make("RampMergeMulti-v0"), steps),
+        res,
+    )
+    _try(
+        "RampMergeMulti-v0 PCBFWrapper",
+        lambda: time_env(PCBFWrapper(gym.make("RampMergeMulti-v0")), steps),
+        res,
+    )
+
+    def make_vec() -> Any:
+        return DummyVecEnv([lambda: gym.make("RampMerge-v0") for _ in range(n_envs)])
+
+    _try(
+        f"RampMerge-v0 DummyVecEnv x{n_envs}", lambda: time_vec(make_vec(), steps), res
+    )
+    _try(
+        f"RampMerge-v0 PCBFVecEnvFilter x{n_envs}",
+        lambda: time_vec(PCBFVecEnvFilter(make_vec()), steps),
+        res,
+    )
+
+    def highway_ref() -> dict[str, float]:
+        import highway_env  # noqa: F401
+
+        return time_env(gym.make("merge-v0"), highway_steps)
+
+    _try("highway-env merge-v0 (default)", highway_ref, res)
+    _try(
+        "HighwayRampMerge-v0 gym.make",
+        lambda: time_env(gym.make("HighwayRampMerge-v0"), highway_steps),
+        res,
+    )
+    _try(
+        "HighwayRampMerge-v0 PCBFWrapper",
+        lambda: time_env(PCBFWrapper(gym.make("HighwayRampMerge-v0")), highway_steps),
+        res,
+    )
+    return res
+
+
+def ratios(res: dict[str, Any], n_envs: int = 16) -> dict[str, float]:
+    """Wrapped over bare step time (1.0 = free filter)."""
+    pairs = {
+        "PCBFWrapper / gym.make (RampMerge-v0)": (
+            "RampMerge-v0 PCBFWrapper",
+            "RampMerge-v0 gym.make",
+        ),
+        "PCBFWrapper / gym.make (RampMergeMulti-v0)": (
+            "RampMergeMulti-v0 PCBFWrapper",
+            "RampMergeMulti-v0 gym.make",
+        ),
+        f"PCBFVecEnvFilter / DummyVecEnv x{n_envs}": (
+            f"RampMerge-v0 PCBFVecEnvFilter x{n_envs}",
+            f"RampMerge-v0 DummyVecEnv x{n_envs}",
+        ),
+        "PCBFWrapper / gym.make (HighwayRampMerge-v0)": (
+            "HighwayRampMerge-v0 PCBFWrapper",
+            "HighwayRampMerge-v0 gym.make",
+        ),
+    }
+    out = {}
+    for name, (wrapped, bare) in pairs.items():
+        w, b = res.get(wrapped, {}), res.get(bare, {})
+        if "steps_per_s" in w and "steps_per_s" in b:
+            out[name] = b["steps_per_s"] / w["steps_per_s"]
+    return out
+
+
+CONFLICT_CASES: dict[str, tuple[str, dict[str, Any]]] = {
+    "RampMerge-v0 (40 km/h)": ("RampMerge-v0", {}),
+    "RampMerge-v0 host 30 km/h": ("RampMerge-v0", {"host_speed_kmh": 30.0}),
+    "RampMerge-v0 host 20 km/h": ("RampMerge-v0", {"host_speed_kmh": 20.0}),
+    "RampMergeMulti-v0 (3 hosts)": ("RampMergeMulti-v0", {}),
+}
+
+
+def conflicts(n_seeds: int) -> list[dict[str, Any]]:
+    """Conflict shares of fixed policies, unfiltered and PCBF-filtered."""
+    from envs.ramp_merge import conflict_shares
+    from sb3_ext import PCBFWrapper
+
+    rows = []
+    for label, (env_id, kwargs) in CONFLICT_CASES.items():
+        for policy in ("full_throttle", "constant_speed"):
+            for filtered in (False, True):
+                env = gym.make(env_id, **kwargs)
+                if filtered:
+                    env = PCBFWrapper(env)
+                r = conflict_shares(env, policy, n_seeds)
+                rows.append(
+                    {"case": label, "policy": policy, "filtered": filtered, **r}
+                )
+    return rows
+
+
+def conflicts_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "",
+        "## Conflict shares (seeds 0..N-1, PCBFWrapper paper defaults)",
+        "",
+        "| case | policy | filter | collisions | within R_safe | R_safe steps "
+        "| success |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['case']} | {r['policy']} | {'PCBF' if r['filtered'] else 'none'} "
+            f"| {r['collision_share']:.1%} | {r['near_share']:.1%} "
+            f"| {r['violation_step_rate']:.2%} | {r['success_share']:.1%} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def markdown(res: dict[str, Any], rat: dict[str, float], meta: dict[str, Any]) -> str:
+    lines = [
+        "# Environment step throughput",
+        "",
+        f"`{meta['command']}` on {meta['machine']} (Python {meta['python']}), "
+        f"{meta['date']}. Targets: bare RampMerge >= 20k steps/s; wrapped step "
+        "time <= 1.5x bare.",
+        "",
+        "| configuration | steps | steps/s | us/step |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, r in res.items():
+        if "unavailable" in r:
+            lines.append(f"| {name} | - | unavailable | {r['unavailable']} |")
+        else:
+            us = 1e6 / r["steps_per_s"]
+            lines.append(
+                f"| {name} | {r['steps']} | {r['steps_per_s']:,.0f} | {us:,.1f} |"
+            )
+    lines += ["", "| step-time ratio | value | target |", "|---|---:|---:|"]
+    for name, v in rat.items():
+        lines.append(f"| {name} | {v:.2f}x | <= 1.5x |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--steps", type=int, default=20000, help="steps per RampMerge timing"
+    )
+    ap.add_argument(
+        "--highway-steps", type=int, default=300, help="steps per highway-env timing"
+    )
+    ap.add_argument(
+        "--conflicts",
+        type=int,
+        default=0,
+        help="seeds for the conflict shares (0: skip)",
+    )
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
+    args = ap.parse_args(argv)
+    if args.steps < 16 or args.highway_steps < 1 or args.conflicts < 0:
+        ap.error("--steps must be >= 16, --highway-steps >= 1, --conflicts >= 0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run(args.steps, args.highway_steps)
+        rows = conflicts(args.conflicts) if args.conflicts > 0 else []
+    rat = ratios(res)
+    meta = {
+        "command": f"python benchmarks/env_speed.py --steps {args.steps} "
+        f"--highway-steps {args.highway_steps} --conflicts {args.conflicts}",
+        "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    md = markdown(res, rat, meta) + (conflicts_markdown(rows) if rows else "")
+    print(md)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "env_speed.json").write_text(
+        json.dumps(
+            {"meta": meta, "results": res, "ratios": rat, "conflicts": rows}, indent=2
+        )
+        + "\n"
+    )
+    (args.out / "env_speed.md").write_text(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
