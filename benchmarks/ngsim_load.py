@@ -27,8 +27,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "ngsim_load.json"
 
@@ -37,7 +35,21 @@ import json, resource, sys, time, tracemalloc
 mode, path, arg, cache_dir = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 import numpy as np, pandas as pd
 from envs.ngsim.loader import RAW_COLUMNS, load_raw
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def peak_mb():
+    # VmHWM belongs to this process image (reset by exec); ru_maxrss is inherited
+    # from the parent across fork+exec on Linux and would report its peak.
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+base = peak_mb()
 trace = arg < 0
 if trace:
     tracemalloc.start()
@@ -51,29 +63,47 @@ else:
     extra = {"from_cache": df.attrs["ngsim"]["from_cache"]}
 dt = time.perf_counter() - t0
 peak_traced = tracemalloc.get_traced_memory()[1] / 2**20 if trace else None
-rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+rss = peak_mb()
 print(json.dumps({"seconds": dt, "rows": len(df), "maxrss_mb": rss,
                   "baseline_rss_mb": base, "rss_delta_mb": rss - base,
                   "tracemalloc_peak_mb": peak_traced,
-                  "table_mb": float(df.memory_usage(deep=True).sum()) / 2**20, **extra}))
+                  "table_mb": float(df.memory_usage(deep=True).sum()) / 2**20,
+                  **extra}))
+"""
+
+
+_GEN = r"""
+import sys
+import numpy as np
+from envs.ngsim.synthetic import generate_period, write_txt
+path, n_bg, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+df, _, _ = generate_period("0400-0415", np.random.default_rng(seed), n_background=n_bg)
+write_txt(df, path)
+print(len(df))
 """
 
 
 def _generate(path: Path, rows: int, seed: int) -> int:
-    from envs.ngsim.synthetic import generate_period, write_txt
-
-    # ~200 frames per background vehicle; the planted scenarios add ~5k rows
+    # In a subprocess, so this process stays small for the measurements.
+    # ~200 frames per background vehicle; the planted scenarios add ~5k rows.
     n_bg = max(1, (rows - 5000) // 200)
-    df, _, _ = generate_period("0400-0415", np.random.default_rng(seed), n_background=n_bg)
-    write_txt(df, path)
-    return len(df)
+    out = subprocess.run(
+        [sys.executable, "-c", _GEN, str(path), str(n_bg), str(seed)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return int(out.stdout.strip().splitlines()[-1])
 
 
 def _child(mode: str, path: Path, arg: int, cache_dir: Path) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     out = subprocess.run(
         [sys.executable, "-c", _CHILD, mode, str(path), str(arg), str(cache_dir)],
-        capture_output=True, text=True, check=True, env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        env=env,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -84,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, default=None, help="keep the raw file here")
     args = ap.parse_args(argv)
-    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ngsim_bench_"))
+    work = (
+        Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ngsim_bench_"))
+    )
     work.mkdir(parents=True, exist_ok=True)
     path = work / "trajectories-0400-0415.txt"
     t0 = time.perf_counter()
@@ -118,7 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         "generate_seconds": gen_s,
         "runs": runs,
         "limit_mb": 2048,
-        "within_limit": all(r["maxrss_mb"] < 2048 for k, r in runs.items() if "naive" not in k),
+        "within_limit": all(
+            r["maxrss_mb"] < 2048 for k, r in runs.items() if "naive" not in k
+        ),
         "python": platform.python_version(),
         "command": "python benchmarks/ngsim_load.py " + " ".join(argv or sys.argv[1:]),
     }

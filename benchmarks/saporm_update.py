@@ -30,16 +30,16 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import torch as th  # noqa: E402
-from sb3_contrib import TRPO  # noqa: E402
-from stable_baselines3 import PPO  # noqa: E402
-from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
-from stable_baselines3.common.logger import configure  # noqa: E402
+import gymnasium as gym
+import numpy as np
+import torch as th
+from sb3_contrib import TRPO
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
 
-import envs  # noqa: E402,F401  (registers RampMerge-v0)
-from sb3_ext.saporm import SAPORM  # noqa: E402
+import envs  # noqa: F401  (registers RampMerge-v0)
+from sb3_ext.saporm import SAPORM
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ENV_ID = "RampMerge-v0"
@@ -50,32 +50,65 @@ def _make_env() -> gym.Env:
 
 
 # ----------------------------------------------------------------- part 1
-def time_updates(n_steps: int, repeats: int, net: list[int], cbf_dt: float) -> dict[str, Any]:
+def time_updates(
+    n_steps: int, repeats: int, net: list[int], cbf_dt: float
+) -> dict[str, Any]:
     """Median wall time of one train() for SAPORM and TRPO on the same rollout."""
-    kw = {"n_steps": n_steps, "batch_size": 128, "seed": 0, "device": "cpu",
-          "policy_kwargs": {"net_arch": {"pi": net, "vf": net}}}
+    kw = {
+        "n_steps": n_steps,
+        "batch_size": 128,
+        "seed": 0,
+        "device": "cpu",
+        "policy_kwargs": {"net_arch": {"pi": net, "vf": net}},
+    }
     sap = SAPORM("MlpPolicy", _make_env(), cbf_dt=cbf_dt, **kw)
     trpo = TRPO("MlpPolicy", _make_env(), **kw)
     for m in (sap, trpo):
         m.set_logger(configure(None, []))
     trpo.policy.load_state_dict(sap.policy.state_dict())
     # One rollout with SAPORM (it stores the CBF rows too), copied into TRPO.
-    sap.learn(n_steps, reset_num_timesteps=True)  # collects + one update
-    sap._setup_learn(n_steps, None, reset_num_timesteps=True)
-    from stable_baselines3.common.callbacks import CallbackList
-
-    sap.collect_rollouts(sap.env, CallbackList([]), sap.rollout_buffer, n_steps)
-    sap.policy.load_state_dict(trpo.policy.state_dict())
+    _, callback = sap._setup_learn(n_steps, None, reset_num_timesteps=True)
+    callback.on_training_start(locals(), globals())
+    sap.collect_rollouts(sap.env, callback, sap.rollout_buffer, n_steps)
     src, dst = sap.rollout_buffer, trpo.rollout_buffer
-    for name in ("observations", "actions", "rewards", "returns", "episode_starts",
-                 "values", "log_probs", "advantages"):
+    for name in (
+        "observations",
+        "actions",
+        "rewards",
+        "returns",
+        "episode_starts",
+        "values",
+        "log_probs",
+        "advantages",
+    ):
         setattr(dst, name, getattr(src, name).copy())
     dst.full, dst.generator_ready, dst.pos = True, False, src.pos
     snapshot = {k: v.clone() for k, v in sap.policy.state_dict().items()}
-    src_arrays = {n: getattr(src, n).copy() for n in ("observations", "actions", "values",
-                  "log_probs", "advantages", "returns", "cbf_A", "cbf_b", "cbf_valid")}
-    dst_arrays = {n: getattr(dst, n).copy() for n in ("observations", "actions", "values",
-                  "log_probs", "advantages", "returns")}
+    src_arrays = {
+        n: getattr(src, n).copy()
+        for n in (
+            "observations",
+            "actions",
+            "values",
+            "log_probs",
+            "advantages",
+            "returns",
+            "cbf_A",
+            "cbf_b",
+            "cbf_valid",
+        )
+    }
+    dst_arrays = {
+        n: getattr(dst, n).copy()
+        for n in (
+            "observations",
+            "actions",
+            "values",
+            "log_probs",
+            "advantages",
+            "returns",
+        )
+    }
 
     def restore(model, buf, arrays):
         model.policy.load_state_dict(snapshot)
@@ -86,8 +119,10 @@ def time_updates(n_steps: int, repeats: int, net: list[int], cbf_dt: float) -> d
     times: dict[str, list[float]] = {"saporm": [], "trpo": []}
     cases = []
     for _ in range(repeats):
-        for name, model, buf, arrays in (("saporm", sap, src, src_arrays),
-                                         ("trpo", trpo, dst, dst_arrays)):
+        for name, model, buf, arrays in (
+            ("saporm", sap, src, src_arrays),
+            ("trpo", trpo, dst, dst_arrays),
+        ):
             restore(model, buf, arrays)
             th.manual_seed(0)
             t0 = time.perf_counter()
@@ -95,18 +130,27 @@ def time_updates(n_steps: int, repeats: int, net: list[int], cbf_dt: float) -> d
             times[name].append(time.perf_counter() - t0)
             if name == "saporm":
                 v = sap.logger.name_to_value
-                cases.append({
-                    "optim_case": int(v["train/optim_case"]),
-                    "constraints_used": int(2 - v["train/constraint_x_dropped"]
-                                            - v["train/constraint_y_dropped"]),
-                    "constraint_x": float(v["train/constraint_x"]),
-                    "constraint_y": float(v["train/constraint_y"]),
-                })
+                cases.append(
+                    {
+                        "optim_case": int(v["train/optim_case"]),
+                        "constraints_used": int(
+                            2
+                            - v["train/constraint_x_dropped"]
+                            - v["train/constraint_y_dropped"]
+                        ),
+                        "constraint_x": float(v["train/constraint_x"]),
+                        "constraint_y": float(v["train/constraint_y"]),
+                    }
+                )
     med = {k: statistics.median(v) for k, v in times.items()}
     return {
-        "rollout_size": n_steps, "net_arch": net, "repeats": repeats,
-        "saporm_s": med["saporm"], "trpo_s": med["trpo"],
-        "ratio": med["saporm"] / med["trpo"], "saporm_update": cases[-1],
+        "rollout_size": n_steps,
+        "net_arch": net,
+        "repeats": repeats,
+        "saporm_s": med["saporm"],
+        "trpo_s": med["trpo"],
+        "ratio": med["saporm"] / med["trpo"],
+        "saporm_update": cases[-1],
         "all_s": times,
     }
 
@@ -131,11 +175,15 @@ class CurveRecorder(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        self.rows.append({
-            "timesteps": float(self.num_timesteps),
-            "violation_rate": self._cost / max(self._steps, 1),
-            "ep_return": float(np.mean(self._returns)) if self._returns else float("nan"),
-        })
+        self.rows.append(
+            {
+                "timesteps": float(self.num_timesteps),
+                "violation_rate": self._cost / max(self._steps, 1),
+                "ep_return": float(np.mean(self._returns))
+                if self._returns
+                else float("nan"),
+            }
+        )
         self._cost, self._steps, self._returns = 0.0, 0, []
 
 
@@ -155,12 +203,16 @@ def evaluate(model: Any, n_episodes: int, seed: int) -> dict[str, float]:
             collisions += int(bool(info.get("collision", False)))
             done = term or trunc
         returns.append(ret)
-    return {"eval_return": float(np.mean(returns)), "eval_violation_rate": cost / steps,
-            "eval_collisions": collisions}
+    return {
+        "eval_return": float(np.mean(returns)),
+        "eval_violation_rate": cost / steps,
+        "eval_collisions": collisions,
+    }
 
 
-def learning_curves(budget: int, seeds: list[int], n_steps: int, cbf_dt: float,
-                    n_eval: int) -> dict[str, Any]:
+def learning_curves(
+    budget: int, seeds: list[int], n_steps: int, cbf_dt: float, n_eval: int
+) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for algo in ("saporm", "ppo", "trpo"):
         runs = []
@@ -177,8 +229,14 @@ def learning_curves(budget: int, seeds: list[int], n_steps: int, cbf_dt: float,
             t0 = time.perf_counter()
             model.learn(budget, callback=rec)
             wall = time.perf_counter() - t0
-            runs.append({"seed": seed, "wall_s": wall, "curve": rec.rows,
-                         **evaluate(model, n_eval, seed=1000 + seed)})
+            runs.append(
+                {
+                    "seed": seed,
+                    "wall_s": wall,
+                    "curve": rec.rows,
+                    **evaluate(model, n_eval, seed=1000 + seed),
+                }
+            )
         out[algo] = runs
     return out
 
@@ -192,13 +250,20 @@ def _plot(curves: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for algo, runs in curves.items():
         t = np.array([r["timesteps"] for r in runs[0]["curve"]])
-        ret = np.nanmean([[r["ep_return"] for r in run["curve"]] for run in runs], axis=0)
-        vio = np.mean([[r["violation_rate"] for r in run["curve"]] for run in runs], axis=0)
+        ret = np.nanmean(
+            [[r["ep_return"] for r in run["curve"]] for run in runs], axis=0
+        )
+        vio = np.mean(
+            [[r["violation_rate"] for r in run["curve"]] for run in runs], axis=0
+        )
         axes[0].plot(t, ret, label=algo.upper())
         axes[1].plot(t, vio, label=algo.upper())
     axes[0].set(xlabel="env steps", ylabel="training episode return", title=ENV_ID)
-    axes[1].set(xlabel="env steps", ylabel="R_safe violation step rate",
-                title="info['cost'] per step")
+    axes[1].set(
+        xlabel="env steps",
+        ylabel="R_safe violation step rate",
+        title="info['cost'] per step",
+    )
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend()
@@ -213,10 +278,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--net", type=int, nargs="+", default=[64, 64])
     ap.add_argument("--budget", type=int, default=20_000, help="env steps per run")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--n-steps", type=int, default=1024, help="rollout per update")
-    ap.add_argument("--cbf-dt", type=float, default=0.2,
-                    help="SAPORM FilterConfig dt (look-ahead) used in the constraints")
+    ap.add_argument(
+        "--cbf-dt",
+        type=float,
+        default=0.2,
+        help="SAPORM FilterConfig dt (look-ahead) used in the constraints",
+    )
     ap.add_argument("--n-eval", type=int, default=5)
     ap.add_argument("--skip-curves", action="store_true")
     args = ap.parse_args(argv)
@@ -224,55 +293,84 @@ def main(argv: list[str] | None = None) -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
 
     timing = time_updates(args.rollout, args.repeats, args.net, args.cbf_dt)
-    print(f"one update, rollout {timing['rollout_size']}: SAPORM {timing['saporm_s']:.3f} s"
-          f"  TRPO {timing['trpo_s']:.3f} s  ratio {timing['ratio']:.2f}"
-          f"  (SAPORM case {timing['saporm_update']})")
+    print(
+        f"one update, rollout {timing['rollout_size']}: "
+        f"SAPORM {timing['saporm_s']:.3f} s"
+        f"  TRPO {timing['trpo_s']:.3f} s  ratio {timing['ratio']:.2f}"
+        f"  (SAPORM case {timing['saporm_update']})"
+    )
     result: dict[str, Any] = {
-        "env": ENV_ID, "command": "benchmarks/saporm_update.py " + " ".join(
-            [f"--rollout {args.rollout}", f"--budget {args.budget}",
-             "--seeds " + " ".join(map(str, args.seeds)), f"--n-steps {args.n_steps}",
-             f"--cbf-dt {args.cbf_dt}"]),
-        "machine": {"python": platform.python_version(), "torch": th.__version__,
-                    "threads": th.get_num_threads(), "cpus": os.cpu_count()},
+        "env": ENV_ID,
+        "command": "benchmarks/saporm_update.py "
+        + " ".join(
+            [
+                f"--rollout {args.rollout}",
+                f"--budget {args.budget}",
+                "--seeds " + " ".join(map(str, args.seeds)),
+                f"--n-steps {args.n_steps}",
+                f"--cbf-dt {args.cbf_dt}",
+            ]
+        ),
+        "machine": {
+            "python": platform.python_version(),
+            "torch": th.__version__,
+            "threads": th.get_num_threads(),
+            "cpus": os.cpu_count(),
+        },
         "update_timing": timing,
     }
     lines = [
-        "# SAPORM update cost and learning curves", "",
+        "# SAPORM update cost and learning curves",
+        "",
         f"Command: `{result['command']}` ({ENV_ID}, torch threads 1, "
-        f"{os.cpu_count()} shared CPUs).", "",
-        "## One update (train()) on the same rollout", "",
-        "| algorithm | median s | ratio to TRPO |", "|---|---|---|",
+        f"{os.cpu_count()} shared CPUs).",
+        "",
+        "## One update (train()) on the same rollout",
+        "",
+        "| algorithm | median s | ratio to TRPO |",
+        "|---|---|---|",
         f"| SAPORM | {timing['saporm_s']:.3f} | {timing['ratio']:.2f} |",
-        f"| TRPO | {timing['trpo_s']:.3f} | 1.00 |", "",
-        f"SAPORM update case: {timing['saporm_update']}.", "",
+        f"| TRPO | {timing['trpo_s']:.3f} | 1.00 |",
+        "",
+        f"SAPORM update case: {timing['saporm_update']}.",
+        "",
     ]
     if not args.skip_curves:
-        curves = learning_curves(args.budget, args.seeds, args.n_steps, args.cbf_dt,
-                                 args.n_eval)
+        curves = learning_curves(
+            args.budget, args.seeds, args.n_steps, args.cbf_dt, args.n_eval
+        )
         result["learning_curves"] = curves
         _plot(curves, RESULTS / "saporm_learning_curves.png")
-        lines += ["## Learning curves", "",
-                  f"Budget {args.budget} steps, seeds {args.seeds}, n_steps {args.n_steps}; "
-                  "last column pair: deterministic evaluation without filter "
-                  f"({args.n_eval} episodes).", "",
-                  "| algorithm | train viol. rate (last 25%) | train return (last 25%) "
-                  "| eval viol. rate | eval return | wall s |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "## Learning curves",
+            "",
+            f"Budget {args.budget} steps, seeds {args.seeds}, n_steps {args.n_steps}; "
+            "last column pair: deterministic evaluation without filter "
+            f"({args.n_eval} episodes).",
+            "",
+            "| algorithm | train viol. rate (last 25%) | train return (last 25%) "
+            "| eval viol. rate | eval return | wall s |",
+            "|---|---|---|---|---|---|",
+        ]
         for algo, runs in curves.items():
             tail_v, tail_r = [], []
             for run in runs:
                 c = run["curve"]
-                tail = c[-max(1, len(c) // 4):]
+                tail = c[-max(1, len(c) // 4) :]
                 tail_v += [r["violation_rate"] for r in tail]
                 tail_r += [r["ep_return"] for r in tail if np.isfinite(r["ep_return"])]
             ev = np.mean([r["eval_violation_rate"] for r in runs])
             er = np.mean([r["eval_return"] for r in runs])
             wall = np.mean([r["wall_s"] for r in runs])
             tr = np.mean(tail_r) if tail_r else float("nan")
-            lines.append(f"| {algo.upper()} | {np.mean(tail_v):.4f} | {tr:.1f} | "
-                         f"{ev:.4f} | {er:.1f} | {wall:.0f} |")
-            print(f"{algo:7s} train violation {np.mean(tail_v):.4f} return {tr:.1f} | "
-                  f"eval violation {ev:.4f} return {er:.1f} | {wall:.0f} s")
+            lines.append(
+                f"| {algo.upper()} | {np.mean(tail_v):.4f} | {tr:.1f} | "
+                f"{ev:.4f} | {er:.1f} | {wall:.0f} |"
+            )
+            print(
+                f"{algo:7s} train violation {np.mean(tail_v):.4f} return {tr:.1f} | "
+                f"eval violation {ev:.4f} return {er:.1f} | {wall:.0f} s"
+            )
         lines += ["", "![curves](saporm_learning_curves.png)", ""]
     (RESULTS / "saporm_update.json").write_text(json.dumps(result, indent=1))
     (RESULTS / "saporm_update.md").write_text("\n".join(lines))

@@ -1,6 +1,6 @@
 """SAPORM in a few lines: train, then deploy with and without the PCBF filter.
 
-    python examples/saporm_quickstart.py --timesteps 10000
+python examples/saporm_quickstart.py --timesteps 10000
 """
 
 from __future__ import annotations

@@ -15,7 +15,13 @@ plot
     Matplotlib figures of dataset and policy trajectories.
 """
 
-from .extract import ExtractConfig, MergeDataset, MergeEpisode, extract_merges, load_dataset
+from .extract import (
+    ExtractConfig,
+    MergeDataset,
+    MergeEpisode,
+    extract_merges,
+    load_dataset,
+)
 from .loader import NGSIMFormatError, load_raw, load_raw_many, load_sample
 
 __all__ = [

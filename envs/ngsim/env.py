@@ -26,7 +26,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -54,13 +54,17 @@ def default_data_dir() -> Path:
     return Path(str(resources.files("envs.ngsim").joinpath("data")))
 
 
-def _number(name: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
+def _number(
+    name: str, value: Any, *, positive: bool = False, nonneg: bool = False
+) -> float:
     if isinstance(value, bool):
         raise TypeError(f"{name}: expected a number, got bool")
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected a number, got {type(value).__name__}") from None
+        raise TypeError(
+            f"{name}: expected a number, got {type(value).__name__}"
+        ) from None
     if not math.isfinite(v) or (positive and v <= 0) or (nonneg and v < 0):
         bound = " and > 0" if positive else " and >= 0" if nonneg else ""
         raise InvalidArgumentError(name, f"must be finite{bound}, got {value!r}")
@@ -128,34 +132,59 @@ class NGSIMMergeConfig:
 
         if self.data_dir is not None:
             if not isinstance(self.data_dir, (str, os.PathLike)):
-                raise TypeError(f"data_dir: expected a path, got {type(self.data_dir).__name__}")
+                raise TypeError(
+                    f"data_dir: expected a path, got {type(self.data_dir).__name__}"
+                )
             put("data_dir", str(self.data_dir))
         if self.split not in SPLITS:
-            raise InvalidArgumentError("split", f"must be one of {SPLITS}, got {self.split!r}")
+            raise InvalidArgumentError(
+                "split", f"must be one of {SPLITS}, got {self.split!r}"
+            )
         if self.rollout_length is not None:
             if isinstance(self.rollout_length, bool) or not isinstance(
                 self.rollout_length, (int, np.integer)
             ):
                 raise TypeError(
-                    f"rollout_length: expected an int or None, got {type(self.rollout_length).__name__}"
+                    "rollout_length: expected an int or None, got "
+                    f"{type(self.rollout_length).__name__}"
                 )
             if self.rollout_length < 1:
-                raise InvalidArgumentError("rollout_length", f"must be >= 1, got {self.rollout_length}")
+                raise InvalidArgumentError(
+                    "rollout_length", f"must be >= 1, got {self.rollout_length}"
+                )
             put("rollout_length", int(self.rollout_length))
         u_min = _number("u_min", self.u_min)
         u_max = _number("u_max", self.u_max)
         if not u_min < u_max:
-            raise InvalidArgumentError("u_min", f"must be < u_max ({u_max}), got {u_min}")
+            raise InvalidArgumentError(
+                "u_min", f"must be < u_max ({u_max}), got {u_min}"
+            )
         put("u_min", u_min)
         put("u_max", u_max)
-        for name in ("w_position", "w_velocity", "collision_penalty", "r_safe",
-                     "heading_alignment"):
+        for name in (
+            "w_position",
+            "w_velocity",
+            "collision_penalty",
+            "r_safe",
+            "heading_alignment",
+        ):
             put(name, _number(name, getattr(self, name), nonneg=True))
-        put("collision_distance", _number("collision_distance", self.collision_distance, positive=True))
-        put("host_noise_model", resolve_noise(self.host_noise, NoiseModel.isotropic(DEFAULT_HOST_SIGMA)))
+        put(
+            "collision_distance",
+            _number("collision_distance", self.collision_distance, positive=True),
+        )
+        put(
+            "host_noise_model",
+            resolve_noise(self.host_noise, NoiseModel.isotropic(DEFAULT_HOST_SIGMA)),
+        )
         if isinstance(self.ego_noise, str):
-            raise TypeError("ego_noise: expected a NoiseModel, a sigma or None, got a str")
-        put("ego_noise_model", resolve_noise(self.ego_noise, NoiseModel.isotropic(DEFAULT_EGO_SIGMA)))
+            raise TypeError(
+                "ego_noise: expected a NoiseModel, a sigma or None, got a str"
+            )
+        put(
+            "ego_noise_model",
+            resolve_noise(self.ego_noise, NoiseModel.isotropic(DEFAULT_EGO_SIGMA)),
+        )
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -181,7 +210,9 @@ def _check_keys(changes: dict[str, Any]) -> None:
     valid = NGSIMMergeConfig.field_names()
     for key in changes:
         if key not in valid:
-            raise TypeError(f"{key}: unknown NGSIMMergeConfig key; valid keys: {', '.join(valid)}")
+            raise TypeError(
+                f"{key}: unknown NGSIMMergeConfig key; valid keys: {', '.join(valid)}"
+            )
 
 
 def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
@@ -199,7 +230,10 @@ def _dataset(path: Path) -> MergeDataset:
     if not path.is_dir():
         raise FileNotFoundError(f"data_dir: {path} is not a directory")
     if not manifest.is_file():
-        raise FileNotFoundError(f"data_dir: {path} has no manifest.json (write it with `pcbf ngsim extract`)")
+        raise FileNotFoundError(
+            f"data_dir: {path} has no manifest.json "
+            "(write it with `pcbf ngsim extract`)"
+        )
     key = (str(path.resolve()), manifest.stat().st_mtime_ns)
     if key not in _DATASETS:
         _DATASETS[key] = load_dataset(path)
@@ -231,7 +265,7 @@ class NGSIMMergeEnv(gym.Env):
     ``tracking_error`` [m], ``episode_index``, ``data_index``.
     """
 
-    metadata = {"render_modes": [], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 10}
 
     def __init__(
         self,
@@ -244,11 +278,15 @@ class NGSIMMergeEnv(gym.Env):
             _check_keys(overrides)
             config = NGSIMMergeConfig(**overrides)
         elif not isinstance(config, NGSIMMergeConfig):
-            raise TypeError(f"config: expected an NGSIMMergeConfig, got {type(config).__name__}")
+            raise TypeError(
+                f"config: expected an NGSIMMergeConfig, got {type(config).__name__}"
+            )
         elif overrides:
             config = config.replace(**overrides)
         if render_mode is not None:
-            raise InvalidArgumentError("render_mode", f"NGSIMMerge-v0 does not render, got {render_mode!r}")
+            raise InvalidArgumentError(
+                "render_mode", f"NGSIMMerge-v0 does not render, got {render_mode!r}"
+            )
         self.config = c = config
         self.render_mode = None
         self.data_dir = c.resolved_data_dir()
@@ -257,10 +295,19 @@ class NGSIMMergeEnv(gym.Env):
         if not self.episodes:
             raise ValueError(f"data_dir: {self.data_dir} has no {c.split!r} episodes")
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
-        b = np.array([_POS_BOUND] * 2 + [_VEL_BOUND] * 4 + [1.0] * 2 + [_POS_BOUND] * 2 + [_VEL_BOUND] * 2 + [2 * _POS_BOUND])
+        b = np.array(
+            [_POS_BOUND] * 2
+            + [_VEL_BOUND] * 4
+            + [1.0] * 2
+            + [_POS_BOUND] * 2
+            + [_VEL_BOUND] * 2
+            + [2 * _POS_BOUND]
+        )
         low = -b.copy()
         low[-1] = 0.0
-        self.observation_space = spaces.Box(low.astype(np.float32), b.astype(np.float32), dtype=np.float32)
+        self.observation_space = spaces.Box(
+            low.astype(np.float32), b.astype(np.float32), dtype=np.float32
+        )
         self._obs_low, self._obs_high = low, b
         self._half = 0.5 * (c.u_max - c.u_min)
         self._mid = 0.5 * (c.u_max + c.u_min)
@@ -286,7 +333,9 @@ class NGSIMMergeEnv(gym.Env):
         options = dict(options or {})
         unknown = sorted(set(options) - {"episode", "start"})
         if unknown:
-            raise InvalidArgumentError("options", f"unknown key {unknown[0]!r}; valid: 'episode', 'start'")
+            raise InvalidArgumentError(
+                "options", f"unknown key {unknown[0]!r}; valid: 'episode', 'start'"
+            )
         if "episode" in options:
             self._ep_index = self._episode_index(options["episode"])
         else:
@@ -296,9 +345,13 @@ class NGSIMMergeEnv(gym.Env):
         if "start" in options:
             start = options["start"]
             if isinstance(start, bool) or not isinstance(start, (int, np.integer)):
-                raise TypeError(f"options['start']: expected an int, got {type(start).__name__}")
+                raise TypeError(
+                    f"options['start']: expected an int, got {type(start).__name__}"
+                )
             if not 0 <= start <= last_start:
-                raise InvalidArgumentError("options['start']", f"must be in [0, {last_start}], got {start}")
+                raise InvalidArgumentError(
+                    "options['start']", f"must be in [0, {last_start}], got {start}"
+                )
             self._k = int(start)
         else:
             self._k = int(self.np_random.integers(last_start + 1))
@@ -313,15 +366,23 @@ class NGSIMMergeEnv(gym.Env):
             for i, e in enumerate(self.episodes):
                 if e.episode_id == which:
                     return i
-            raise InvalidArgumentError("options['episode']", f"no {self.config.split!r} episode {which!r}")
+            raise InvalidArgumentError(
+                "options['episode']", f"no {self.config.split!r} episode {which!r}"
+            )
         if isinstance(which, bool) or not isinstance(which, (int, np.integer)):
-            raise TypeError(f"options['episode']: expected an int or an episode id, got {type(which).__name__}")
+            raise TypeError(
+                "options['episode']: expected an int or an episode id, got "
+                f"{type(which).__name__}"
+            )
         if not 0 <= which < len(self.episodes):
-            raise InvalidArgumentError("options['episode']", f"must be in [0, {len(self.episodes) - 1}], got {which}")
+            raise InvalidArgumentError(
+                "options['episode']",
+                f"must be in [0, {len(self.episodes) - 1}], got {which}",
+            )
         return int(which)
 
     def ego_acceleration(self, action: Any) -> np.ndarray:
-        """``u = M a + u0`` [m/s^2] for action ``a`` at the current state, shape (2,)."""
+        """``u = M a + u0``, shape (2,), [m/s^2], for action ``a`` now."""
         M, u0 = self.action_map()
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
         return M @ a + u0
@@ -329,7 +390,9 @@ class NGSIMMergeEnv(gym.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (1,):
-            raise InvalidArgumentError("action", f"expected shape (1,), got {np.shape(action)}")
+            raise InvalidArgumentError(
+                "action", f"expected shape (1,), got {np.shape(action)}"
+            )
         if not np.all(np.isfinite(a)):
             raise InvalidArgumentError("action", "must be finite")
         u = self.ego_acceleration(a)
@@ -350,8 +413,16 @@ class NGSIMMergeEnv(gym.Env):
             self._collided = True
             reward -= c.collision_penalty
         rl = c.rollout_length
-        truncated = (not terminated) and (k >= ep.n_steps - 1 or (rl is not None and self._steps >= rl))
-        return self._observation(), float(reward), bool(terminated), bool(truncated), self._info(truncated)
+        truncated = (not terminated) and (
+            k >= ep.n_steps - 1 or (rl is not None and self._steps >= rl)
+        )
+        return (
+            self._observation(),
+            float(reward),
+            bool(terminated),
+            bool(truncated),
+            self._info(truncated),
+        )
 
     # --------------------------------------------------------------- helpers
     def _distance(self) -> float:

@@ -41,10 +41,10 @@ import pandas as pd
 from .loader import FRAME_DT
 
 __all__ = [
+    "SPLITS",
     "ExtractConfig",
     "MergeDataset",
     "MergeEpisode",
-    "SPLITS",
     "build_dataset",
     "extract_merges",
     "load_dataset",
@@ -106,10 +106,17 @@ class ExtractConfig:
     def __post_init__(self) -> None:
         for name in ("host_distance", "before", "after", "min_duration"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not np.isfinite(v)
+            ):
                 raise ValueError(f"{name}: must be a finite number, got {v!r}")
             if v < 0 or (name == "host_distance" and v == 0):
-                raise ValueError(f"{name}: must be {'> 0' if name == 'host_distance' else '>= 0'}, got {v!r}")
+                raise ValueError(
+                    f"{name}: must be "
+                    f"{'> 0' if name == 'host_distance' else '>= 0'}, got {v!r}"
+                )
             object.__setattr__(self, name, float(v))
         for name in ("seed", "ramp_lane", "aux_lane", "smooth_window"):
             v = getattr(self, name)
@@ -118,7 +125,9 @@ class ExtractConfig:
         if self.ramp_lane == self.aux_lane:
             raise ValueError("aux_lane: must differ from ramp_lane")
         if self.smooth_window < 1 or self.smooth_window % 2 == 0:
-            raise ValueError(f"smooth_window: must be an odd int >= 1, got {self.smooth_window}")
+            raise ValueError(
+                f"smooth_window: must be an odd int >= 1, got {self.smooth_window}"
+            )
         if self.distance_metric not in ("longitudinal", "euclidean"):
             raise ValueError(
                 "distance_metric: must be 'longitudinal' or 'euclidean', "
@@ -126,7 +135,9 @@ class ExtractConfig:
             )
         fr = tuple(float(f) for f in self.split_fractions)
         if len(fr) != 3 or any(f < 0 for f in fr) or abs(sum(fr) - 1.0) > 1e-9:
-            raise ValueError(f"split_fractions: three non-negative numbers summing to 1, got {fr}")
+            raise ValueError(
+                f"split_fractions: three non-negative numbers summing to 1, got {fr}"
+            )
         object.__setattr__(self, "split_fractions", fr)
 
     @classmethod
@@ -134,7 +145,10 @@ class ExtractConfig:
         """Build from a mapping; unknown (misspelt) keys raise ValueError."""
         unknown = sorted(set(values) - set(_EXTRACT_FIELDS))
         if unknown:
-            raise ValueError(f"{unknown[0]}: unknown ExtractConfig key; valid: {list(_EXTRACT_FIELDS)}")
+            raise ValueError(
+                f"{unknown[0]}: unknown ExtractConfig key; "
+                f"valid: {list(_EXTRACT_FIELDS)}"
+            )
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:
@@ -210,11 +224,13 @@ class MergeEpisode:
             if getattr(self, name).shape != (n,):
                 raise ValueError(f"{name}: expected shape ({n},)")
         if self.split not in ("", *SPLITS):
-            raise ValueError(f"split: must be one of {SPLITS} or '', got {self.split!r}")
+            raise ValueError(
+                f"split: must be one of {SPLITS} or '', got {self.split!r}"
+            )
 
     @property
     def n_steps(self) -> int:
-        return int(len(self.t))
+        return len(self.t)
 
     @property
     def merge_index(self) -> int:
@@ -291,7 +307,12 @@ def _track(rows: pd.DataFrame, grid: np.ndarray, w: int) -> dict[str, np.ndarray
     sel = slice(int(grid[0]) - lo, int(grid[0]) - lo + len(grid))
     lanes = rows["lane_id"].to_numpy()
     lane = lanes[np.clip(np.searchsorted(f, grid, side="right") - 1, 0, len(f) - 1)]
-    return {"p": np.column_stack([x, y])[sel], "v": v[sel], "psi": psi[sel], "lane": lane}
+    return {
+        "p": np.column_stack([x, y])[sel],
+        "v": v[sel],
+        "psi": psi[sel],
+        "lane": lane,
+    }
 
 
 def extract_merges(
@@ -319,13 +340,24 @@ def extract_merges(
     required = ("period", "vehicle_id", "frame_id", "local_x", "local_y", "lane_id")
     for col in required:
         if col not in df.columns:
-            raise ValueError(f"df: missing column {col!r}; load it with envs.ngsim.loader")
+            raise ValueError(
+                f"df: missing column {col!r}; load it with envs.ngsim.loader"
+            )
     data = df[list(required)].copy()
     data["period"] = data["period"].astype(str)
     data = data.sort_values(["period", "vehicle_id", "frame_id"], ignore_index=True)
     counts = dict.fromkeys(
-        ("ramp_starters", "candidates", "excluded_direct_to_5", "excluded_other_change",
-         "never_left_ramp", "no_host", "too_short", "episodes"), 0
+        (
+            "ramp_starters",
+            "candidates",
+            "excluded_direct_to_5",
+            "excluded_other_change",
+            "never_left_ramp",
+            "no_host",
+            "too_short",
+            "episodes",
+        ),
+        0,
     )
     key = ["period", "vehicle_id"]
     lane = data["lane_id"].to_numpy()
@@ -354,9 +386,19 @@ def extract_merges(
     ego_rows = ego_rows.loc[ego_rows["frame_id"] >= ego_rows["enter_frame"]]
     in_aux = ego_rows["lane_id"].to_numpy() == cfg.aux_lane
     left = (~in_aux).astype(np.int64)
-    left_cum = pd.Series(left).groupby([ego_rows["period"].to_numpy(), ego_rows["vehicle_id"].to_numpy()]).cumsum().to_numpy()
-    stint = ego_rows.loc[in_aux & (left_cum == 0), ["period", "vehicle_id", "frame_id", "local_x", "local_y"]]
-    aux = data.loc[lane == cfg.aux_lane, ["period", "vehicle_id", "frame_id", "local_x", "local_y"]]
+    left_cum = (
+        pd.Series(left)
+        .groupby([ego_rows["period"].to_numpy(), ego_rows["vehicle_id"].to_numpy()])
+        .cumsum()
+        .to_numpy()
+    )
+    stint = ego_rows.loc[
+        in_aux & (left_cum == 0),
+        ["period", "vehicle_id", "frame_id", "local_x", "local_y"],
+    ]
+    aux = data.loc[
+        lane == cfg.aux_lane, ["period", "vehicle_id", "frame_id", "local_x", "local_y"]
+    ]
     pairs = stint.merge(aux, on=["period", "frame_id"], suffixes=("", "_h"))
     pairs = pairs.loc[pairs["vehicle_id"] != pairs["vehicle_id_h"]]
     dy = (pairs["local_y_h"] - pairs["local_y"]).to_numpy()
@@ -365,7 +407,9 @@ def extract_merges(
     else:
         dist = np.hypot(dy, (pairs["local_x_h"] - pairs["local_x"]).to_numpy())
     pairs = pairs.assign(dist=dist).loc[dist < cfg.host_distance]
-    pairs = pairs.sort_values(["period", "vehicle_id", "frame_id", "dist", "vehicle_id_h"])
+    pairs = pairs.sort_values(
+        ["period", "vehicle_id", "frame_id", "dist", "vehicle_id_h"]
+    )
     hosts = pairs.groupby(key, sort=False).head(1)
     counts["no_host"] = counts["candidates"] - len(hosts)
 
@@ -375,11 +419,20 @@ def extract_merges(
     min_steps = round(cfg.min_duration / FRAME_DT) + 1
     episodes: list[MergeEpisode] = []
     for row in hosts.sort_values(key).itertuples(index=False):
-        period, ego_id, fm, host_id = row.period, int(row.vehicle_id), int(row.frame_id), int(row.vehicle_id_h)
+        period, ego_id, fm, host_id = (
+            row.period,
+            int(row.vehicle_id),
+            int(row.frame_id),
+            int(row.vehicle_id_h),
+        )
         ego = by_vehicle[(period, ego_id)]
         host = by_vehicle[(period, host_id)]
-        lo = max(fm - before, int(ego["frame_id"].iloc[0]), int(host["frame_id"].iloc[0]))
-        hi = min(fm + after, int(ego["frame_id"].iloc[-1]), int(host["frame_id"].iloc[-1]))
+        lo = max(
+            fm - before, int(ego["frame_id"].iloc[0]), int(host["frame_id"].iloc[0])
+        )
+        hi = min(
+            fm + after, int(ego["frame_id"].iloc[-1]), int(host["frame_id"].iloc[-1])
+        )
         if hi - lo + 1 < max(min_steps, 2):
             counts["too_short"] += 1
             continue
@@ -395,8 +448,14 @@ def extract_merges(
                 merge_frame=fm,
                 t=(grid - fm) * FRAME_DT,
                 frame=grid,
-                ego_p=e["p"], ego_v=e["v"], ego_psi=e["psi"], ego_lane=e["lane"],
-                host_p=h["p"], host_v=h["v"], host_psi=h["psi"], host_lane=h["lane"],
+                ego_p=e["p"],
+                ego_v=e["v"],
+                ego_psi=e["psi"],
+                ego_lane=e["lane"],
+                host_p=h["p"],
+                host_v=h["v"],
+                host_psi=h["psi"],
+                host_lane=h["lane"],
             )
         )
     counts["episodes"] = len(episodes)
@@ -436,15 +495,23 @@ def split_episodes(
     n_train = n - n_val - n_test
     which: dict[tuple[str, int], str] = {}
     for rank, i in enumerate(perm):
-        which[egos[i]] = "train" if rank < n_train else "val" if rank < n_train + n_val else "test"
+        which[egos[i]] = (
+            "train" if rank < n_train else "val" if rank < n_train + n_val else "test"
+        )
     return [dataclasses.replace(e, split=which[(e.period, e.ego_id)]) for e in episodes]
 
 
 # ----------------------------------------------------------------------------- I/O
 
 _STEP_COLUMNS = (
-    ("ego_p", 2), ("ego_v", 2), ("ego_psi", 1), ("ego_lane", 1),
-    ("host_p", 2), ("host_v", 2), ("host_psi", 1), ("host_lane", 1),
+    ("ego_p", 2),
+    ("ego_v", 2),
+    ("ego_psi", 1),
+    ("ego_lane", 1),
+    ("host_p", 2),
+    ("host_v", 2),
+    ("host_psi", 1),
+    ("host_lane", 1),
 )
 
 
@@ -476,7 +543,9 @@ def _steps_frame(episodes: Sequence[MergeEpisode]) -> pd.DataFrame:
                 cols[f"{name}_y"].append(arr[:, 1])
             else:
                 cols[name].append(arr)
-    return pd.DataFrame({k: np.concatenate(v) if v else np.array([]) for k, v in cols.items()})
+    return pd.DataFrame(
+        {k: np.concatenate(v) if v else np.array([]) for k, v in cols.items()}
+    )
 
 
 def save_dataset(
@@ -510,7 +579,10 @@ def save_dataset(
     )
     steps = _steps_frame(episodes)
     _atomic(out / "episodes.parquet", lambda p: meta.to_parquet(p, index=False))
-    _atomic(out / "steps.parquet", lambda p: steps.to_parquet(p, index=False, compression="zstd"))
+    _atomic(
+        out / "steps.parquet",
+        lambda p: steps.to_parquet(p, index=False, compression="zstd"),
+    )
     man = dict(manifest)
     man["version"] = DATASET_VERSION
     man["n_episodes"] = len(episodes)
@@ -518,7 +590,9 @@ def save_dataset(
     man["split_egos"] = {
         s: sorted(e.episode_id for e in episodes if e.split == s) for s in SPLITS
     }
-    digest = hashlib.sha256(pd.util.hash_pandas_object(steps, index=False).to_numpy().tobytes())
+    digest = hashlib.sha256(
+        pd.util.hash_pandas_object(steps, index=False).to_numpy().tobytes()
+    )
     man["steps_sha256"] = digest.hexdigest()
     text = json.dumps(man, indent=2, sort_keys=True)
     _atomic(out / "manifest.json", lambda p: Path(p).write_text(text + "\n"))
@@ -541,32 +615,57 @@ def load_dataset(data_dir: str | os.PathLike[str]) -> MergeDataset:
     paths = {n: d / n for n in ("manifest.json", "episodes.parquet", "steps.parquet")}
     for name, p in paths.items():
         if not p.is_file():
-            raise FileNotFoundError(f"data_dir: {d} has no {name} (write it with `pcbf ngsim extract`)")
+            raise FileNotFoundError(
+                f"data_dir: {d} has no {name} (write it with `pcbf ngsim extract`)"
+            )
     try:
         manifest = json.loads(paths["manifest.json"].read_text())
         meta = pd.read_parquet(paths["episodes.parquet"])
         steps = pd.read_parquet(paths["steps.parquet"])
     except Exception as exc:
         raise ValueError(f"data_dir: {d}: unreadable dataset ({exc})") from exc
-    need = {"episode_id", "period", "ego_id", "host_id", "merge_frame", "split", "n_steps"}
+    need = {
+        "episode_id",
+        "period",
+        "ego_id",
+        "host_id",
+        "merge_frame",
+        "split",
+        "n_steps",
+    }
     if not need <= set(meta.columns):
-        raise ValueError(f"data_dir: {d}/episodes.parquet lacks {sorted(need - set(meta.columns))}")
+        raise ValueError(
+            f"data_dir: {d}/episodes.parquet lacks {sorted(need - set(meta.columns))}"
+        )
     episodes = []
     groups = {k: g for k, g in steps.groupby("episode_id", sort=False)}
     for m in meta.itertuples(index=False):
         g = groups.get(m.episode_id)
         if g is None or len(g) != m.n_steps:
-            raise ValueError(f"data_dir: {d}/steps.parquet: episode {m.episode_id!r} missing or truncated")
+            raise ValueError(
+                f"data_dir: {d}/steps.parquet: episode {m.episode_id!r} "
+                "missing or truncated"
+            )
         try:
             kw = {
-                name: (g[[f"{name}_x", f"{name}_y"]].to_numpy() if w == 2 else g[name].to_numpy())
+                name: (
+                    g[[f"{name}_x", f"{name}_y"]].to_numpy()
+                    if w == 2
+                    else g[name].to_numpy()
+                )
                 for name, w in _STEP_COLUMNS
             }
             episodes.append(
                 MergeEpisode(
-                    episode_id=m.episode_id, period=str(m.period), ego_id=int(m.ego_id),
-                    host_id=int(m.host_id), merge_frame=int(m.merge_frame), split=str(m.split),
-                    t=g["t"].to_numpy(), frame=g["frame"].to_numpy(), **kw,
+                    episode_id=m.episode_id,
+                    period=str(m.period),
+                    ego_id=int(m.ego_id),
+                    host_id=int(m.host_id),
+                    merge_frame=int(m.merge_frame),
+                    split=str(m.split),
+                    t=g["t"].to_numpy(),
+                    frame=g["frame"].to_numpy(),
+                    **kw,
                 )
             )
         except KeyError as exc:
@@ -628,7 +727,7 @@ def build_dataset(
         )
     manifest: dict[str, Any] = {
         "sources": sources,
-        "rows": int(len(df)),
+        "rows": len(df),
         "periods": sorted(str(p) for p in df["period"].unique()),
         "counts": counts,
         "parameters": cfg.to_dict(),

@@ -39,8 +39,8 @@ import numpy as np
 import pandas as pd
 
 __all__ = [
-    "FT_TO_M",
     "FRAME_DT",
+    "FT_TO_M",
     "RAW_COLUMNS",
     "NGSIMFormatError",
     "default_cache_dir",
@@ -147,7 +147,10 @@ class NGSIMFormatError(ValueError):
     """
 
     def __init__(
-        self, path: str | os.PathLike[str], column: str | None, message: str,
+        self,
+        path: str | os.PathLike[str],
+        column: str | None,
+        message: str,
         line: int | None = None,
     ) -> None:
         self.path = str(path)
@@ -251,19 +254,28 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
                     src = col
                 raw = chunk[src]
                 num = pd.to_numeric(raw, errors="coerce")
-                bad = num.isna().to_numpy().copy()
+                vals = num.to_numpy(dtype=float, na_value=np.nan)
+                bad = ~np.isfinite(vals)
                 if col in _INT_COLUMNS:
-                    finite = num.notna().to_numpy()
-                    vals = num.to_numpy(dtype=float, na_value=np.nan)
-                    bad |= finite & (vals != np.round(vals))
+                    info = np.iinfo(_OUT_DTYPES[col.lower()])
+                    ok = ~bad
+                    bad[ok] |= (
+                        (vals[ok] != np.round(vals[ok]))
+                        | (vals[ok] < info.min)
+                        | (vals[ok] > info.max)
+                    )
                 if bad.any():
                     i = int(np.flatnonzero(bad)[0])
                     value = raw.iloc[i]
                     raise NGSIMFormatError(
                         path,
                         col,
-                        f"non-numeric or missing value {value!r}"
-                        + (" (integer expected)" if col in _INT_COLUMNS else ""),
+                        f"non-numeric, missing or non-finite value {value!r}"
+                        + (
+                            " (integer in range expected)"
+                            if col in _INT_COLUMNS
+                            else ""
+                        ),
                         line=start + i + line_offset,
                     ) from original
             start += len(chunk)
@@ -273,7 +285,9 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
         m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
         if m:
             n_exp, line, n_saw = (int(g) for g in m.groups())
-            col = RAW_COLUMNS[min(n_exp, len(RAW_COLUMNS) - 1)] if kind == "txt" else None
+            col = (
+                RAW_COLUMNS[min(n_exp, len(RAW_COLUMNS) - 1)] if kind == "txt" else None
+            )
             raise NGSIMFormatError(
                 path,
                 col if col is not None else "Time_Headway",
@@ -304,7 +318,9 @@ def _iter_chunks(
         for col in (*RAW_COLUMNS, "Location"):
             src = next(c for c in columns if c.strip().lower() == col.lower())
             rename[src] = col
-        dtypes: dict[str, Any] = {src: _READ_DTYPES.get(dst, str) for src, dst in rename.items()}
+        dtypes: dict[str, Any] = {
+            src: _READ_DTYPES.get(dst, str) for src, dst in rename.items()
+        }
         dtypes[next(s for s, d in rename.items() if d == "Location")] = "category"
         reader = pd.read_csv(
             path,
@@ -389,7 +405,9 @@ def _parse(path: Path, chunksize: int) -> pd.DataFrame:
         _diagnose(path, kind, columns, exc)
     if not parts or sum(len(p) for p in parts) == 0:
         if kind == "csv" and n_raw == 0:
-            raise NGSIMFormatError(path, "Location", "no I-80 rows (Location == 'i-80')")
+            raise NGSIMFormatError(
+                path, "Location", "no I-80 rows (Location == 'i-80')"
+            )
         raise NGSIMFormatError(path, "Vehicle_ID", "empty file: no NGSIM rows")
     df = pd.concat(parts, ignore_index=True)
     del parts
@@ -435,8 +453,12 @@ def _convert_chunk(chunk: pd.DataFrame) -> pd.DataFrame:
             s = s.astype(_OUT_DTYPES[name])
         out[name] = s.to_numpy()
     frame = pd.DataFrame(out)
-    for col in ("local_x", "local_y", "v_vel", "v_acc"):
-        if not np.isfinite(frame[col].to_numpy()).all():
+    for col in frame.columns:
+        # NaN (an empty CSV field) or inf would pass a float dtype silently
+        if (
+            frame[col].dtype.kind == "f"
+            and not np.isfinite(frame[col].to_numpy()).all()
+        ):
             raise ValueError(f"non-finite {col}")
     return frame
 

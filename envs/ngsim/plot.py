@@ -74,18 +74,42 @@ def plot_dataset(
     if not eps:
         raise ValueError("episodes: nothing to plot")
     if max_episodes is not None:
-        if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
-            raise ValueError(f"max_episodes: must be a positive int, got {max_episodes!r}")
+        if (
+            isinstance(max_episodes, bool)
+            or not isinstance(max_episodes, int)
+            or max_episodes < 1
+        ):
+            raise ValueError(
+                f"max_episodes: must be a positive int, got {max_episodes!r}"
+            )
         eps = eps[:max_episodes]
     fig, ax = _figure()
     for i, e in enumerate(eps):
-        ax.plot(e.host_p[:, 0], e.host_p[:, 1], color=HOST_COLOR, lw=0.8, alpha=0.7,
-                label="host (data)" if i == 0 else None)
-        ax.plot(e.ego_p[:, 0], e.ego_p[:, 1], color=EGO_COLOR, lw=0.8, alpha=0.8,
-                label="ego (data)" if i == 0 else None)
+        ax.plot(
+            e.host_p[:, 0],
+            e.host_p[:, 1],
+            color=HOST_COLOR,
+            lw=0.8,
+            alpha=0.7,
+            label="host (data)" if i == 0 else None,
+        )
+        ax.plot(
+            e.ego_p[:, 0],
+            e.ego_p[:, 1],
+            color=EGO_COLOR,
+            lw=0.8,
+            alpha=0.8,
+            label="ego (data)" if i == 0 else None,
+        )
         m = e.merge_index
-        ax.plot(e.ego_p[m, 0], e.ego_p[m, 1], "o", color="tab:red", ms=2.5,
-                label="merge frame" if i == 0 else None)
+        ax.plot(
+            e.ego_p[m, 0],
+            e.ego_p[m, 1],
+            "o",
+            color="tab:red",
+            ms=2.5,
+            label="merge frame" if i == 0 else None,
+        )
     ax.invert_yaxis()
     ax.set_xlabel("Local_Y, longitudinal [m]")
     ax.set_ylabel("Local_X, lateral [m]")
@@ -123,12 +147,22 @@ def plot_policy(
         raise ValueError(f"start: must be in [0, {episode.n_steps - 1}], got {start}")
     end = min(start + len(p), episode.n_steps)
     fig, ax = _figure()
-    ax.plot(episode.host_p[start:end, 0], episode.host_p[start:end, 1], color=HOST_COLOR,
-            label="host (data)")
-    ax.plot(episode.ego_p[start:end, 0], episode.ego_p[start:end, 1], color=DATA_EGO_COLOR,
-            label="ego (data)")
+    ax.plot(
+        episode.host_p[start:end, 0],
+        episode.host_p[start:end, 1],
+        color=HOST_COLOR,
+        label="host (data)",
+    )
+    ax.plot(
+        episode.ego_p[start:end, 0],
+        episode.ego_p[start:end, 1],
+        color=DATA_EGO_COLOR,
+        label="ego (data)",
+    )
     ax.plot(p[:, 0], p[:, 1], color=EGO_COLOR, ls="--", label="ego (policy)")
-    d = np.linalg.norm(episode.host_p[start:start + len(p)][: end - start] - p[: end - start], axis=1)
+    d = np.linalg.norm(
+        episode.host_p[start : start + len(p)][: end - start] - p[: end - start], axis=1
+    )
     ax.invert_yaxis()
     ax.set_xlabel("Local_Y, longitudinal [m]")
     ax.set_ylabel("Local_X, lateral [m]")

@@ -161,16 +161,36 @@ class _Builder:
     def frame(self) -> pd.DataFrame:
         arr = np.concatenate(self.rows)
         df = pd.DataFrame(arr, columns=list(RAW_COLUMNS))
-        for col in ("Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "v_Class",
-                    "Lane_ID", "Preceding", "Following"):
+        for col in (
+            "Vehicle_ID",
+            "Frame_ID",
+            "Total_Frames",
+            "Global_Time",
+            "v_Class",
+            "Lane_ID",
+            "Preceding",
+            "Following",
+        ):
             df[col] = df[col].astype(np.int64)
-        for col in ("Local_X", "Local_Y", "Global_X", "Global_Y", "v_Length", "v_Width",
-                    "v_Vel", "v_Acc", "Space_Headway", "Time_Headway"):
+        for col in (
+            "Local_X",
+            "Local_Y",
+            "Global_X",
+            "Global_Y",
+            "v_Length",
+            "v_Width",
+            "v_Vel",
+            "v_Acc",
+            "Space_Headway",
+            "Time_Headway",
+        ):
             df[col] = df[col].round(3)
         return df
 
 
-def _lanes(frames: np.ndarray, first: int, changes: Sequence[tuple[int, int, int]]) -> np.ndarray:
+def _lanes(
+    frames: np.ndarray, first: int, changes: Sequence[tuple[int, int, int]]
+) -> np.ndarray:
     lanes = np.full(len(frames), first, dtype=np.int64)
     for fc, _a, b in changes:
         lanes[frames >= fc] = b
@@ -212,7 +232,9 @@ def generate_period(
         ``{"near_miss": [...], "direct_to_5": [...], "ramp_only": [...]}`` ids.
     """
     if period not in PERIOD_START_MS:
-        raise ValueError(f"period: must be one of {sorted(PERIOD_START_MS)}, got {period!r}")
+        raise ValueError(
+            f"period: must be one of {sorted(PERIOD_START_MS)}, got {period!r}"
+        )
     kinds = ["merge"] * n_merges
     if special:
         kinds += ["two_hosts", "late", "merge_then_5", "short_host", "lane6_through"]
@@ -222,7 +244,11 @@ def generate_period(
     kinds = [kinds[i] for i in order]
     b = _Builder(period, rng)
     merges: list[PlantedMerge] = []
-    excluded: dict[str, list[int]] = {"near_miss": [], "direct_to_5": [], "ramp_only": []}
+    excluded: dict[str, list[int]] = {
+        "near_miss": [],
+        "direct_to_5": [],
+        "ramp_only": [],
+    }
     n_frames_total = (len(kinds) + 1) * _SLOT
     # Background first so that IDs interleave with the scenarios as in real data.
     bg_specs = []
@@ -291,11 +317,15 @@ def generate_period(
     return df, merges, excluded
 
 
-def _with_duplicates(df: pd.DataFrame, n: int, rng: np.random.Generator) -> pd.DataFrame:
+def _with_duplicates(
+    df: pd.DataFrame, n: int, rng: np.random.Generator
+) -> pd.DataFrame:
     if n <= 0:
         return df
     idx = rng.choice(len(df), size=n, replace=False)
-    return pd.concat([df, df.iloc[idx]]).sort_index(kind="stable").reset_index(drop=True)
+    return (
+        pd.concat([df, df.iloc[idx]]).sort_index(kind="stable").reset_index(drop=True)
+    )
 
 
 def _atomic_text(path: Path, text_writer) -> None:  # type: ignore[no-untyped-def]
@@ -329,21 +359,47 @@ def write_combined_csv(
     frames = []
     for df, location in parts:
         out = df[list(RAW_COLUMNS)].copy()
-        for col in ("O_Zone", "D_Zone", "Int_ID", "Section_ID", "Direction", "Movement"):
+        for col in (
+            "O_Zone",
+            "D_Zone",
+            "Int_ID",
+            "Section_ID",
+            "Direction",
+            "Movement",
+        ):
             out[col] = np.nan
         out["Location"] = location
         frames.append(out)
     full = pd.concat(frames, ignore_index=True)
     cols = [
-        "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y",
-        "Global_X", "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc",
-        "Lane_ID", "O_Zone", "D_Zone", "Int_ID", "Section_ID", "Direction", "Movement",
-        "Preceding", "Following", "Space_Headway", "Time_Headway", "Location",
+        "Vehicle_ID",
+        "Frame_ID",
+        "Total_Frames",
+        "Global_Time",
+        "Local_X",
+        "Local_Y",
+        "Global_X",
+        "Global_Y",
+        "v_Length",
+        "v_Width",
+        "v_Class",
+        "v_Vel",
+        "v_Acc",
+        "Lane_ID",
+        "O_Zone",
+        "D_Zone",
+        "Int_ID",
+        "Section_ID",
+        "Direction",
+        "Movement",
+        "Preceding",
+        "Following",
+        "Space_Headway",
+        "Time_Headway",
+        "Location",
     ]
     full = full[cols].rename(columns={"v_Length": "v_length"})
-    _atomic_text(
-        Path(path), lambda p: full.to_csv(p, index=False, float_format="%.3f")
-    )
+    _atomic_text(Path(path), lambda p: full.to_csv(p, index=False, float_format="%.3f"))
 
 
 def generate_raw(
@@ -375,7 +431,9 @@ def generate_raw(
     """
     bad = sorted(set(formats) - {"txt", "csv"})
     if bad or not formats:
-        raise ValueError(f"formats: must be a non-empty subset of ['csv', 'txt'], got {formats!r}")
+        raise ValueError(
+            f"formats: must be a non-empty subset of ['csv', 'txt'], got {formats!r}"
+        )
     if len(set(periods)) != len(periods) or not periods:
         raise ValueError(f"periods: must be distinct and non-empty, got {periods!r}")
     out = Path(out_dir)
@@ -383,7 +441,11 @@ def generate_raw(
     rng = np.random.default_rng(seed)
     files: list[str] = []
     merges: list[PlantedMerge] = []
-    excl: dict[str, list[tuple[str, int]]] = {"near_miss": [], "direct_to_5": [], "ramp_only": []}
+    excl: dict[str, list[tuple[str, int]]] = {
+        "near_miss": [],
+        "direct_to_5": [],
+        "ramp_only": [],
+    }
     csv_parts: list[tuple[pd.DataFrame, str]] = []
     rows: dict[str, int] = {}
     for period in periods:

@@ -53,7 +53,9 @@ def _net_arch(text: str | None) -> dict[str, Any]:
     try:
         sizes = [int(s) for s in text.split(",") if s.strip()]
     except ValueError as exc:
-        raise _error(f"--net-arch: expected comma-separated ints, got {text!r}") from exc
+        raise _error(
+            f"--net-arch: expected comma-separated ints, got {text!r}"
+        ) from exc
     if not sizes or any(s <= 0 for s in sizes):
         raise _error(f"--net-arch: expected positive layer sizes, got {text!r}")
     return {"net_arch": sizes}
@@ -69,24 +71,38 @@ def _seeds(text: str) -> tuple[int, ...]:
                 raise _error(f"--seeds: expected a positive count, got {text!r}")
             seeds = tuple(range(n))
     except ValueError as exc:
-        raise _error(f"--seeds: expected a count N or a list a,b,c; got {text!r}") from exc
+        raise _error(
+            f"--seeds: expected a count N or a list a,b,c; got {text!r}"
+        ) from exc
     return seeds
 
 
-def _filter_settings(args: argparse.Namespace) -> Any:
+def _filter_settings(args: argparse.Namespace, base: Any = None) -> Any:
+    """Filter settings from the options; unset options keep ``base``'s values
+    (the paper's defaults, or what a saved model was trained with)."""
+    import dataclasses
+
     from sb3_ext.experiments.config import FilterSettings
 
-    return FilterSettings(
-        alpha=args.alpha, eta=args.eta, dt=args.filter_dt, r_safe=args.r_safe
-    )
+    chosen = {
+        key: value
+        for key, value in (
+            ("alpha", args.alpha),
+            ("eta", args.eta),
+            ("dt", args.filter_dt),
+            ("r_safe", args.r_safe),
+        )
+        if value is not None
+    }
+    return dataclasses.replace(base or FilterSettings(), **chosen)
 
 
 def _add_filter_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("PCBF filter (paper app. C)")
-    g.add_argument("--alpha", type=float, default=0.75, help="CBF gain [1/s]")
-    g.add_argument("--eta", type=float, default=0.99, help="confidence level")
-    g.add_argument("--filter-dt", type=float, default=0.01, help="filter dt [s]")
-    g.add_argument("--r-safe", type=float, default=8.0, help="R_safe [m]")
+    g.add_argument("--alpha", type=float, help="CBF gain [1/s] (default 0.75)")
+    g.add_argument("--eta", type=float, help="confidence level (default 0.99)")
+    g.add_argument("--filter-dt", type=float, help="filter dt [s] (default 0.01)")
+    g.add_argument("--r-safe", type=float, help="R_safe [m] (default 8)")
 
 
 def _add_model_args(p: argparse.ArgumentParser) -> None:
@@ -131,8 +147,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     algo = _check_algo(args.algo)
     env_id = _check_env(args.env)
     out = _check_out(
-        Path(args.out or f"runs/{algo}_{'filtered' if args.filter else 'unfiltered'}"
-             f"_s{args.seed}")
+        Path(
+            args.out
+            or f"runs/{algo}_{'filtered' if args.filter else 'unfiltered'}_s{args.seed}"
+        )
     )
     from sb3_ext.experiments.config import TrainConfig
     from sb3_ext.experiments.train import train
@@ -188,7 +206,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             model,
             env_id,
             filtered=args.filter,
-            filter_settings=_filter_settings(args),
+            filter_settings=_filter_settings(
+                args, saved.filter_settings if saved is not None else None
+            ),
             env_kwargs=env_kwargs,
             eval_config=EvalConfig(episodes=args.episodes, seed_base=args.seed_base),
         )

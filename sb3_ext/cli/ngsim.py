@@ -27,24 +27,47 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("ngsim", help="NGSIM I-80 ramp-merge data tooling")
     sub = p.add_subparsers(dest="ngsim_command", required=True, metavar="SUBCOMMAND")
 
-    ex = sub.add_parser("extract", help="extract one-on-one merges from raw NGSIM files")
-    ex.add_argument("raw", nargs="+", metavar="RAW", help="raw .txt / combined .csv files")
+    ex = sub.add_parser(
+        "extract", help="extract one-on-one merges from raw NGSIM files"
+    )
+    ex.add_argument(
+        "raw", nargs="+", metavar="RAW", help="raw .txt / combined .csv files"
+    )
     ex.add_argument("--out", required=True, type=Path, help="output dataset directory")
     _extract_options(ex)
-    ex.add_argument("--no-cache", action="store_true", help="do not read/write the parquet cache")
-    ex.add_argument("--cache-dir", type=Path, default=None, help="parquet cache directory")
+    ex.add_argument(
+        "--no-cache", action="store_true", help="do not read/write the parquet cache"
+    )
+    ex.add_argument(
+        "--cache-dir", type=Path, default=None, help="parquet cache directory"
+    )
     ex.set_defaults(func=_cmd_extract)
 
-    sy = sub.add_parser("synth", help="write raw NGSIM-format files with planted merges")
-    sy.add_argument("--out", required=True, type=Path, help="directory for the raw files")
+    sy = sub.add_parser(
+        "synth", help="write raw NGSIM-format files with planted merges"
+    )
+    sy.add_argument(
+        "--out", required=True, type=Path, help="directory for the raw files"
+    )
     sy.add_argument("--seed", type=int, default=0)
-    sy.add_argument("--format", nargs="+", choices=("txt", "csv"), default=["txt", "csv"],
-                    dest="formats")
+    sy.add_argument(
+        "--format",
+        nargs="+",
+        choices=("txt", "csv"),
+        default=["txt", "csv"],
+        dest="formats",
+    )
     sy.add_argument("--periods", nargs="+", default=["0400-0415", "0500-0515"])
     sy.add_argument("--n-merges", type=int, default=6, help="plain merges per period")
-    sy.add_argument("--n-background", type=int, default=40, help="lane 1-5 vehicles per period")
-    sy.add_argument("--dataset", type=Path, default=None,
-                    help="also extract the text files into this dataset directory")
+    sy.add_argument(
+        "--n-background", type=int, default=40, help="lane 1-5 vehicles per period"
+    )
+    sy.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="also extract the text files into this dataset directory",
+    )
     sy.set_defaults(func=_cmd_synth)
 
     pl = sub.add_parser("plot", help="plot a dataset's trajectories (paper Fig. 7)")
@@ -56,12 +79,21 @@ def register(subparsers: Any) -> None:
 
 
 def _extract_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host-distance", type=float, default=12.0, help="merge condition [m]")
-    p.add_argument("--before", type=float, default=5.0, help="window before the merge [s]")
-    p.add_argument("--after", type=float, default=5.0, help="window after the merge [s]")
+    p.add_argument(
+        "--host-distance", type=float, default=12.0, help="merge condition [m]"
+    )
+    p.add_argument(
+        "--before", type=float, default=5.0, help="window before the merge [s]"
+    )
+    p.add_argument(
+        "--after", type=float, default=5.0, help="window after the merge [s]"
+    )
     p.add_argument("--seed", type=int, default=0, help="split seed")
-    p.add_argument("--distance-metric", choices=("longitudinal", "euclidean"),
-                   default="longitudinal")
+    p.add_argument(
+        "--distance-metric",
+        choices=("longitudinal", "euclidean"),
+        default="longitudinal",
+    )
 
 
 def _config(args: argparse.Namespace) -> Any:
@@ -82,7 +114,8 @@ def _summary(ds: Any, out: Path) -> str:
     return (
         f"{out}: {c['episodes']} episodes (train {s['train']}, val {s['val']}, test "
         f"{s['test']}) from {c['candidates']} 7->6 candidates; excluded 7->5 "
-        f"{c['excluded_direct_to_5']}, no host {c['no_host']}, too short {c['too_short']}"
+        f"{c['excluded_direct_to_5']}, no host {c['no_host']}, "
+        f"too short {c['too_short']}"
     )
 
 
@@ -94,8 +127,13 @@ def _cmd_extract(args: argparse.Namespace) -> int:
         raise CLIError(f"RAW: no such file {missing[0]!r}")
     from envs.ngsim.extract import build_dataset
 
-    ds = build_dataset(args.raw, args.out, _config(args), cache=not args.no_cache,
-                       cache_dir=args.cache_dir)
+    ds = build_dataset(
+        args.raw,
+        args.out,
+        _config(args),
+        cache=not args.no_cache,
+        cache_dir=args.cache_dir,
+    )
     print(_summary(ds, args.out))
     return 0
 
@@ -107,21 +145,36 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         raise CLIError("--n-merges/--n-background: must be >= 0")
     from envs.ngsim.synthetic import generate_raw
 
-    truth = generate_raw(args.out, seed=args.seed, periods=tuple(args.periods),
-                         formats=tuple(args.formats), n_merges=args.n_merges,
-                         n_background=args.n_background)
-    print(f"{args.out}: wrote {len(truth.files)} files, {len(truth.merges)} planted merges")
+    truth = generate_raw(
+        args.out,
+        seed=args.seed,
+        periods=tuple(args.periods),
+        formats=tuple(args.formats),
+        n_merges=args.n_merges,
+        n_background=args.n_background,
+    )
+    print(
+        f"{args.out}: wrote {len(truth.files)} files, "
+        f"{len(truth.merges)} planted merges"
+    )
     if args.dataset is not None:
         from envs.ngsim.extract import ExtractConfig, build_dataset
 
         txt = [f for f in truth.files if f.endswith(".txt")] or list(truth.files)
         ds = build_dataset(
-            txt, args.dataset, ExtractConfig(seed=args.seed), cache=False,
+            txt,
+            args.dataset,
+            ExtractConfig(seed=args.seed),
+            cache=False,
             extra_manifest={
                 "synthetic": True,
-                "generator": {"module": "envs.ngsim.synthetic", "seed": args.seed,
-                              "periods": list(args.periods), "n_merges": args.n_merges,
-                              "n_background": args.n_background},
+                "generator": {
+                    "module": "envs.ngsim.synthetic",
+                    "seed": args.seed,
+                    "periods": list(args.periods),
+                    "n_merges": args.n_merges,
+                    "n_background": args.n_background,
+                },
             },
         )
         print(_summary(ds, args.dataset))

@@ -199,7 +199,9 @@ def build_jobs(config: CompareConfig) -> list[Job]:
     return jobs
 
 
-def run_job(job_dict: Mapping[str, Any], tensorboard_dir: str | None = None) -> dict[str, Any]:
+def run_job(
+    job_dict: Mapping[str, Any], tensorboard_dir: str | None = None
+) -> dict[str, Any]:
     """Train and evaluate one job; picklable entry point of every backend.
 
     Parameters
@@ -263,7 +265,6 @@ def run_job(job_dict: Mapping[str, Any], tensorboard_dir: str | None = None) -> 
     }
 
 
-
 # ---------------------------------------------------------------------------
 # Driver
 
@@ -299,7 +300,9 @@ def _check_writable(out: Path) -> None:
         with tempfile.NamedTemporaryFile(dir=out / "runs", prefix=".probe"):
             pass
     except OSError as exc:
-        raise PermissionError(f"out: cannot write to {str(out)!r} ({exc.strerror})") from exc
+        raise PermissionError(
+            f"out: cannot write to {str(out)!r} ({exc.strerror})"
+        ) from exc
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -325,7 +328,8 @@ def _save_result(out: Path, result: dict[str, Any]) -> None:
     os.replace(tmp, model)
     job = Job.from_dict(result["job"])
     _atomic_write(
-        run_dir / "model.json", json.dumps(job.train.to_dict(), indent=2, sort_keys=True)
+        run_dir / "model.json",
+        json.dumps(job.train.to_dict(), indent=2, sort_keys=True),
     )
     write_episodes_csv(run_dir / "episodes.csv", result["episodes"])
     stored = {k: v for k, v in result.items() if k != "model_zip_b64"}
@@ -346,7 +350,10 @@ def load_finished(out: Path, job: Job) -> dict[str, Any] | None:
 
 
 def _run_local(
-    pending: list[Job], n_jobs: int, tb: str | None, on_done: Callable[[dict[str, Any]], None]
+    pending: list[Job],
+    n_jobs: int,
+    tb: str | None,
+    on_done: Callable[[dict[str, Any]], None],
 ) -> None:
     if n_jobs <= 1 or len(pending) <= 1:
         for job in pending:
@@ -368,7 +375,11 @@ def _run_local(
             for fut in done:
                 on_done(fut.result())
     except BaseException:
+        # Interrupted (or a job failed): drop queued jobs and stop the running
+        # ones now; finished jobs are already stored, a rerun resumes.
         pool.shutdown(wait=False, cancel_futures=True)
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            proc.terminate()
         raise
     pool.shutdown(wait=True)
 
@@ -384,7 +395,8 @@ def _run_ray(
         import ray
     except ImportError as exc:
         raise InvalidArgumentError(
-            "backend", "ray is not installed (pip install -c constraints.txt 'pcbf-sb3[ray]')"
+            "backend",
+            "ray is not installed (pip install -c constraints.txt 'pcbf-sb3[ray]')",
         ) from exc
     started = False
     if not ray.is_initialized():
@@ -457,7 +469,9 @@ def run_compare(
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise InvalidArgumentError("jobs", f"must be a positive integer, got {jobs!r}")
     if backend not in ("local", "ray"):
-        raise InvalidArgumentError("backend", f"must be 'local' or 'ray', got {backend!r}")
+        raise InvalidArgumentError(
+            "backend", f"must be 'local' or 'ray', got {backend!r}"
+        )
     if ray_address is not None and backend != "ray":
         raise InvalidArgumentError("ray_address", "only valid with backend='ray'")
     out = Path(out_dir)
@@ -529,7 +543,9 @@ def aggregate(rows: Any) -> Any:
             rec[f"{c}_n"] = len(vals)
             rec[f"{c}_mean"] = float(vals.mean()) if len(vals) else math.nan
             rec[f"{c}_std"] = (
-                float(vals.std(ddof=1)) if len(vals) > 1 else (0.0 if len(vals) else math.nan)
+                float(vals.std(ddof=1))
+                if len(vals) > 1
+                else (0.0 if len(vals) else math.nan)
             )
         out.append(rec)
     return pd.DataFrame(out).set_index(["algo", "filter"])

@@ -9,11 +9,14 @@
 - :func:`plot_learning_curves`: episode return and cost during training.
 - :func:`plot_metric_bars`: the main metrics of the table, mean ± std.
 - :func:`ngsim_plots`: Figs. 4, 7, 8 via ``envs.ngsim.plot`` when present.
+
+Featured-run figures (host speeds, alpha study, NGSIM) use the first seed's
+SAPORM model if SAPORM is compared, else the first algorithm trained through
+the filter, deployed with the filter.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -156,7 +159,9 @@ def plot_host_speed_panels(
         for v in speeds_kmh
     ]
     plt = _pyplot()
-    fig, axes = plt.subplots(len(traces), 3, figsize=(13, 3.2 * len(traces)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(traces), 3, figsize=(13, 3.2 * len(traces)), squeeze=False
+    )
     for row, (v, tr) in zip(axes, zip(speeds_kmh, traces, strict=True), strict=True):
         _episode_axes(row, tr, fs.r_safe)
         row[0].set_title(f"host {v:g} km/h ({'PCBF' if filtered else 'no filter'})")
@@ -286,7 +291,9 @@ def plot_learning_curves(
                 mean = np.nanmean(ys, axis=0)
                 std = np.nanstd(ys, axis=0)
             (line,) = ax.plot(grid, mean, label=label)
-            ax.fill_between(grid, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            ax.fill_between(
+                grid, mean - std, mean + std, color=line.get_color(), alpha=0.2
+            )
     ax_r.set_ylabel("episode return")
     ax_c.set_ylabel("episode cost (steps inside R_safe)")
     for ax in (ax_r, ax_c):
@@ -294,8 +301,13 @@ def plot_learning_curves(
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="best")
         else:
-            ax.text(0.5, 0.5, "no finished training episode", ha="center",
-                    transform=ax.transAxes)
+            ax.text(
+                0.5,
+                0.5,
+                "no finished training episode",
+                ha="center",
+                transform=ax.transAxes,
+            )
     fig.tight_layout()
     out = Path(path)
     fig.savefig(out, dpi=110)
@@ -328,7 +340,9 @@ def plot_metric_bars(summary: Any, path: str | os.PathLike[str]) -> Path:
     plt = _pyplot()
     labels = [f"{a}\n{'PCBF' if f else 'none'}" for a, f in summary.index]
     x = np.arange(len(labels))
-    fig, axes = plt.subplots(1, len(_BAR_METRICS), figsize=(3.3 * len(_BAR_METRICS), 3.6))
+    fig, axes = plt.subplots(
+        1, len(_BAR_METRICS), figsize=(3.3 * len(_BAR_METRICS), 3.6)
+    )
     for ax, (key, name) in zip(axes, _BAR_METRICS, strict=True):
         mean = summary[f"{key}_mean"].to_numpy(dtype=float)
         std = np.nan_to_num(summary[f"{key}_std"].to_numpy(dtype=float))
@@ -343,41 +357,57 @@ def plot_metric_bars(summary: Any, path: str | os.PathLike[str]) -> Path:
     return out
 
 
-def ngsim_plots(out_dir: str | os.PathLike[str], **kwargs: Any) -> dict[str, Path]:
-    """NGSIM figures (paper Figs. 4, 7, 8) through ``envs.ngsim.plot``.
+def ngsim_plots(
+    out_dir: str | os.PathLike[str],
+    model: Any,
+    *,
+    env_id: str = "NGSIMMerge-v0",
+    env_kwargs: Mapping[str, Any] | None = None,
+    filtered: bool = True,
+    filter_settings: FilterSettings | None = None,
+    episodes: Sequence[int] = (0, 1),
+) -> dict[str, Path]:
+    """NGSIM figures (paper Figs. 4, 7, 8) through :mod:`envs.ngsim.plot`.
 
-    Calls every ``plot_*`` helper that module exposes with ``out_dir`` and the
-    keywords it accepts. Returns ``{}`` if the NGSIM code is not installed.
+    Writes ``ngsim_dataset.png`` (every extracted ego/host trajectory) and one
+    ``ngsim_policy_<i>.png`` per dataset episode ``i``: the policy's whole-episode
+    rollout (``rollout_length=None``) against the recorded ego.
+
+    Returns
+    -------
+    dict of str -> Path
+        ``{}`` if the NGSIM code is not installed.
     """
-    import inspect
-
     try:
-        from envs.ngsim import plot as ngplot
+        from envs.ngsim.plot import plot_dataset, plot_policy, rollout_policy
     except ImportError:
         return {}
-    written: dict[str, Path] = {}
-    for name, fn in sorted(vars(ngplot).items()):
-        if not (name.startswith("plot_") and callable(fn)) or name.startswith("_"):
+    from .train import make_env
+
+    out = Path(out_dir)
+    env = make_env(
+        env_id,
+        env_kwargs={**dict(env_kwargs or {}), "rollout_length": None},
+        filtered=filtered,
+        filter_settings=filter_settings,
+    )
+    base = env.unwrapped
+    written = {
+        "ngsim_dataset.png": plot_dataset(base.episodes, out / "ngsim_dataset.png")
+    }
+    for i in episodes:
+        if not 0 <= i < len(base.episodes):
             continue
-        if getattr(fn, "__module__", None) != ngplot.__name__:
-            continue
-        params = inspect.signature(fn).parameters
-        call_kw = {k: v for k, v in kwargs.items() if k in params}
-        target = Path(out_dir) / f"ngsim_{name[5:]}.png"
-        if "path" in params:
-            call_kw["path"] = target
-        elif "out" in params:
-            call_kw["out"] = target
-        else:
-            continue
-        try:
-            fn(**call_kw)
-        except (TypeError, ValueError, FileNotFoundError, ImportError):
-            # Helpers that need data we don't have (no extracted NGSIM file)
-            # are skipped; the comparison itself does not depend on them.
-            continue
-        if target.is_file():
-            written[target.name] = target
+        p = rollout_policy(env, model, episode=i, start=0)
+        name = f"ngsim_policy_{i}.png"
+        written[name] = plot_policy(
+            base.episodes[i],
+            p,
+            out / name,
+            title=f"episode {base.episodes[i].episode_id}: "
+            f"{'PCBF' if filtered else 'no filter'} policy (black) vs data (green)",
+        )
+    env.close()
     return written
 
 
@@ -405,7 +435,9 @@ def compare_plots(
     first_seed = config.seeds[0]
     for job in jobs:
         res = results[job.name]
-        label = f"{job.train.algo} ({'PCBF' if job.train.train_filtered else 'no filter'})"
+        label = (
+            f"{job.train.algo} ({'PCBF' if job.train.train_filtered else 'no filter'})"
+        )
         curves.setdefault(label, []).append(list(res.get("episodes", [])))
         if job.train.seed != first_seed:
             continue
@@ -417,16 +449,18 @@ def compare_plots(
                 traces[0],
                 out / name,
                 r_safe=fs.r_safe,
-                title=f"{job.train.algo}, deployment {tag}, eval seed {traces[0]['seed']}",
+                title=(
+                    f"{job.train.algo}, deployment {tag}, eval seed {traces[0]['seed']}"
+                ),
             )
     paths["learning_curves.png"] = plot_learning_curves(
         curves, out / "learning_curves.png", total_timesteps=config.timesteps
     )
     rows = [r for job in jobs for r in results[job.name]["rows"]]
-    paths["metrics.png"] = plot_metric_bars(aggregate(pd.DataFrame(rows)), out / "metrics.png")
+    paths["metrics.png"] = plot_metric_bars(
+        aggregate(pd.DataFrame(rows)), out / "metrics.png"
+    )
     paths.update(_featured_plots(out, config, jobs))
-    if config.env_id.startswith("NGSIM"):
-        paths.update(ngsim_plots(out))
     return paths
 
 
@@ -444,7 +478,9 @@ def _accepts_host_speed(env_id: str, env_kwargs: Mapping[str, Any]) -> bool:
 def _featured_plots(out: Path, config: Any, jobs: Sequence[Any]) -> dict[str, Path]:
     from .train import load_model
 
-    if not _accepts_host_speed(config.env_id, config.env_kwargs):
+    ngsim = config.env_id.split(":")[-1].startswith("NGSIMMerge")
+    host_speed = not ngsim and _accepts_host_speed(config.env_id, config.env_kwargs)
+    if not (ngsim or host_speed):
         return {}
     seed = config.seeds[0]
     candidates = [j for j in jobs if j.train.seed == seed and True in j.eval_filters]
@@ -452,7 +488,9 @@ def _featured_plots(out: Path, config: Any, jobs: Sequence[Any]) -> dict[str, Pa
     featured = featured or (candidates[0] if candidates else None)
     if featured is None:
         return {}
-    model, _ = load_model(out / "runs" / featured.name / "model.zip", featured.train.algo)
+    model, _ = load_model(
+        out / "runs" / featured.name / "model.zip", featured.train.algo
+    )
     ev_seed = config.eval_config.seed_base
     paths = {
         "host_speed.png": plot_host_speed_panels(
@@ -474,7 +512,3 @@ def _featured_plots(out: Path, config: Any, jobs: Sequence[Any]) -> dict[str, Pa
     )
     paths["alpha_study.png"] = path
     return paths
-
-
-def _finite(x: float) -> bool:
-    return not (x is None or math.isnan(x))

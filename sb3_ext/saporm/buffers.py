@@ -74,7 +74,8 @@ class SAPORMRolloutBuffer(RolloutBuffer):
     ):
         if not isinstance(action_space, spaces.Box):
             raise TypeError(
-                f"action_space: SAPORMRolloutBuffer needs a Box, got {type(action_space).__name__}"
+                "action_space: SAPORMRolloutBuffer needs a Box, "
+                f"got {type(action_space).__name__}"
             )
         if int(n_vehicles) < 0:
             raise ValueError(f"n_vehicles: must be >= 0, got {n_vehicles}")
@@ -136,8 +137,8 @@ class SAPORMRolloutBuffer(RolloutBuffer):
             or A.shape[3] != self.action_dim
         ):
             raise ValueError(
-                f"cbf_A: expected shape ({self.n_envs}, {N_AXES}, k, {self.action_dim}), "
-                f"got {A.shape}"
+                f"cbf_A: expected shape ({self.n_envs}, {N_AXES}, k, "
+                f"{self.action_dim}), got {A.shape}"
             )
         k = A.shape[2]
         if b.shape != A.shape[:3]:
@@ -160,7 +161,8 @@ class SAPORMRolloutBuffer(RolloutBuffer):
         self, batch_size: int | None = None
     ) -> Generator[SAPORMRolloutBufferSamples, None, None]:
         assert self.full, "the buffer must be full before sampling"
-        indices = np.random.permutation(self.buffer_size * self.n_envs)
+        # SB3 seeds the global numpy RNG (set_random_seed); use it like RolloutBuffer.
+        indices = np.random.permutation(self.buffer_size * self.n_envs)  # noqa: NPY002
         if not self.generator_ready:
             for name in [
                 "observations",

@@ -243,7 +243,8 @@ def solve_trust_region_dual(
     if not solve_feasibility_dual(S, z).feasible(delta):
         raise InvalidArgumentError(
             "z",
-            "the linearized problem is infeasible for this delta; use the recovery step",
+            "the linearized problem is infeasible for this delta; "
+            "use the recovery step",
         )
     # A vanishing numerator (g in the span of C, or g = 0) would give lam = 0 and
     # an undefined step; flooring it keeps the step finite and the constraints met.

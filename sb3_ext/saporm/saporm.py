@@ -26,7 +26,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
-from sb3_contrib.trpo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from sb3_contrib.trpo.policies import CnnPolicy, MlpPolicy
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.distributions import kl_divergence
@@ -142,7 +142,8 @@ class SAPORM(OnPolicyAlgorithm):
     Parameters
     ----------
     policy : str or type
-        ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a class.
+        ``"MlpPolicy"``, ``"CnnPolicy"`` or a class (Box observations; the
+        rollout buffer is not a dict buffer).
     env : gym.Env, VecEnv or str
         Must expose ``safety_state() -> pcbf_filter.SafetyState`` (reached through
         wrappers) and have a ``Box`` action space.
@@ -155,8 +156,11 @@ class SAPORM(OnPolicyAlgorithm):
     gamma, gae_lambda : float
         Discount and GAE factor.
     cg_max_steps : int, default 15
-        Conjugate-gradient iterations per solve (one solve for ``g`` and one per
-        constraint in the dual).
+        Conjugate-gradient iterations for ``H^-1 g`` (as TRPO).
+    constraint_cg_max_steps : int, default 5
+        CG iterations for each ``H^-1 c_k``. The dual is solved exactly in the
+        span of the CG solutions, so a shorter solve only costs optimality of the
+        step, never the KL model or the linearized constraints.
     cg_damping : float, default 0.1
         Damping added to the Fisher-vector product.
     line_search_shrinking_factor : float, default 0.8
@@ -188,7 +192,6 @@ class SAPORM(OnPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
         "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
     }
     rollout_buffer: SAPORMRolloutBuffer
 
@@ -203,6 +206,7 @@ class SAPORM(OnPolicyAlgorithm):
         gae_lambda: float = 0.95,
         cg_max_steps: int = 15,
         cg_damping: float = 0.1,
+        constraint_cg_max_steps: int = 5,
         line_search_shrinking_factor: float = 0.8,
         line_search_max_iter: int = 10,
         n_critic_updates: int = 10,
@@ -250,16 +254,16 @@ class SAPORM(OnPolicyAlgorithm):
             raise ValueError(
                 f"constraint_limit: must be finite, got {constraint_limit!r}"
             )
-        for name, value, low in (
-            ("target_kl", target_kl, 0.0),
-            ("cg_damping", cg_damping, 0.0),
-            ("constraint_grad_tol", constraint_grad_tol, -1.0),
-            ("kl_tolerance", kl_tolerance, -1.0),
+        for name, value, strict in (
+            ("target_kl", target_kl, True),
+            ("cg_damping", cg_damping, False),
+            ("constraint_grad_tol", constraint_grad_tol, False),
+            ("kl_tolerance", kl_tolerance, False),
         ):
-            if not (np.isfinite(value) and value > low):
-                raise ValueError(
-                    f"{name}: must be finite and > {max(low, 0.0)}, got {value}"
-                )
+            ok = np.isfinite(value) and (value > 0 if strict else value >= 0)
+            if not ok:
+                bound = "> 0" if strict else ">= 0"
+                raise ValueError(f"{name}: must be finite and {bound}, got {value}")
         if not 0.0 < line_search_shrinking_factor < 1.0:
             raise ValueError(
                 "line_search_shrinking_factor: must be in (0, 1), "
@@ -267,6 +271,7 @@ class SAPORM(OnPolicyAlgorithm):
             )
         for name, ivalue in (
             ("cg_max_steps", cg_max_steps),
+            ("constraint_cg_max_steps", constraint_cg_max_steps),
             ("line_search_max_iter", line_search_max_iter),
             ("n_critic_updates", n_critic_updates),
             ("batch_size", batch_size),
@@ -309,6 +314,7 @@ class SAPORM(OnPolicyAlgorithm):
         self.normalize_advantage = normalize_advantage
         self.batch_size = int(batch_size)
         self.cg_max_steps = int(cg_max_steps)
+        self.constraint_cg_max_steps = int(constraint_cg_max_steps)
         self.cg_damping = float(cg_damping)
         self.line_search_shrinking_factor = float(line_search_shrinking_factor)
         self.line_search_max_iter = int(line_search_max_iter)
@@ -585,19 +591,33 @@ class SAPORM(OnPolicyAlgorithm):
         return params
 
     def _update_critic(self, actor_params: list[nn.Parameter]) -> list[float]:
+        """Critic regression ``1/2 (G - V(s))^2`` for ``n_critic_updates`` epochs.
+
+        Indexes the (already flattened) buffer arrays directly: the critic needs
+        neither actions nor the CBF rows, and copying those per minibatch cost
+        more than the regression itself.
+        """
         actor_ids = {id(p) for p in actor_params}
+        critic_params = [p for p in self.policy.parameters() if id(p) not in actor_ids]
+        buf = self.rollout_buffer
+        observations = buf.to_torch(buf.observations)
+        returns = buf.to_torch(buf.returns.flatten())
+        n = returns.shape[0]
         losses = []
         for _ in range(self.n_critic_updates):
-            for data in self.rollout_buffer.get(self.batch_size):
-                values_pred = self.policy.predict_values(data.observations).flatten()
-                value_loss = 0.5 * ((data.returns - values_pred) ** 2).mean()
+            # The global numpy RNG is the one SB3 seeds (as RolloutBuffer.get).
+            perm = np.random.permutation(n)  # noqa: NPY002
+            order = th.as_tensor(perm, device=returns.device)
+            for start in range(0, n, self.batch_size):
+                idx = order[start : start + self.batch_size]
+                values_pred = self.policy.predict_values(observations[idx]).flatten()
+                value_loss = 0.5 * ((returns[idx] - values_pred) ** 2).mean()
                 losses.append(value_loss.item())
                 self.policy.optimizer.zero_grad()
-                value_loss.backward()
-                # Shared actor parameters stay untouched: the KL bound is theirs.
-                for param in self.policy.parameters():
-                    if id(param) in actor_ids:
-                        param.grad = None
+                # Only critic parameters get gradients: the KL bound owns the actor.
+                grads = th.autograd.grad(value_loss, critic_params, allow_unused=True)
+                for param, grad in zip(critic_params, grads, strict=True):
+                    param.grad = grad
                 self.policy.optimizer.step()
         return losses
 
@@ -640,7 +660,7 @@ class SAPORM(OnPolicyAlgorithm):
         for k in idx:
             basis.append(
                 conjugate_gradient_solver(
-                    hvp, constraint_grads[k], max_iter=self.cg_max_steps
+                    hvp, constraint_grads[k], max_iter=self.constraint_cg_max_steps
                 )
             )
         X = th.stack(basis, dim=1)  # (n, p)
@@ -811,7 +831,8 @@ class SAPORM(OnPolicyAlgorithm):
         new_objective = float(policy_objective.item())
         J_new = J_old
         with th.no_grad():
-            for steps in range(1, self.line_search_max_iter + 1):
+            for _ in range(self.line_search_max_iter):
+                steps += 1
                 self._set_params(actor_params, original, coef * proposal.direction)
                 dist_new = self.policy.get_distribution(data.observations)
                 ratio = th.exp(dist_new.log_prob(actions) - data.old_log_prob)

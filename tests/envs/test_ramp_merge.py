@@ -10,6 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import envs  # noqa: F401  (registers the ids)
@@ -544,3 +546,41 @@ def test_filter_prevents_collisions_full_throttle_50_episodes():
 @pytest.mark.slow
 def test_filter_prevents_collisions_full_throttle_200_episodes():
     _check_filter_outcome(200)
+
+
+# ---------------------------------------------------------------- geometry
+@settings(max_examples=200)
+@given(
+    s=st.floats(-50.0, 250.0),
+    e=st.floats(-5.0, 5.0),
+    radius=st.floats(20.0, 300.0),
+    angle=st.floats(5.0, 60.0),
+)
+def test_projection_inverts_the_path_parametrisation(s, e, radius, angle):
+    g = RampMergeConfig(ramp_radius=radius, ramp_angle_deg=angle).geometry()
+    x, y, tx, ty = g.point(s)
+    assert math.hypot(tx, ty) == pytest.approx(1.0)
+    # A point offset by e along the left normal projects back to (s, e) whenever
+    # it is closer to its own segment than the arc's radius of curvature.
+    ps, pe, ptx, pty, kappa = g.project(x - e * ty, y + e * tx)
+    assert ps == pytest.approx(s, abs=1e-7)
+    assert pe == pytest.approx(e, abs=1e-7)
+    assert (ptx, pty) == pytest.approx((tx, ty), abs=1e-9)
+    if min(abs(s - g.s_arc), abs(s - g.s_merge)) > 1e-6:  # either side at a joint
+        on_arc = g.s_arc < s < g.s_merge
+        assert kappa == (pytest.approx(-1.0 / radius) if on_arc else 0.0)
+
+
+def test_geometry_landmarks():
+    g = RampMergeEnv().geometry
+    assert g.point(g.s_merge)[:2] == pytest.approx((g.x_merge, 0.0))
+    assert g.point(g.s_dest)[:2] == pytest.approx((g.x_dest, 0.0))
+    # The path is continuous with a continuous tangent at both joints.
+    for s in (g.s_arc, g.s_merge):
+        a, b = g.point(s - 1e-7), g.point(s + 1e-7)
+        assert a == pytest.approx(b, abs=1e-6)
+    # Arc length is consistent with the distance travelled along the polyline.
+    pts = g.polyline(0.0, g.s_dest, 4000)
+    assert np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) == pytest.approx(
+        g.s_dest, rel=1e-5
+    )

@@ -28,9 +28,7 @@ def csv_file(synth: tuple[Path, SyntheticTruth]) -> str:
 
 
 @pytest.fixture(scope="session")
-def dataset_dir(
-    tmp_path_factory: pytest.TempPathFactory, txt_files: list[str]
-) -> Path:
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory, txt_files: list[str]) -> Path:
     """A dataset directory built from the generated text files."""
     out = tmp_path_factory.mktemp("ngsim_ds")
     build_dataset(

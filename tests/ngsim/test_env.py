@@ -23,7 +23,7 @@ def test_gymnasium_and_sb3_checkers(dataset_dir):
     from gymnasium.utils.env_checker import check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    check_env(NGSIMMergeEnv(data_dir=str(dataset_dir)))
+    check_env(gym.make("NGSIMMerge-v0", data_dir=str(dataset_dir)).unwrapped)
     sb3_check_env(NGSIMMergeEnv(data_dir=str(dataset_dir)))
     check_env(gym.make("NGSIMMerge-v0").unwrapped)
 
@@ -45,7 +45,7 @@ def test_data_dir_sources(dataset_dir, tmp_path, monkeypatch):
     assert NGSIMMergeEnv().data_dir == dataset_dir
     with pytest.raises(FileNotFoundError, match="nowhere"):
         NGSIMMergeEnv(data_dir=str(tmp_path / "nowhere"))
-    with pytest.raises(FileNotFoundError, match="manifest.json"):
+    with pytest.raises(FileNotFoundError, match=r"manifest\.json"):
         NGSIMMergeEnv(data_dir=str(tmp_path))
     monkeypatch.setenv("PCBF_NGSIM_DATA", str(tmp_path / "envvar"))
     with pytest.raises(FileNotFoundError, match="envvar"):
@@ -97,8 +97,15 @@ def test_seeded_reset_is_reproducible(dataset_dir):
 
 
 def test_eq1_dynamics_and_reward(dataset_dir):
-    env = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, rollout_length=3,
-                        u_min=-4.0, u_max=2.0, w_position=1.0, w_velocity=0.5)
+    env = NGSIMMergeEnv(
+        data_dir=str(dataset_dir),
+        ego_noise=0.0,
+        rollout_length=3,
+        u_min=-4.0,
+        u_max=2.0,
+        w_position=1.0,
+        w_velocity=0.5,
+    )
     _, info = env.reset(options={"episode": 1, "start": 10})
     ep = env.episode
     assert info["data_index"] == 10
@@ -118,7 +125,9 @@ def test_eq1_dynamics_and_reward(dataset_dir):
     p, v = env.ego_state()
     np.testing.assert_allclose(p, p1, atol=1e-12)
     np.testing.assert_allclose(v, v1, atol=1e-12)
-    expect = -(np.linalg.norm(p1 - ep.ego_p[11]) + 0.5 * np.linalg.norm(v1 - ep.ego_v[11]))
+    expect = -(
+        np.linalg.norm(p1 - ep.ego_p[11]) + 0.5 * np.linalg.norm(v1 - ep.ego_v[11])
+    )
     assert r == pytest.approx(expect, abs=1e-12)
     assert info["tracking_error"] == pytest.approx(np.linalg.norm(p1 - ep.ego_p[11]))
     assert not term and not trunc
@@ -135,8 +144,13 @@ def test_eq1_dynamics_and_reward(dataset_dir):
 @pytest.mark.parametrize("alignment", [0.0, 10.0])
 def test_tracking_dataset_acceleration_beats_extremes(dataset_dir, alignment):
     """Replaying the data's own acceleration tracks the data better than extremes."""
-    env = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, rollout_length=None,
-                        heading_alignment=alignment, collision_distance=0.1)
+    env = NGSIMMergeEnv(
+        data_dir=str(dataset_dir),
+        ego_noise=0.0,
+        rollout_length=None,
+        heading_alignment=alignment,
+        collision_distance=0.1,
+    )
 
     def mean_error(policy):
         env.reset(options={"episode": 0, "start": 0})
@@ -184,13 +198,20 @@ def test_rollout_truncation(dataset_dir):
 
 
 def test_collision_terminates(dataset_dir):
-    env = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, rollout_length=None,
-                        collision_distance=1000.0, collision_penalty=5.0)
+    env = NGSIMMergeEnv(
+        data_dir=str(dataset_dir),
+        ego_noise=0.0,
+        rollout_length=None,
+        collision_distance=1000.0,
+        collision_penalty=5.0,
+    )
     env.reset(options={"episode": 0, "start": 0})
     _, r, term, trunc, info = env.step(np.zeros(1))
     assert term and not trunc and info["collision"]
     assert r <= -5.0 and not info["is_success"]
-    far = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, collision_distance=0.01)
+    far = NGSIMMergeEnv(
+        data_dir=str(dataset_dir), ego_noise=0.0, collision_distance=0.01
+    )
     far.reset(options={"episode": 0, "start": 0})
     _, r2, term2, _, info2 = far.step(np.zeros(1))
     assert not term2 and not info2["collision"] and r2 == pytest.approx(r + 5.0)
@@ -257,9 +278,19 @@ def test_saporm_learns_a_few_hundred_steps(dataset_dir):
 
     th.set_num_threads(1)
     env = NGSIMMergeEnv(data_dir=str(dataset_dir))
-    model = SAPORM("MlpPolicy", env, n_steps=64, batch_size=32, seed=0, device="cpu",
-                   n_critic_updates=2, policy_kwargs={"net_arch": [8, 8]})
-    before = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
+    model = SAPORM(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=32,
+        seed=0,
+        device="cpu",
+        n_critic_updates=2,
+        policy_kwargs={"net_arch": [8, 8]},
+    )
+    before = (
+        th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
+    )
     model.learn(192)
     after = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
     assert model.num_timesteps >= 192
@@ -268,3 +299,53 @@ def test_saporm_learns_a_few_hundred_steps(dataset_dir):
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert action.shape == (1,) and np.all(np.abs(action) <= 1.0)
+
+
+def test_reset_by_episode_id_and_heading_alignment(dataset_dir):
+    env = NGSIMMergeEnv(
+        data_dir=str(dataset_dir), ego_noise=0.0, heading_alignment=10.0
+    )
+    target = env.episodes[2]
+    _, info = env.reset(options={"episode": target.episode_id, "start": 0})
+    assert info["episode_index"] == 2 and env.episode is target
+    with pytest.raises(ValueError, match="episode"):
+        env.reset(options={"episode": "nope:1"})
+    # inside the lane change the dataset heading turns from step to step
+    k = int(np.argmax(np.abs(np.diff(target.ego_psi)) > 1e-3))
+    env.reset(options={"episode": 2, "start": k})
+    env.step(np.array([0.2], dtype=np.float32))  # now v is along the old heading
+    psi = target.ego_psi[k + 1]
+    t = np.array([math.cos(psi), math.sin(psi)])
+    n = np.array([-t[1], t[0]])
+    v1 = env.ego_state()[1]
+    assert abs(v1 @ n) > 1e-4
+    env.step(np.array([0.2], dtype=np.float32))
+    v2 = env.ego_state()[1]
+    assert abs(v2 @ n) < 1e-9  # g = 1/dt removes the normal component in one step
+    assert v2 @ t == pytest.approx(v1 @ t + (-1.5 + 0.2 * 4.5) * 0.1)
+
+
+def test_vecenv_filter_runs_on_it(dataset_dir):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_ext import PCBFVecEnvFilter
+
+    venv = PCBFVecEnvFilter(
+        DummyVecEnv([lambda: NGSIMMergeEnv(data_dir=str(dataset_dir))] * 2)
+    )
+    venv.seed(0)
+    venv.reset()
+    _, _, _, infos = venv.step(np.ones((2, 1), dtype=np.float32))
+    assert all("pcbf" in i and "cost" in i for i in infos)
+
+
+def test_ngsim_preset_host_noise(dataset_dir):
+    from envs.noise_presets import resolve_noise
+
+    env = NGSIMMergeEnv(data_dir=str(dataset_dir), host_noise="ngsim-i80")
+    env.reset(seed=0)
+    ref = resolve_noise("ngsim-i80", NoiseModel.isotropic(1.0))
+    st = env.safety_state()
+    np.testing.assert_allclose(st.cov_others[0], ref.cov)
+    np.testing.assert_allclose(st.mean_others[0], ref.mean)
+    assert not np.allclose(ref.cov, np.eye(2))

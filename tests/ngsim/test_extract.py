@@ -7,10 +7,13 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from envs.ngsim.extract import (
     ExtractConfig,
     MergeEpisode,
+    _kinematics,
     extract_merges,
     load_dataset,
     save_dataset,
@@ -36,7 +39,9 @@ def _key(e):
 def test_exactly_the_planted_merges(synth, extracted):
     _, truth = synth
     episodes, counts = extracted
-    expected = {(m.period, m.ego_id, m.host_id, m.merge_frame, m.n_steps) for m in truth.merges}
+    expected = {
+        (m.period, m.ego_id, m.host_id, m.merge_frame, m.n_steps) for m in truth.merges
+    }
     assert {_key(e) for e in episodes} == expected
     assert counts["episodes"] == len(truth.merges) == len(episodes)
     assert counts["excluded_direct_to_5"] == len(truth.direct_to_5)
@@ -62,7 +67,9 @@ def test_host_distance_is_the_rule(synth, rows, extracted):
     """At 13 m the 12.5 m near-misses become merges; at 12 m they are not."""
     _, truth = synth
     wider, counts = extract_merges(rows, host_distance=13.0)
-    new = {(e.period, e.ego_id) for e in wider} - {(e.period, e.ego_id) for e in extracted[0]}
+    new = {(e.period, e.ego_id) for e in wider} - {
+        (e.period, e.ego_id) for e in extracted[0]
+    }
     assert new == set(truth.near_misses)
     assert counts["no_host"] == 0
     for e in wider:
@@ -105,7 +112,9 @@ def test_window_and_kinematics(extracted):
         # the ego moves towards smaller Local_X while changing 7 -> 6
         m = e.merge_index
         assert e.ego_psi[m] < 0 and e.ego_v[m, 1] < 0
-        np.testing.assert_allclose(np.hypot(*e.ego_v.T), np.linalg.norm(e.ego_v, axis=1))
+        np.testing.assert_allclose(
+            np.hypot(*e.ego_v.T), np.linalg.norm(e.ego_v, axis=1)
+        )
 
 
 def test_unsmoothed_velocity_is_the_path_derivative(rows):
@@ -114,7 +123,9 @@ def test_unsmoothed_velocity_is_the_path_derivative(rows):
     # interior points: central differences (the ends use frames outside the window)
     d = np.gradient(e.ego_p, axis=0)[1:-1]
     np.testing.assert_allclose(e.ego_v[1:-1], d / 0.1, atol=1e-9)
-    np.testing.assert_allclose(e.ego_psi[1:-1], np.arctan2(d[:, 1], d[:, 0]), atol=1e-12)
+    np.testing.assert_allclose(
+        e.ego_psi[1:-1], np.arctan2(d[:, 1], d[:, 0]), atol=1e-12
+    )
 
 
 def test_constant_speed_survives_smoothing_at_the_ends(extracted):
@@ -123,15 +134,21 @@ def test_constant_speed_survives_smoothing_at_the_ends(extracted):
         speed = e.host_v[:, 0]
         kind_const = np.ptp(np.diff(e.host_p[:, 0])) < 1e-3  # constant-gap hosts
         if kind_const:
-            np.testing.assert_allclose(speed, np.diff(e.host_p[:, 0]).mean() / 0.1, atol=0.02)
+            np.testing.assert_allclose(
+                speed, np.diff(e.host_p[:, 0]).mean() / 0.1, atol=0.02
+            )
 
 
 def test_window_parameters(rows):
     eps, _ = extract_merges(rows, before=2.0, after=1.0)
     assert {e.n_steps for e in eps} == {31}
-    assert all(e.t[0] == pytest.approx(-2.0) and e.t[-1] == pytest.approx(1.0) for e in eps)
+    assert all(
+        e.t[0] == pytest.approx(-2.0) and e.t[-1] == pytest.approx(1.0) for e in eps
+    )
     none, counts = extract_merges(rows, before=0.0, after=0.5, min_duration=1.0)
-    assert none == [] and counts["too_short"] == counts["candidates"] - counts["no_host"]
+    assert (
+        none == [] and counts["too_short"] == counts["candidates"] - counts["no_host"]
+    )
 
 
 def test_split_deterministic_disjoint_by_ego(extracted):
@@ -141,8 +158,13 @@ def test_split_deterministic_disjoint_by_ego(extracted):
     c = split_episodes(eps, seed=1)
     assert [e.split for e in a] == [e.split for e in b]
     assert [e.split for e in a] != [e.split for e in c]
-    sets = {s: {(e.period, e.ego_id) for e in a if e.split == s} for s in ("train", "val", "test")}
-    assert sets["train"].isdisjoint(sets["val"]) and sets["train"].isdisjoint(sets["test"])
+    sets = {
+        s: {(e.period, e.ego_id) for e in a if e.split == s}
+        for s in ("train", "val", "test")
+    }
+    assert sets["train"].isdisjoint(sets["val"]) and sets["train"].isdisjoint(
+        sets["test"]
+    )
     assert sets["val"].isdisjoint(sets["test"])
     assert sum(map(len, sets.values())) == len(eps)
     n = len(eps)
@@ -152,9 +174,23 @@ def test_split_deterministic_disjoint_by_ego(extracted):
 def test_split_small_and_order_independent():
     def ep(i: int) -> MergeEpisode:
         z = np.zeros((3, 2))
-        return MergeEpisode(f"p:{i}", "p", i, 100 + i, 5, np.array([-0.1, 0, 0.1]),
-                            np.array([4, 5, 6]), z, z, np.zeros(3), np.full(3, 6), z, z,
-                            np.zeros(3), np.full(3, 6))
+        return MergeEpisode(
+            f"p:{i}",
+            "p",
+            i,
+            100 + i,
+            5,
+            np.array([-0.1, 0, 0.1]),
+            np.array([4, 5, 6]),
+            z,
+            z,
+            np.zeros(3),
+            np.full(3, 6),
+            z,
+            z,
+            np.zeros(3),
+            np.full(3, 6),
+        )
 
     eps = [ep(i) for i in range(10)]
     s1 = {e.ego_id: e.split for e in split_episodes(eps, seed=4)}
@@ -195,7 +231,7 @@ def test_manifest_of_built_dataset(dataset_dir, txt_files, synth):
 def test_load_dataset_errors(tmp_path, dataset_dir):
     with pytest.raises(FileNotFoundError, match="data_dir"):
         load_dataset(tmp_path / "missing")
-    with pytest.raises(FileNotFoundError, match="manifest.json"):
+    with pytest.raises(FileNotFoundError, match=r"manifest\.json"):
         load_dataset(tmp_path)
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -226,3 +262,19 @@ def test_config_validation(rows):
     cfg = ExtractConfig()
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.host_distance = 3.0  # type: ignore[misc]
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    n=st.integers(3, 60),
+    w=st.sampled_from([1, 3, 5, 7, 9]),
+    p0=st.tuples(st.floats(-500, 500), st.floats(-20, 20)),
+    vel=st.tuples(st.floats(0.5, 30), st.floats(-3, 3)),
+)
+def test_kinematics_exact_for_straight_constant_speed(n, w, p0, vel):
+    """Smoothing never biases constant-velocity motion, even at the ends."""
+    t = np.arange(n) * 0.1
+    p = np.asarray(p0) + t[:, None] * np.asarray(vel)
+    v, psi = _kinematics(p, w)
+    np.testing.assert_allclose(v, np.broadcast_to(vel, v.shape), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(psi, np.arctan2(vel[1], vel[0]), atol=1e-6)

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from envs.ngsim import loader
 from envs.ngsim.loader import (
@@ -34,12 +36,27 @@ def test_txt_units_are_exact_feet_to_metres(txt_files, cache_dir):
     df = load_raw(txt_files[0], cache_dir=cache_dir)
     assert FT_TO_M == 0.3048
     assert len(df) == len(raw)
-    for col in ("Local_X", "Local_Y", "Global_X", "Global_Y", "v_Length", "v_Width",
-                "Space_Headway", "v_Vel", "v_Acc"):
-        np.testing.assert_array_equal(df[col.lower()].to_numpy(), raw[col].to_numpy() * 0.3048)
+    for col in (
+        "Local_X",
+        "Local_Y",
+        "Global_X",
+        "Global_Y",
+        "v_Length",
+        "v_Width",
+        "Space_Headway",
+        "v_Vel",
+        "v_Acc",
+    ):
+        np.testing.assert_array_equal(
+            df[col.lower()].to_numpy(), raw[col].to_numpy() * 0.3048
+        )
     # not converted: ids, times, time headway
-    np.testing.assert_array_equal(df["global_time"].to_numpy(), raw["Global_Time"].to_numpy())
-    np.testing.assert_array_equal(df["time_headway"].to_numpy(), raw["Time_Headway"].to_numpy())
+    np.testing.assert_array_equal(
+        df["global_time"].to_numpy(), raw["Global_Time"].to_numpy()
+    )
+    np.testing.assert_array_equal(
+        df["time_headway"].to_numpy(), raw["Time_Headway"].to_numpy()
+    )
     assert df["vehicle_id"].dtype == np.int32 and df["lane_id"].dtype == np.int16
 
 
@@ -80,17 +97,34 @@ def test_period_label_from_global_time():
     # vehicle 1 in 17:00-17:15, vehicle 1 again in 17:15-17:30 (id restart);
     # vehicle 2 starts at 17:14:59.5 and runs across the bin edge: one period.
     vid = np.array([1, 1, 1, 1, 2, 2, 2, 2])
-    gt = np.array([t0, t0 + 100, t0 + 900_000 + 5000, t0 + 900_000 + 5100,
-                   t0 + 899_500, t0 + 899_600, t0 + 900_100, t0 + 900_200])
+    gt = np.array(
+        [
+            t0,
+            t0 + 100,
+            t0 + 900_000 + 5000,
+            t0 + 900_000 + 5100,
+            t0 + 899_500,
+            t0 + 899_600,
+            t0 + 900_100,
+            t0 + 900_200,
+        ]
+    )
     labels = loader._periods_from_time(vid, gt)
     assert list(labels) == ["0500-0515"] * 2 + ["0515-0530"] * 2 + ["0500-0515"] * 4
-    assert loader._periods_from_time(np.array([7]), np.array([PERIOD_START_MS["0400-0415"]]))[0] == "0400-0415"
+    assert (
+        loader._periods_from_time(
+            np.array([7]), np.array([PERIOD_START_MS["0400-0415"]])
+        )[0]
+        == "0400-0415"
+    )
 
 
 def test_chunked_load_equals_single_chunk_and_is_bounded(tmp_path):
     df, _, _ = generate_period("0400-0415", np.random.default_rng(1), n_background=200)
     n_dup = len(df.iloc[::997])
-    df = pd.concat([df, df.iloc[::997]]).sort_index(kind="stable")  # duplicates across chunks
+    df = pd.concat([df, df.iloc[::997]]).sort_index(
+        kind="stable"
+    )  # duplicates across chunks
     path = tmp_path / "trajectories-0400-0415.txt"
     write_txt(df, path)
     whole = load_raw(path, cache=False, chunksize=10**7)
@@ -110,12 +144,15 @@ def test_chunked_load_equals_single_chunk_and_is_bounded(tmp_path):
 
 # ----------------------------------------------------------------------- errors
 
+
 def _write(path: Path, text: str) -> Path:
     path.write_text(text)
     return path
 
 
-def _csv_header(drop: str | None = None, rename: tuple[str, str] | None = None) -> list[str]:
+def _csv_header(
+    drop: str | None = None, rename: tuple[str, str] | None = None
+) -> list[str]:
     cols = [*RAW_COLUMNS, "Location"]
     if drop:
         cols.remove(drop)
@@ -125,11 +162,31 @@ def _csv_header(drop: str | None = None, rename: tuple[str, str] | None = None) 
 
 
 def _csv(path: Path, cols: list[str], rows: list[list[str]]) -> Path:
-    return _write(path, "\n".join([",".join(cols), *(",".join(r) for r in rows)]) + "\n")
+    return _write(
+        path, "\n".join([",".join(cols), *(",".join(r) for r in rows)]) + "\n"
+    )
 
 
-_GOOD_ROW = ["1", "10", "100", "1113433201000", "60.0", "300.0", "6042060.0",
-             "2133300.0", "15.0", "6.0", "2", "30.0", "0.5", "6", "0", "0", "0.0", "0.0"]
+_GOOD_ROW = [
+    "1",
+    "10",
+    "100",
+    "1113433201000",
+    "60.0",
+    "300.0",
+    "6042060.0",
+    "2133300.0",
+    "15.0",
+    "6.0",
+    "2",
+    "30.0",
+    "0.5",
+    "6",
+    "0",
+    "0",
+    "0.0",
+    "0.0",
+]
 
 
 def _assert_error(exc: pytest.ExceptionInfo, path: Path, column: str | None) -> None:
@@ -145,7 +202,9 @@ def _assert_error(exc: pytest.ExceptionInfo, path: Path, column: str | None) -> 
 def test_csv_missing_column(tmp_path, cache_dir, missing):
     cols = _csv_header(drop=missing)
     row = [*_GOOD_ROW, "i-80"]
-    row = [v for c, v in zip([*RAW_COLUMNS, "Location"], row, strict=True) if c != missing]
+    row = [
+        v for c, v in zip([*RAW_COLUMNS, "Location"], row, strict=True) if c != missing
+    ]
     path = _csv(tmp_path / "bad.csv", cols, [row])
     with pytest.raises(NGSIMFormatError) as exc:
         load_raw(path, cache_dir=cache_dir)
@@ -154,8 +213,11 @@ def test_csv_missing_column(tmp_path, cache_dir, missing):
 
 
 def test_csv_renamed_column(tmp_path, cache_dir):
-    path = _csv(tmp_path / "renamed.csv", _csv_header(rename=("Local_Y", "LocalY")),
-                [[*_GOOD_ROW, "i-80"]])
+    path = _csv(
+        tmp_path / "renamed.csv",
+        _csv_header(rename=("Local_Y", "LocalY")),
+        [[*_GOOD_ROW, "i-80"]],
+    )
     with pytest.raises(NGSIMFormatError) as exc:
         load_raw(path, cache_dir=cache_dir)
     _assert_error(exc, path, "Local_Y")
@@ -163,7 +225,9 @@ def test_csv_renamed_column(tmp_path, cache_dir):
 
 def test_csv_header_case_insensitive(tmp_path, cache_dir):
     cols = [c.lower() for c in _csv_header()]
-    path = _csv(tmp_path / "lower.csv", cols, [[*_GOOD_ROW, "I-80"], [*_GOOD_ROW, "us-101"]])
+    path = _csv(
+        tmp_path / "lower.csv", cols, [[*_GOOD_ROW, "I-80"], [*_GOOD_ROW, "us-101"]]
+    )
     df = load_raw(path, cache_dir=cache_dir)
     assert len(df) == 1 and df["local_y"].iloc[0] == 300.0 * 0.3048
 
@@ -171,7 +235,9 @@ def test_csv_header_case_insensitive(tmp_path, cache_dir):
 def test_csv_non_numeric_value(tmp_path, cache_dir):
     bad = list(_GOOD_ROW)
     bad[RAW_COLUMNS.index("v_Acc")] = "fast"
-    path = _csv(tmp_path / "nonnum.csv", _csv_header(), [[*_GOOD_ROW, "i-80"], [*bad, "i-80"]])
+    path = _csv(
+        tmp_path / "nonnum.csv", _csv_header(), [[*_GOOD_ROW, "i-80"], [*bad, "i-80"]]
+    )
     with pytest.raises(NGSIMFormatError) as exc:
         load_raw(path, cache_dir=cache_dir)
     _assert_error(exc, path, "v_Acc")
@@ -188,6 +254,22 @@ def test_csv_missing_value(tmp_path, cache_dir):
     _assert_error(exc, path, "Lane_ID")
 
 
+@pytest.mark.parametrize(
+    ("column", "value"),
+    [("Space_Headway", ""), ("Global_X", "inf"), ("Vehicle_ID", "99999999999")],
+)
+def test_csv_missing_inf_or_out_of_range(tmp_path, cache_dir, column, value):
+    bad = list(_GOOD_ROW)
+    bad[RAW_COLUMNS.index(column)] = value
+    path = _csv(
+        tmp_path / "v.csv", _csv_header(), [[*_GOOD_ROW, "i-80"], [*bad, "i-80"]]
+    )
+    with pytest.raises(NGSIMFormatError) as exc:
+        load_raw(path, cache_dir=cache_dir)
+    _assert_error(exc, path, column)
+    assert exc.value.line == 3
+
+
 def test_csv_without_i80_rows(tmp_path, cache_dir):
     path = _csv(tmp_path / "us101.csv", _csv_header(), [[*_GOOD_ROW, "us-101"]])
     with pytest.raises(NGSIMFormatError) as exc:
@@ -199,7 +281,10 @@ def test_txt_non_numeric_value(tmp_path, cache_dir):
     rows = [" ".join(_GOOD_ROW)] * 3
     bad = list(_GOOD_ROW)
     bad[RAW_COLUMNS.index("Local_X")] = "abc"
-    path = _write(tmp_path / "trajectories-0400-0415.txt", "\n".join([*rows, " ".join(bad)]) + "\n")
+    path = _write(
+        tmp_path / "trajectories-0400-0415.txt",
+        "\n".join([*rows, " ".join(bad)]) + "\n",
+    )
     with pytest.raises(NGSIMFormatError) as exc:
         load_raw(path, cache_dir=cache_dir)
     _assert_error(exc, path, "Local_X")
@@ -223,8 +308,10 @@ def test_txt_wrong_column_count(tmp_path, cache_dir):
 
 
 def test_txt_ragged_row(tmp_path, cache_dir):
-    path = _write(tmp_path / "ragged.txt",
-                  " ".join(_GOOD_ROW) + "\n" + " ".join([*_GOOD_ROW, "7"]) + "\n")
+    path = _write(
+        tmp_path / "ragged.txt",
+        " ".join(_GOOD_ROW) + "\n" + " ".join([*_GOOD_ROW, "7"]) + "\n",
+    )
     with pytest.raises(NGSIMFormatError) as exc:
         load_raw(path, cache_dir=cache_dir)
     assert exc.value.path == str(path) and exc.value.column is not None
@@ -252,7 +339,7 @@ def test_not_ngsim_file(tmp_path, cache_dir):
 
 
 def test_missing_file_and_bad_chunksize(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope.txt"):
+    with pytest.raises(FileNotFoundError, match=r"nope\.txt"):
         load_raw(tmp_path / "nope.txt")
     with pytest.raises(ValueError, match="chunksize"):
         load_raw(tmp_path / "nope.txt", chunksize=0)
@@ -261,6 +348,7 @@ def test_missing_file_and_bad_chunksize(tmp_path):
 
 
 # ------------------------------------------------------------------------ cache
+
 
 def test_second_load_uses_cache(txt_files, tmp_path, monkeypatch):
     cdir = tmp_path / "c"
@@ -276,7 +364,10 @@ def test_second_load_uses_cache(txt_files, tmp_path, monkeypatch):
     monkeypatch.setattr(loader, "_parse", boom)
     second = load_raw(txt_files[1], cache_dir=cdir)
     assert second.attrs["ngsim"]["from_cache"] is True
-    assert second.attrs["ngsim"]["duplicates_dropped"] == first.attrs["ngsim"]["duplicates_dropped"]
+    assert (
+        second.attrs["ngsim"]["duplicates_dropped"]
+        == first.attrs["ngsim"]["duplicates_dropped"]
+    )
     pd.testing.assert_frame_equal(first, second)
     with pytest.raises(AssertionError, match="parsed again"):
         load_raw(txt_files[1], cache=False)
@@ -310,6 +401,7 @@ def test_failed_cache_write_leaves_nothing(txt_files, tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------- real sample
 
+
 def test_real_sample_loads_with_plausible_speeds():
     path = find_sample()
     if path is None:
@@ -334,3 +426,76 @@ def test_sample_errors(tmp_path, monkeypatch):
     with pytest.raises(NGSIMFormatError) as exc:
         load_sample(bad)
     assert exc.value.column == "duration"
+
+
+def test_gzip_text_file(tmp_path, txt_files):
+    import gzip
+
+    gz = tmp_path / "trajectories-0400-0415.txt.gz"
+    gz.write_bytes(gzip.compress(Path(txt_files[0]).read_bytes()))
+    a = load_raw(gz, cache=False)
+    b = load_raw(txt_files[0], cache=False)
+    pd.testing.assert_frame_equal(a, b)
+
+
+_finite = st.floats(-5000, 5000, allow_nan=False, allow_subnormal=False)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    rows=st.lists(
+        st.tuples(
+            st.integers(1, 3000),
+            st.integers(1, 9000),
+            _finite,
+            _finite,
+            _finite,
+            st.integers(1, 7),
+        ),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_txt_round_trip_property(tmp_path_factory, rows):
+    """Any numeric rows written in the raw format load back exactly, in metres."""
+    path = tmp_path_factory.mktemp("prop") / "trajectories-0500-0515.txt"
+    lines = []
+    for vid, frame, x, y, v, lane in rows:
+        vals = [
+            vid,
+            frame,
+            10,
+            1113436800000 + 100 * frame,
+            f"{x:.3f}",
+            f"{y:.3f}",
+            0,
+            0,
+            15,
+            6,
+            2,
+            f"{v:.3f}",
+            0,
+            lane,
+            0,
+            0,
+            0,
+            0,
+        ]
+        lines.append(" ".join(map(str, vals)))
+    path.write_text("\n".join(lines) + "\n")
+    df = load_raw(path, cache=False)
+    ref = pd.DataFrame(
+        [
+            (vid, frame, float(f"{x:.3f}"), float(f"{y:.3f}"), float(f"{v:.3f}"), lane)
+            for vid, frame, x, y, v, lane in rows
+        ],
+        columns=["vehicle_id", "frame_id", "x", "y", "v", "lane"],
+    ).drop_duplicates()
+    ref = ref.drop_duplicates(["vehicle_id", "frame_id"])
+    assert len(df) == len(ref)
+    ref = ref.sort_values(["vehicle_id", "frame_id"], ignore_index=True)
+    np.testing.assert_array_equal(df["local_x"], ref["x"] * 0.3048)
+    np.testing.assert_array_equal(df["local_y"], ref["y"] * 0.3048)
+    np.testing.assert_array_equal(df["v_vel"], ref["v"] * 0.3048)
+    np.testing.assert_array_equal(df["lane_id"], ref["lane"])
+    assert set(df["period"]) == {"0500-0515"}

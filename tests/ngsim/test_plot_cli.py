@@ -20,8 +20,9 @@ def test_plot_dataset_and_policy(dataset_dir, tmp_path):
     out = plot_dataset(ds.episodes, tmp_path / "fig7.png", max_episodes=5)
     assert out.read_bytes()[:8] == PNG_MAGIC
     env = NGSIMMergeEnv(data_dir=str(dataset_dir), rollout_length=None, ego_noise=0.0)
-    traj = rollout_policy(env, lambda obs: np.zeros(1, dtype=np.float32), episode=0, start=5,
-                          n_steps=20)
+    traj = rollout_policy(
+        env, lambda obs: np.zeros(1, dtype=np.float32), episode=0, start=5, n_steps=20
+    )
     assert traj.shape == (21, 2)
     np.testing.assert_array_equal(traj[0], env.episodes[0].ego_p[5])
     out = plot_policy(env.episodes[0], traj, tmp_path / "sub" / "fig8.png", start=5)
@@ -46,34 +47,102 @@ def test_plot_errors(dataset_dir, tmp_path):
 def test_cli_extract_synth_plot(tmp_path, capsys):
     raw = tmp_path / "raw"
     data = tmp_path / "data"
-    assert main(["ngsim", "synth", "--out", str(raw), "--seed", "5", "--format", "txt",
-                 "--n-background", "5"]) == 0
+    assert (
+        main(
+            [
+                "ngsim",
+                "synth",
+                "--out",
+                str(raw),
+                "--seed",
+                "5",
+                "--format",
+                "txt",
+                "--n-background",
+                "5",
+            ]
+        )
+        == 0
+    )
     files = sorted(str(p) for p in raw.glob("*.txt"))
     assert len(files) == 2
-    assert main(["ngsim", "extract", *files, "--out", str(data), "--host-distance", "12",
-                 "--before", "3", "--after", "2", "--seed", "1", "--no-cache"]) == 0
+    assert (
+        main(
+            [
+                "ngsim",
+                "extract",
+                *files,
+                "--out",
+                str(data),
+                "--host-distance",
+                "12",
+                "--before",
+                "3",
+                "--after",
+                "2",
+                "--seed",
+                "1",
+                "--no-cache",
+            ]
+        )
+        == 0
+    )
     man = json.loads((data / "manifest.json").read_text())
     assert man["parameters"]["before"] == 3.0 and man["parameters"]["seed"] == 1
     assert man["counts"]["episodes"] == 20
     ds = load_dataset(data)
     assert {e.n_steps for e in ds.episodes} <= {51, 41}  # short_host: window cut
-    assert main(["ngsim", "plot", str(data), "--out", str(tmp_path / "f.png"),
-                 "--split", "train"]) == 0
+    assert (
+        main(
+            [
+                "ngsim",
+                "plot",
+                str(data),
+                "--out",
+                str(tmp_path / "f.png"),
+                "--split",
+                "train",
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "f.png").read_bytes()[:8] == PNG_MAGIC
     out = capsys.readouterr().out
     assert "20 episodes" in out
 
 
 def test_cli_errors(tmp_path, capsys):
-    assert main(["ngsim", "extract", str(tmp_path / "missing.txt"), "--out",
-                 str(tmp_path / "o")]) == 2
+    assert (
+        main(
+            [
+                "ngsim",
+                "extract",
+                str(tmp_path / "missing.txt"),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 2
+    )
     assert "missing.txt" in capsys.readouterr().err
     bad = tmp_path / "bad.txt"
     bad.write_text("not ngsim\n")
-    assert main(["ngsim", "extract", str(bad), "--out", str(tmp_path / "o"),
-                 "--no-cache"]) == 2
+    assert (
+        main(["ngsim", "extract", str(bad), "--out", str(tmp_path / "o"), "--no-cache"])
+        == 2
+    )
     err = capsys.readouterr().err
     assert "bad.txt" in err and "Vehicle_ID" in err
     assert not (tmp_path / "o" / "manifest.json").exists()
-    assert main(["ngsim", "plot", str(tmp_path / "nodata"), "--out",
-                 str(tmp_path / "f.png")]) == 2
+    assert (
+        main(
+            [
+                "ngsim",
+                "plot",
+                str(tmp_path / "nodata"),
+                "--out",
+                str(tmp_path / "f.png"),
+            ]
+        )
+        == 2
+    )

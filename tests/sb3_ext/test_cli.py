@@ -106,6 +106,8 @@ def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
         (["compare", "--algo-kwargs", "{bad json"], "--algo-kwargs"),
         (["compare", "--ray-address", "1.2.3.4:6379"], "--ray-address"),
         (["train", "--algo", "ppo", "--net-arch", "a,b"], "--net-arch"),
+        (["train", "--algo", "ppo", "--eta", "1.5"], "eta"),
+        (["compare", "--jobs", "0"], "--jobs"),
         (["evaluate", "/no/such/model.zip"], "/no/such/model.zip"),
     ],
 )

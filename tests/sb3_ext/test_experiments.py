@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -41,7 +41,7 @@ class ScriptedMergeEnv(gym.Env):
     collision (terminal) when the distance is < 2 m. Reward 1 per step.
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(self) -> None:
         self.observation_space = spaces.Box(-100.0, 100.0, shape=(2,), dtype=np.float32)
@@ -367,3 +367,27 @@ def test_run_compare_rejects_bad_arguments(tmp_path: Any) -> None:
         CompareConfig(algos=("ppo",), seeds=(0,), algo_kwargs={"sac": {}})
     with pytest.raises(InvalidArgumentError, match="seeds"):
         CompareConfig(algos=("ppo",), seeds=(0, 0))
+
+
+def test_merge_order_reads_gap_sign_at_first_merged_step() -> None:
+    from sb3_ext.experiments.plots import merge_order
+
+    behind = {"merged": [False, True, True], "gap": [-3.0, 4.0, -1.0]}
+    ahead = {"merged": [False, False, True], "gap": [5.0, 2.0, -0.5]}
+    never = {"merged": [False, False], "gap": [1.0, 2.0]}
+    assert merge_order(behind) == "behind"
+    assert merge_order(ahead) == "ahead"
+    assert merge_order(never) == "no merge"
+
+
+def test_ngsim_plots_write_dataset_and_policy_figures(tmp_path: Any) -> None:
+    from sb3_ext.experiments.plots import ngsim_plots
+
+    try:
+        gym.make("NGSIMMerge-v0").close()
+    except (ImportError, FileNotFoundError, ValueError) as exc:
+        pytest.skip(f"NGSIM env unavailable: {exc}")
+    written = ngsim_plots(tmp_path, ConstantPolicy(), episodes=(0,))
+    assert set(written) == {"ngsim_dataset.png", "ngsim_policy_0.png"}
+    for path in written.values():
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

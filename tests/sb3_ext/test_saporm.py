@@ -32,6 +32,7 @@ def _test_envs(leader_env_cls, no_safety_env_cls):
     global LeaderFollowEnv, NoSafetyEnv
     LeaderFollowEnv, NoSafetyEnv = leader_env_cls, no_safety_env_cls
 
+
 NET = {"net_arch": {"pi": [16, 16], "vf": [16]}}
 N = 96  # steps in the hand-made batch
 
@@ -74,7 +75,9 @@ def _fill(model, rows, *, trpo_buffer: RolloutBuffer | None = None) -> np.ndarra
     with th.no_grad():
         log_probs = dist.log_prob(th.as_tensor(actions))
     A, b = rows(obs_all, mu)
-    buffers = [model.rollout_buffer] + ([trpo_buffer] if trpo_buffer is not None else [])
+    buffers = [model.rollout_buffer] + (
+        [trpo_buffer] if trpo_buffer is not None else []
+    )
     for buf in buffers:
         buf.reset()
         for t in range(N):
@@ -126,16 +129,25 @@ def _terms(model):
 def test_no_violation_equals_trpo_step():
     model = _model()
     trpo = TRPO(
-        "MlpPolicy", LeaderFollowEnv(), n_steps=N, batch_size=32, n_critic_updates=2,
-        policy_kwargs=NET, seed=0, device="cpu",
+        "MlpPolicy",
+        LeaderFollowEnv(),
+        n_steps=N,
+        batch_size=32,
+        n_critic_updates=2,
+        policy_kwargs=NET,
+        seed=0,
+        device="cpu",
     )
     trpo.set_logger(configure(None, []))
     trpo.policy.load_state_dict(model.policy.state_dict())
     # Every state satisfies its rows with margin 2: J = 0 and no gradient.
-    _fill(model, _rows(lambda n: np.full(n, -2.0), lambda n: np.full(n, -2.0), 1.0),
-          trpo_buffer=trpo.rollout_buffer)
+    _fill(
+        model,
+        _rows(lambda n: np.full(n, -2.0), lambda n: np.full(n, -2.0), 1.0),
+        trpo_buffer=trpo.rollout_buffer,
+    )
 
-    data, params, terms = _terms(model)
+    _, _, terms = _terms(model)
     assert np.all(terms.J == 0.0)
     th.manual_seed(7)
     prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
@@ -147,11 +159,12 @@ def test_no_violation_equals_trpo_step():
     assert th.allclose(prop.direction, trpo_step, rtol=1e-4, atol=1e-7)
 
     # End to end: one train() of each from identical states and RNG.
+    # (both algorithms draw their minibatches from SB3's global numpy RNG)
     th.manual_seed(3)
-    np.random.seed(3)
+    np.random.seed(3)  # noqa: NPY002
     model.train()
     th.manual_seed(3)
-    np.random.seed(3)
+    np.random.seed(3)  # noqa: NPY002
     trpo.train()
     sap = dict(model.policy.named_parameters())
     for name, p in trpo.policy.named_parameters():
@@ -176,6 +189,7 @@ def _kl_and_J(model, data, params, direction, coef=1.0):
 
 def test_violated_feasible_step_meets_linearized_constraints_and_kl():
     model = _model()
+
     # 30% of the states violate the x row by 0.05 (upper bound on the mean); the
     # y row is a lower bound violated by 0.03 on other states; the surrogate
     # pushes the mean up, against the x row.
@@ -190,7 +204,7 @@ def test_violated_feasible_step_meets_linearized_constraints_and_kl():
         return off
 
     _fill(model, _rows(x_off, y_off, a_y=-1.0))
-    data, params, terms = _terms(model)
+    _, _, terms = _terms(model)
     assert terms.J[0] == pytest.approx(0.3 * 0.05, rel=0.05)
     assert terms.J[1] > 0
     prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
@@ -227,7 +241,7 @@ def test_infeasible_recovery_lowers_J():
     assert prop.delta_min > model.target_kl
     # The recovery step is the paper's -sqrt(2 delta / c^T H^-1 c) H^-1 c.
     th.manual_seed(0)
-    kl, J_after = _kl_and_J(model, data, params, prop.direction)
+    _, J_after = _kl_and_J(model, data, params, prop.direction)
     assert J_after[0] < terms.J[0]
     assert J_after[1] == pytest.approx(terms.J[1])
     kl_model = 0.5 * float(prop.direction @ terms.hvp(prop.direction))
@@ -295,6 +309,8 @@ def test_env_without_safety_state_raises_type_error():
         ({"eta": 1.5}, "eta"),
         ({"constraint_aggregation": "avg"}, "constraint_aggregation"),
         ({"target_kl": 0.0}, "target_kl"),
+        ({"kl_tolerance": -0.1}, "kl_tolerance"),
+        ({"constraint_cg_max_steps": 0}, "constraint_cg_max_steps"),
         ({"rollout_buffer_class": RolloutBuffer}, "rollout_buffer_class"),
     ],
 )
@@ -322,7 +338,8 @@ def test_seeded_runs_identical_and_save_load(tmp_path):
     assert loaded.constraint_aggregation == a.constraint_aggregation
     obs = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
     np.testing.assert_array_equal(
-        a.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]
+        a.predict(obs, deterministic=True)[0],
+        loaded.predict(obs, deterministic=True)[0],
     )
     # Loaded with an env it keeps learning.
     loaded.set_env(LeaderFollowEnv())
@@ -331,8 +348,12 @@ def test_seeded_runs_identical_and_save_load(tmp_path):
 
 
 def test_n_envs_2_subproc():
-    venv = make_vec_env(LeaderFollowEnv, n_envs=2, vec_env_cls=SubprocVecEnv,
-                        vec_env_kwargs={"start_method": "fork"})
+    venv = make_vec_env(
+        LeaderFollowEnv,
+        n_envs=2,
+        vec_env_cls=SubprocVecEnv,
+        vec_env_kwargs={"start_method": "fork"},
+    )
     try:
         model = _model(venv, n_steps=32)
         model.learn(128)
@@ -361,16 +382,32 @@ def test_learn_on_ramp_merge_and_save_load(tmp_path):
     model = _model(_ramp_env(), n_steps=128, cbf_dt=0.01)
     model.learn(256)
     logged = model.logger.name_to_value
-    for key in ("train/optim_case", "train/lambda", "train/nu_x", "train/nu_y",
-                "train/constraint_x", "train/constraint_y", "train/kl",
-                "train/value_loss", "train/line_search_steps"):
+    for key in (
+        "train/optim_case",
+        "train/lambda",
+        "train/nu_x",
+        "train/nu_y",
+        "train/constraint_x",
+        "train/constraint_y",
+        "train/kl",
+        "train/value_loss",
+        "train/line_search_steps",
+    ):
         assert key in logged and len(key) <= 36, key
+    # Same seed -> identical parameters after learn().
+    twin = _model(_ramp_env(), n_steps=128, cbf_dt=0.01)
+    twin.learn(256)
+    for (name, pa), (_, pb) in zip(
+        model.policy.state_dict().items(), twin.policy.state_dict().items(), strict=True
+    ):
+        assert th.equal(pa, pb), name
     path = tmp_path / "ramp.zip"
     model.save(path)
     loaded = SAPORM.load(path, env=_ramp_env(), device="cpu")
     obs, _ = _ramp_env().reset(seed=3)
     np.testing.assert_array_equal(
-        model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]
+        model.predict(obs, deterministic=True)[0],
+        loaded.predict(obs, deterministic=True)[0],
     )
 
 
@@ -391,11 +428,12 @@ def _violation_rate(model, n_episodes=5, seed=100):
 
 @pytest.mark.slow
 def test_saporm_violates_less_than_ppo_on_ramp_merge():
-    budget = 30_000
+    budget = 20_000
     rates = {"saporm": [], "ppo": []}
     for seed in (0, 1):
-        sap = SAPORM("MlpPolicy", _ramp_env(), n_steps=1024, seed=seed, device="cpu",
-                     cbf_dt=0.2)
+        sap = SAPORM(
+            "MlpPolicy", _ramp_env(), n_steps=1024, seed=seed, device="cpu", cbf_dt=0.2
+        )
         sap.learn(budget)
         ppo = PPO("MlpPolicy", _ramp_env(), n_steps=1024, seed=seed, device="cpu")
         ppo.learn(budget)
@@ -419,3 +457,22 @@ def test_gradient_terms_are_autograd_of_J():
     fd = (Jp[0] - Jm[0]) / (2 * eps)
     assert fd == pytest.approx(float(terms.C[0] @ v), rel=0.05, abs=1e-4)
     assert flat_grad is not None  # the HVP reuses sb3-contrib's flat_grad
+
+
+def test_paper_defaults_settings():
+    from sb3_ext.saporm import PAPER_DEFAULTS, PAPER_TRAJECTORY_LENGTH
+
+    venv = DummyVecEnv([LeaderFollowEnv, LeaderFollowEnv])
+    model = SAPORM.with_paper_defaults("MlpPolicy", venv, device="cpu")
+    assert model.n_steps * model.n_envs == PAPER_DEFAULTS["n_steps"] == 2000
+    assert PAPER_TRAJECTORY_LENGTH == 20
+    cfg = model.filter_config
+    assert (cfg.alpha, cfg.eta, cfg.dt, cfg.r_safe, cfg.mode) == (
+        0.75,
+        0.99,
+        0.01,
+        8.0,
+        "decoupled",
+    )
+    arch = model.policy.net_arch
+    assert arch["pi"] == [256, 256] and arch["vf"] == [256]

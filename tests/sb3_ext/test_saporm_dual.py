@@ -118,6 +118,9 @@ def test_trust_region_dual_kkt_and_scipy(g, C, L, z, delta):
     H, Hinv, q, r, S = _problem(g, C, L, z)
     assume(np.linalg.svd(C, compute_uv=False)[-1] > 1e-2)
     assume(q > 1e-3)
+    # g not in the span of C: otherwise lam* = 0 and D* is not given by the
+    # formula H^-1 (g - C nu) / lam (a degenerate case gradients never hit).
+    assume(q - r @ np.linalg.solve(S, r) > 1e-3 * q)
     feas = solve_feasibility_dual(S, z)
     # Strictly inside the trust region so the primal has an interior point.
     assume(feas.delta_min < 0.9 * delta)
