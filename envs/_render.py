@@ -47,10 +47,8 @@ class Canvas:
         r_top, r_bot = self._row(half), self._row(-half)
         img[r_top : r_bot + 1, :] = _ROAD
         # Ramp: stamp discs of radius half a lane along the path up to the merge.
-        xs = np.arange(self.width)
-        ys = np.arange(self.height)
         for px, py in g.polyline(-10.0, g.s_merge, 300):
-            self._disc(img, xs, ys, px, py, half, _ROAD)
+            self._disc(img, px, py, half, _ROAD)
         img[self._row(half), :] = _MARK
         img[self._row(-half), : self._col(g.x_merge)] = _MARK
         c = self._col(g.x_dest)
@@ -72,7 +70,14 @@ class Canvas:
         wy = self.y_max - (np.arange(r0, r1) + 0.5) / self.scale
         return slice(r0, r1), slice(c0, c1), wx[None, :], wy[:, None]
 
-    def _disc(self, img, xs, ys, x, y, r, color) -> None:
+    def _disc(
+        self,
+        img: np.ndarray,
+        x: float,
+        y: float,
+        r: float,
+        color: tuple[int, int, int],
+    ) -> None:
         rs, cs, wx, wy = self._box(x, y, r)
         mask = (wx - x) ** 2 + (wy - y) ** 2 <= r * r
         img[rs, cs][mask] = color
@@ -108,7 +113,17 @@ class Canvas:
         img[rs, cs][ring] = _RING
         return img
 
-    def _rect(self, img, x, y, c, s, length, width, color) -> None:
+    def _rect(
+        self,
+        img: np.ndarray,
+        x: float,
+        y: float,
+        c: float,
+        s: float,
+        length: float,
+        width: float,
+        color: tuple[int, int, int],
+    ) -> None:
         rs, cs, wx, wy = self._box(x, y, 0.5 * math.hypot(length, width))
         dx, dy = wx - x, wy - y
         lon = dx * c + dy * s

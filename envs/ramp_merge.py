@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -335,7 +335,7 @@ class RampMergeEnv(gym.Env):
     truncation is left to the ``TimeLimit`` of ``gym.make`` (300 steps).
     """
 
-    metadata: ClassVar[dict[str, Any]] = {
+    metadata = {  # noqa: RUF012  (gymnasium declares it an instance attribute)
         "render_modes": ["rgb_array"],
         "render_fps": 10,
     }
@@ -783,13 +783,14 @@ class RampMergeEnv(gym.Env):
             hc, hs = (self._hvx[j] / sp, self._hvy[j] / sp) if sp > 1e-6 else (1.0, 0.0)
             hosts.append((self._hx[j], self._hy[j], hc, hs))
         ec, es = self._heading()
-        return self._canvas.draw(
+        frame: np.ndarray = self._canvas.draw(
             (self._ex, self._ey, ec, es),
             hosts,
             c.vehicle_length,
             c.vehicle_width,
             c.r_safe,
         )
+        return frame
 
 
 def hold_speed_action(config: RampMergeConfig) -> float:
@@ -825,7 +826,7 @@ def conflict_shares(
         raise InvalidArgumentError("policy", f"unknown policy {policy!r}")
     if int(n_seeds) < 1:
         raise InvalidArgumentError("n_seeds", f"must be >= 1, got {n_seeds}")
-    action = np.zeros(base.action_space.shape, dtype=np.float32)
+    action = np.zeros(base.action_space.shape or (1,), dtype=np.float32)
     action[0] = 1.0 if policy == "full_throttle" else hold_speed_action(base.config)
     r_safe = base.config.r_safe
     collisions = near = successes = steps = violations = 0

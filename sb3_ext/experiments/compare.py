@@ -567,7 +567,7 @@ _TABLE_COLUMNS = (
 
 def format_table(summary: Any, config: CompareConfig | None = None) -> str:
     """Markdown table of :func:`aggregate`'s output: ``mean ± std`` per cell,
-    ``n/a`` where no seed has a value."""
+    ``(n=k)`` when only k seeds have a value, ``n/a`` when none has."""
     header = ["algo", "filter", "seeds", *[c[1] for c in _TABLE_COLUMNS]]
     lines = [
         "| " + " | ".join(header) + " |",
@@ -575,14 +575,15 @@ def format_table(summary: Any, config: CompareConfig | None = None) -> str:
     ]
     for (algo, filt), rec in summary.iterrows():
         cells = [str(algo), "PCBF" if filt else "none", str(int(rec["seeds"]))]
+        seeds = int(rec["seeds"])
         for key, _, digits in _TABLE_COLUMNS:
-            m, s = rec[f"{key}_mean"], rec[f"{key}_std"]
+            m, s, n = rec[f"{key}_mean"], rec[f"{key}_std"], int(rec[f"{key}_n"])
             if math.isnan(m):
                 cells.append("n/a")
-            elif int(rec[f"{key}_n"]) > 1:
-                cells.append(f"{m:.{digits}f} ± {s:.{digits}f}")
-            else:
-                cells.append(f"{m:.{digits}f}")
+                continue
+            cell = f"{m:.{digits}f} ± {s:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
+            # e.g. time to merge when only some seeds merged at all
+            cells.append(cell if n == seeds else f"{cell} (n={n})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -601,8 +602,9 @@ def _results_markdown(table: str, config: CompareConfig) -> str:
         f"- filter: PCBFWrapper {json.dumps(config.filter_settings.as_kwargs())}; "
         "'PCBF' rows of baselines were also trained through it, SAPORM is trained "
         "once per seed and deployed with and without it",
-        "- cells: mean ± sample std over seeds (a single value where one seed has "
-        "one); n/a: no value (no merge, or no filter)",
+        "- cells: mean ± sample std over seeds; (n=k): only k seeds have a value "
+        "(e.g. time to merge when some seeds never merged); n/a: no value (no "
+        "merge, or no filter to intervene)",
         "",
         table,
         "",

@@ -665,13 +665,15 @@ class SAPORM(OnPolicyAlgorithm):
             )
         X = th.stack(basis, dim=1)  # (n, p)
         HX = th.stack([hvp(X[:, j]) for j in range(X.shape[1])], dim=1)
-        gram = (X.T @ HX).double().cpu().numpy()
+        Xd = X.double()
+        gram = (Xd.T @ HX.double()).cpu().numpy()
         gram = 0.5 * (gram + gram.T)
-        g_hat = (X.T @ g).double().cpu().numpy()
-        C_hat = (X.T @ constraint_grads[idx].T).double().cpu().numpy()  # (p, m)
-        # H-orthonormal basis of span(X): drop directions CG made (nearly) collinear.
+        g_hat = (Xd.T @ g.double()).cpu().numpy()
+        C_hat = (Xd.T @ constraint_grads[idx].double().T).cpu().numpy()  # (p, m)
+        # H-orthonormal basis of span(X): drop directions CG made (nearly)
+        # collinear; the cut-off sits above float32 round-off of the products.
         evals, evecs = np.linalg.eigh(gram)
-        keep = evals > 1e-10 * max(float(evals.max()), 1e-30)
+        keep = evals > 1e-6 * max(float(evals.max()), 1e-30)
         T = evecs[:, keep] / np.sqrt(evals[keep])  # X T is H-orthonormal
         g_t = T.T @ g_hat  # coordinates: <g, .> in the orthonormal basis
         C_t = T.T @ C_hat  # (p', m)

@@ -539,12 +539,8 @@ def _check_filter_outcome(n_episodes):
     assert stats["raw"][1] > 1.0 - eta + 0.01
 
 
-def test_filter_prevents_collisions_full_throttle_50_episodes():
-    _check_filter_outcome(50)
-
-
-@pytest.mark.slow
 def test_filter_prevents_collisions_full_throttle_200_episodes():
+    # About 10-15 s on one core; the paper-default filter, nothing tuned.
     _check_filter_outcome(200)
 
 

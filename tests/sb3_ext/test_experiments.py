@@ -198,6 +198,7 @@ def test_aggregate_mean_std_skips_nan() -> None:
     assert s.loc[("ppo", True), "mean_return_mean"] == pytest.approx(2.0)
     table = format_table(s)
     assert "3.00 ± 2.00" in table
+    assert "2.00 (n=1)" in table  # one of the two filtered seeds has values
     assert table.count("\n") == 3  # header, rule, two rows
 
 
