@@ -63,13 +63,20 @@ def check_eta(value: Any) -> float:
 
 
 def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
-    """Require each trailing (2, 2) block of ``cov`` symmetric positive semidefinite."""
-    if not np.allclose(cov, np.swapaxes(cov, -1, -2), atol=atol, rtol=1e-7):
+    """Require each trailing (2, 2) block of ``cov`` symmetric positive semidefinite.
+
+    Closed form for 2 x 2 blocks (this runs every env step): symmetric, and
+    both diagonal entries and the determinant non-negative, to a tolerance
+    scaled by the block's magnitude.
+    """
+    if cov.shape[-2:] != (2, 2):
+        raise InvalidArgumentError(name, f"expected (2, 2) blocks, got {cov.shape}")
+    if cov.size == 0:
+        return
+    c00, c01, c10, c11 = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 0], cov[..., 1, 1]
+    scale = np.maximum(np.maximum(np.abs(c00), np.abs(c11)), 1.0)
+    if (np.abs(c01 - c10) > atol * scale + 1e-7 * np.abs(c01)).any():
         raise InvalidArgumentError(name, "covariance must be symmetric")
-    eig = np.linalg.eigvalsh(cov)
-    scale = max(1.0, float(np.max(np.abs(cov)))) if cov.size else 1.0
-    if np.any(eig < -atol * scale):
-        raise InvalidArgumentError(
-            name,
-            f"covariance must be positive semidefinite (min eigenvalue {eig.min():.3g})",
-        )
+    det = c00 * c11 - c01 * c10
+    if ((c00 < -atol * scale) | (c11 < -atol * scale) | (det < -atol * scale**2)).any():
+        raise InvalidArgumentError(name, "covariance must be positive semidefinite")

@@ -44,6 +44,7 @@ __all__ = [
     "noise_quantile",
     "pairwise_constraints",
     "rows_per_vehicle",
+    "rows_unchecked",
 ]
 
 Mode = Literal["coupled", "decoupled"]
@@ -239,47 +240,101 @@ def pairwise_constraints(
     ce = _broadcast_cov("cov_ego", cov_ego, lead, None)
     co = _broadcast_cov("cov_others", cov_others, lead, k)
 
+    M = u0 = None
+    if action_map is not None:
+        M, u0 = _check_action_map(action_map, lead)
+    return rows_unchecked(
+        pe,
+        ve,
+        po,
+        vo,
+        me,
+        ce,
+        mo,
+        co,
+        r_safe=r_safe,
+        alpha=alpha,
+        q=q,
+        dt=dt,
+        mode=mode,
+        M=M,
+        u0=u0,
+    )
+
+
+def rows_unchecked(
+    pe: FloatArray,
+    ve: FloatArray,
+    po: FloatArray,
+    vo: FloatArray,
+    me: FloatArray,
+    ce: FloatArray,
+    mo: FloatArray,
+    co: FloatArray,
+    *,
+    r_safe: float,
+    alpha: float,
+    q: float,
+    dt: float,
+    mode: str,
+    M: FloatArray | None = None,
+    u0: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """The arithmetic of :func:`pairwise_constraints` on validated arrays.
+
+    Internal: callers guarantee shapes, finiteness and PSD covariances (e.g.
+    :func:`pcbf_filter.constraints_from_state`, whose :class:`SafetyState` and
+    :class:`FilterConfig` were validated on construction). ``q`` is
+    :func:`noise_quantile` of the config.
+    """
     dp = pe[..., None, :] - po  # (..., k, 2)
     dv = ve[..., None, :] - vo
     dmean = me[..., None, :] - mo
     dcov = ce[..., None, :, :] + co  # (..., k, 2, 2)
-
+    dx, dy = dp[..., 0], dp[..., 1]
     if mode == "coupled":
-        h = np.einsum("...i,...i->...", dp, dp) - r_safe**2
-        quad = np.einsum("...i,...ij,...j->...", dp, dcov, dp)
+        h = dx * dx + dy * dy - r_safe**2
+        quad = (
+            dx * dx * dcov[..., 0, 0]
+            + dx * dy * (dcov[..., 0, 1] + dcov[..., 1, 0])
+            + dy * dy * dcov[..., 1, 1]
+        )
         # Clip tiny negative round-off of a PSD quadratic form before the sqrt.
         margin = q * np.sqrt(np.maximum(quad, 0.0))
-        b = 2.0 * np.einsum("...i,...i->...", dp, dv + dmean) + alpha * h - margin
+        rel = dv + dmean
+        b = 2.0 * (dx * rel[..., 0] + dy * rel[..., 1]) + alpha * h - margin
         A = -2.0 * dt * dp
     else:
+        k = dp.shape[-2]
         var = np.stack([dcov[..., 0, 0], dcov[..., 1, 1]], axis=-1)  # (..., k, 2)
         h_axis = dp**2 - r_safe**2
         margin_axis = q * np.abs(dp) * np.sqrt(np.maximum(var, 0.0))
-        b_axis = 2.0 * dp * (dv + dmean) + alpha * h_axis - margin_axis  # (..., k, 2)
+        b_axis = 2.0 * dp * (dv + dmean) + alpha * h_axis - margin_axis
         # Row order: all x rows, then all y rows (J_x block, J_y block).
         b = np.concatenate([b_axis[..., 0], b_axis[..., 1]], axis=-1)
-        A = np.zeros((*lead, 2 * k, 2))
-        A[..., :k, 0] = -2.0 * dt * dp[..., 0]
-        A[..., k:, 1] = -2.0 * dt * dp[..., 1]
+        A = np.zeros((*dp.shape[:-2], 2 * k, 2))
+        A[..., :k, 0] = -2.0 * dt * dx
+        A[..., k:, 1] = -2.0 * dt * dy
+    if M is None or u0 is None:
+        return A, b
+    # Rows on u = M a + u0 become rows on a: A M a <= b - A u0.
+    A_a = A @ M
+    b_a = b - (A @ u0[..., :, None])[..., 0]
+    return A_a, b_a
 
-    if action_map is None:
-        return np.ascontiguousarray(A, dtype=np.float64), np.ascontiguousarray(b)
-    return _project(A, b, action_map, lead)
 
-
-def _project(
-    A: FloatArray, b: FloatArray, action_map: tuple[Any, Any], lead: tuple[int, ...]
+def _check_action_map(
+    action_map: Any, lead: tuple[int, ...]
 ) -> tuple[FloatArray, FloatArray]:
-    """Map rows on ``u`` to rows on the action ``a`` through ``u = M a + u0``."""
+    """Validate ``action_map = (M, u0)``; returns M (..., 2, n_a), u0 (..., 2)."""
     if not isinstance(action_map, (tuple, list)) or len(action_map) != 2:
         raise InvalidArgumentError("action_map", "expected a pair (M, u0)")
     M_in, u0_in = action_map
     M = as_finite_array("action_map[0] (M)", M_in)
-    if M.ndim == 2 and M.shape[0] == 2:
-        pass
-    elif lead and M.ndim == 3 and M.shape[:2] == (lead[0], 2):
-        pass
-    else:
+    ok = (M.ndim == 2 and M.shape[0] == 2) or (
+        bool(lead) and M.ndim == 3 and M.shape[:2] == (lead[0], 2)
+    )
+    if not ok:
         raise InvalidShapeError(
             "action_map[0] (M)",
             f"expected shape (2, n_a) or (N, 2, n_a), got {M.shape}",
@@ -287,6 +342,4 @@ def _project(
     if M.shape[-1] < 1:
         raise InvalidShapeError("action_map[0] (M)", "needs at least one action column")
     u0 = _broadcast_vec("action_map[1] (u0)", u0_in, lead, None)
-    A_a = A @ M  # (..., rows, 2) @ (..., 2, n_a)
-    b_a = b - np.einsum("...ri,...i->...r", A, u0)
-    return np.ascontiguousarray(A_a), np.ascontiguousarray(b_a)
+    return M, u0

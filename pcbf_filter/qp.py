@@ -35,6 +35,7 @@ Two backends solve it:
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
@@ -378,7 +379,17 @@ class CBFQP:
             relaxed = bool((b[~ctrl] < 0.0).any())
         action = clipped
         if not (An @ clipped <= bn + _FEAS_TOL).all():
-            if backend == "exact":
+            if backend == "exact" and self.n == 1:
+                x1, feas = _solve_1d(
+                    float(a_nom[0]),
+                    An[:, 0].tolist(),
+                    bn.tolist(),
+                    float(lo[0]),
+                    float(hi[0]),
+                    self.slack_weight,
+                )
+                xs = np.array([x1])
+            elif backend == "exact":
                 x, feasible = _exact_hard(a_nom[None], An[None], bn[None], lo, hi)
                 if not feasible[0]:
                     x = _exact_relaxed(
@@ -580,6 +591,43 @@ def _exact_hard(
     return x, feasible
 
 
+def _solve_1d(
+    a: float, g: list[float], c: list[float], lo: float, hi: float, rho: float
+) -> tuple[float, bool]:
+    """Exact 1-D filter on unit rows ``g_i a <= c_i`` in plain floats; returns
+    (action, feasible). A few rows in Python beat a dozen numpy calls."""
+    upper, lower = hi, lo
+    for gi, ci in zip(g, c, strict=True):
+        if gi > 0.0:
+            upper = min(upper, ci / gi)
+        elif gi < 0.0:
+            lower = max(lower, ci / gi)
+    if lower <= upper + _FEAS_TOL:
+        return min(max(a, lower), max(upper, lower)), True
+    # Relaxed: f(x) = (x - a)^2 + rho sum (g x - c)_+^2 is a convex piecewise
+    # quadratic with breakpoints c_i / g_i; on each piece inside the box the
+    # penalised rows are fixed, so clip that piece's stationary point into it.
+    cuts = sorted(
+        {lo, hi, *(ci / gi for gi, ci in zip(g, c, strict=True) if gi != 0.0)}
+    )
+    pts = [x for x in cuts if lo <= x <= hi]
+    best_x, best_f = lo, math.inf
+    for left, right in zip(pts[:-1] or pts, pts[1:] or pts, strict=True):
+        mid = 0.5 * (left + right)
+        q, r = 1.0, a
+        for gi, ci in zip(g, c, strict=True):
+            if gi * mid - ci > 0.0:
+                q += rho * gi * gi
+                r += rho * gi * ci
+        x = min(max(r / q, left), right)
+        f = (x - a) ** 2 + rho * sum(
+            max(gi * x - ci, 0.0) ** 2 for gi, ci in zip(g, c, strict=True)
+        )
+        if f < best_f:
+            best_x, best_f = x, f
+    return best_x, False
+
+
 def _exact_relaxed(
     a_nom: FloatArray,
     An: FloatArray,
@@ -633,7 +681,7 @@ _OSQP_SETTINGS: dict[str, Any] = {
     "eps_dual_inf": 1e-7,
     "polishing": True,
     "polish_refine_iter": 5,
-    "max_iter": 1000,
+    "max_iter": 4000,
     "warm_starting": True,
 }
 _SOLVED = {osqp.SolverStatus.OSQP_SOLVED}

@@ -8,6 +8,7 @@ SAPORM read only this, so they work with any env that implements it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,7 +23,13 @@ from ._validation import (
     check_shape,
     positive_scalar,
 )
-from .constraints import Mode, NoiseForm, pairwise_constraints, rows_per_vehicle
+from .constraints import (
+    Mode,
+    NoiseForm,
+    noise_quantile,
+    rows_per_vehicle,
+    rows_unchecked,
+)
 from .errors import InvalidArgumentError
 
 __all__ = [
@@ -91,42 +98,60 @@ class SafetyState:
     cov_others: FloatArray | None = None
 
     def __post_init__(self) -> None:
-        def put(name: str, value: Any, shape: tuple[int | None, ...]) -> FloatArray:
-            arr = as_finite_array(name, value)
-            check_shape(name, arr, shape)
-            arr = _frozen(arr)
-            object.__setattr__(self, name, arr)
-            return arr
-
-        put("p_ego", self.p_ego, (2,))
-        put("v_ego", self.v_ego, (2,))
-        po = as_finite_array("p_others", self.p_others)
-        if po.ndim == 1 and po.size == 0:
-            po = po.reshape(0, 2)
-        k = po.shape[0] if po.ndim == 2 else -1
-        put("p_others", po, (None, 2))
-        vo = as_finite_array("v_others", self.v_others)
-        put("v_others", vo.reshape(0, 2) if vo.size == 0 else vo, (k, 2))
-        M = put("action_matrix", self.action_matrix, (2, None))
-        n_a = M.shape[1]
+        # Lean on purpose: envs build one state per step. Convert (copying, so
+        # the state is a snapshot), check shapes, then one finiteness check
+        # over everything and one PSD check over all covariances; the slow path
+        # only runs to name the offending field.
+        arrs: dict[str, FloatArray] = {}
+        for name in _ARRAY_FIELDS:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            try:
+                arrs[name] = np.array(value, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise InvalidArgumentError(
+                    name, f"not a numeric array ({exc})"
+                ) from None
+        po = arrs["p_others"]
+        if po.size == 0:
+            po = arrs["p_others"] = po.reshape(0, 2)
+        if arrs["v_others"].size == 0:
+            arrs["v_others"] = arrs["v_others"].reshape(0, 2)
+        k = po.shape[0] if po.ndim == 2 else 0
+        M = arrs["action_matrix"]
+        n_a = M.shape[1] if M.ndim == 2 else 0
+        arrs.setdefault("mean_others", np.zeros((k, 2)))
+        arrs.setdefault("cov_others", np.zeros((k, 2, 2)))
+        shapes = {
+            "p_ego": (2,), "v_ego": (2,), "p_others": (k, 2), "v_others": (k, 2),
+            "action_matrix": (2, n_a), "action_offset": (2,), "action_low": (n_a,),
+            "action_high": (n_a,), "mean_ego": (2,), "cov_ego": (2, 2),
+            "mean_others": (k, 2), "cov_others": (k, 2, 2),
+        }  # fmt: skip
+        for name, want in shapes.items():
+            if arrs[name].shape != want:  # raise, naming the field and its shape
+                check_shape(name, arrs[name], (None, 2) if name == "p_others" else want)
         if n_a < 1:
             raise InvalidArgumentError("action_matrix", "needs at least one column")
-        put("action_offset", self.action_offset, (2,))
-        low = put("action_low", self.action_low, (n_a,))
-        high = put("action_high", self.action_high, (n_a,))
-        if np.any(low > high):
+        if not np.isfinite(np.concatenate([a.ravel() for a in arrs.values()])).all():
+            for name, arr in arrs.items():
+                as_finite_array(name, arr)
+        if (arrs["action_low"] > arrs["action_high"]).any():
             raise InvalidArgumentError(
                 "action_low", "must be <= action_high elementwise"
             )
+        try:
+            check_covariance(
+                "cov", np.concatenate([arrs["cov_ego"][None], arrs["cov_others"]])
+            )
+        except InvalidArgumentError:
+            check_covariance("cov_ego", arrs["cov_ego"])
+            check_covariance("cov_others", arrs["cov_others"])
         object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
-        put("mean_ego", self.mean_ego, (2,))
-        check_covariance("cov_ego", put("cov_ego", self.cov_ego, (2, 2)))
-        mo = np.zeros((k, 2)) if self.mean_others is None else self.mean_others
-        put("mean_others", mo, (k, 2))
-        co = np.zeros((k, 2, 2)) if self.cov_others is None else self.cov_others
-        co_arr = put("cov_others", co, (k, 2, 2))
-        if k:
-            check_covariance("cov_others", co_arr)
+        for name, arr in arrs.items():
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
 
     @property
     def n_others(self) -> int:
@@ -142,6 +167,21 @@ class SafetyState:
         """Centre distances to the other vehicles, shape (k,), [m]."""
         return np.asarray(np.linalg.norm(self.p_others - self.p_ego, axis=-1))
 
+
+_ARRAY_FIELDS: tuple[str, ...] = (
+    "p_ego",
+    "v_ego",
+    "p_others",
+    "v_others",
+    "action_matrix",
+    "action_offset",
+    "action_low",
+    "action_high",
+    "mean_ego",
+    "cov_ego",
+    "mean_others",
+    "cov_others",
+)
 
 _CONFIG_FIELDS: tuple[str, ...] = ("r_safe", "alpha", "eta", "dt", "mode", "noise_form")
 
@@ -190,6 +230,11 @@ class FilterConfig:
                 "noise_form", f"must be 'exact' or 'paper', got {self.noise_form!r}"
             )
 
+    @functools.cached_property
+    def quantile(self) -> float:
+        """Multiplier of the noise margin, :func:`pcbf_filter.noise_quantile`."""
+        return noise_quantile(self.eta, self.noise_form)
+
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> FilterConfig:
         """Build a config from a mapping, rejecting unknown (e.g. misspelt) keys."""
@@ -224,22 +269,23 @@ def constraints_from_state(
     A : ndarray, shape (rows, n_a)
     b : ndarray, shape (rows,)
     """
-    return pairwise_constraints(
+    # The state and the config were validated on construction: skip re-checks.
+    return rows_unchecked(
         state.p_ego,
         state.v_ego,
         state.p_others,
         state.v_others,
+        state.mean_ego,
+        state.cov_ego,
+        state.mean_others,
+        state.cov_others,
         r_safe=config.r_safe,
         alpha=config.alpha,
-        eta=config.eta,
+        q=config.quantile,
         dt=config.dt,
-        mean_ego=state.mean_ego,
-        cov_ego=state.cov_ego,
-        mean_others=state.mean_others,
-        cov_others=state.cov_others,
         mode=config.mode,
-        action_map=(state.action_matrix, state.action_offset),
-        noise_form=config.noise_form,
+        M=state.action_matrix,
+        u0=state.action_offset,
     )
 
 
@@ -282,25 +328,22 @@ def constraints_from_states(
         m_o[i, :k] = s.mean_others
         c_o[i, :k] = s.cov_others
         present[i, :k] = True
-    A, b = pairwise_constraints(
+    A, b = rows_unchecked(
         np.stack([s.p_ego for s in states]),
         np.stack([s.v_ego for s in states]),
         p_o,
         v_o,
+        np.stack([s.mean_ego for s in states]),
+        np.stack([s.cov_ego for s in states]),
+        m_o,
+        c_o,
         r_safe=config.r_safe,
         alpha=config.alpha,
-        eta=config.eta,
+        q=config.quantile,
         dt=config.dt,
-        mean_ego=np.stack([s.mean_ego for s in states]),
-        cov_ego=np.stack([s.cov_ego for s in states]),
-        mean_others=m_o,
-        cov_others=c_o,
         mode=config.mode,
-        action_map=(
-            np.stack([s.action_matrix for s in states]),
-            np.stack([s.action_offset for s in states]),
-        ),
-        noise_form=config.noise_form,
+        M=np.stack([s.action_matrix for s in states]),
+        u0=np.stack([s.action_offset for s in states]),
     )
     valid = np.tile(present, (1, rows_per_vehicle(config.mode)))
     A[~valid] = 0.0

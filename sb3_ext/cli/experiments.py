@@ -22,7 +22,7 @@ DEMO: dict[str, Any] = {
     "env_id": "RampMerge-v0",
     "algos": ("ppo", "saporm"),
     "seeds": (0, 1),
-    "timesteps": 10_000,
+    "timesteps": 20_000,
     "episodes": 10,
     "net_arch": (64, 64),
     "jobs": 2,
@@ -173,6 +173,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         tensorboard_log=None if args.no_tensorboard else out / "tb",
         verbose=args.verbose,
     )
+    if args.filter and not cfg.train_filtered:
+        print(
+            f"note: {algo} builds the CBF rows itself and trains without the wrapper; "
+            "use `pcbf evaluate MODEL --filter` for a filtered deployment"
+        )
     print(
         f"trained {algo} on {env_id} ({'PCBF' if cfg.train_filtered else 'no filter'}, "
         f"seed {cfg.seed}, {cfg.timesteps} steps, {res.wall_time_s:.1f} s, "
@@ -201,19 +206,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     env_kwargs = _json_option("--env-kwargs", args.env_kwargs)
     if args.env_kwargs is None and saved is not None and env_id == saved.env_id:
         env_kwargs = dict(saved.env_kwargs)
+    settings = _filter_settings(
+        args, saved.filter_settings if saved is not None else None
+    )
     with _single_thread():
         ev = evaluate_policy(
             model,
             env_id,
             filtered=args.filter,
-            filter_settings=_filter_settings(
-                args, saved.filter_settings if saved is not None else None
-            ),
+            filter_settings=settings,
             env_kwargs=env_kwargs,
             eval_config=EvalConfig(episodes=args.episodes, seed_base=args.seed_base),
         )
+    deployment = (
+        f"PCBF (alpha={settings.alpha:g}, eta={settings.eta:g}, dt={settings.dt:g})"
+        if args.filter
+        else "no filter"
+    )
     lines = [
-        f"{model_path} on {env_id}, {'PCBF' if args.filter else 'no filter'}, "
+        f"{model_path} on {env_id}, {deployment}, "
         f"{args.episodes} episodes (env seeds {args.seed_base}..."
         f"{args.seed_base + args.episodes - 1})",
         "",
