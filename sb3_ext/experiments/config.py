@@ -10,7 +10,6 @@ import dataclasses
 import hashlib
 import importlib
 import json
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -345,8 +344,3 @@ class EvalConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EvalConfig:
         return cls(**_checked_keys(cls, d, "eval config"))
-
-
-def is_nan(x: Any) -> bool:
-    """True for float NaN (and None), used when formatting missing metrics."""
-    return x is None or (isinstance(x, float) and math.isnan(x))
