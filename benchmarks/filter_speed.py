@@ -49,8 +49,14 @@ def per_call_us(fn, items, repeat=3):
 def naive(a_nom, A, b):
     n = a_nom.size
     return qpsolvers.solve_qp(
-        2.0 * np.eye(n), -2.0 * a_nom, A, b, lb=-np.ones(n), ub=np.ones(n),
-        solver="osqp", verbose=False,
+        2.0 * np.eye(n),
+        -2.0 * a_nom,
+        A,
+        b,
+        lb=-np.ones(n),
+        ub=np.ones(n),
+        solver="osqp",
+        verbose=False,
     )
 
 
@@ -86,10 +92,14 @@ def main(argv=None):
             agree = float(np.max(np.abs(x_o - x_e)))
             rows.append(
                 {
-                    "n_a": n, "rows": m,
-                    "naive_qpsolvers_us": t_a, "osqp_workspace_us": t_b,
-                    "exact_single_us": t_c, "exact_batch1024_us": t_d,
-                    "speedup_b_vs_a": t_a / t_b, "speedup_d_vs_a": t_a / t_d,
+                    "n_a": n,
+                    "rows": m,
+                    "naive_qpsolvers_us": t_a,
+                    "osqp_workspace_us": t_b,
+                    "exact_single_us": t_c,
+                    "exact_batch1024_us": t_d,
+                    "speedup_b_vs_a": t_a / t_b,
+                    "speedup_d_vs_a": t_a / t_d,
                     "max_abs_diff_osqp_exact": agree,
                 }
             )
@@ -102,7 +112,8 @@ def main(argv=None):
         "batch": args.batch,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "filter_speed.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    payload = json.dumps({"meta": meta, "rows": rows}, indent=2)
+    (args.out / "filter_speed.json").write_text(payload)
     head = (
         "| n_a | rows | (a) naive qpsolvers [us] | (b) OSQP workspace [us] | "
         "(c) exact, one [us] | (d) exact, batch 1024 [us/action] | b vs a | d vs a |\n"

@@ -82,5 +82,6 @@ def resolve_noise(spec: Any, default: NoiseModel) -> NoiseModel:
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
         return NoiseModel.isotropic(float(spec))
     raise TypeError(
-        f"host_noise: expected a NoiseModel, a preset name, a sigma or None, got {type(spec).__name__}"
+        "host_noise: expected a NoiseModel, a preset name, a sigma or None, "
+        f"got {type(spec).__name__}"
     )

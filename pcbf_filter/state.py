@@ -11,7 +11,7 @@ import dataclasses
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -277,8 +277,8 @@ def constraints_from_state(
         state.v_others,
         state.mean_ego,
         state.cov_ego,
-        state.mean_others,
-        state.cov_others,
+        cast(FloatArray, state.mean_others),  # set to arrays in __post_init__
+        cast(FloatArray, state.cov_others),
         r_safe=config.r_safe,
         alpha=config.alpha,
         q=config.quantile,

@@ -30,7 +30,7 @@ class CLIError(Exception):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pcbf",
-        description="Probabilistic CBF safety filters and SAPO-RM for SB3 ramp merging.",
+        description="Probabilistic CBF safety filters and SAPO-RM for SB3 merging.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _SUBCOMMAND_MODULES:

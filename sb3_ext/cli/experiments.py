@@ -22,7 +22,7 @@ DEMO: dict[str, Any] = {
     "env_id": "RampMerge-v0",
     "algos": ("ppo", "saporm"),
     "seeds": (0, 1),
-    "timesteps": 20_000,
+    "timesteps": 60_000,
     "episodes": 10,
     "net_arch": (64, 64),
     "jobs": 2,

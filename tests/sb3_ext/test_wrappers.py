@@ -244,10 +244,6 @@ def test_online_noise_model_adapts_from_the_observed_hosts():
     venv.reset()
     for _ in range(60):
         venv.step(np.zeros((2, 1), np.float32))
-    assert all(
-        np.trace(s.cov_others[0]) < 0.1 * np.trace(prior)
-        for s in [
-            est.apply(st)
-            for est, st in zip(venv._online, venv.venv.env_method("safety_state"))
-        ]
-    )
+    states = venv.venv.env_method("safety_state")
+    for est, state in zip(venv._online, states, strict=True):
+        assert np.trace(est.apply(state).cov_others[0]) < 0.1 * np.trace(prior)
