@@ -247,3 +247,38 @@ def test_online_noise_model_adapts_from_the_observed_hosts():
     states = venv.venv.env_method("safety_state")
     for est, state in zip(venv._online, states, strict=True):
         assert np.trace(est.apply(state).cov_others[0]) < 0.1 * np.trace(prior)
+
+
+@pytest.mark.parametrize(
+    "env_id", ["RampMerge-v0", "RampMerge2D-v0", "RampMergeMulti-v0"]
+)
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_sb3_algorithms_learn_on_the_wrapped_ramp_merge(env_id, algo):
+    import envs  # noqa: F401  (registers the ids)
+    from stable_baselines3 import SAC
+
+    env = PCBFWrapper(gym.make(env_id))
+    seen: list[bool] = []
+
+    class Record(SafetyLoggingCallback):
+        def _on_step(self) -> bool:
+            seen.extend(bool(i["pcbf"]["intervened"]) for i in self.locals["infos"])
+            return super()._on_step()
+
+    common = dict(seed=0, policy_kwargs={"net_arch": [16]}, device="cpu")
+    if algo == "ppo":
+        model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, **common)
+    else:
+        model = SAC(
+            "MlpPolicy",
+            env,
+            learning_starts=64,
+            batch_size=32,
+            buffer_size=1000,
+            **common,
+        )
+    model.learn(200, callback=Record())
+    assert model.num_timesteps >= 200 and len(seen) >= 200
+    obs, _ = env.reset(seed=5)
+    action, _ = model.predict(obs, deterministic=True)
+    assert env.action_space.contains(action.astype(env.action_space.dtype))
