@@ -73,10 +73,26 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
         raise InvalidArgumentError(name, f"expected (2, 2) blocks, got {cov.shape}")
     if cov.size == 0:
         return
-    c00, c01, c10, c11 = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 0], cov[..., 1, 1]
-    scale = np.maximum(np.maximum(np.abs(c00), np.abs(c11)), 1.0)
-    if (np.abs(c01 - c10) > atol * scale + 1e-7 * np.abs(c01)).any():
+    blocks = cov.reshape(-1, 4)
+    if blocks.shape[0] <= 8:
+        # A few blocks (one env step): plain floats beat a dozen numpy calls.
+        for c00, c01, c10, c11 in blocks.tolist():
+            scale = max(abs(c00), abs(c11), 1.0)
+            if abs(c01 - c10) > atol * scale + 1e-7 * abs(c01):
+                raise InvalidArgumentError(name, "covariance must be symmetric")
+            if (
+                c00 < -atol * scale
+                or c11 < -atol * scale
+                or c00 * c11 - c01 * c10 < -atol * scale**2
+            ):
+                raise InvalidArgumentError(
+                    name, "covariance must be positive semidefinite"
+                )
+        return
+    a, o, t, d = blocks[:, 0], blocks[:, 1], blocks[:, 2], blocks[:, 3]
+    big = np.maximum(np.maximum(np.abs(a), np.abs(d)), 1.0)
+    if (np.abs(o - t) > atol * big + 1e-7 * np.abs(o)).any():
         raise InvalidArgumentError(name, "covariance must be symmetric")
-    det = c00 * c11 - c01 * c10
-    if ((c00 < -atol * scale) | (c11 < -atol * scale) | (det < -atol * scale**2)).any():
+    det = a * d - o * t
+    if ((a < -atol * big) | (d < -atol * big) | (det < -atol * big**2)).any():
         raise InvalidArgumentError(name, "covariance must be positive semidefinite")
