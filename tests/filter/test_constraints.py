@@ -208,3 +208,17 @@ def test_bad_input_raises_typed_error_naming_argument(kw, argument, err):
     assert isinstance(info.value, ValueError)
     assert info.value.argument == argument
     assert argument in str(info.value)
+
+
+@pytest.mark.parametrize("k", [2, 12])  # both the per-block and the vectorised check
+def test_non_psd_covariance_detected_among_many(k):
+    cov = np.broadcast_to(np.eye(2) * 0.1, (k, 2, 2)).copy()
+    pe, ve = [0.0, 0.0], [1.0, 0.0]
+    po = np.column_stack([np.arange(k) * 10.0 + 20.0, np.zeros(k)])
+    pairwise_constraints(pe, ve, po, np.zeros((k, 2)), cov_others=cov, **BASE)
+    cov[-1] = [[1.0, 2.0], [2.0, 1.0]]  # eigenvalues 3 and -1
+    with pytest.raises(InvalidArgumentError, match="semidefinite"):
+        pairwise_constraints(pe, ve, po, np.zeros((k, 2)), cov_others=cov, **BASE)
+    cov[-1] = [[1.0, 0.5], [0.4, 1.0]]
+    with pytest.raises(InvalidArgumentError, match="symmetric"):
+        pairwise_constraints(pe, ve, po, np.zeros((k, 2)), cov_others=cov, **BASE)
