@@ -681,7 +681,7 @@ _OSQP_SETTINGS: dict[str, Any] = {
     "eps_dual_inf": 1e-7,
     "polishing": True,
     "polish_refine_iter": 5,
-    "max_iter": 4000,
+    "max_iter": 2000,
     "warm_starting": True,
 }
 _SOLVED = {osqp.SolverStatus.OSQP_SOLVED}
@@ -775,6 +775,16 @@ class _OSQPWorkspace:
         )
         if status in _SOLVED and np.all(np.isfinite(x)):
             return x, True, False
+        if status not in _INFEASIBLE and n <= 2 and m <= EXACT_MAX_ROWS:
+            # ADMM can stall on degenerate problems (nearly parallel rows, thin
+            # feasible slivers); where the exact enumeration applies it takes over.
+            xe, fe = _exact_hard(a_nom[None], An[None], bn[None], self._lo, self._hi)
+            if fe[0]:
+                return xe[0], True, False
+            xr = _exact_relaxed(
+                a_nom[None], An[None], bn[None], self._lo, self._hi, self._rho
+            )
+            return xr[0], False, False
         if status in _INACCURATE and np.all(np.isfinite(x)):
             xc = np.clip(x, self._lo, self._hi)
             if np.all(An @ xc <= bn + 1e-6):

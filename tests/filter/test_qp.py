@@ -207,3 +207,23 @@ def test_bad_input_raises(make, err, argument):
     with pytest.raises(err) as info:
         make()
     assert info.value.argument == argument
+
+
+def test_osqp_backend_matches_exact_on_many_active_problems():
+    # Fixed seed: this set contains problems on which ADMM stalls (thin feasible
+    # slivers); the workspace must still return the exact optimum there.
+    rng = np.random.default_rng(0)
+    qo, qe = CBFQP(2, -1, 1, backend="osqp"), CBFQP(2, -1, 1, backend="exact")
+    worst = 0.0
+    n_active = 0
+    for _ in range(600):
+        x0 = rng.uniform(-0.8, 0.8, 2)
+        A = rng.normal(size=(3, 2))
+        b = A @ x0 + rng.exponential(0.2, 3)
+        a_nom = rng.uniform(-1.0, 1.0, 2)
+        ro, re = qo.solve(a_nom, A, b), qe.solve(a_nom, A, b)
+        assert ro.status is re.status is FilterStatus.OPTIMAL
+        worst = max(worst, float(np.max(np.abs(ro.action - re.action))))
+        n_active += re.intervened
+    assert worst < 1e-6
+    assert n_active > 200  # most problems really constrain the action
