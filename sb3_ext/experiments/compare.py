@@ -452,7 +452,10 @@ def run_compare(
         the local instance). ``1`` runs in this process.
     backend : {"local", "ray"}
     ray_address : str, optional
-        Address of an existing Ray cluster (``backend="ray"`` only).
+        Address of an existing Ray cluster (``backend="ray"`` only); its workers
+        need pcbf-sb3 installed. Without it a local Ray instance with ``jobs``
+        CPUs is started (and shut down after). Either way results and models
+        come back to this process, which writes ``out_dir``.
     plots : bool
         Also write the figures (see :mod:`sb3_ext.experiments.plots`).
     tensorboard : bool

@@ -331,7 +331,6 @@ def test_resume_skips_finished_runs_and_interrupt_keeps_them(
     assert len(calls) == 4
 
 
-@pytest.mark.slow
 def test_process_pool_matches_in_process(tmp_path: Any) -> None:
     cfg = _tiny_compare(seeds=(0,))
     one = run_compare(cfg, tmp_path / "a", jobs=1, plots=False, tensorboard=False)
