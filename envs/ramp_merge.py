@@ -590,6 +590,13 @@ class RampMergeEnv(gym.Env):
         self._hvx[j], self._hvy[j] = self._v_host, 0.0
         self._hint[j] = 0.0
 
+    def _brake_limit(self) -> float:
+        """Smallest longitudinal action this step: braking may bring the speed
+        along the path to zero within the step, not below (no reversing)."""
+        v_t = max(self._evx * self._tx + self._evy * self._ty, 0.0)
+        low = (-v_t / self._dt - self._mid) / self._half
+        return -1.0 if low < -1.0 else (1.0 if low > 1.0 else low)
+
     def ego_acceleration(self, action: Any) -> tuple[float, float]:
         """Acceleration ``u = M a + u0`` [m/s^2] the next step applies to ``action``.
 
@@ -613,6 +620,9 @@ class RampMergeEnv(gym.Env):
             raise InvalidArgumentError("action", "must be finite")
         # Out-of-range actions are clipped to the Box, as SB3 does for its policies.
         a = np.clip(a, -1.0, 1.0)
+        if not self._two_d:
+            # Brakes stop the car, they do not reverse it.
+            a[0] = max(a[0], self._brake_limit())
         c, dt = self.config, self._dt
         ux, uy = self.ego_acceleration(a)
         if self._noise_i >= _NOISE_BUFFER:
@@ -757,7 +767,9 @@ class RampMergeEnv(gym.Env):
             v_others=np.array([self._hvx, self._hvy]).T,
             action_matrix=M,
             action_offset=u0,
-            action_low=self._action_low,
+            action_low=(
+                self._action_low if self._two_d else np.array([self._brake_limit()])
+            ),
             action_high=self._action_high,
             dt=self._dt,
             mean_ego=en.mean,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from importlib import resources
@@ -580,3 +581,26 @@ def test_geometry_landmarks():
     assert np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)) == pytest.approx(
         g.s_dest, rel=1e-5
     )
+
+
+@pytest.mark.parametrize("env_id", ["RampMerge-v0", "RampMergeMulti-v0"])
+def test_full_brake_stops_the_ego_and_never_reverses_it(env_id):
+    env = gym.make(env_id, ego_noise=0.0).unwrapped
+    env.reset(seed=4)
+    speeds, progress = [], []
+    for _ in range(80):
+        state = env.safety_state()
+        # The state's lower action bound is the brake limit of this step.
+        assert -1.0 <= state.action_low[0] <= 1.0
+        _, _, terminated, _, _ = env.step(np.array([-1.0], np.float32))
+        tx, ty = env._heading()
+        speeds.append(env._evx * tx + env._evy * ty)
+        progress.append(env._s)
+        if terminated:
+            break
+    assert min(speeds) >= -1e-9
+    assert speeds[-1] == pytest.approx(0.0, abs=1e-9)
+    assert all(b >= a - 1e-6 for a, b in itertools.pairwise(progress))
+    # At standstill braking is impossible: the bound is the zero-acceleration action.
+    low = env.safety_state().action_low[0]
+    assert env.ego_acceleration(np.array([low])) == pytest.approx((0.0, 0.0), abs=1e-9)

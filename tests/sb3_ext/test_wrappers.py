@@ -254,8 +254,9 @@ def test_online_noise_model_adapts_from_the_observed_hosts():
 )
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_sb3_algorithms_learn_on_the_wrapped_ramp_merge(env_id, algo):
-    import envs  # noqa: F401  (registers the ids)
     from stable_baselines3 import SAC
+
+    import envs  # noqa: F401  (registers the ids)
 
     env = PCBFWrapper(gym.make(env_id))
     seen: list[bool] = []
