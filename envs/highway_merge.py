@@ -45,6 +45,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from envs._config import pair, positive
 from envs.noise_presets import resolve_noise
 from pcbf_filter import SafetyState
 from pcbf_filter.errors import InvalidArgumentError
@@ -73,36 +74,6 @@ _N_EGO_FEATURES = 7
 _N_HOST_FEATURES = 4
 # A merged ego is within this lateral distance of the main lane's centre [m].
 _MERGED_TOLERANCE = 1.0
-
-
-def _pair(name: str, value: Any, *, low: float | None = None) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise InvalidArgumentError(
-            name, f"expected a (low, high) pair, got {value!r}"
-        ) from None
-    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
-        raise InvalidArgumentError(name, f"needs finite low <= high, got {value!r}")
-    if low is not None and lo < low:
-        raise InvalidArgumentError(name, f"values must be >= {low}, got {value!r}")
-    return lo, hi
-
-
-def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise InvalidArgumentError(name, f"expected a number, got {value!r}") from None
-    if (
-        isinstance(value, bool)
-        or not math.isfinite(x)
-        or x < 0
-        or (x == 0 and not allow_zero)
-    ):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise InvalidArgumentError(name, f"must be finite and {bound}, got {value!r}")
-    return x
 
 
 @dataclass(frozen=True)
@@ -214,7 +185,7 @@ class HighwayRampMergeConfig:
                 f"must be >= 1 and divide simulation_frequency="
                 f"{self.simulation_frequency}, got {self.policy_frequency}",
             )
-        put("duration", _positive("duration", self.duration))
+        put("duration", positive("duration", self.duration))
         for name in ("u_min", "u_max"):
             x = float(getattr(self, name))
             if not math.isfinite(x):
@@ -224,28 +195,28 @@ class HighwayRampMergeConfig:
             raise InvalidArgumentError(
                 "u_min", f"need u_min < 0 < u_max, got {self.u_min}, {self.u_max}"
             )
-        put("desired_speed", _positive("desired_speed", self.desired_speed))
-        put("ego_max_speed", _positive("ego_max_speed", self.ego_max_speed))
+        put("desired_speed", positive("desired_speed", self.desired_speed))
+        put("ego_max_speed", positive("ego_max_speed", self.ego_max_speed))
         if self.ego_max_speed > Vehicle.MAX_SPEED:
             raise InvalidArgumentError(
                 "ego_max_speed", f"must be <= {Vehicle.MAX_SPEED} (highway-env's cap)"
             )
-        start = _pair("ego_start_range", self.ego_start_range, low=0.0)
+        start = pair("ego_start_range", self.ego_start_range, 0.0)
         if start[1] > _BEFORE:
             raise InvalidArgumentError(
                 "ego_start_range", f"must lie on the {_BEFORE:.0f} m on-ramp"
             )
         put("ego_start_range", start)
-        ego_speed = _pair("ego_speed_range", self.ego_speed_range, low=0.0)
+        ego_speed = pair("ego_speed_range", self.ego_speed_range, 0.0)
         if ego_speed[1] > self.ego_max_speed:
             raise InvalidArgumentError("ego_speed_range", "must be <= ego_max_speed")
         put("ego_speed_range", ego_speed)
-        put("host_spawn_range", _pair("host_spawn_range", self.host_spawn_range))
+        put("host_spawn_range", pair("host_spawn_range", self.host_spawn_range, None))
         put(
             "host_speed_range",
-            _pair("host_speed_range", self.host_speed_range, low=0.0),
+            pair("host_speed_range", self.host_speed_range, 0.0),
         )
-        put("host_min_gap", _positive("host_min_gap", self.host_min_gap))
+        put("host_min_gap", positive("host_min_gap", self.host_min_gap))
         try:
             lanes = tuple(int(lane) for lane in self.host_lanes)
         except (TypeError, ValueError):
@@ -269,7 +240,7 @@ class HighwayRampMergeConfig:
         put("host_lane_change", bool(self.host_lane_change))
         put(
             "host_perturbation_sigma",
-            _positive(
+            positive(
                 "host_perturbation_sigma", self.host_perturbation_sigma, allow_zero=True
             ),
         )
@@ -280,15 +251,15 @@ class HighwayRampMergeConfig:
                 self.host_noise, NoiseModel.isotropic(self.host_perturbation_sigma)
             ),
         )
-        offset = _positive("merge_offset", self.merge_offset, allow_zero=True)
+        offset = positive("merge_offset", self.merge_offset, allow_zero=True)
         if offset > _PARALLEL - 20.0:
             raise InvalidArgumentError(
                 "merge_offset", f"must be <= {_PARALLEL - 20.0:.0f} m, got {offset}"
             )
         put("merge_offset", offset)
-        put("r_safe", _positive("r_safe", self.r_safe, allow_zero=True))
+        put("r_safe", positive("r_safe", self.r_safe, allow_zero=True))
         for name in ("w_progress", "w_speed", "collision_penalty"):
-            put(name, _positive(name, getattr(self, name), allow_zero=True))
+            put(name, positive(name, getattr(self, name), allow_zero=True))
         for name in ("screen_width", "screen_height"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):

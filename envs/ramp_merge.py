@@ -27,8 +27,8 @@ from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 from pcbf_filter.state import SafetyState
 
+from ._config import check_keys, pair, positive, vehicle_noises
 from ._geometry import RampGeometry
-from .noise_presets import resolve_noise
 
 __all__ = ["RampMergeConfig", "RampMergeEnv", "conflict_shares", "hold_speed_action"]
 
@@ -36,40 +36,11 @@ ActionMode = Literal["longitudinal", "2d"]
 
 KMH = 1.0 / 3.6  # [m/s per km/h]
 
-#: Default host velocity noise [m/s] when ``host_noise=None``.
-DEFAULT_HOST_SIGMA = 0.25
-#: Default ego velocity noise [m/s] when ``ego_noise=None``.
-DEFAULT_EGO_SIGMA = 0.05
 
 # Observation layout: ego block then one block per host (see docs/envs.md).
 EGO_OBS = 7
 HOST_OBS = 5
 _NOISE_BUFFER = 512  # steps of noise drawn per Generator call
-
-
-def _positive(name: str, value: Any, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"{name}: expected a number, got {type(value).__name__}"
-        ) from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise InvalidArgumentError(name, f"must be finite and {bound}, got {value!r}")
-    return v
-
-
-def _range(name: str, value: Any, low: float = 0.0) -> tuple[float, float]:
-    try:
-        a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected a pair (low, high), got {value!r}") from None
-    if not (math.isfinite(a) and math.isfinite(b)) or a > b or a < low:
-        raise InvalidArgumentError(
-            name, f"must be a finite pair low <= high with low >= {low}, got {value!r}"
-        )
-    return (a, b)
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,7 +179,7 @@ class RampMergeConfig:
             "path_kd",
             "max_lateral_error",
         ):
-            put(name, _positive(name, getattr(self, name)))
+            put(name, positive(name, getattr(self, name)))
         for name in (
             "w_distance",
             "w_speed",
@@ -219,7 +190,7 @@ class RampMergeConfig:
             "spawn_offset",
             "host_ki",
         ):
-            put(name, _positive(name, getattr(self, name), allow_zero=True))
+            put(name, positive(name, getattr(self, name), allow_zero=True))
         try:
             u_min = float(self.u_min)
         except (TypeError, ValueError):
@@ -249,9 +220,9 @@ class RampMergeConfig:
                 "action_mode",
                 f"must be 'longitudinal' or '2d', got {self.action_mode!r}",
             )
-        put("ego_speed_range", _range("ego_speed_range", self.ego_speed_range, 0.1))
-        put("ego_start_range", _range("ego_start_range", self.ego_start_range))
-        put("host_gap_range", _range("host_gap_range", self.host_gap_range))
+        put("ego_speed_range", pair("ego_speed_range", self.ego_speed_range, 0.1))
+        put("ego_start_range", pair("ego_start_range", self.ego_start_range))
+        put("host_gap_range", pair("host_gap_range", self.host_gap_range))
         if self.ego_start_range[
             1
         ] >= self.ramp_entry_length + self.ramp_radius * math.radians(
@@ -264,18 +235,9 @@ class RampMergeConfig:
             raise InvalidArgumentError(
                 "host_gap_range", "the smallest gap must exceed vehicle_length"
             )
-        put(
-            "host_noise_model",
-            resolve_noise(self.host_noise, NoiseModel.isotropic(DEFAULT_HOST_SIGMA)),
-        )
-        if isinstance(self.ego_noise, str):
-            raise TypeError(
-                "ego_noise: expected a NoiseModel, a sigma or None, got a str"
-            )
-        put(
-            "ego_noise_model",
-            resolve_noise(self.ego_noise, NoiseModel.isotropic(DEFAULT_EGO_SIGMA)),
-        )
+        host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
+        put("host_noise_model", host_model)
+        put("ego_noise_model", ego_model)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -284,7 +246,7 @@ class RampMergeConfig:
 
     def replace(self, **changes: Any) -> RampMergeConfig:
         """A validated copy with ``changes``; an unknown key raises ``TypeError``."""
-        _check_keys(changes)
+        check_keys(RampMergeConfig, changes)
         return dataclasses.replace(self, **changes)
 
     def geometry(self) -> RampGeometry:
@@ -295,15 +257,6 @@ class RampMergeConfig:
             entry_length=self.ramp_entry_length,
             dest_after_merge=self.dest_after_merge,
         )
-
-
-def _check_keys(changes: dict[str, Any]) -> None:
-    valid = RampMergeConfig.field_names()
-    for key in changes:
-        if key not in valid:
-            raise TypeError(
-                f"{key}: unknown RampMergeConfig key; valid keys: {', '.join(valid)}"
-            )
 
 
 def _chol2(cov: np.ndarray) -> tuple[float, float, float]:
@@ -348,7 +301,7 @@ class RampMergeEnv(gym.Env):
     ) -> None:
         super().__init__()
         if config is None:
-            _check_keys(overrides)
+            check_keys(RampMergeConfig, overrides)
             config = RampMergeConfig(**overrides)
         elif not isinstance(config, RampMergeConfig):
             raise TypeError(

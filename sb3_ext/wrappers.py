@@ -8,6 +8,7 @@ all sub-envs of a VecEnv in one batched QP call. Both read only
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -44,18 +45,8 @@ def apply_noise_model(state: SafetyState, model: NoiseModel | None) -> SafetySta
     if model is None:
         return state
     k = state.n_others
-    return SafetyState(
-        p_ego=state.p_ego,
-        v_ego=state.v_ego,
-        p_others=state.p_others,
-        v_others=state.v_others,
-        action_matrix=state.action_matrix,
-        action_offset=state.action_offset,
-        action_low=state.action_low,
-        action_high=state.action_high,
-        dt=state.dt,
-        mean_ego=state.mean_ego,
-        cov_ego=state.cov_ego,
+    return dataclasses.replace(
+        state,
         mean_others=np.broadcast_to(model.mean, (k, 2)),
         cov_others=np.broadcast_to(model.cov, (k, 2, 2)),
     )
@@ -93,20 +84,8 @@ class _OnlineNoise:
     def apply(self, state: SafetyState) -> SafetyState:
         """``state`` with the current estimates as the others' noise."""
         est = self._estimator(state)
-        return SafetyState(
-            p_ego=state.p_ego,
-            v_ego=state.v_ego,
-            p_others=state.p_others,
-            v_others=state.v_others,
-            action_matrix=state.action_matrix,
-            action_offset=state.action_offset,
-            action_low=state.action_low,
-            action_high=state.action_high,
-            dt=state.dt,
-            mean_ego=state.mean_ego,
-            cov_ego=state.cov_ego,
-            mean_others=est.means(),
-            cov_others=est.covs(),
+        return dataclasses.replace(
+            state, mean_others=est.means(), cov_others=est.covs()
         )
 
 

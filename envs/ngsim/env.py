@@ -32,7 +32,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from envs.noise_presets import resolve_noise
+from envs._config import (
+    check_keys,
+    finite,
+    positive,
+    vehicle_noises,
+)
 from pcbf_filter import SafetyState
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
@@ -43,8 +48,6 @@ from .loader import FRAME_DT
 __all__ = ["DATA_ENV_VAR", "NGSIMMergeConfig", "NGSIMMergeEnv", "default_data_dir"]
 
 DATA_ENV_VAR = "PCBF_NGSIM_DATA"
-DEFAULT_HOST_SIGMA = 0.25  # [m/s], as RampMerge-v0
-DEFAULT_EGO_SIGMA = 0.05  # [m/s]
 _POS_BOUND = 500.0
 _VEL_BOUND = 60.0
 
@@ -52,23 +55,6 @@ _VEL_BOUND = 60.0
 def default_data_dir() -> Path:
     """The shipped (synthetic) dataset directory ``envs/ngsim/data``."""
     return Path(str(resources.files("envs.ngsim").joinpath("data")))
-
-
-def _number(
-    name: str, value: Any, *, positive: bool = False, nonneg: bool = False
-) -> float:
-    if isinstance(value, bool):
-        raise TypeError(f"{name}: expected a number, got bool")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"{name}: expected a number, got {type(value).__name__}"
-        ) from None
-    if not math.isfinite(v) or (positive and v <= 0) or (nonneg and v < 0):
-        bound = " and > 0" if positive else " and >= 0" if nonneg else ""
-        raise InvalidArgumentError(name, f"must be finite{bound}, got {value!r}")
-    return v
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,8 +139,8 @@ class NGSIMMergeConfig:
                     "rollout_length", f"must be >= 1, got {self.rollout_length}"
                 )
             put("rollout_length", int(self.rollout_length))
-        u_min = _number("u_min", self.u_min)
-        u_max = _number("u_max", self.u_max)
+        u_min = finite("u_min", self.u_min)
+        u_max = finite("u_max", self.u_max)
         if not u_min < u_max:
             raise InvalidArgumentError(
                 "u_min", f"must be < u_max ({u_max}), got {u_min}"
@@ -168,23 +154,14 @@ class NGSIMMergeConfig:
             "r_safe",
             "heading_alignment",
         ):
-            put(name, _number(name, getattr(self, name), nonneg=True))
+            put(name, positive(name, getattr(self, name), allow_zero=True))
         put(
             "collision_distance",
-            _number("collision_distance", self.collision_distance, positive=True),
+            positive("collision_distance", self.collision_distance),
         )
-        put(
-            "host_noise_model",
-            resolve_noise(self.host_noise, NoiseModel.isotropic(DEFAULT_HOST_SIGMA)),
-        )
-        if isinstance(self.ego_noise, str):
-            raise TypeError(
-                "ego_noise: expected a NoiseModel, a sigma or None, got a str"
-            )
-        put(
-            "ego_noise_model",
-            resolve_noise(self.ego_noise, NoiseModel.isotropic(DEFAULT_EGO_SIGMA)),
-        )
+        host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
+        put("host_noise_model", host_model)
+        put("ego_noise_model", ego_model)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -193,7 +170,7 @@ class NGSIMMergeConfig:
 
     def replace(self, **changes: Any) -> NGSIMMergeConfig:
         """A validated copy with ``changes``; an unknown key raises ``TypeError``."""
-        _check_keys(changes)
+        check_keys(NGSIMMergeConfig, changes)
         return dataclasses.replace(self, **changes)
 
     def resolved_data_dir(self) -> Path:
@@ -204,15 +181,6 @@ class NGSIMMergeConfig:
         if env:
             return Path(env)
         return default_data_dir()
-
-
-def _check_keys(changes: dict[str, Any]) -> None:
-    valid = NGSIMMergeConfig.field_names()
-    for key in changes:
-        if key not in valid:
-            raise TypeError(
-                f"{key}: unknown NGSIMMergeConfig key; valid keys: {', '.join(valid)}"
-            )
 
 
 def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
@@ -275,7 +243,7 @@ class NGSIMMergeEnv(gym.Env):
     ) -> None:
         super().__init__()
         if config is None:
-            _check_keys(overrides)
+            check_keys(NGSIMMergeConfig, overrides)
             config = NGSIMMergeConfig(**overrides)
         elif not isinstance(config, NGSIMMergeConfig):
             raise TypeError(
