@@ -49,6 +49,7 @@ SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
 
 AXIS_NAMES = ("x", "y")
 AGGREGATIONS = ("positive_max", "mean")
+AXIS_SELECTIONS = ("max_barrier", "all")
 
 #: Settings reported in the paper (app. C, sec. 4.1.2). The paper's "100
 #: trajectories of length 20 per epoch" is ``n_steps * n_envs = 2000`` with the
@@ -181,6 +182,11 @@ class SAPORM(OnPolicyAlgorithm):
         Constraints whose gradient norm is below this (e.g. y rows with ``A = 0``
         for a longitudinal action) are excluded from the dual and the recovery:
         the policy cannot change them. Logged as ``train/constraint_x_dropped``.
+    axis_selection : {"max_barrier", "all"}, default "max_barrier"
+        Which decoupled rows of a vehicle enter ``J``: only the axis with the
+        larger barrier ``max(h_x, h_y)`` (the vehicle is clear if it is
+        ``r_safe`` away along either axis), or both rows (every vehicle within
+        ``r_safe`` along one axis counts, however far away along the other).
     r_safe, alpha, eta, cbf_dt, noise_form
         :class:`pcbf_filter.FilterConfig` fields (``cbf_dt`` is its ``dt``).
     use_sde, sde_sample_freq, rollout_buffer_class, rollout_buffer_kwargs,
@@ -216,6 +222,7 @@ class SAPORM(OnPolicyAlgorithm):
         constraint_aggregation: str = "positive_max",
         constraint_limit: float | tuple[float, float] = 0.0,
         constraint_grad_tol: float = 1e-8,
+        axis_selection: str = "max_barrier",
         r_safe: float = 8.0,
         alpha: float = 0.75,
         eta: float = 0.99,
@@ -246,6 +253,11 @@ class SAPORM(OnPolicyAlgorithm):
             raise ValueError(
                 f"constraint_aggregation: must be one of {AGGREGATIONS}, "
                 f"got {constraint_aggregation!r}"
+            )
+        if axis_selection not in AXIS_SELECTIONS:
+            raise ValueError(
+                f"axis_selection: must be one of {AXIS_SELECTIONS}, "
+                f"got {axis_selection!r}"
             )
         limits = np.broadcast_to(
             np.asarray(constraint_limit, dtype=np.float64), (N_AXES,)
@@ -324,6 +336,7 @@ class SAPORM(OnPolicyAlgorithm):
         self.constraint_aggregation = constraint_aggregation
         self.constraint_limit = tuple(float(v) for v in limits)
         self.constraint_grad_tol = float(constraint_grad_tol)
+        self.axis_selection = axis_selection
 
         if _init_setup_model:
             self._setup_model()
@@ -386,17 +399,48 @@ class SAPORM(OnPolicyAlgorithm):
 
     # ---------------------------------------------------------------- rollouts
     def _cbf_rows(self, env: VecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per-axis rows of the envs' current states, shapes (n_envs, 2, k, n_a)."""
+        """Per-axis rows of the envs' current states, shapes (n_envs, 2, k, n_a).
+
+        With ``axis_selection="max_barrier"`` only the row of each vehicle's
+        larger barrier ``max(h_x, h_y)`` is valid (see :meth:`axis_mask`).
+        """
         states = env.env_method("safety_state")
         A, b, valid = constraints_from_states(states, self.filter_config)
         n, rows, n_a = A.shape
         k = rows // N_AXES
         # Decoupled row order is [x rows of vehicles 0..k-1, y rows of 0..k-1].
-        return (
-            A.reshape(n, N_AXES, k, n_a),
-            b.reshape(n, N_AXES, k),
-            valid.reshape(n, N_AXES, k),
-        )
+        valid = valid.reshape(n, N_AXES, k)
+        if self.axis_selection == "max_barrier" and k > 0:
+            dp = np.stack([s.p_ego[None, :] - s.p_others for s in states])
+            valid = valid & self.axis_mask(dp, self.r_safe)
+        return A.reshape(n, N_AXES, k, n_a), b.reshape(n, N_AXES, k), valid
+
+    @staticmethod
+    def axis_mask(dp: np.ndarray, r_safe: float) -> np.ndarray:
+        """Which decoupled row of each vehicle is enforced (``"max_barrier"``).
+
+        A vehicle is clear when it is ``r_safe`` away along *either* axis: the
+        safe set of the decoupled barriers is the union ``{h_x >= 0} u {h_y >=
+        0}`` (a square around the vehicle, containing the disc of the
+        Euclidean cost), whose barrier is ``max(h_x, h_y)``. Only the row of the
+        larger ``h`` is kept: requiring both rows would make a vehicle 100 m
+        ahead "unsafe" whenever the lanes are less than ``r_safe`` apart.
+
+        Parameters
+        ----------
+        dp : ndarray, shape (N, k, 2), [m]
+            ``p_ego - p_other``.
+        r_safe : float, [m]
+
+        Returns
+        -------
+        ndarray of bool, shape (N, 2, k)
+            ``[:, 0]`` x rows, ``[:, 1]`` y rows; exactly one is set per vehicle
+            (ties go to x).
+        """
+        h = dp**2 - r_safe**2  # (N, k, 2)
+        use_x = h[..., 0] >= h[..., 1]
+        return np.stack([use_x, ~use_x], axis=1)
 
     def collect_rollouts(
         self,
