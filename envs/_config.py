@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, TypeVar
 
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 
 from .noise_presets import resolve_noise
 
-__all__ = ["check_keys", "finite", "pair", "positive", "vehicle_noises"]
+__all__ = [
+    "check_keys",
+    "finite",
+    "make_config",
+    "pair",
+    "positive",
+    "vehicle_noises",
+]
+
+C = TypeVar("C")
 
 #: Default host velocity noise [m/s] when ``host_noise=None``.
 DEFAULT_HOST_SIGMA = 0.25
@@ -70,6 +79,22 @@ def check_keys(config_cls: type, changes: dict[str, Any]) -> None:
                 f"{key}: unknown {config_cls.__name__} key; "
                 f"valid keys: {', '.join(valid)}"
             )
+
+
+def make_config(config_cls: type[C], config: Any, overrides: dict[str, Any]) -> C:
+    """An env's config from ``config=`` and/or keyword overrides.
+
+    Keywords override the given config's fields; a misspelt keyword raises
+    ``TypeError`` naming it; a ``config`` of the wrong type raises ``TypeError``.
+    """
+    check_keys(config_cls, overrides)
+    if config is None:
+        return config_cls(**overrides)
+    if not isinstance(config, config_cls):
+        raise TypeError(
+            f"config: expected a {config_cls.__name__}, got {type(config).__name__}"
+        )
+    return dataclasses.replace(config, **overrides) if overrides else config
 
 
 def vehicle_noises(host_noise: Any, ego_noise: Any) -> tuple[NoiseModel, NoiseModel]:

@@ -27,7 +27,7 @@ from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 from pcbf_filter.state import SafetyState
 
-from ._config import check_keys, pair, positive, vehicle_noises
+from ._config import check_keys, make_config, pair, positive, vehicle_noises
 from ._geometry import RampGeometry
 
 __all__ = ["RampMergeConfig", "RampMergeEnv", "conflict_shares", "hold_speed_action"]
@@ -300,15 +300,7 @@ class RampMergeEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         super().__init__()
-        if config is None:
-            check_keys(RampMergeConfig, overrides)
-            config = RampMergeConfig(**overrides)
-        elif not isinstance(config, RampMergeConfig):
-            raise TypeError(
-                f"config: expected a RampMergeConfig, got {type(config).__name__}"
-            )
-        elif overrides:
-            config = config.replace(**overrides)
+        config = make_config(RampMergeConfig, config, overrides)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InvalidArgumentError(
                 "render_mode", f"must be None or 'rgb_array', got {render_mode!r}"

@@ -35,6 +35,7 @@ from gymnasium import spaces
 from envs._config import (
     check_keys,
     finite,
+    make_config,
     positive,
     vehicle_noises,
 )
@@ -242,15 +243,7 @@ class NGSIMMergeEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         super().__init__()
-        if config is None:
-            check_keys(NGSIMMergeConfig, overrides)
-            config = NGSIMMergeConfig(**overrides)
-        elif not isinstance(config, NGSIMMergeConfig):
-            raise TypeError(
-                f"config: expected an NGSIMMergeConfig, got {type(config).__name__}"
-            )
-        elif overrides:
-            config = config.replace(**overrides)
+        config = make_config(NGSIMMergeConfig, config, overrides)
         if render_mode is not None:
             raise InvalidArgumentError(
                 "render_mode", f"NGSIMMerge-v0 does not render, got {render_mode!r}"

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .loader import FT_TO_M, RAW_COLUMNS
+from .loader import COMBINED_EXTRA, FT_TO_M, RAW_COLUMNS
 
 __all__ = [
     "PERIOD_START_MS",
@@ -371,33 +371,9 @@ def write_combined_csv(
         out["Location"] = location
         frames.append(out)
     full = pd.concat(frames, ignore_index=True)
-    cols = [
-        "Vehicle_ID",
-        "Frame_ID",
-        "Total_Frames",
-        "Global_Time",
-        "Local_X",
-        "Local_Y",
-        "Global_X",
-        "Global_Y",
-        "v_Length",
-        "v_Width",
-        "v_Class",
-        "v_Vel",
-        "v_Acc",
-        "Lane_ID",
-        "O_Zone",
-        "D_Zone",
-        "Int_ID",
-        "Section_ID",
-        "Direction",
-        "Movement",
-        "Preceding",
-        "Following",
-        "Space_Headway",
-        "Time_Headway",
-        "Location",
-    ]
+    # The combined file's order: zone/section columns sit between Lane_ID and
+    # Preceding, Location last.
+    cols = [*RAW_COLUMNS[:14], *COMBINED_EXTRA[:-1], *RAW_COLUMNS[14:], "Location"]
     full = full[cols].rename(columns={"v_Length": "v_length"})
     _atomic_text(Path(path), lambda p: full.to_csv(p, index=False, float_format="%.3f"))
 
