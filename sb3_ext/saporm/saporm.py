@@ -49,7 +49,7 @@ SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
 
 AXIS_NAMES = ("x", "y")
 AGGREGATIONS = ("positive_max", "mean")
-AXIS_SELECTIONS = ("max_barrier", "all")
+AXIS_SELECTIONS = ("union", "all")
 
 #: Settings reported in the paper (app. C, sec. 4.1.2). The paper's "100
 #: trajectories of length 20 per epoch" is ``n_steps * n_envs = 2000`` with the
@@ -182,11 +182,16 @@ class SAPORM(OnPolicyAlgorithm):
         Constraints whose gradient norm is below this (e.g. y rows with ``A = 0``
         for a longitudinal action) are excluded from the dual and the recovery:
         the policy cannot change them. Logged as ``train/constraint_x_dropped``.
-    axis_selection : {"max_barrier", "all"}, default "max_barrier"
-        Which decoupled rows of a vehicle enter ``J``: only the axis with the
-        larger barrier ``max(h_x, h_y)`` (the vehicle is clear if it is
-        ``r_safe`` away along either axis), or both rows (every vehicle within
-        ``r_safe`` along one axis counts, however far away along the other).
+    axis_selection : {"union", "all"}, default "union"
+        Which decoupled rows enter ``J``. ``"union"``: a vehicle is clear if it
+        is ``r_safe`` away along either axis, so its x row counts only while
+        ``|dy| < r_safe`` and its y row only while ``|dx| < r_safe``. ``"all"``:
+        both rows always (a vehicle within ``r_safe`` along one axis counts
+        however far away it is along the other).
+    relax_unattainable : bool, default True
+        Raise each row's ``b`` to ``min_{a in box} A a`` when no action of the
+        state's action box (``SafetyState.action_low/high``) meets it, so ``J``
+        measures only the violation the policy can avoid (see docs/saporm.md).
     r_safe, alpha, eta, cbf_dt, noise_form
         :class:`pcbf_filter.FilterConfig` fields (``cbf_dt`` is its ``dt``).
     use_sde, sde_sample_freq, rollout_buffer_class, rollout_buffer_kwargs,
@@ -222,7 +227,8 @@ class SAPORM(OnPolicyAlgorithm):
         constraint_aggregation: str = "positive_max",
         constraint_limit: float | tuple[float, float] = 0.0,
         constraint_grad_tol: float = 1e-8,
-        axis_selection: str = "max_barrier",
+        axis_selection: str = "union",
+        relax_unattainable: bool = True,
         r_safe: float = 8.0,
         alpha: float = 0.75,
         eta: float = 0.99,
@@ -337,6 +343,7 @@ class SAPORM(OnPolicyAlgorithm):
         self.constraint_limit = tuple(float(v) for v in limits)
         self.constraint_grad_tol = float(constraint_grad_tol)
         self.axis_selection = axis_selection
+        self.relax_unattainable = bool(relax_unattainable)
 
         if _init_setup_model:
             self._setup_model()
@@ -401,8 +408,10 @@ class SAPORM(OnPolicyAlgorithm):
     def _cbf_rows(self, env: VecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-axis rows of the envs' current states, shapes (n_envs, 2, k, n_a).
 
-        With ``axis_selection="max_barrier"`` only the row of each vehicle's
-        larger barrier ``max(h_x, h_y)`` is valid (see :meth:`axis_mask`).
+        With ``axis_selection="union"`` a vehicle's row of one axis is valid
+        only while the other axis gives no clearance (see :meth:`axis_mask`);
+        with ``relax_unattainable`` a row no action of the state's box can meet
+        is relaxed to its best attainable value ``min_{a in box} A a``.
         """
         states = env.env_method("safety_state")
         A, b, valid = constraints_from_states(states, self.filter_config)
@@ -410,21 +419,32 @@ class SAPORM(OnPolicyAlgorithm):
         k = rows // N_AXES
         # Decoupled row order is [x rows of vehicles 0..k-1, y rows of 0..k-1].
         valid = valid.reshape(n, N_AXES, k)
-        if self.axis_selection == "max_barrier" and k > 0:
-            dp = np.stack([s.p_ego[None, :] - s.p_others for s in states])
+        if self.axis_selection == "union" and k > 0:
+            # States may see different numbers of vehicles (padding rows stay
+            # invalid whatever the mask says).
+            dp = np.zeros((n, k, 2))
+            for i, st in enumerate(states):
+                dp[i, : st.n_others] = st.p_ego[None, :] - st.p_others
             valid = valid & self.axis_mask(dp, self.r_safe)
+        if self.relax_unattainable and rows > 0:
+            low = np.stack([s.action_low for s in states])[:, None, :]
+            high = np.stack([s.action_high for s in states])[:, None, :]
+            best = np.minimum(A * low, A * high).sum(axis=2)  # min over the box
+            b = np.maximum(b, best)
         return A.reshape(n, N_AXES, k, n_a), b.reshape(n, N_AXES, k), valid
 
     @staticmethod
     def axis_mask(dp: np.ndarray, r_safe: float) -> np.ndarray:
-        """Which decoupled row of each vehicle is enforced (``"max_barrier"``).
+        """Which decoupled rows are enforced under ``axis_selection="union"``.
 
         A vehicle is clear when it is ``r_safe`` away along *either* axis: the
         safe set of the decoupled barriers is the union ``{h_x >= 0} u {h_y >=
-        0}`` (a square around the vehicle, containing the disc of the
-        Euclidean cost), whose barrier is ``max(h_x, h_y)``. Only the row of the
-        larger ``h`` is kept: requiring both rows would make a vehicle 100 m
-        ahead "unsafe" whenever the lanes are less than ``r_safe`` apart.
+        0}`` (the outside of a square around the vehicle, inside the safe set
+        of the Euclidean cost). Axis ``k``'s row is therefore enforced only
+        while the other axis gives no clearance (``h_other < 0``): then it is
+        the barrier keeping (or bringing) the vehicle out of the square.
+        Requiring both rows always would make a host 100 m ahead "unsafe"
+        whenever the lanes are less than ``r_safe`` apart.
 
         Parameters
         ----------
@@ -435,12 +455,11 @@ class SAPORM(OnPolicyAlgorithm):
         Returns
         -------
         ndarray of bool, shape (N, 2, k)
-            ``[:, 0]`` x rows, ``[:, 1]`` y rows; exactly one is set per vehicle
-            (ties go to x).
+            ``[:, 0]`` x rows (enforced iff ``|dy| < r_safe``), ``[:, 1]`` y rows
+            (enforced iff ``|dx| < r_safe``).
         """
-        h = dp**2 - r_safe**2  # (N, k, 2)
-        use_x = h[..., 0] >= h[..., 1]
-        return np.stack([use_x, ~use_x], axis=1)
+        inside = np.abs(dp) < r_safe  # (N, k, 2): h_x < 0, h_y < 0
+        return np.stack([inside[..., 1], inside[..., 0]], axis=1)
 
     def collect_rollouts(
         self,

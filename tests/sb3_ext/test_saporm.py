@@ -476,3 +476,127 @@ def test_paper_defaults_settings():
     )
     arch = model.policy.net_arch
     assert arch["pi"] == [256, 256] and arch["vf"] == [256]
+
+
+@pytest.mark.parametrize(
+    ("dp", "x_row", "y_row"),
+    [
+        ((66.0, 5.9), True, False),  # far ahead, lanes < r_safe apart: x only
+        ((3.0, 20.0), False, True),  # alongside, laterally clear: y only
+        ((3.0, -4.0), True, True),  # inside the square: both
+        ((30.0, 20.0), False, False),  # clear along both axes: none
+        ((-8.0, 0.0), True, False),  # |dx| = r_safe is clear (h_x = 0)
+    ],
+)
+def test_axis_mask_union_keeps_rows_of_the_axes_without_clearance(dp, x_row, y_row):
+    # Both sign conventions of dp give the same mask (|dx|, |dy| only).
+    for sign in (1.0, -1.0):
+        mask = SAPORM.axis_mask(sign * np.array([[dp]]), 8.0)
+        assert mask.shape == (1, 2, 1)
+        assert (bool(mask[0, 0, 0]), bool(mask[0, 1, 0])) == (x_row, y_row)
+
+
+def _rows_on_ramp_arc(axis_selection, relax_unattainable=False, speed=0.0):
+    """Ego on the ramp arc (5.9 m from the host lane), host 66 m ahead."""
+    env = DummyVecEnv([_ramp_env])
+    model = _model(
+        env, axis_selection=axis_selection, relax_unattainable=relax_unattainable
+    )
+    tangent = np.array([0.9, 0.436])  # roughly the arc's direction there
+    env.env_method(
+        "set_state",
+        np.array([-26.0, -5.9]),
+        speed * tangent,
+        np.array([[40.0, 0.0]]),
+        np.array([[11.0, 0.0]]),
+    )
+    A, b, valid = model._cbf_rows(env)
+    return model, A[0, :, 0, 0], b[0, :, 0], valid[0, :, 0]
+
+
+def test_far_host_does_not_make_the_ramp_arc_unsafe():
+    # Regression: with both decoupled rows enforced, a host 66 m ahead gives a
+    # y row violated by every non-braking action (h_y < 0 while the lanes are
+    # closer than r_safe), so J_y pushed the policy to stop on the arc.
+    _, A_all, b_all, valid_all = _rows_on_ramp_arc("all")
+    assert valid_all.all()
+    assert b_all[1] < 0.0 and A_all[1] > 0.0  # y row: needs a <= b / A < 0
+    model, A, b, valid = _rows_on_ramp_arc("union")
+    np.testing.assert_array_equal(valid, [True, False])
+    np.testing.assert_allclose(A, A_all)  # same rows, only the selection differs
+    np.testing.assert_allclose(b, b_all)
+    assert A[0] * 1.0 <= b[0]  # x row holds even at full throttle
+    mean = th.ones(1, 1)
+    J = model.constraint_values(
+        mean,
+        th.as_tensor(A, dtype=th.float32).reshape(1, 2, 1, 1),
+        th.as_tensor(b, dtype=th.float32).reshape(1, 2, 1),
+        th.as_tensor(valid, dtype=th.float32).reshape(1, 2, 1),
+    )
+    assert J.tolist() == [0.0, 0.0]
+
+
+def test_axis_selection_is_validated():
+    with pytest.raises(ValueError, match="axis_selection"):
+        _model(axis_selection="both")
+
+
+@pytest.mark.parametrize("speed", [0.0, 3.0, 9.0])
+def test_relax_unattainable_raises_b_to_the_best_box_action(speed):
+    # Oracle: b_relaxed = max(b, min over [action_low, action_high] of A a), with
+    # the state's own box (the stopped ego cannot brake: action_low is the brake
+    # limit). Relaxed rows are met with equality by the best box action.
+    _, A, b, valid = _rows_on_ramp_arc("all", relax_unattainable=False, speed=speed)
+    model, A_r, b_r, valid_r = _rows_on_ramp_arc(
+        "all", relax_unattainable=True, speed=speed
+    )
+    state = model.env.env_method("safety_state")[0]
+    lo, hi = float(state.action_low[0]), float(state.action_high[0])
+    np.testing.assert_array_equal(A_r, A)
+    np.testing.assert_array_equal(valid_r, valid)
+    np.testing.assert_allclose(b_r, np.maximum(b, np.minimum(A * lo, A * hi)))
+    assert np.all(b_r >= b)
+    assert np.all(np.minimum(A_r * lo, A_r * hi) <= b_r + 1e-9)  # attainable
+    if speed == 0.0:
+        # Stopped on the arc: the y row is unattainable and gets relaxed.
+        assert b[1] < min(A[1] * lo, A[1] * hi) and b_r[1] > b[1]
+
+
+def test_cbf_rows_with_different_vehicle_counts_per_env():
+    # Two envs seeing 1 and 2 hosts: the union mask and the relaxation must
+    # follow the filter's padding (padding rows stay invalid).
+    from pcbf_filter import SafetyState, constraints_from_states
+
+    def state(p_others):
+        p_others = np.asarray(p_others, dtype=float)
+        return SafetyState(
+            p_ego=np.zeros(2),
+            v_ego=np.array([10.0, 0.0]),
+            p_others=p_others,
+            v_others=np.zeros_like(p_others),
+            action_matrix=np.array([[3.0], [0.0]]),
+            action_offset=np.zeros(2),
+            action_low=np.array([-1.0]),
+            action_high=np.array([1.0]),
+            dt=0.1,
+        )
+
+    states = [state([[20.0, 3.0]]), state([[5.0, 30.0], [4.0, -2.0]])]
+
+    class _Venv:
+        def env_method(self, name):
+            assert name == "safety_state"
+            return states
+
+    model = _model(relax_unattainable=False)
+    A, b, valid = model._cbf_rows(_Venv())
+    A0, b0, v0 = constraints_from_states(states, model.filter_config)
+    assert A.shape == (2, 2, 2, 1)
+    np.testing.assert_array_equal(A.reshape(A0.shape), A0)
+    np.testing.assert_array_equal(b.reshape(b0.shape), b0)
+    # env 0: host 20 m ahead, 3 m aside -> x row only; env 1: host 1 laterally
+    # clear (30 m) -> y row only, host 2 inside the square -> both; padding off.
+    np.testing.assert_array_equal(
+        valid, [[[True, False], [False, False]], [[False, True], [True, True]]]
+    )
+    assert v0.reshape(valid.shape)[0, :, 1].tolist() == [False, False]
