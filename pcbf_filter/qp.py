@@ -202,6 +202,14 @@ def _subsets(c: int, size: int) -> NDArray[np.intp]:
     return np.array(combos, dtype=np.intp).reshape(len(combos), size)
 
 
+@lru_cache(maxsize=256)
+def _pairs_led_by(c: int, lead: int) -> NDArray[np.intp]:
+    """Index pairs (i, j), i < j < c, whose first member is among the first
+    ``lead`` indices."""
+    pairs = [(i, j) for i in range(min(lead, c)) for j in range(i + 1, c)]
+    return np.array(pairs, dtype=np.intp).reshape(len(pairs), 2)
+
+
 @lru_cache(maxsize=64)
 def _relaxed_patterns(m: int, n: int) -> tuple[BoolArray, NDArray[np.int8]]:
     """All (penalised-row subset, box-face pattern) pairs of the relaxed problem."""
@@ -570,22 +578,26 @@ def _exact_hard(
     x, feasible = best_feasible(X1, Y1)
     rest = np.flatnonzero(~feasible)
     if rest.size:
-        # Stage 2: vertices (pairs of active constraints) for the others.
-        pairs = _subsets(h.shape[1], 2)
+        # Stage 2: vertices (pairs of active constraints) for the others. At
+        # least one constraint violated by the nominal action is active at the
+        # optimum (KKT: sum_i mu_i (h_i - g_i a_nom) = -|x* - a_nom|^2 < 0), so
+        # only pairs containing one need checking: sort those first per problem.
+        gx, gy, h, ax, ay = gx[rest], gy[rest], h[rest], ax[rest], ay[rest]
+        viol = gx * ax + gy * ay - h > _FEAS_TOL
+        order = np.argsort(~viol, axis=1, kind="stable")
+        n_viol = max(int(viol.sum(axis=1).max()), 1)
+        pairs = _pairs_led_by(h.shape[1], n_viol)
         i1, i2 = pairs[:, 0], pairs[:, 1]
-        g1x, g1y, g2x, g2y = (
-            gx[rest][:, i1],
-            gy[rest][:, i1],
-            gx[rest][:, i2],
-            gy[rest][:, i2],
-        )
-        h1, h2 = h[rest][:, i1], h[rest][:, i2]
+        gxo = np.take_along_axis(gx, order, axis=1)
+        gyo = np.take_along_axis(gy, order, axis=1)
+        ho = np.take_along_axis(h, order, axis=1)
+        g1x, g1y, g2x, g2y = gxo[:, i1], gyo[:, i1], gxo[:, i2], gyo[:, i2]
+        h1, h2 = ho[:, i1], ho[:, i2]
         det = g1x * g2y - g1y * g2x
         ok = np.abs(det) > 1e-12
         d = np.where(ok, det, 1.0)
         X2 = np.where(ok, (h1 * g2y - h2 * g1y) / d, 1e30)
         Y2 = np.where(ok, (g1x * h2 - g2x * h1) / d, 1e30)  # parallel: never feasible
-        gx, gy, h, ax, ay = gx[rest], gy[rest], h[rest], ax[rest], ay[rest]
         x2, f2 = best_feasible(X2, Y2)
         x[rest], feasible[rest] = x2, f2
     return x, feasible
