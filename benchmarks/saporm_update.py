@@ -84,20 +84,7 @@ def time_updates(
         setattr(dst, name, getattr(src, name).copy())
     dst.full, dst.generator_ready, dst.pos = True, False, src.pos
     snapshot = {k: v.clone() for k, v in sap.policy.state_dict().items()}
-    src_arrays = {
-        n: getattr(src, n).copy()
-        for n in (
-            "observations",
-            "actions",
-            "values",
-            "log_probs",
-            "advantages",
-            "returns",
-            "cbf_A",
-            "cbf_b",
-            "cbf_valid",
-        )
-    }
+    src_arrays = {n: getattr(src, n).copy() for n in src.ARRAY_FIELDS}
     dst_arrays = {
         n: getattr(dst, n).copy()
         for n in (

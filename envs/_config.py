@@ -12,6 +12,7 @@ from pcbf_filter.noise import NoiseModel
 from .noise_presets import resolve_noise
 
 __all__ = [
+    "ConfigMixin",
     "check_keys",
     "finite",
     "make_config",
@@ -79,6 +80,20 @@ def check_keys(config_cls: type, changes: dict[str, Any]) -> None:
                 f"{key}: unknown {config_cls.__name__} key; "
                 f"valid keys: {', '.join(valid)}"
             )
+
+
+class ConfigMixin:
+    """``field_names`` and a validated ``replace`` for the envs' frozen configs."""
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """Names accepted as constructor arguments / env keywords."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.init)  # type: ignore[arg-type]
+
+    def replace(self: C, **changes: Any) -> C:
+        """A validated copy with ``changes``; an unknown key raises ``TypeError``."""
+        check_keys(type(self), changes)
+        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
 
 
 def make_config(config_cls: type[C], config: Any, overrides: dict[str, Any]) -> C:

@@ -14,7 +14,6 @@ over one step is exactly ``u dt``; the affine map ``u = M a + u0`` reported by
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -27,7 +26,13 @@ from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 from pcbf_filter.state import SafetyState
 
-from ._config import check_keys, make_config, pair, positive, vehicle_noises
+from ._config import (
+    ConfigMixin,
+    make_config,
+    pair,
+    positive,
+    vehicle_noises,
+)
 from ._geometry import RampGeometry
 
 __all__ = ["RampMergeConfig", "RampMergeEnv", "conflict_shares", "hold_speed_action"]
@@ -44,7 +49,7 @@ _NOISE_BUFFER = 512  # steps of noise drawn per Generator call
 
 
 @dataclass(frozen=True, eq=False)
-class RampMergeConfig:
+class RampMergeConfig(ConfigMixin):
     """Parameters of :class:`RampMergeEnv` (SI units unless the name says km/h).
 
     Parameters
@@ -238,16 +243,6 @@ class RampMergeConfig:
         host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
         put("host_noise_model", host_model)
         put("ego_noise_model", ego_model)
-
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        """Names accepted as constructor arguments / env keywords."""
-        return tuple(f.name for f in dataclasses.fields(cls) if f.init)
-
-    def replace(self, **changes: Any) -> RampMergeConfig:
-        """A validated copy with ``changes``; an unknown key raises ``TypeError``."""
-        check_keys(RampMergeConfig, changes)
-        return dataclasses.replace(self, **changes)
 
     def geometry(self) -> RampGeometry:
         """The road described by this config."""

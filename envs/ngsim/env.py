@@ -20,7 +20,6 @@ code (the real raw I-80 files are not redistributable here). Its manifest says s
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs._config import (
-    check_keys,
+    ConfigMixin,
     finite,
     make_config,
     positive,
@@ -59,7 +58,7 @@ def default_data_dir() -> Path:
 
 
 @dataclass(frozen=True, eq=False)
-class NGSIMMergeConfig:
+class NGSIMMergeConfig(ConfigMixin):
     """Parameters of :class:`NGSIMMergeEnv` (SI units).
 
     Parameters
@@ -163,16 +162,6 @@ class NGSIMMergeConfig:
         host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
         put("host_noise_model", host_model)
         put("ego_noise_model", ego_model)
-
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        """Names accepted as constructor arguments / env keywords."""
-        return tuple(f.name for f in dataclasses.fields(cls) if f.init)
-
-    def replace(self, **changes: Any) -> NGSIMMergeConfig:
-        """A validated copy with ``changes``; an unknown key raises ``TypeError``."""
-        check_keys(NGSIMMergeConfig, changes)
-        return dataclasses.replace(self, **changes)
 
     def resolved_data_dir(self) -> Path:
         """``data_dir``, else ``$PCBF_NGSIM_DATA``, else the shipped dataset."""

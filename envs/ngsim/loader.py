@@ -90,7 +90,7 @@ COMBINED_EXTRA: tuple[str, ...] = (
 
 # Integer columns are read as int64 then narrowed: reading straight into int32 would
 # turn an out-of-range value into a parser error without a column name.
-_INT_COLUMNS = (
+INT_COLUMNS = (
     "Vehicle_ID",
     "Frame_ID",
     "Total_Frames",
@@ -101,7 +101,7 @@ _INT_COLUMNS = (
     "Following",
 )
 _READ_DTYPES: dict[str, str] = {
-    c: ("int64" if c in _INT_COLUMNS else "float64") for c in RAW_COLUMNS
+    c: ("int64" if c in INT_COLUMNS else "float64") for c in RAW_COLUMNS
 }
 _OUT_DTYPES: dict[str, str] = {
     "vehicle_id": "int32",
@@ -256,7 +256,7 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
                 num = pd.to_numeric(raw, errors="coerce")
                 vals = num.to_numpy(dtype=float, na_value=np.nan)
                 bad = ~np.isfinite(vals)
-                if col in _INT_COLUMNS:
+                if col in INT_COLUMNS:
                     info = np.iinfo(_OUT_DTYPES[col.lower()])
                     ok = ~bad
                     bad[ok] |= (
@@ -272,9 +272,7 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
                         col,
                         f"non-numeric, missing or non-finite value {value!r}"
                         + (
-                            " (integer in range expected)"
-                            if col in _INT_COLUMNS
-                            else ""
+                            " (integer in range expected)" if col in INT_COLUMNS else ""
                         ),
                         line=start + i + line_offset,
                     ) from original

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .loader import COMBINED_EXTRA, FT_TO_M, RAW_COLUMNS
+from .loader import COMBINED_EXTRA, FT_TO_M, INT_COLUMNS, RAW_COLUMNS
 
 __all__ = [
     "PERIOD_START_MS",
@@ -161,16 +161,7 @@ class _Builder:
     def frame(self) -> pd.DataFrame:
         arr = np.concatenate(self.rows)
         df = pd.DataFrame(arr, columns=list(RAW_COLUMNS))
-        for col in (
-            "Vehicle_ID",
-            "Frame_ID",
-            "Total_Frames",
-            "Global_Time",
-            "v_Class",
-            "Lane_ID",
-            "Preceding",
-            "Following",
-        ):
+        for col in INT_COLUMNS:
             df[col] = df[col].astype(np.int64)
         for col in (
             "Local_X",

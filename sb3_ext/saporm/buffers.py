@@ -8,7 +8,7 @@ in an extended samples ``NamedTuple``.
 from __future__ import annotations
 
 from collections.abc import Generator
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch as th
@@ -56,6 +56,19 @@ class SAPORMRolloutBuffer(RolloutBuffer):
     n_vehicles : int, default 1
         Initial capacity for the number of other vehicles (grows on demand).
     """
+
+    #: Per-step arrays, flattened together by :meth:`get`.
+    ARRAY_FIELDS: ClassVar[tuple[str, ...]] = (
+        "observations",
+        "actions",
+        "values",
+        "log_probs",
+        "advantages",
+        "returns",
+        "cbf_A",
+        "cbf_b",
+        "cbf_valid",
+    )
 
     cbf_A: np.ndarray
     cbf_b: np.ndarray
@@ -164,17 +177,7 @@ class SAPORMRolloutBuffer(RolloutBuffer):
         # SB3 seeds the global numpy RNG (set_random_seed); use it like RolloutBuffer.
         indices = np.random.permutation(self.buffer_size * self.n_envs)  # noqa: NPY002
         if not self.generator_ready:
-            for name in [
-                "observations",
-                "actions",
-                "values",
-                "log_probs",
-                "advantages",
-                "returns",
-                "cbf_A",
-                "cbf_b",
-                "cbf_valid",
-            ]:
+            for name in self.ARRAY_FIELDS:
                 self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
             self.generator_ready = True
 
