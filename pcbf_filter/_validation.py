@@ -18,7 +18,9 @@ def as_finite_array(name: str, value: Any) -> FloatArray:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
-    if not np.isfinite(arr).all():
+    # A finite sum proves every entry finite without an elementwise temporary;
+    # only an overflowing (or non-finite) sum needs the full check.
+    if not np.isfinite(arr.sum()) and not np.isfinite(arr).all():
         raise NonFiniteError(name, "contains NaN or infinity")
     return arr
 

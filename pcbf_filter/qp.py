@@ -171,43 +171,12 @@ class BatchFilterResult:
         )
 
 
-@dataclass
-class _Normalised:
-    """Rows scaled to unit length; action-independent rows neutralised."""
-
-    An: FloatArray  # (N, m, n)
-    bn: FloatArray  # (N, m)
-    norms: FloatArray  # (N, m), 1.0 on action-independent rows
-    ctrl: BoolArray  # (N, m), rows the action can influence
-    const_violation: FloatArray  # (N,) violation of rows the action cannot change
-
-
-def _normalise(A: FloatArray, b: FloatArray) -> _Normalised:
-    norms = np.sqrt(np.einsum("kmi,kmi->km", A, A))
-    ctrl = norms > _ZERO_ROW
-    if ctrl.all():
-        An, bn = A / norms[..., None], b / norms
-        const_violation = np.zeros(A.shape[0])
-    else:
-        norms = np.where(ctrl, norms, 1.0)
-        An = np.where(ctrl[..., None], A / norms[..., None], 0.0)
-        bn = np.where(ctrl, b / norms, 1.0)
-        const_violation = np.where(ctrl, 0.0, np.maximum(-b, 0.0)).max(axis=-1)
-    return _Normalised(An, bn, norms, ctrl, const_violation)
-
-
-@lru_cache(maxsize=64)
-def _subsets(c: int, size: int) -> NDArray[np.intp]:
-    combos = list(itertools.combinations(range(c), size))
-    return np.array(combos, dtype=np.intp).reshape(len(combos), size)
-
-
-@lru_cache(maxsize=256)
-def _pairs_led_by(c: int, lead: int) -> NDArray[np.intp]:
-    """Index pairs (i, j), i < j < c, whose first member is among the first
-    ``lead`` indices."""
-    pairs = [(i, j) for i in range(min(lead, c)) for j in range(i + 1, c)]
-    return np.array(pairs, dtype=np.intp).reshape(len(pairs), 2)
+@lru_cache(maxsize=16)
+def _all_optimal(N: int) -> NDArray[np.str_]:
+    """Status array of ``N`` optimal results (copying it beats filling one)."""
+    out = np.full(N, FilterStatus.OPTIMAL.value, dtype="<U18")
+    out.flags.writeable = False
+    return out
 
 
 @lru_cache(maxsize=64)
@@ -398,12 +367,14 @@ class CBFQP:
                 )
                 xs = np.array([x1])
             elif backend == "exact":
-                x, feasible = _exact_hard(a_nom[None], An[None], bn[None], lo, hi)
-                if not feasible[0]:
-                    x = _exact_relaxed(
+                xp, feasible = _exact_hard(
+                    a_nom[:, None], An.T[..., None], bn[:, None], lo, hi
+                )
+                xs, feas = xp[:, 0], bool(feasible[0])
+                if not feas:
+                    xs = _exact_relaxed(
                         a_nom[None], An[None], bn[None], lo, hi, self.slack_weight
-                    )
-                xs, feas = x[0], bool(feasible[0])
+                    )[0]
             else:
                 xs, feas, inaccurate = self._workspace(m).solve(a_nom, An, bn)
                 inaccurate = inaccurate and feas
@@ -458,56 +429,75 @@ class CBFQP:
         self, a_nom: FloatArray, A: FloatArray, b: FloatArray
     ) -> BatchFilterResult:
         N, m = b.shape
+        n = self.n
         backend = self.backend_for(m)
-        norm = _normalise(A, b)
-        clipped = np.clip(a_nom, self.a_min, self.a_max)
-        action = clipped.copy()
-        relaxed = norm.const_violation > 0.0
+        # Planes (see ``_plane_dot``): rows Ap (n, m, N), bp (m, N), actions (n, N).
+        Ap = np.ascontiguousarray(A.transpose(2, 1, 0))
+        bp = np.ascontiguousarray(b.T)
+        ap = np.ascontiguousarray(a_nom.T)
+        lo, hi = self.a_min[:, None], self.a_max[:, None]
+        norms = np.sqrt(np.sum(Ap * Ap, axis=0))
+        ctrl = norms > _ZERO_ROW
+        relaxed = np.zeros(N, dtype=bool)
+        if ctrl.all():
+            An, bn = Ap / norms, bp / norms
+        else:
+            # Rows the action cannot influence are dropped from the optimisation;
+            # violated ones make the problem infeasible.
+            norms = np.where(ctrl, norms, 1.0)
+            An = np.where(ctrl, Ap / norms, 0.0)
+            bn = np.where(ctrl, bp / norms, 1.0)
+            relaxed = np.any(~ctrl & (bp < 0.0), axis=0)
+        action = np.minimum(np.maximum(ap, lo), hi)
         inaccurate = np.zeros(N, dtype=bool)
 
         # Most steps the nominal action is already safe: no solve needed.
-        if m:
-            nominal_ok = np.all(
-                np.einsum("kmn,kn->km", norm.An, clipped) <= norm.bn + _FEAS_TOL, axis=1
-            )
-            todo = np.flatnonzero(~nominal_ok)
-        else:
-            todo = np.zeros(0, dtype=np.intp)
-
+        unsafe = np.any(_plane_dot(An, action) > bn + _FEAS_TOL, axis=0)
+        todo = np.flatnonzero(unsafe)
+        if todo.size == N:  # no copies when every problem needs a solve
+            an, Ant, bnt = ap, An, bn
+        elif todo.size:
+            an = np.take(ap, todo, axis=1)
+            Ant, bnt = np.take(An, todo, axis=2), np.take(bn, todo, axis=1)
         if todo.size:
-            An, bn, an = norm.An[todo], norm.bn[todo], a_nom[todo]
             if backend == "exact":
-                x, feasible = _exact_hard(an, An, bn, self.a_min, self.a_max)
+                x, feasible = _exact_hard(an, Ant, bnt, self.a_min, self.a_max)
                 bad = np.flatnonzero(~feasible)
                 if bad.size:
-                    x[bad] = _exact_relaxed(
-                        an[bad],
-                        An[bad],
-                        bn[bad],
+                    x[:, bad] = _exact_relaxed(
+                        an[:, bad].T,
+                        Ant[:, :, bad].transpose(2, 1, 0),
+                        bnt[:, bad].T,
                         self.a_min,
                         self.a_max,
                         self.slack_weight,
-                    )
+                    ).T
                 inacc = np.zeros(todo.size, dtype=bool)
             else:
                 ws = self._workspace(m)
-                x = np.empty((todo.size, self.n))
+                rows, rhs = Ant.transpose(2, 1, 0), bnt.T
+                x = np.empty((n, todo.size))
                 feasible = np.empty(todo.size, dtype=bool)
                 inacc = np.empty(todo.size, dtype=bool)
                 for j in range(todo.size):
-                    x[j], feasible[j], inacc[j] = ws.solve(an[j], An[j], bn[j])
-            action[todo] = np.clip(x, self.a_min, self.a_max)
-            relaxed[todo] |= ~feasible
-            inaccurate[todo] = inacc & feasible
+                    x[:, j], feasible[j], inacc[j] = ws.solve(an[:, j], rows[j], rhs[j])
+            x = np.minimum(np.maximum(x, lo), hi)
+            if todo.size == N:
+                action, inaccurate = x, inacc & feasible
+                relaxed |= ~feasible
+            else:
+                action[:, todo] = x
+                relaxed[todo] |= ~feasible
+                inaccurate[todo] = inacc & feasible
 
-        resid = np.einsum("kmn,kn->km", A, action) - b
+        resid = _plane_dot(Ap, action) - bp
         slack = np.maximum(resid, 0.0)
-        violation = slack.max(axis=1) if m else np.zeros(N)
-        active = ((resid / norm.norms >= -1e-7) & norm.ctrl) | (slack > 0.0)
-        status = np.full(N, FilterStatus.OPTIMAL.value, dtype="<U18")
+        violation = slack.max(axis=0) if m else np.zeros(N)
+        active = ((resid / norms >= -1e-7) & ctrl) | (slack > 0.0)
+        status = _all_optimal(N).copy()
         status[inaccurate] = FilterStatus.INACCURATE.value
         status[relaxed] = FilterStatus.INFEASIBLE_RELAXED.value
-        intervened = np.any(np.abs(action - a_nom) > _INTERVENTION_TOL, axis=1)
+        intervened = np.any(np.abs(action - ap) > _INTERVENTION_TOL, axis=0)
 
         if self.strict and np.any(relaxed):
             worst = float(violation[relaxed].max())
@@ -517,13 +507,13 @@ class CBFQP:
                 violation=worst,
             )
         return BatchFilterResult(
-            action=action,
+            action=np.ascontiguousarray(action.T),
             nominal=a_nom.copy(),
             intervened=intervened,
             status=status,
             violation=violation,
-            slack=slack,
-            active=active,
+            slack=np.ascontiguousarray(slack.T),
+            active=np.ascontiguousarray(active.T),
             backend=backend,
         )
 
@@ -536,70 +526,142 @@ class CBFQP:
 
 
 # ---------------------------------------------------------------------- exact
+# The exact backend works on "row planes": a batch of m rows of n-vectors is
+# held as An (n, m, N) and bn (m, N), so every per-row reduction runs along the
+# long batch axis, which numpy vectorises (reducing the short last axis of an
+# (N, m) array costs ~10x more per element).
+_BOX_X = np.array([[1.0], [0.0], [-1.0], [0.0]])
+_BOX_Y = np.array([[0.0], [1.0], [0.0], [-1.0]])
+# |g_k . d_j| below this: row k is parallel to the line of row j.
+_PARALLEL = 1e-12
+
+
+def _plane_dot(Ap: FloatArray, x: FloatArray) -> FloatArray:
+    """``A_i x`` per row and problem: Ap (n, m, N), x (n, N) -> (m, N)."""
+    out = Ap[0] * x[0]
+    for i in range(1, Ap.shape[0]):
+        out += Ap[i] * x[i]
+    return np.asarray(out)
+
+
 def _exact_hard(
     a_nom: FloatArray, An: FloatArray, bn: FloatArray, lo: FloatArray, hi: FloatArray
 ) -> tuple[FloatArray, BoolArray]:
-    """Exact solution of the hard QP for n <= 2; returns (x, feasible)."""
-    N, _, n = An.shape
+    """Exact solution of the hard QP for n <= 2 on unit rows.
+
+    Parameters
+    ----------
+    a_nom : ndarray, shape (n, N)
+        Nominal actions as planes.
+    An : ndarray, shape (n, m, N)
+        Unit-normalised rows as planes.
+    bn : ndarray, shape (m, N)
+    lo, hi : ndarray, shape (n,)
+
+    Returns
+    -------
+    x : ndarray, shape (n, N)
+    feasible : ndarray of bool, shape (N,)
+    """
+    n, m, N = An.shape
     if n == 1:
         # The feasible set is an interval: clip the nominal action into it.
-        g, c = An[..., 0], bn
+        g = An[0]
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = c / g
-        upper = np.min(np.where(g > 0, ratio, np.inf), axis=1, initial=np.inf)
-        lower = np.max(np.where(g < 0, ratio, -np.inf), axis=1, initial=-np.inf)
-        upper = np.minimum(upper, hi[0])
-        lower = np.maximum(lower, lo[0])
+            ratio = bn / g
+        upper = np.min(np.where(g > 0, ratio, np.inf), axis=0, initial=hi[0])
+        lower = np.max(np.where(g < 0, ratio, -np.inf), axis=0, initial=lo[0])
         feasible = lower <= upper + _FEAS_TOL
-        x1 = np.clip(a_nom[:, 0], lower, np.maximum(upper, lower))
-        return x1[:, None], feasible
-    # n == 2. All constraints G a <= h: the rows, then a <= hi, then -a <= -lo;
-    # kept as separate x / y components so every step is elementwise.
-    gx = np.concatenate([An[..., 0], np.tile([1.0, 0.0, -1.0, 0.0], (N, 1))], 1)
-    gy = np.concatenate([An[..., 1], np.tile([0.0, 1.0, 0.0, -1.0], (N, 1))], 1)
-    h = np.concatenate([bn, np.tile([hi[0], hi[1], -lo[0], -lo[1]], (N, 1))], 1)
-    ax, ay = a_nom[:, :1], a_nom[:, 1:]
+        x1 = np.minimum(np.maximum(a_nom[0], lower), np.maximum(upper, lower))
+        return x1[None], feasible
+    # n == 2: the constraints g a <= h are the m rows, then the four box faces
+    # (a_x <= hi_x, a_y <= hi_y, -a_x <= -lo_x, -a_y <= -lo_y).
+    c = m + 4
+    gx, gy = np.empty((c, N)), np.empty((c, N))
+    gx[:m], gy[:m] = An[0], An[1]
+    gx[m:], gy[m:] = _BOX_X, _BOX_Y
+    ax, ay = a_nom[0], a_nom[1]
+    v = np.empty((c, N))  # violation of each unit constraint at a_nom
+    np.multiply(An[0], ax, out=v[:m])
+    v[:m] += An[1] * ay
+    v[:m] -= bn
+    v[m], v[m + 1], v[m + 2], v[m + 3] = ax - hi[0], ay - hi[1], lo[0] - ax, lo[1] - ay
+    x = a_nom.copy()
+    feasible = np.ones(N, dtype=bool)
 
-    def best_feasible(X: FloatArray, Y: FloatArray) -> tuple[FloatArray, BoolArray]:
-        """Feasible candidate of least objective per problem (X, Y: (N', K))."""
-        lhs = gx[:, None, :] * X[..., None] + gy[:, None, :] * Y[..., None]
-        feas = np.all(lhs <= h[:, None, :] + _FEAS_TOL, axis=2)
-        obj = np.where(feas, (X - ax[: len(X)]) ** 2 + (Y - ay[: len(X)]) ** 2, np.inf)
-        j = np.argmin(obj, axis=1)
-        rows = np.arange(len(X))
-        return np.stack([X[rows, j], Y[rows, j]], axis=1), feas.any(axis=1)
+    # Stage 1. The projection onto the most violated constraint alone, if
+    # feasible, is the optimum (it is the closest point of a half-space that
+    # holds the feasible set); most problems stop here.
+    j1 = np.argmax(v, axis=0)
+    cols = np.arange(N)
+    v1 = np.maximum(v[j1, cols], 0.0)
+    x1, y1 = ax - v1 * gx[j1, cols], ay - v1 * gy[j1, cols]
+    done = np.all(An[0] * x1 + An[1] * y1 <= bn + _FEAS_TOL, axis=0)
+    done &= (x1 >= lo[0] - _FEAS_TOL) & (x1 <= hi[0] + _FEAS_TOL)
+    done &= (y1 >= lo[1] - _FEAS_TOL) & (y1 <= hi[1] + _FEAS_TOL)
+    x[0], x[1] = x1, y1
+    rest = np.flatnonzero(~done)
+    if rest.size == 0:
+        return x, feasible
 
-    # Stage 1: the projections onto single half-spaces. If one is feasible it is
-    # the optimum (the feasible set lies inside that half-space), so most
-    # problems stop here.
-    gg = gx * gx + gy * gy
-    step = np.maximum(gx * ax + gy * ay - h, 0.0) / np.where(gg > _ZERO_ROW, gg, 1.0)
-    X1, Y1 = ax - step * gx, ay - step * gy
-    x, feasible = best_feasible(X1, Y1)
-    rest = np.flatnonzero(~feasible)
-    if rest.size:
-        # Stage 2: vertices (pairs of active constraints) for the others. At
-        # least one constraint violated by the nominal action is active at the
-        # optimum (KKT: sum_i mu_i (h_i - g_i a_nom) = -|x* - a_nom|^2 < 0), so
-        # only pairs containing one need checking: sort those first per problem.
-        gx, gy, h, ax, ay = gx[rest], gy[rest], h[rest], ax[rest], ay[rest]
-        viol = gx * ax + gy * ay - h > _FEAS_TOL
-        order = np.argsort(~viol, axis=1, kind="stable")
-        n_viol = max(int(viol.sum(axis=1).max()), 1)
-        pairs = _pairs_led_by(h.shape[1], n_viol)
-        i1, i2 = pairs[:, 0], pairs[:, 1]
-        gxo = np.take_along_axis(gx, order, axis=1)
-        gyo = np.take_along_axis(gy, order, axis=1)
-        ho = np.take_along_axis(h, order, axis=1)
-        g1x, g1y, g2x, g2y = gxo[:, i1], gyo[:, i1], gxo[:, i2], gyo[:, i2]
-        h1, h2 = ho[:, i1], ho[:, i2]
-        det = g1x * g2y - g1y * g2x
-        ok = np.abs(det) > 1e-12
-        d = np.where(ok, det, 1.0)
-        X2 = np.where(ok, (h1 * g2y - h2 * g1y) / d, 1e30)
-        Y2 = np.where(ok, (g1x * h2 - g2x * h1) / d, 1e30)  # parallel: never feasible
-        x2, f2 = best_feasible(X2, Y2)
-        x[rest], feasible[rest] = x2, f2
+    # Stage 2. At the optimum x*, a_nom - x* = sum_k mu_k g_k over active
+    # constraints with mu_k >= 0, so |x* - a_nom|^2 = sum_k mu_k v_k > 0 puts x*
+    # on the line of a constraint the nominal violates. On each such line the
+    # optimum over the feasible set is a 1-D interval clip, and the best of
+    # those is x*. One line per (problem, violated constraint).
+    jc, ip = np.nonzero(v[:, rest] > _FEAS_TOL)
+    col = rest[ip]  # (L,) problem of each line
+    L = col.size
+    cx, cy, cv = gx[jc, col], gy[jc, col], v[jc, col]
+    # Line: p + t d with p = a_nom - v_j g_j and d = (-g_jy, g_jx). Row k reads
+    # t s_k <= r_k with s_k = g_k . d and r_k = b_k - g_k . p. The (m, L)
+    # arrays share one buffer: freeing many large temporaries makes the
+    # allocator return memory to the OS and fault it in again.
+    GX, GY, V, s, r = np.empty((5, m, L))
+    np.take(An[0], col, axis=1, out=GX)
+    np.take(An[1], col, axis=1, out=GY)
+    np.take(v[:m], col, axis=1, out=V)
+    np.multiply(GY, cx, out=s)
+    np.multiply(GX, cy, out=r)
+    s -= r
+    np.multiply(GX, cx, out=r)
+    GY *= cy
+    r += GY
+    r *= cv
+    r -= V
+    pos, neg = s > _PARALLEL, s < -_PARALLEL
+    ratio = GX
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(r, s, out=ratio)
+    t_hi = np.min(np.where(pos, ratio, np.inf), axis=0, initial=np.inf)
+    t_lo = np.max(np.where(neg, ratio, -np.inf), axis=0, initial=-np.inf)
+    # A parallel row the line lies outside of makes the line infeasible.
+    missed = np.any((r < -_FEAS_TOL) & ~(pos | neg), axis=0)
+    # The box, per axis in closed form: lo_i <= p_i + t d_i <= hi_i.
+    px, py = ax[col] - cv * cx, ay[col] - cv * cy
+    for p_i, d_i, lo_i, hi_i in ((px, -cy, lo[0], hi[0]), (py, cx, lo[1], hi[1])):
+        moving = np.abs(d_i) > _PARALLEL
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q_lo, q_hi = (lo_i - p_i) / d_i, (hi_i - p_i) / d_i
+        t_hi = np.minimum(t_hi, np.where(moving, np.maximum(q_lo, q_hi), np.inf))
+        t_lo = np.maximum(t_lo, np.where(moving, np.minimum(q_lo, q_hi), -np.inf))
+        missed |= ~moving & ((p_i < lo_i - _FEAS_TOL) | (p_i > hi_i + _FEAS_TOL))
+    ok = (t_lo <= t_hi + _FEAS_TOL) & ~missed
+    t = np.minimum(np.maximum(t_lo, 0.0), np.maximum(t_hi, t_lo))
+    obj = np.where(ok, cv * cv + t * t, np.inf)
+    best = np.full(N, np.inf)
+    np.minimum.at(best, col, obj)
+    # Ties are one point (the optimum is unique), so any winner will do.
+    w = np.flatnonzero(ok & (obj == best[col]))
+    x[0, col[w]] = px[w] - t[w] * cy[w]
+    x[1, col[w]] = py[w] + t[w] * cx[w]
+    feasible[rest] = np.isfinite(best[rest])
+    # A problem with no violated constraint (to tolerance) keeps its nominal.
+    has_line = np.zeros(N, dtype=bool)
+    has_line[col] = True
+    lineless = rest[~has_line[rest]]
+    x[:, lineless] = a_nom[:, lineless]
+    feasible[lineless] = True
     return x, feasible
 
 
@@ -790,9 +852,12 @@ class _OSQPWorkspace:
         if status not in _INFEASIBLE and n <= 2 and m <= EXACT_MAX_ROWS:
             # ADMM can stall on degenerate problems (nearly parallel rows, thin
             # feasible slivers); where the exact enumeration applies it takes over.
-            xe, fe = _exact_hard(a_nom[None], An[None], bn[None], self._lo, self._hi)
+            planes = An.T[..., None]
+            xe, fe = _exact_hard(
+                a_nom[:, None], planes, bn[:, None], self._lo, self._hi
+            )
             if fe[0]:
-                return xe[0], True, False
+                return xe[:, 0], True, False
             xr = _exact_relaxed(
                 a_nom[None], An[None], bn[None], self._lo, self._hi, self._rho
             )
