@@ -4,6 +4,8 @@
     every call), (b) our OSQP workspace (set up once, update + warm start),
 (c) our exact path on one problem, (d) our exact path batched over 1024 problems.
 All problems have an unsafe nominal action, so every call really solves a QP.
+The four are timed in interleaved rounds and each keeps its best round, so a
+slow spell of a shared machine hits them alike rather than one of them.
 
 Usage: ``python benchmarks/filter_speed.py [--problems 300] [--out benchmarks/results]``
 Writes ``filter_speed.json`` and ``filter_speed.md``.
@@ -36,14 +38,19 @@ def make_problems(rng, n, m, count):
     return out
 
 
-def per_call_us(fn, items, repeat=3):
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for it in items:
-            fn(*it)
-        best = min(best, (time.perf_counter() - t0) / len(items))
-    return best * 1e6
+def per_call_us(fn, items):
+    """Microseconds per call of ``fn`` over ``items``, one pass."""
+    t0 = time.perf_counter()
+    for it in items:
+        fn(*it)
+    return (time.perf_counter() - t0) / len(items) * 1e6
+
+
+def per_action_batch_us(solve_batch, an, A, b):
+    """Microseconds per action of one batched call."""
+    t0 = time.perf_counter()
+    solve_batch(an, A, b)
+    return (time.perf_counter() - t0) / len(an) * 1e6
 
 
 def naive(a_nom, A, b):
@@ -64,6 +71,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", type=int, default=300)
     ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -73,19 +81,18 @@ def main(argv=None):
             probs = make_problems(rng, n, m, args.problems)
             qp_osqp = CBFQP(n, -1, 1, backend="osqp")
             qp_exact = CBFQP(n, -1, 1, backend="exact")
-            t_a = per_call_us(naive, probs[: max(50, args.problems // 3)], repeat=1)
-            t_b = per_call_us(qp_osqp.solve, probs)
-            t_c = per_call_us(qp_exact.solve, probs)
             batch = make_problems(rng, n, m, args.batch)
             an = np.stack([p[0] for p in batch])
             A = np.stack([p[1] for p in batch])
             b = np.stack([p[2] for p in batch])
-            best = np.inf
-            for _ in range(5):
-                t0 = time.perf_counter()
-                qp_exact.solve_batch(an, A, b)
-                best = min(best, time.perf_counter() - t0)
-            t_d = best / args.batch * 1e6
+            naive_probs = probs[: max(50, args.problems // 3)]
+            t_a = t_b = t_c = t_d = np.inf
+            for _ in range(args.rounds):
+                t_a = min(t_a, per_call_us(naive, naive_probs))
+                t_b = min(t_b, per_call_us(qp_osqp.solve, probs))
+                t_c = min(t_c, per_call_us(qp_exact.solve, probs))
+                for _ in range(3):
+                    t_d = min(t_d, per_action_batch_us(qp_exact.solve_batch, an, A, b))
             # Same answers (sanity, not timing).
             x_o = np.stack([qp_osqp.solve(*p).action for p in batch[:50]])
             x_e = qp_exact.solve_batch(an[:50], A[:50], b[:50]).action
@@ -110,6 +117,7 @@ def main(argv=None):
         "qpsolvers": qpsolvers.__version__,
         "problems_per_case": args.problems,
         "batch": args.batch,
+        "rounds": args.rounds,
     }
     args.out.mkdir(parents=True, exist_ok=True)
     payload = json.dumps({"meta": meta, "rows": rows}, indent=2)

@@ -39,6 +39,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 from functools import lru_cache
+from operator import mul
 from typing import Any, Literal
 
 import numpy as np
@@ -123,6 +124,15 @@ class FilterResult:
     def infeasible(self) -> bool:
         """True when the rows and bounds could not all hold."""
         return self.status is FilterStatus.INFEASIBLE_RELAXED
+
+    @classmethod
+    def _unchecked(cls, **fields: Any) -> FilterResult:
+        """Internal constructor for the solver's own results: a frozen
+        dataclass's ``__init__`` costs a few microseconds per call, which is
+        a sizeable part of one filtered env step."""
+        out = object.__new__(cls)
+        out.__dict__.update(fields)
+        return out
 
 
 @dataclass(frozen=True)
@@ -255,6 +265,9 @@ class CBFQP:
             )
         self.slack_weight = rho
         self._workspaces: dict[int, _OSQPWorkspace] = {}
+        # The bounds as floats, for the single-problem path.
+        self._lo: list[float] = self.a_min.tolist()
+        self._hi: list[float] = self.a_max.tolist()
 
     def _bound(self, name: str, value: Any) -> FloatArray:
         arr = np.asarray(value, dtype=np.float64)
@@ -334,75 +347,134 @@ class CBFQP:
     def _solve_one(
         self, a_nom: FloatArray, A: FloatArray, b: FloatArray
     ) -> FilterResult:
-        """Single-problem path of :meth:`_solve` with less array bookkeeping (the
-        per-step cost inside an env wrapper is dominated by it)."""
-        m = b.shape[0]
+        """Single-problem path of :meth:`_solve`. The bookkeeping runs in plain
+        floats: inside an env wrapper a dozen numpy calls on arrays of a few
+        entries would cost more than the solve."""
+        m, n = A.shape
         backend = self.backend_for(m)
-        lo, hi = self.a_min, self.a_max
-        clipped = np.minimum(np.maximum(a_nom, lo), hi)
+        if n == 1 and backend == "exact":
+            return self._solve_one_1d(a_nom, A, b)
+        lo, hi = self._lo, self._hi
+        a = a_nom.tolist()
+        rows, rhs = A.tolist(), b.tolist()
+        clipped = [
+            min(max(ai, li), hi_i) for ai, li, hi_i in zip(a, lo, hi, strict=True)
+        ]
+        # Unit rows; rows the action cannot influence are neutralised, and
+        # violated ones make the problem infeasible.
+        norms = [math.hypot(*row) for row in rows]
+        unit, unit_b = [], []
         relaxed = inaccurate = False
-        if m == 0:
-            return self._result_one(
-                a_nom, clipped, A, b, None, None, False, False, backend
-            )
-        norms = np.sqrt(np.einsum("mi,mi->m", A, A))
-        ctrl = norms > _ZERO_ROW
-        if ctrl.all():
-            An, bn = A / norms[:, None], b / norms
-        else:
-            norms = np.where(ctrl, norms, 1.0)
-            An = np.where(ctrl[:, None], A / norms[:, None], 0.0)
-            bn = np.where(ctrl, b / norms, 1.0)
-            relaxed = bool((b[~ctrl] < 0.0).any())
-        action = clipped
-        if not (An @ clipped <= bn + _FEAS_TOL).all():
-            if backend == "exact" and self.n == 1:
-                x1, feas = _solve_1d(
-                    float(a_nom[0]),
-                    An[:, 0].tolist(),
-                    bn.tolist(),
-                    float(lo[0]),
-                    float(hi[0]),
-                    self.slack_weight,
-                )
-                xs = np.array([x1])
-            elif backend == "exact":
-                xp, feasible = _exact_hard(
-                    a_nom[:, None], An.T[..., None], bn[:, None], lo, hi
-                )
-                xs, feas = xp[:, 0], bool(feasible[0])
-                if not feas:
-                    xs = _exact_relaxed(
-                        a_nom[None], An[None], bn[None], lo, hi, self.slack_weight
-                    )[0]
+        for row, ci, nr in zip(rows, rhs, norms, strict=True):
+            if nr > _ZERO_ROW:
+                unit.append([v / nr for v in row])
+                unit_b.append(ci / nr)
             else:
-                xs, feas, inaccurate = self._workspace(m).solve(a_nom, An, bn)
+                unit.append([0.0] * n)
+                unit_b.append(1.0)
+                relaxed = relaxed or ci < 0.0
+        x = clipped
+        if any(
+            sum(map(mul, row, clipped)) > ci + _FEAS_TOL
+            for row, ci in zip(unit, unit_b, strict=True)
+        ):
+            An, bn = np.array(unit).reshape(m, n), np.array(unit_b)
+            if backend == "exact":
+                xp, feasible = _exact_hard(
+                    a_nom[:, None], An.T[..., None], bn[:, None], self.a_min, self.a_max
+                )
+                feas = bool(feasible[0])
+                if not feas:
+                    xp = _exact_relaxed(
+                        a_nom[None],
+                        An[None],
+                        bn[None],
+                        self.a_min,
+                        self.a_max,
+                        self.slack_weight,
+                    ).T
+                xs = xp[:, 0].tolist()
+            else:
+                xo, feas, inaccurate = self._workspace(m).solve(a_nom, An, bn)
+                xs = xo.tolist()
                 inaccurate = inaccurate and feas
-            action = np.minimum(np.maximum(xs, lo), hi)
+            x = [
+                min(max(xi, li), hi_i) for xi, li, hi_i in zip(xs, lo, hi, strict=True)
+            ]
             relaxed = relaxed or not feas
-        return self._result_one(
-            a_nom, action, A, b, norms, ctrl, relaxed, inaccurate, backend
+        resid = [sum(map(mul, row, x)) - ci for row, ci in zip(rows, rhs, strict=True)]
+        active = [
+            r > 0.0 or (nr > _ZERO_ROW and r >= -1e-7 * nr)
+            for r, nr in zip(resid, norms, strict=True)
+        ]
+        slack = [r if r > 0.0 else 0.0 for r in resid]
+        return self._result(
+            np.array(x),
+            a_nom,
+            any(abs(xi - ai) > _INTERVENTION_TOL for xi, ai in zip(x, a, strict=True)),
+            relaxed,
+            inaccurate,
+            max(slack, default=0.0),
+            slack,
+            active,
+            backend,
         )
 
-    def _result_one(
+    def _solve_one_1d(
+        self, a_nom: FloatArray, A: FloatArray, b: FloatArray
+    ) -> FilterResult:
+        """:meth:`_solve_one` for one action dimension, in one pass over the rows
+        (the per-step path of a longitudinal-action env)."""
+        a, lo, hi = float(a_nom[0]), self._lo[0], self._hi[0]
+        x = lo if a < lo else (hi if a > hi else a)
+        g, c = A.ravel().tolist(), b.tolist()
+        unit_g, unit_c = [], []
+        relaxed = unsafe = False
+        for gi, ci in zip(g, c, strict=True):
+            ag = abs(gi)
+            if ag > _ZERO_ROW:
+                unit_g.append(gi / ag)
+                unit_c.append(ci / ag)
+                unsafe = unsafe or gi * x > ci + _FEAS_TOL * ag
+            else:  # the action cannot change this row
+                relaxed = relaxed or ci < 0.0
+        if unsafe:
+            x, feasible = _solve_1d(a, unit_g, unit_c, lo, hi, self.slack_weight)
+            x = lo if x < lo else (hi if x > hi else x)
+            relaxed = relaxed or not feasible
+        slack, active = [], []
+        violation = 0.0
+        for gi, ci in zip(g, c, strict=True):
+            r = gi * x - ci
+            ag = abs(gi)
+            slack.append(r if r > 0.0 else 0.0)
+            active.append(r > 0.0 or (ag > _ZERO_ROW and r >= -1e-7 * ag))
+            violation = r if r > violation else violation
+        return self._result(
+            np.array([x]),
+            a_nom,
+            abs(x - a) > _INTERVENTION_TOL,
+            relaxed,
+            False,
+            violation,
+            slack,
+            active,
+            "exact",
+        )
+
+    def _result(
         self,
-        a_nom: FloatArray,
         action: FloatArray,
-        A: FloatArray,
-        b: FloatArray,
-        norms: FloatArray | None,
-        ctrl: BoolArray | None,
+        a_nom: FloatArray,
+        intervened: bool,
         relaxed: bool,
         inaccurate: bool,
+        violation: float,
+        slack: list[float],
+        active: list[bool],
         backend: str,
     ) -> FilterResult:
-        resid = A @ action - b
-        slack = np.maximum(resid, 0.0)
-        violation = float(slack.max()) if b.shape[0] else 0.0
-        if norms is None or ctrl is None:
-            active = np.zeros(0, dtype=bool)
-        else:
-            active = ((resid / norms >= -1e-7) & ctrl) | (slack > 0.0)
+        """The :class:`FilterResult` of one solve (raises if strict and infeasible)."""
         if relaxed:
             status = FilterStatus.INFEASIBLE_RELAXED
             if self.strict:
@@ -414,14 +486,14 @@ class CBFQP:
             status = FilterStatus.INACCURATE
         else:
             status = FilterStatus.OPTIMAL
-        return FilterResult(
+        return FilterResult._unchecked(
             action=action,
             nominal=a_nom,
-            intervened=bool((np.abs(action - a_nom) > _INTERVENTION_TOL).any()),
+            intervened=intervened,
             status=status,
             violation=violation,
-            slack=slack,
-            active=active,
+            slack=np.array(slack, dtype=np.float64),
+            active=np.array(active, dtype=bool),
             backend=backend,
         )
 
@@ -755,19 +827,29 @@ _OSQP_SETTINGS: dict[str, Any] = {
     "eps_dual_inf": 1e-7,
     "polishing": True,
     "polish_refine_iter": 5,
+    # Rows arrive unit-normalised and the objective is the identity, so Ruiz
+    # scaling buys nothing and costs a few microseconds per solve.
+    "scaling": 0,
     "max_iter": 2000,
     "warm_starting": True,
 }
-_SOLVED = {osqp.SolverStatus.OSQP_SOLVED}
-_INACCURATE = {
-    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
-}
-_INFEASIBLE = {
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
-}
+# OSQP status values as plain ints (the solver reports ints).
+_SOLVED = frozenset({int(osqp.SolverStatus.OSQP_SOLVED)})
+_INACCURATE = frozenset(
+    int(s)
+    for s in (
+        osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+        osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+        osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+    )
+)
+_INFEASIBLE = frozenset(
+    int(s)
+    for s in (
+        osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+        osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+    )
+)
 
 
 def _dense_csc(block: FloatArray) -> sp.csc_matrix:
@@ -819,7 +901,7 @@ class _OSQPWorkspace:
             A=_dense_csc(R),
             l=np.concatenate([np.full(m, -inf), np.zeros(m), lo]),
             u=np.concatenate([np.ones(m), np.full(m, inf), hi]),
-            **{**_OSQP_SETTINGS, "max_iter": 20000},
+            **{**_OSQP_SETTINGS, "max_iter": 20000, "scaling": 10},
         )
         self.n_setups += 1
         self._lo, self._hi, self._rho = lo, hi, rho
@@ -847,7 +929,7 @@ class _OSQPWorkspace:
         status, x = _update_and_solve(
             self._hard, self._hard_q, self._hard_u, self._hard_AT
         )
-        if status in _SOLVED and np.all(np.isfinite(x)):
+        if status in _SOLVED and math.isfinite(x.sum()):
             return x, True, False
         if status not in _INFEASIBLE and n <= 2 and m <= EXACT_MAX_ROWS:
             # ADMM can stall on degenerate problems (nearly parallel rows, thin
