@@ -360,26 +360,23 @@ class CBFQP:
         clipped = [
             min(max(ai, li), hi_i) for ai, li, hi_i in zip(a, lo, hi, strict=True)
         ]
-        # Unit rows; rows the action cannot influence are neutralised, and
-        # violated ones make the problem infeasible.
         norms = [math.hypot(*row) for row in rows]
-        unit, unit_b = [], []
-        relaxed = inaccurate = False
+        relaxed = inaccurate = unsafe = False
         for row, ci, nr in zip(rows, rhs, norms, strict=True):
             if nr > _ZERO_ROW:
-                unit.append([v / nr for v in row])
-                unit_b.append(ci / nr)
-            else:
-                unit.append([0.0] * n)
-                unit_b.append(1.0)
+                unsafe = unsafe or sum(map(mul, row, clipped)) > ci + _FEAS_TOL * nr
+            else:  # the action cannot change this row; violated, it is infeasible
                 relaxed = relaxed or ci < 0.0
         x = clipped
-        if any(
-            sum(map(mul, row, clipped)) > ci + _FEAS_TOL
-            for row, ci in zip(unit, unit_b, strict=True)
-        ):
-            An, bn = np.array(unit).reshape(m, n), np.array(unit_b)
+        if unsafe:
+            # The solvers take unit rows A_i / |A_i|, with action-independent
+            # rows neutralised to 0 a <= 1.
+            inv = np.array([1.0 / nr if nr > _ZERO_ROW else 0.0 for nr in norms])
+            if min(norms) <= _ZERO_ROW:
+                A, b = A * inv[:, None], np.where(inv > 0.0, b * inv, 1.0)
+                inv = np.ones(m)
             if backend == "exact":
+                An, bn = A * inv[:, None], b * inv
                 xp, feasible = _exact_hard(
                     a_nom[:, None], An.T[..., None], bn[:, None], self.a_min, self.a_max
                 )
@@ -395,8 +392,7 @@ class CBFQP:
                     ).T
                 xs = xp[:, 0].tolist()
             else:
-                xo, feas, inaccurate = self._workspace(m).solve(a_nom, An, bn)
-                xs = xo.tolist()
+                xs, feas, inaccurate = self._workspace(m).solve(a_nom, A, b, inv)
                 inaccurate = inaccurate and feas
             x = [
                 min(max(xi, li), hi_i) for xi, li, hi_i in zip(xs, lo, hi, strict=True)
@@ -551,8 +547,11 @@ class CBFQP:
                 x = np.empty((n, todo.size))
                 feasible = np.empty(todo.size, dtype=bool)
                 inacc = np.empty(todo.size, dtype=bool)
+                ones = np.ones(m)
                 for j in range(todo.size):
-                    x[:, j], feasible[j], inacc[j] = ws.solve(an[:, j], rows[j], rhs[j])
+                    x[:, j], feasible[j], inacc[j] = ws.solve(
+                        an[:, j], rows[j], rhs[j], ones
+                    )
             x = np.minimum(np.maximum(x, lo), hi)
             if todo.size == N:
                 action, inaccurate = x, inacc & feasible
@@ -908,7 +907,10 @@ class _OSQPWorkspace:
         # Buffers updated in place each call (column-major values of the
         # constraint matrices, i.e. their transposes' rows).
         self._hard_AT = np.ascontiguousarray(C.T)
+        self._hard_Ax = self._hard_AT.reshape(-1)  # a view: the values OSQP reads
+        self._hard_AT_rows = self._hard_AT[:, :m]
         self._hard_u = np.concatenate([np.ones(m), hi])
+        self._hard_u_rows = self._hard_u[:m]
         self._hard_q = np.zeros(n)
         self._relaxed_AT = np.ascontiguousarray(R.T)
         big = float(self._relaxed.constant("OSQP_INFTY"))
@@ -916,21 +918,27 @@ class _OSQPWorkspace:
         self._relaxed_q = np.zeros(n + m)
 
     def solve(
-        self, a_nom: FloatArray, An: FloatArray, bn: FloatArray
-    ) -> tuple[FloatArray, bool, bool]:
-        """Returns (x, feasible, inaccurate)."""
+        self, a_nom: FloatArray, A: FloatArray, b: FloatArray, inv: FloatArray
+    ) -> tuple[list[float], bool, bool]:
+        """Solve on the unit rows ``inv_i A_i a <= inv_i b_i``.
+
+        Returns (x, feasible, inaccurate).
+        """
         n, m = self.n, self.m
-        # Per call only vectors and matrix values change; buffers are reused and
-        # passed to the compiled solver directly (the Python wrapper's per-call
-        # bookkeeping costs more than the solve for problems this small).
-        self._hard_AT[:, :m] = An.T
-        self._hard_u[:m] = bn
+        # Per call only vectors and matrix values change: the rows are scaled
+        # straight into buffers that are handed to the compiled solver (the
+        # Python wrapper's per-call bookkeeping costs more than the solve for
+        # problems this small).
+        np.multiply(A.T, inv, out=self._hard_AT_rows)
+        np.multiply(b, inv, out=self._hard_u_rows)
         np.multiply(a_nom, -2.0, out=self._hard_q)
         status, x = _update_and_solve(
-            self._hard, self._hard_q, self._hard_u, self._hard_AT
+            self._hard, self._hard_q, self._hard_u, self._hard_Ax
         )
-        if status in _SOLVED and math.isfinite(x.sum()):
-            return x, True, False
+        xs = x.tolist()
+        if status in _SOLVED and all(map(math.isfinite, xs)):
+            return xs, True, False
+        An, bn = A * inv[:, None], b * inv
         if status not in _INFEASIBLE and n <= 2 and m <= EXACT_MAX_ROWS:
             # ADMM can stall on degenerate problems (nearly parallel rows, thin
             # feasible slivers); where the exact enumeration applies it takes over.
@@ -939,23 +947,23 @@ class _OSQPWorkspace:
                 a_nom[:, None], planes, bn[:, None], self._lo, self._hi
             )
             if fe[0]:
-                return xe[:, 0], True, False
+                return xe[:, 0].tolist(), True, False
             xr = _exact_relaxed(
                 a_nom[None], An[None], bn[None], self._lo, self._hi, self._rho
             )
-            return xr[0], False, False
+            return xr[0].tolist(), False, False
         if status in _INACCURATE and np.all(np.isfinite(x)):
             xc = np.clip(x, self._lo, self._hi)
             if np.all(An @ xc <= bn + 1e-6):
-                return xc, True, True
+                return xc.tolist(), True, True
         # Infeasible (or unreliable): the least-violating action.
         self._relaxed_AT[:n, :m] = An.T
         self._relaxed_u[:m] = bn
         self._relaxed_q[:n] = -2.0 * a_nom
-        _, xs = _update_and_solve(
-            self._relaxed, self._relaxed_q, self._relaxed_u, self._relaxed_AT
+        _, xs_relaxed = _update_and_solve(
+            self._relaxed, self._relaxed_q, self._relaxed_u, self._relaxed_AT.ravel()
         )
-        xr = xs[:n]
+        xr = xs_relaxed[:n]
         if not np.all(np.isfinite(xr)):
             # OSQP failed outright: fall back to the exact enumeration when it
             # applies, else the bound-clipped nominal (flagged infeasible).
@@ -969,22 +977,23 @@ class _OSQPWorkspace:
             status not in _INFEASIBLE
         )
         # Reaching here with rows satisfied means OSQP was unsure, not infeasible.
-        return xr, feasible, feasible
+        return xr.tolist(), feasible, feasible
 
 
 def _update_and_solve(
-    solver: osqp.OSQP, q: FloatArray, u: FloatArray, AT: FloatArray
+    solver: osqp.OSQP, q: FloatArray, u: FloatArray, A_x: FloatArray
 ) -> tuple[int, FloatArray]:
-    """Update q, u and the constraint values of a set-up workspace, then solve."""
+    """Update q, u and the constraint values ``A_x`` (column-major, as set up) of
+    a workspace, then solve."""
     core = solver._solver  # the compiled OSQPSolver behind osqp.OSQP
     core.update_data_vec(q=q, l=None, u=u)
-    core.update_data_mat(P_x=None, P_i=None, A_x=AT.reshape(-1), A_i=None)
+    core.update_data_mat(P_x=None, P_i=None, A_x=A_x, A_i=None)
     core.solve()
     status = int(core.info.status_val)
     if status in _INACCURATE:
         # A warm start from an unrelated previous problem can stall ADMM; a
         # cold start converges in a few dozen iterations on these sizes.
-        core.warm_start(np.zeros(AT.shape[0]), np.zeros(AT.shape[1]))
+        core.warm_start(np.zeros(q.size), np.zeros(u.size))
         core.solve()
         status = int(core.info.status_val)
     return status, np.array(core.solution.x, dtype=np.float64)
