@@ -10,7 +10,9 @@ Times, side by side in one run:
 (e) HighwayRampMerge-v0 bare and wrapped, if it can be made.
 
 Actions are drawn uniformly from [0, 1] (seeded) so the ego makes progress and
-meets the hosts; resets are included in the timings.
+meets the hosts; resets are included in the timings. The configurations are
+timed in interleaved chunks and each keeps its fastest chunk, so a slow spell
+of a shared machine does not land on one side of a ratio.
 
 With ``--conflicts N`` it also measures, over seeds ``0..N-1``, how often the
 full-throttle and constant-speed policies collide / enter R_safe with and without
@@ -51,48 +53,79 @@ def _actions(space: gym.Space[Any], n: int, seed: int = 0) -> list[Any]:
     return [space.sample() for _ in range(n)]
 
 
-def time_env(env: gym.Env[Any, Any], steps: int) -> dict[str, float]:
-    """Step ``env`` ``steps`` times (resetting on episode end)."""
-    acts = _actions(env.action_space, steps)
-    env.reset(seed=0)
-    episodes = 0
-    t0 = time.perf_counter()
-    for a in acts:
-        _, _, term, trunc, _ = env.step(a)
-        if term or trunc:
-            episodes += 1
-            env.reset()
-    dt = time.perf_counter() - t0
-    return {
-        "steps": steps,
-        "seconds": dt,
-        "steps_per_s": steps / dt,
-        "episodes": episodes,
-    }
+class _EnvRunner:
+    """Steps one env in chunks (resetting on episode end), keeping its seeded
+    action stream and episode state across chunks."""
+
+    def __init__(self, env: gym.Env[Any, Any], steps: int) -> None:
+        self.env, self.acts, self.i = env, _actions(env.action_space, steps), 0
+        self.episodes = 0
+        env.reset(seed=0)
+
+    def chunk(self, n: int) -> float:
+        env, acts = self.env, self.acts[self.i : self.i + n]
+        self.i += len(acts)
+        t0 = time.perf_counter()
+        for a in acts:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                self.episodes += 1
+                env.reset()
+        return time.perf_counter() - t0
 
 
-def time_vec(venv: Any, steps: int) -> dict[str, float]:
-    """Step a VecEnv; ``steps`` counts sub-env steps (vector steps * num_envs)."""
-    n = venv.num_envs
-    n_vec = max(1, steps // n)
-    space = venv.action_space
-    rng = np.random.default_rng(0)
-    acts = rng.uniform(0.0, 1.0, size=(n_vec, n, *space.shape)).astype(space.dtype)
-    venv.seed(0)
-    venv.reset()
-    t0 = time.perf_counter()
-    for a in acts:
-        venv.step(a)
-    dt = time.perf_counter() - t0
-    total = n_vec * n
-    return {"steps": total, "seconds": dt, "steps_per_s": total / dt, "num_envs": n}
+class _VecRunner:
+    """Steps a VecEnv in chunks; steps count sub-env steps."""
+
+    def __init__(self, venv: Any, steps: int) -> None:
+        n = venv.num_envs
+        space = venv.action_space
+        rng = np.random.default_rng(0)
+        n_vec = max(1, steps // n)
+        self.venv, self.n, self.i = venv, n, 0
+        self.acts = rng.uniform(0.0, 1.0, size=(n_vec, n, *space.shape)).astype(
+            space.dtype
+        )
+        venv.seed(0)
+        venv.reset()
+
+    def chunk(self, n: int) -> float:
+        acts = self.acts[self.i : self.i + max(1, n // self.n)]
+        self.i += len(acts)
+        t0 = time.perf_counter()
+        for a in acts:
+            self.venv.step(a)
+        return time.perf_counter() - t0
 
 
-def _try(label: str, fn: Any, results: dict[str, Any]) -> None:
-    try:
-        results[label] = fn()
-    except Exception as exc:  # recorded, not hidden: the table says why
-        results[label] = {"unavailable": f"{type(exc).__name__}: {exc}"[:200]}
+def time_interleaved(makers: dict[str, Any], steps: int, rounds: int) -> dict[str, Any]:
+    """Time every configuration in ``rounds`` interleaved chunks of
+    ``steps / rounds`` steps; each keeps its fastest chunk, so a slow spell of
+    a shared machine hits all configurations alike rather than one of them."""
+    res: dict[str, Any] = {}
+    runners: dict[str, Any] = {}
+    for label, make in makers.items():
+        try:
+            runners[label] = make(steps)
+        except Exception as exc:  # recorded, not hidden: the table says why
+            res[label] = {"unavailable": f"{type(exc).__name__}: {exc}"[:200]}
+    per = max(1, steps // rounds)
+    best = {label: np.inf for label in runners}
+    total = {label: 0 for label in runners}
+    for _ in range(rounds):
+        for label, runner in runners.items():
+            n = per if not isinstance(runner, _VecRunner) else per - per % runner.n
+            n = max(n, getattr(runner, "n", 1))
+            seconds = runner.chunk(n)
+            best[label] = min(best[label], seconds / n)
+            total[label] += n
+    for label in runners:
+        res[label] = {"steps": total[label], "steps_per_s": 1.0 / best[label]}
+        if isinstance(runners[label], _EnvRunner):
+            res[label]["episodes"] = runners[label].episodes
+        else:
+            res[label]["num_envs"] = runners[label].n
+    return {label: res[label] for label in makers}
 
 
 def run(steps: int, highway_steps: int, n_envs: int = 16) -> dict[str, Any]:
@@ -100,59 +133,44 @@ def run(steps: int, highway_steps: int, n_envs: int = 16) -> dict[str, Any]:
 
     from sb3_ext import PCBFVecEnvFilter, PCBFWrapper
 
-    res: dict[str, Any] = {}
-    _try(
-        "RampMerge-v0 unwrapped",
-        lambda: time_env(gym.make("RampMerge-v0").unwrapped, steps),
-        res,
-    )
-    _try(
-        "RampMerge-v0 gym.make", lambda: time_env(gym.make("RampMerge-v0"), steps), res
-    )
-    _try(
-        "RampMerge-v0 PCBFWrapper",
-        lambda: time_env(PCBFWrapper(gym.make("RampMerge-v0")), steps),
-        res,
-    )
-    _try(
-        "RampMergeMulti-v0 gym.make",
-        lambda: time_env(gym.make("RampMergeMulti-v0"), steps),
-        res,
-    )
-    _try(
-        "RampMergeMulti-v0 PCBFWrapper",
-        lambda: time_env(PCBFWrapper(gym.make("RampMergeMulti-v0")), steps),
-        res,
-    )
-
     def make_vec() -> Any:
         return DummyVecEnv([lambda: gym.make("RampMerge-v0") for _ in range(n_envs)])
 
-    _try(
-        f"RampMerge-v0 DummyVecEnv x{n_envs}", lambda: time_vec(make_vec(), steps), res
-    )
-    _try(
-        f"RampMerge-v0 PCBFVecEnvFilter x{n_envs}",
-        lambda: time_vec(PCBFVecEnvFilter(make_vec()), steps),
-        res,
-    )
-
-    def highway_ref() -> dict[str, float]:
+    def highway_ref() -> gym.Env[Any, Any]:
         import highway_env  # noqa: F401
 
-        return time_env(gym.make("merge-v0"), highway_steps)
+        return gym.make("merge-v0")
 
-    _try("highway-env merge-v0 (default)", highway_ref, res)
-    _try(
-        "HighwayRampMerge-v0 gym.make",
-        lambda: time_env(gym.make("HighwayRampMerge-v0"), highway_steps),
-        res,
-    )
-    _try(
-        "HighwayRampMerge-v0 PCBFWrapper",
-        lambda: time_env(PCBFWrapper(gym.make("HighwayRampMerge-v0")), highway_steps),
-        res,
-    )
+    ramp = {
+        "RampMerge-v0 unwrapped": lambda s: _EnvRunner(
+            gym.make("RampMerge-v0").unwrapped, s
+        ),
+        "RampMerge-v0 gym.make": lambda s: _EnvRunner(gym.make("RampMerge-v0"), s),
+        "RampMerge-v0 PCBFWrapper": lambda s: _EnvRunner(
+            PCBFWrapper(gym.make("RampMerge-v0")), s
+        ),
+        "RampMergeMulti-v0 gym.make": lambda s: _EnvRunner(
+            gym.make("RampMergeMulti-v0"), s
+        ),
+        "RampMergeMulti-v0 PCBFWrapper": lambda s: _EnvRunner(
+            PCBFWrapper(gym.make("RampMergeMulti-v0")), s
+        ),
+        f"RampMerge-v0 DummyVecEnv x{n_envs}": lambda s: _VecRunner(make_vec(), s),
+        f"RampMerge-v0 PCBFVecEnvFilter x{n_envs}": lambda s: _VecRunner(
+            PCBFVecEnvFilter(make_vec()), s
+        ),
+    }
+    highway = {
+        "highway-env merge-v0 (default)": lambda s: _EnvRunner(highway_ref(), s),
+        "HighwayRampMerge-v0 gym.make": lambda s: _EnvRunner(
+            gym.make("HighwayRampMerge-v0"), s
+        ),
+        "HighwayRampMerge-v0 PCBFWrapper": lambda s: _EnvRunner(
+            PCBFWrapper(gym.make("HighwayRampMerge-v0")), s
+        ),
+    }
+    res = time_interleaved(ramp, steps, rounds=10)
+    res.update(time_interleaved(highway, highway_steps, rounds=3))
     return res
 
 

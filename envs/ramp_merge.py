@@ -254,6 +254,11 @@ class RampMergeConfig(ConfigMixin):
         )
 
 
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.flags.writeable = False
+    return arr
+
+
 def _chol2(cov: np.ndarray) -> tuple[float, float, float]:
     """Lower Cholesky factor (l00, l10, l11) of a 2x2 PSD matrix, PSD-safe."""
     a, b, d = float(cov[0, 0]), float(cov[1, 0]), float(cov[1, 1])
@@ -327,12 +332,14 @@ class RampMergeEnv(gym.Env):
         self._host_chol = _chol2(hn.cov)
         self._ego_mean = (float(en.mean[0]), float(en.mean[1]))
         self._ego_chol = _chol2(en.cov)
-        self._mean_others = np.tile(hn.mean, (k, 1))
-        self._cov_others = np.tile(hn.cov, (k, 1, 1))
-        self._action_low = np.full(n_a, -1.0)
-        self._action_high = np.full(n_a, 1.0)
+        # Constant parts of every safety state, shared read-only by all of them.
+        self._mean_ego, self._cov_ego = en.mean, en.cov
+        self._mean_others = _frozen(np.tile(hn.mean, (k, 1)))
+        self._cov_others = _frozen(np.tile(hn.cov, (k, 1, 1)))
+        self._action_low = _frozen(np.full(n_a, -1.0))
+        self._action_high = _frozen(np.full(n_a, 1.0))
         if self._two_d:
-            self._M2d = np.diag([self._half, c.u_lat_max])
+            self._M2d = _frozen(np.diag([self._half, c.u_lat_max]))
         self._canvas: Any = None
         self._reset_state_placeholders()
 
@@ -697,23 +704,39 @@ class RampMergeEnv(gym.Env):
         return np.array([[self._tx * self._half], [self._ty * self._half]]), u0
 
     def safety_state(self) -> SafetyState:
-        """The current state for the probabilistic CBF filter."""
-        M, u0 = self.action_map()
-        en = self.config.ego_noise_model
-        return SafetyState(
-            p_ego=np.array([self._ex, self._ey]),
-            v_ego=np.array([self._evx, self._evy]),
-            p_others=np.array([self._hx, self._hy]).T,
-            v_others=np.array([self._hvx, self._hvy]).T,
+        """The current state for the probabilistic CBF filter.
+
+        Built with :meth:`SafetyState.unchecked`: the simulation state is finite
+        by construction (actions and :meth:`set_state` inputs are checked), and
+        the per-step values are views of one fresh array, so the state is a
+        snapshot; the tests run every state through the checked constructor.
+        """
+        k = self._k
+        head = [self._ex, self._ey, self._evx, self._evy, self._u0x, self._u0y]
+        tail = (
+            []
+            if self._two_d
+            else [self._tx * self._half, self._ty * self._half, self._brake_limit()]
+        )
+        buf = np.array(head + self._hx + self._hy + self._hvx + self._hvy + tail)
+        buf.flags.writeable = False  # before any view is taken: views inherit it
+        if self._two_d:
+            M, low = self._M2d, self._action_low
+        else:
+            M, low = buf[6 + 4 * k : 8 + 4 * k, None], buf[8 + 4 * k :]
+        hosts = buf[6 : 6 + 4 * k].reshape(4, k)
+        return SafetyState.unchecked(
+            p_ego=buf[0:2],
+            v_ego=buf[2:4],
+            p_others=hosts[0:2].T,
+            v_others=hosts[2:4].T,
             action_matrix=M,
-            action_offset=u0,
-            action_low=(
-                self._action_low if self._two_d else np.array([self._brake_limit()])
-            ),
+            action_offset=buf[4:6],
+            action_low=low,
             action_high=self._action_high,
             dt=self._dt,
-            mean_ego=en.mean,
-            cov_ego=en.cov,
+            mean_ego=self._mean_ego,
+            cov_ego=self._cov_ego,
             mean_others=self._mean_others,
             cov_others=self._cov_others,
         )

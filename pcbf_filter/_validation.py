@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -18,9 +19,14 @@ def as_finite_array(name: str, value: Any) -> FloatArray:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
-    # A finite sum proves every entry finite without an elementwise temporary;
-    # only an overflowing (or non-finite) sum needs the full check.
-    if not np.isfinite(arr.sum()) and not np.isfinite(arr).all():
+    # These run on every filter call: a few entries are checked as floats, more
+    # through their sum (finite only if every entry is; an overflowing sum
+    # falls back to the elementwise check) -- both avoid numpy temporaries.
+    if arr.size <= 16:
+        finite = all(map(math.isfinite, arr.ravel().tolist()))
+    else:
+        finite = math.isfinite(arr.sum()) or bool(np.isfinite(arr).all())
+    if not finite:
         raise NonFiniteError(name, "contains NaN or infinity")
     return arr
 
@@ -30,13 +36,15 @@ def check_shape(name: str, arr: FloatArray, shape: tuple[int | None, ...]) -> No
 
     ``None`` in ``shape`` matches any length on that axis.
     """
-    ok = arr.ndim == len(shape) and all(
-        want is None or have == want
-        for have, want in zip(arr.shape, shape, strict=True)
-    )
-    if not ok:
-        pretty = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
-        raise InvalidShapeError(name, f"expected shape {pretty}, got {arr.shape}")
+    have = arr.shape
+    if len(have) == len(shape):
+        for got, want in zip(have, shape, strict=True):
+            if want is not None and got != want:
+                break
+        else:
+            return
+    pretty = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+    raise InvalidShapeError(name, f"expected shape {pretty}, got {have}")
 
 
 def positive_scalar(name: str, value: Any, *, allow_zero: bool = False) -> float:

@@ -23,6 +23,7 @@ Notation (paper symbols, documented once here and used throughout the package):
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 import numpy as np
@@ -287,6 +288,9 @@ def rows_unchecked(
     :class:`FilterConfig` were validated on construction). ``q`` is
     :func:`noise_quantile` of the config.
     """
+    if pe.ndim == 1 and po.shape[0] <= _SCALAR_MAX_K:
+        return _rows_scalar(pe, ve, po, vo, me, ce, mo, co, r_safe, alpha, q, dt,
+                            mode, M, u0)  # fmt: skip
     dp = pe[..., None, :] - po  # (..., k, 2)
     dv = ve[..., None, :] - vo
     dmean = me[..., None, :] - mo
@@ -321,6 +325,73 @@ def rows_unchecked(
     A_a = A @ M
     b_a = b - (A @ u0[..., :, None])[..., 0]
     return A_a, b_a
+
+
+_SCALAR_MAX_K = 8
+"""Up to this many other vehicles, one state's rows are built in plain floats."""
+
+
+def _rows_scalar(
+    pe: FloatArray,
+    ve: FloatArray,
+    po: FloatArray,
+    vo: FloatArray,
+    me: FloatArray,
+    ce: FloatArray,
+    mo: FloatArray,
+    co: FloatArray,
+    r_safe: float,
+    alpha: float,
+    q: float,
+    dt: float,
+    mode: str,
+    M: FloatArray | None,
+    u0: FloatArray | None,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`rows_unchecked` for one state in plain floats.
+
+    The same arithmetic as the vectorised path, term for term (a test holds
+    them equal): for the handful of vehicles of one env step, a few dozen float
+    operations cost less than the numpy calls' overhead.
+    """
+    ex, ey = pe.tolist()
+    evx, evy = ve.tolist()
+    mex, mey = me.tolist()
+    (e00, e01), (e10, e11) = ce.tolist()
+    r2, k2 = r_safe**2, -2.0 * dt
+    coupled = mode == "coupled"
+    rows: list[tuple[float, float]] = []
+    rhs: list[float] = []
+    rows_y: list[tuple[float, float]] = []
+    rhs_y: list[float] = []
+    for (px, py), (vx, vy), (mx, my), ((c00, c01), (c10, c11)) in zip(
+        po.tolist(), vo.tolist(), mo.tolist(), co.tolist(), strict=True
+    ):
+        dx, dy = ex - px, ey - py
+        relx, rely = (evx - vx) + (mex - mx), (evy - vy) + (mey - my)
+        s00, s11 = e00 + c00, e11 + c11
+        if coupled:
+            h = dx * dx + dy * dy - r2
+            quad = dx * dx * s00 + dx * dy * ((e01 + c01) + (e10 + c10)) + dy * dy * s11
+            margin = q * math.sqrt(quad if quad > 0.0 else 0.0)
+            rhs.append(2.0 * (dx * relx + dy * rely) + alpha * h - margin)
+            rows.append((k2 * dx, k2 * dy))
+        else:
+            mx_ = q * abs(dx) * math.sqrt(s00 if s00 > 0.0 else 0.0)
+            my_ = q * abs(dy) * math.sqrt(s11 if s11 > 0.0 else 0.0)
+            rhs.append(2.0 * dx * relx + alpha * (dx * dx - r2) - mx_)
+            rhs_y.append(2.0 * dy * rely + alpha * (dy * dy - r2) - my_)
+            rows.append((k2 * dx, 0.0))
+            rows_y.append((0.0, k2 * dy))
+    rows += rows_y
+    rhs += rhs_y
+    if M is None or u0 is None:
+        return np.array(rows).reshape(len(rows), 2), np.array(rhs)
+    # Rows on u = M a + u0 become rows on a: A M a <= b - A u0.
+    (m0, m1), (u0x, u0y) = M.tolist(), u0.tolist()
+    A_a = [[ax * p + ay * r for p, r in zip(m0, m1, strict=True)] for ax, ay in rows]
+    b_a = [bi - (ax * u0x + ay * u0y) for (ax, ay), bi in zip(rows, rhs, strict=True)]
+    return np.array(A_a).reshape(len(rows), len(m0)), np.array(b_a)
 
 
 def _check_action_map(

@@ -87,6 +87,9 @@ class FilterStatus(str, Enum):
         return self.value
 
 
+_STATUS_BY_VALUE = {s.value: s for s in FilterStatus}
+
+
 @dataclass(frozen=True)
 class FilterResult:
     """Result of filtering one action (compare qpsolvers' ``Solution``).
@@ -169,11 +172,11 @@ class BatchFilterResult:
         return np.asarray(self.status == FilterStatus.INFEASIBLE_RELAXED.value)
 
     def __getitem__(self, i: int) -> FilterResult:
-        return FilterResult(
+        return FilterResult._unchecked(
             action=self.action[i],
             nominal=self.nominal[i],
             intervened=bool(self.intervened[i]),
-            status=FilterStatus(str(self.status[i])),
+            status=_STATUS_BY_VALUE[str(self.status[i])],
             violation=float(self.violation[i]),
             slack=self.slack[i],
             active=self.active[i],
@@ -531,7 +534,20 @@ class CBFQP:
             if backend == "exact":
                 x, feasible = _exact_hard(an, Ant, bnt, self.a_min, self.a_max)
                 bad = np.flatnonzero(~feasible)
-                if bad.size:
+                if n == 1 and 0 < bad.size <= 64:
+                    # A few infeasible 1-D problems: the closed form in floats
+                    # beats the vectorised pattern enumeration's set-up.
+                    lo1, hi1 = self._lo[0], self._hi[0]
+                    for j in bad.tolist():
+                        x[0, j] = _solve_1d(
+                            float(an[0, j]),
+                            Ant[0, :, j].tolist(),
+                            bnt[:, j].tolist(),
+                            lo1,
+                            hi1,
+                            self.slack_weight,
+                        )[0]
+                elif bad.size:
                     x[:, bad] = _exact_relaxed(
                         an[:, bad].T,
                         Ant[:, :, bad].transpose(2, 1, 0),

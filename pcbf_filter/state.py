@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, cast
 
 import numpy as np
@@ -153,6 +153,56 @@ class SafetyState:
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 
+    @classmethod
+    def unchecked(
+        cls,
+        *,
+        p_ego: FloatArray,
+        v_ego: FloatArray,
+        p_others: FloatArray,
+        v_others: FloatArray,
+        action_matrix: FloatArray,
+        action_offset: FloatArray,
+        action_low: FloatArray,
+        action_high: FloatArray,
+        dt: float,
+        mean_ego: FloatArray,
+        cov_ego: FloatArray,
+        mean_others: FloatArray,
+        cov_others: FloatArray,
+    ) -> SafetyState:
+        """A state from values that are valid by construction, without checks.
+
+        For environments that build one state per step from their own (finite)
+        simulation state: the checks and copies of the normal constructor cost
+        more than the env step of a fast simulator. Every argument must already
+        be a float64 array of the documented shape (noise terms included),
+        finite, with PSD covariances, and must not be modified afterwards (the
+        state shares it). Anything else should use the normal constructor,
+        which validates and copies; envs test that their states pass it.
+        """
+        out = object.__new__(cls)
+        out.__dict__.update(
+            p_ego=p_ego,
+            v_ego=v_ego,
+            p_others=p_others,
+            v_others=v_others,
+            action_matrix=action_matrix,
+            action_offset=action_offset,
+            action_low=action_low,
+            action_high=action_high,
+            dt=dt,
+            mean_ego=mean_ego,
+            cov_ego=cov_ego,
+            mean_others=mean_others,
+            cov_others=cov_others,
+        )
+        return out
+
+    def checked(self) -> SafetyState:
+        """This state through the validating constructor (raises if invalid)."""
+        return SafetyState(**{f.name: getattr(self, f.name) for f in fields(self)})
+
     @property
     def n_others(self) -> int:
         """Number of other vehicles ``k``."""
@@ -257,6 +307,12 @@ class FilterConfig:
         return dataclasses.replace(self, **changes)
 
 
+def _stack(arrays: list[Any]) -> FloatArray:
+    """Stack equal-shape float arrays (``np.array`` on a list is a few times
+    faster than ``np.stack`` for the small arrays of a state)."""
+    return np.array(arrays, dtype=np.float64)
+
+
 def constraints_from_state(
     state: SafetyState, config: FilterConfig
 ) -> tuple[FloatArray, FloatArray]:
@@ -313,28 +369,36 @@ def constraints_from_states(
             "states", "all states must share the action dimension"
         )
     n = len(states)
-    k_max = max(s.n_others for s in states)
-    p_o = np.empty((n, k_max, 2))
-    v_o = np.zeros((n, k_max, 2))
-    m_o = np.zeros((n, k_max, 2))
-    c_o = np.zeros((n, k_max, 2, 2))
-    present = np.zeros((n, k_max), dtype=bool)
-    for i, s in enumerate(states):
-        k = s.n_others
-        # Padding vehicles sit far away; their rows are overwritten below.
-        p_o[i] = s.p_ego + 1e4
-        p_o[i, :k] = s.p_others
-        v_o[i, :k] = s.v_others
-        m_o[i, :k] = s.mean_others
-        c_o[i, :k] = s.cov_others
-        present[i, :k] = True
+    ks = [s.n_others for s in states]
+    k_max = max(ks)
+    if min(ks) == k_max:  # the usual case: one stack per field, no padding
+        p_o = _stack([s.p_others for s in states])
+        v_o = _stack([s.v_others for s in states])
+        m_o = _stack([s.mean_others for s in states])
+        c_o = _stack([s.cov_others for s in states])
+        present = np.ones((n, k_max), dtype=bool)
+    else:
+        p_o = np.empty((n, k_max, 2))
+        v_o = np.zeros((n, k_max, 2))
+        m_o = np.zeros((n, k_max, 2))
+        c_o = np.zeros((n, k_max, 2, 2))
+        present = np.zeros((n, k_max), dtype=bool)
+        for i, s in enumerate(states):
+            k = s.n_others
+            # Padding vehicles sit far away; their rows are overwritten below.
+            p_o[i] = s.p_ego + 1e4
+            p_o[i, :k] = s.p_others
+            v_o[i, :k] = s.v_others
+            m_o[i, :k] = s.mean_others
+            c_o[i, :k] = s.cov_others
+            present[i, :k] = True
     A, b = rows_unchecked(
-        np.stack([s.p_ego for s in states]),
-        np.stack([s.v_ego for s in states]),
+        _stack([s.p_ego for s in states]),
+        _stack([s.v_ego for s in states]),
         p_o,
         v_o,
-        np.stack([s.mean_ego for s in states]),
-        np.stack([s.cov_ego for s in states]),
+        _stack([s.mean_ego for s in states]),
+        _stack([s.cov_ego for s in states]),
         m_o,
         c_o,
         r_safe=config.r_safe,
@@ -342,10 +406,11 @@ def constraints_from_states(
         q=config.quantile,
         dt=config.dt,
         mode=config.mode,
-        M=np.stack([s.action_matrix for s in states]),
-        u0=np.stack([s.action_offset for s in states]),
+        M=_stack([s.action_matrix for s in states]),
+        u0=_stack([s.action_offset for s in states]),
     )
     valid = np.tile(present, (1, rows_per_vehicle(config.mode)))
-    A[~valid] = 0.0
-    b[~valid] = 1.0
+    if min(ks) < k_max:
+        A[~valid] = 0.0
+        b[~valid] = 1.0
     return A, b, valid

@@ -182,6 +182,9 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         self._fixed_noise, online = _noise_handler(noise_model)
         self._online = _OnlineNoise() if online else None
         self.last_result: FilterResult | None = None
+        # Looked up once: each step would otherwise walk the wrapper chain.
+        self._base: Any = env.unwrapped
+        self._dtype = box.dtype
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         if self._online is not None:
@@ -191,7 +194,7 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
 
     def current_state(self) -> SafetyState:
         """The env's safety state with this wrapper's noise model applied."""
-        state: SafetyState = self.env.unwrapped.safety_state()  # type: ignore[attr-defined]
+        state: SafetyState = self._base.safety_state()
         if self._online is not None:
             return self._online.apply(state)
         return apply_noise_model(state, self._fixed_noise)
@@ -204,17 +207,17 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
     def action(self, action: Any) -> Any:
         res = self.filter(action)
         self.last_result = res
-        return res.action.astype(self.action_space.dtype, copy=False)
+        return res.action.astype(self._dtype, copy=False)
 
     def step(
         self, action: Any
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._online is not None:
             # One observation per step: the state this action is taken in.
-            self._online.observe(self.env.unwrapped.safety_state())  # type: ignore[attr-defined]
+            self._online.observe(self._base.safety_state())
         res = self.filter(action)
         self.last_result = res
-        safe = res.action.astype(self.action_space.dtype, copy=False)
+        safe = res.action.astype(self._dtype, copy=False)
         obs, reward, terminated, truncated, info = self.env.step(safe)
         info = dict(info)
         info["pcbf"] = _info_entry(res)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import warnings
@@ -604,3 +605,36 @@ def test_full_brake_stops_the_ego_and_never_reverses_it(env_id):
     # At standstill braking is impossible: the bound is the zero-acceleration action.
     low = env.safety_state().action_low[0]
     assert env.ego_acceleration(np.array([low])) == pytest.approx((0.0, 0.0), abs=1e-9)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_safety_states_pass_the_checked_constructor(env_id):
+    """The per-step states skip validation (SafetyState.unchecked); every one
+    of a rollout must still pass it, be a snapshot, and match the env."""
+    env = gym.make(env_id)
+    env.reset(seed=3)
+    base = env.unwrapped
+    env.action_space.seed(3)
+    states = []
+    for _ in range(120):
+        st = base.safety_state()
+        checked = st.checked()  # raises if any field is invalid
+        for f in dataclasses.fields(SafetyState):
+            np.testing.assert_array_equal(getattr(st, f.name), getattr(checked, f.name))
+            value = getattr(st, f.name)
+            if isinstance(value, np.ndarray):
+                assert value.dtype == np.float64 and not value.flags.writeable
+        np.testing.assert_array_equal(st.p_ego, [base._ex, base._ey])
+        np.testing.assert_array_equal(st.p_others[:, 0], base._hx)
+        np.testing.assert_array_equal(st.v_others[:, 1], base._hvy)
+        M, u0 = base.action_map()
+        np.testing.assert_array_equal(st.action_matrix, M)
+        np.testing.assert_array_equal(st.action_offset, u0)
+        states.append((st, st.p_ego.copy(), st.p_others.copy()))
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    # Earlier states did not move with the simulation.
+    for st, p_ego, p_others in states:
+        np.testing.assert_array_equal(st.p_ego, p_ego)
+        np.testing.assert_array_equal(st.p_others, p_others)

@@ -134,6 +134,40 @@ def test_batched_equals_per_env(n, k, mode, seed):
         np.testing.assert_allclose(b[i], bi, rtol=1e-12, atol=1e-9)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 9),
+    st.sampled_from(["coupled", "decoupled"]),
+    st.sampled_from([None, 1, 2]),
+    st.integers(0, 2**31 - 1),
+)
+def test_one_state_float_path_equals_vectorised_path(k, mode, n_a, seed):
+    """One state with up to 8 others is built in plain floats; a batch of one
+    goes through numpy. Every noise term and action map must agree."""
+    rng = np.random.default_rng(seed)
+    pe, ve = rng.normal(0, 20, 2), rng.normal(0, 5, 2)
+    po, vo = rng.normal(0, 20, (k, 2)), rng.normal(0, 5, (k, 2))
+    Lo, Le = rng.normal(size=(k, 2, 2)), rng.normal(size=(2, 2))
+    noise = dict(
+        mean_ego=rng.normal(0, 0.3, 2),
+        cov_ego=Le @ Le.T,
+        mean_others=rng.normal(0, 0.3, (k, 2)),
+        cov_others=Lo @ np.swapaxes(Lo, -1, -2),
+    )
+    amap = None if n_a is None else (rng.normal(size=(2, n_a)), rng.normal(size=2))
+    A1, b1 = pairwise_constraints(
+        pe, ve, po, vo, mode=mode, action_map=amap, **noise, **BASE
+    )
+    batch_map = None if amap is None else (amap[0][None], amap[1][None])
+    AN, bN = pairwise_constraints(
+        pe[None], ve[None], po[None], vo[None], mode=mode, action_map=batch_map,
+        **{key: val[None] for key, val in noise.items()}, **BASE,
+    )  # fmt: skip
+    assert A1.shape == AN.shape[1:] and b1.shape == bN.shape[1:]
+    np.testing.assert_allclose(A1, AN[0], rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(b1, bN[0], rtol=1e-12, atol=1e-10)
+
+
 @pytest.mark.parametrize("form", ["exact", "paper"])
 def test_monte_carlo_chance_constraint_at_boundary(form):
     """At an action on the row's boundary, Pr(h_dot + alpha h >= 0) is eta for the

@@ -227,3 +227,25 @@ def test_osqp_backend_matches_exact_on_many_active_problems():
         n_active += re.intervened
     assert worst < 1e-6
     assert n_active > 200  # most problems really constrain the action
+
+
+@pytest.mark.parametrize(
+    "count", [10, 200]
+)  # few: closed form per problem; many: vectorised
+def test_one_dimensional_batch_with_infeasible_problems_equals_single(count):
+    rng = np.random.default_rng(count)
+    a_nom = rng.uniform(-2.0, 2.0, (count, 1))
+    A = rng.normal(size=(count, 3, 1))
+    b = rng.normal(size=(count, 3)) - 1.5 * np.abs(A[..., 0])  # many infeasible
+    qp = CBFQP(1, -1.0, 1.0, backend="exact")
+    batch = qp.solve_batch(a_nom, A, b)
+    assert batch.infeasible.sum() > count // 4
+    osqp_qp = CBFQP(1, -1.0, 1.0, backend="osqp")
+    for i in range(count):
+        single = qp.solve(a_nom[i], A[i], b[i])
+        np.testing.assert_allclose(batch.action[i], single.action, atol=1e-9)
+        assert batch[i].status == single.status
+        assert batch.violation[i] == pytest.approx(single.violation, abs=1e-9)
+        if i < 20:
+            ref = osqp_qp.solve(a_nom[i], A[i], b[i])
+            np.testing.assert_allclose(batch.action[i], ref.action, atol=1e-6)
