@@ -378,22 +378,19 @@ class CBFQP:
             if min(norms) <= _ZERO_ROW:
                 A, b = A * inv[:, None], np.where(inv > 0.0, b * inv, 1.0)
                 inv = np.ones(m)
-            if backend == "exact":
+            if backend == "exact":  # n == 2 here
                 An, bn = A * inv[:, None], b * inv
-                xp, feasible = _exact_hard(
-                    a_nom[:, None], An.T[..., None], bn[:, None], self.a_min, self.a_max
-                )
-                feas = bool(feasible[0])
+                x0, y0, feas = _solve_2d(a[0], a[1], An.tolist(), bn.tolist(), lo, hi)
+                xs = [x0, y0]
                 if not feas:
-                    xp = _exact_relaxed(
+                    xs = _exact_relaxed(
                         a_nom[None],
                         An[None],
                         bn[None],
                         self.a_min,
                         self.a_max,
                         self.slack_weight,
-                    ).T
-                xs = xp[:, 0].tolist()
+                    )[0].tolist()
             else:
                 xs, feas, inaccurate = self._workspace(m).solve(a_nom, A, b, inv)
                 inaccurate = inaccurate and feas
@@ -750,6 +747,56 @@ def _exact_hard(
     x[:, lineless] = a_nom[:, lineless]
     feasible[lineless] = True
     return x, feasible
+
+
+def _solve_2d(
+    ax: float,
+    ay: float,
+    rows: list[list[float]],
+    rhs: list[float],
+    lo: list[float],
+    hi: list[float],
+) -> tuple[float, float, bool]:
+    """Exact 2-D filter of one problem on unit rows, in plain floats.
+
+    The algorithm of :func:`_exact_hard` (stage 1, then the 1-D clip on the line
+    of every violated constraint) for a single problem, where a few dozen float
+    operations beat a hundred numpy calls. Returns (x, y, feasible); when
+    infeasible, the nominal action is returned for the caller to relax.
+    """
+    cons = [(g[0], g[1], c) for g, c in zip(rows, rhs, strict=True)]
+    cons += [(1.0, 0.0, hi[0]), (0.0, 1.0, hi[1]), (-1.0, 0.0, -lo[0])]
+    cons.append((0.0, -1.0, -lo[1]))
+    v = [gx * ax + gy * ay - h for gx, gy, h in cons]
+    vmax = max(v)
+    if vmax <= _FEAS_TOL:
+        return ax, ay, True
+    if v.count(vmax) == 1:  # ties go to the line stage
+        gx, gy, _ = cons[v.index(vmax)]
+        x1, y1 = ax - vmax * gx, ay - vmax * gy
+        if all(kx * x1 + ky * y1 <= hk + _FEAS_TOL for kx, ky, hk in cons):
+            return x1, y1, True
+    best, bx, by = math.inf, ax, ay
+    for (gx, gy, _), vj in zip(cons, v, strict=True):
+        if vj <= _FEAS_TOL:
+            continue
+        px, py, dx, dy = ax - vj * gx, ay - vj * gy, -gy, gx
+        t_lo, t_hi = -math.inf, math.inf
+        for (kx, ky, _), vk in zip(cons, v, strict=True):
+            s = kx * dx + ky * dy
+            r = vj * (kx * gx + ky * gy) - vk
+            if s > _PARALLEL:
+                t_hi = min(t_hi, r / s)
+            elif s < -_PARALLEL:
+                t_lo = max(t_lo, r / s)
+            elif r < -_FEAS_TOL:
+                break
+        else:
+            if t_lo <= t_hi + _FEAS_TOL:
+                t = min(max(t_lo, 0.0), max(t_hi, t_lo))
+                if vj * vj + t * t < best:
+                    best, bx, by = vj * vj + t * t, px + t * dx, py + t * dy
+    return bx, by, best < math.inf
 
 
 def _solve_1d(

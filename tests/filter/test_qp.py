@@ -249,3 +249,25 @@ def test_one_dimensional_batch_with_infeasible_problems_equals_single(count):
         if i < 20:
             ref = osqp_qp.solve(a_nom[i], A[i], b[i])
             np.testing.assert_allclose(batch.action[i], ref.action, atol=1e-6)
+
+
+@pytest.mark.parametrize("m", [1, 3, 6])
+def test_two_dimensional_single_equals_batch_on_hard_cases(m):
+    """One problem runs in plain floats, a batch on numpy planes: they must
+    agree on nominal actions outside the box, asymmetric bounds, parallel and
+    action-independent rows, and infeasible problems."""
+    rng = np.random.default_rng(m)
+    N = 400
+    A = rng.normal(size=(N, m, 2))
+    b = rng.normal(size=(N, m))
+    a_nom = rng.uniform(-3, 3, (N, 2))
+    A[:40, 1 % m] = 2.0 * A[:40, 0]  # parallel rows
+    A[40:60, 0] = 0.0  # a row the action cannot change
+    qp = CBFQP(2, [-1.0, -0.5], [1.0, 2.0], backend="exact")
+    batch = qp.solve_batch(a_nom, A, b)
+    assert 0 < batch.infeasible.sum() < N
+    for i in range(N):
+        single = qp.solve(a_nom[i], A[i], b[i])
+        np.testing.assert_allclose(single.action, batch.action[i], atol=1e-9)
+        assert single.status == batch[i].status
+        np.testing.assert_array_equal(single.active, batch.active[i])
