@@ -676,10 +676,10 @@ def _exact_hard(
     # Stage 1. The projection onto the most violated constraint alone, if
     # feasible, is the optimum (it is the closest point of a half-space that
     # holds the feasible set); most problems stop here.
-    j1 = np.argmax(v, axis=0)
-    cols = np.arange(N)
-    v1 = np.maximum(v[j1, cols], 0.0)
-    x1, y1 = ax - v1 * gx[j1, cols], ay - v1 * gy[j1, cols]
+    # Flat indices: take() on them is a few times faster than 2-D fancy indexing.
+    flat = np.argmax(v, axis=0) * N + np.arange(N)
+    v1 = np.maximum(v.take(flat), 0.0)
+    x1, y1 = ax - v1 * gx.take(flat), ay - v1 * gy.take(flat)
     done = np.all(An[0] * x1 + An[1] * y1 <= bn + _FEAS_TOL, axis=0)
     done &= (x1 >= lo[0] - _FEAS_TOL) & (x1 <= hi[0] + _FEAS_TOL)
     done &= (y1 >= lo[1] - _FEAS_TOL) & (y1 <= hi[1] + _FEAS_TOL)
@@ -696,7 +696,8 @@ def _exact_hard(
     jc, ip = np.nonzero(v[:, rest] > _FEAS_TOL)
     col = rest[ip]  # (L,) problem of each line
     L = col.size
-    cx, cy, cv = gx[jc, col], gy[jc, col], v[jc, col]
+    flat = jc * N + col
+    cx, cy, cv = gx.take(flat), gy.take(flat), v.take(flat)
     # Line: p + t d with p = a_nom - v_j g_j and d = (-g_jy, g_jx). Row k reads
     # t s_k <= r_k with s_k = g_k . d and r_k = b_k - g_k . p. The (m, L)
     # arrays share one buffer: freeing many large temporaries makes the
@@ -722,11 +723,15 @@ def _exact_hard(
     # A parallel row the line lies outside of makes the line infeasible.
     missed = np.any((r < -_FEAS_TOL) & ~(pos | neg), axis=0)
     # The box, per axis in closed form: lo_i <= p_i + t d_i <= hi_i.
-    px, py = ax[col] - cv * cx, ay[col] - cv * cy
+    px, py = ax.take(col) - cv * cx, ay.take(col) - cv * cy
     for p_i, d_i, lo_i, hi_i in ((px, -cy, lo[0], hi[0]), (py, cx, lo[1], hi[1])):
         moving = np.abs(d_i) > _PARALLEL
         with np.errstate(divide="ignore", invalid="ignore"):
             q_lo, q_hi = (lo_i - p_i) / d_i, (hi_i - p_i) / d_i
+        if moving.all():  # the usual case: no line parallel to this axis' faces
+            t_hi = np.minimum(t_hi, np.maximum(q_lo, q_hi))
+            t_lo = np.maximum(t_lo, np.minimum(q_lo, q_hi))
+            continue
         t_hi = np.minimum(t_hi, np.where(moving, np.maximum(q_lo, q_hi), np.inf))
         t_lo = np.maximum(t_lo, np.where(moving, np.minimum(q_lo, q_hi), -np.inf))
         missed |= ~moving & ((p_i < lo_i - _FEAS_TOL) | (p_i > hi_i + _FEAS_TOL))
