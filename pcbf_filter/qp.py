@@ -23,10 +23,14 @@ Two backends solve it:
     zeros kept) sparsity pattern; each call only ``update``\\ s the vectors and
     matrix values and warm-starts ``solve``.
 ``"exact"``
-    Active-set enumeration for ``n <= 2`` and a few rows, vectorised over a
-    batch with numpy. For a strictly convex QP the optimum is the feasible
-    candidate of least objective among the projections of ``a_nom`` onto every
-    face of the feasible set, so the enumeration is exact.
+    Closed forms for ``n <= 2`` and a few rows. In 1-D the feasible set is an
+    interval. In 2-D the optimum is the projection onto the most violated
+    constraint when that is feasible, and otherwise lies on the line of a
+    constraint the nominal action violates, where it is a 1-D interval clip;
+    the best of those clips is the optimum. One problem is solved in plain
+    floats, a batch vectorised with numpy over all its (problem, line) pairs.
+    The infeasible (relaxed) problem is solved by enumerating which rows are
+    penalised and which bounds bind.
 ``"auto"``
     ``"exact"`` when it applies (``n <= 2``, at most :data:`EXACT_MAX_ROWS` rows),
     else ``"osqp"``.
@@ -59,7 +63,8 @@ __all__ = [
 ]
 
 EXACT_MAX_ROWS = 6
-"""Largest row count the exact backend accepts (its cost grows like 2^rows)."""
+"""Largest row count the exact backend accepts (its infeasible-case enumeration
+grows like 2^rows)."""
 
 Backend = Literal["auto", "osqp", "exact"]
 BoolArray = NDArray[np.bool_]
