@@ -663,33 +663,45 @@ def _exact_hard(
         feasible = lower <= upper + _FEAS_TOL
         x1 = np.minimum(np.maximum(a_nom[0], lower), np.maximum(upper, lower))
         return x1[None], feasible
-    # n == 2: the constraints g a <= h are the m rows, then the four box faces
-    # (a_x <= hi_x, a_y <= hi_y, -a_x <= -lo_x, -a_y <= -lo_y).
-    c = m + 4
-    gx, gy = np.empty((c, N)), np.empty((c, N))
-    gx[:m], gy[:m] = An[0], An[1]
-    gx[m:], gy[m:] = _BOX_X, _BOX_Y
+    # n == 2: the constraints g a <= h are the m rows and the four box faces
+    # (a_x <= hi_x, a_y <= hi_y, -a_x <= -lo_x, -a_y <= -lo_y); v is the
+    # violation of each at a_nom (rows are unit, so in action units).
     ax, ay = a_nom[0], a_nom[1]
-    v = np.empty((c, N))  # violation of each unit constraint at a_nom
-    np.multiply(An[0], ax, out=v[:m])
-    v[:m] += An[1] * ay
-    v[:m] -= bn
-    v[m], v[m + 1], v[m + 2], v[m + 3] = ax - hi[0], ay - hi[1], lo[0] - ax, lo[1] - ay
+    K = m + 4
+    v_all = np.empty((K, N))
+    np.multiply(An[0], ax, out=v_all[:m])
+    v_all[:m] += An[1] * ay
+    v_all[:m] -= bn
+    v_all[m], v_all[m + 1] = ax - hi[0], ay - hi[1]
+    v_all[m + 2], v_all[m + 3] = lo[0] - ax, lo[1] - ay
+    # A face only becomes a candidate (the line the optimum may lie on) when
+    # some nominal action violates it; usually none does.
+    faces = np.flatnonzero(np.any(v_all[m:] > _FEAS_TOL, axis=1)).tolist()
+    c = m + len(faces)
+    if faces:
+        gx, gy = np.empty((c, N)), np.empty((c, N))
+        gx[:m], gy[:m] = An[0], An[1]
+        gx[m:], gy[m:] = _BOX_X[faces], _BOX_Y[faces]
+        v = v_all[[*range(m), *(m + i for i in faces)]]
+    else:
+        gx, gy, v = An[0], An[1], v_all[:m]
     x = a_nom.copy()
     feasible = np.ones(N, dtype=bool)
 
     # Stage 1. The projection onto the most violated constraint alone, if
     # feasible, is the optimum (it is the closest point of a half-space that
-    # holds the feasible set); most problems stop here.
-    # Flat indices: take() on them is a few times faster than 2-D fancy indexing.
+    # holds the feasible set); most problems stop here. Flat indices: take()
+    # on them is a few times faster than 2-D fancy indexing.
     flat = np.argmax(v, axis=0) * N + np.arange(N)
-    v1 = np.maximum(v.take(flat), 0.0)
+    v1 = v.take(flat)
     x1, y1 = ax - v1 * gx.take(flat), ay - v1 * gy.take(flat)
     done = np.all(An[0] * x1 + An[1] * y1 <= bn + _FEAS_TOL, axis=0)
     done &= (x1 >= lo[0] - _FEAS_TOL) & (x1 <= hi[0] + _FEAS_TOL)
     done &= (y1 >= lo[1] - _FEAS_TOL) & (y1 <= hi[1] + _FEAS_TOL)
     x[0], x[1] = x1, y1
-    rest = np.flatnonzero(~done)
+    unviolated = v1 <= _FEAS_TOL  # feasible to tolerance: keep the nominal
+    x[:, unviolated] = a_nom[:, unviolated]
+    rest = np.flatnonzero(~(done | unviolated))
     if rest.size == 0:
         return x, feasible
 
@@ -703,14 +715,16 @@ def _exact_hard(
     L = col.size
     flat = jc * N + col
     cx, cy, cv = gx.take(flat), gy.take(flat), v.take(flat)
-    # Line: p + t d with p = a_nom - v_j g_j and d = (-g_jy, g_jx). Row k reads
-    # t s_k <= r_k with s_k = g_k . d and r_k = b_k - g_k . p. The (m, L)
-    # arrays share one buffer: freeing many large temporaries makes the
-    # allocator return memory to the OS and fault it in again.
-    GX, GY, V, s, r = np.empty((5, m, L))
-    np.take(An[0], col, axis=1, out=GX)
-    np.take(An[1], col, axis=1, out=GY)
-    np.take(v[:m], col, axis=1, out=V)
+    # Line: p + t d with p = a_nom - v_j g_j and d = (-g_jy, g_jx). Constraint
+    # k (all K of them) reads t s_k <= r_k with s_k = g_k . d and
+    # r_k = h_k - g_k . p = v_j (g_k . g_j) - v_k. The (K, L) arrays share one
+    # buffer: freeing many large temporaries makes the allocator return memory
+    # to the OS and fault it in again.
+    GX, GY, V, s, r = np.empty((5, K, L))
+    np.take(An[0], col, axis=1, out=GX[:m])
+    np.take(An[1], col, axis=1, out=GY[:m])
+    GX[m:], GY[m:] = _BOX_X, _BOX_Y
+    np.take(v_all, col, axis=1, out=V)
     np.multiply(GY, cx, out=s)
     np.multiply(GX, cy, out=r)
     s -= r
@@ -723,39 +737,22 @@ def _exact_hard(
     ratio = GX
     with np.errstate(divide="ignore", invalid="ignore"):
         np.divide(r, s, out=ratio)
-    t_hi = np.min(np.where(pos, ratio, np.inf), axis=0, initial=np.inf)
-    t_lo = np.max(np.where(neg, ratio, -np.inf), axis=0, initial=-np.inf)
-    # A parallel row the line lies outside of makes the line infeasible.
-    missed = np.any((r < -_FEAS_TOL) & ~(pos | neg), axis=0)
-    # The box, per axis in closed form: lo_i <= p_i + t d_i <= hi_i.
-    px, py = ax.take(col) - cv * cx, ay.take(col) - cv * cy
-    for p_i, d_i, lo_i, hi_i in ((px, -cy, lo[0], hi[0]), (py, cx, lo[1], hi[1])):
-        moving = np.abs(d_i) > _PARALLEL
-        with np.errstate(divide="ignore", invalid="ignore"):
-            q_lo, q_hi = (lo_i - p_i) / d_i, (hi_i - p_i) / d_i
-        if moving.all():  # the usual case: no line parallel to this axis' faces
-            t_hi = np.minimum(t_hi, np.maximum(q_lo, q_hi))
-            t_lo = np.maximum(t_lo, np.minimum(q_lo, q_hi))
-            continue
-        t_hi = np.minimum(t_hi, np.where(moving, np.maximum(q_lo, q_hi), np.inf))
-        t_lo = np.maximum(t_lo, np.where(moving, np.minimum(q_lo, q_hi), -np.inf))
-        missed |= ~moving & ((p_i < lo_i - _FEAS_TOL) | (p_i > hi_i + _FEAS_TOL))
-    ok = (t_lo <= t_hi + _FEAS_TOL) & ~missed
+    t_hi = np.min(np.where(pos, ratio, np.inf), axis=0)
+    t_lo = np.max(np.where(neg, ratio, -np.inf), axis=0)
+    ok = t_lo <= t_hi + _FEAS_TOL
+    # A parallel constraint the line lies outside of makes the line infeasible.
+    parallel = ~(pos | neg)
+    ok &= ~np.any(parallel & (r < -_FEAS_TOL), axis=0)
     t = np.minimum(np.maximum(t_lo, 0.0), np.maximum(t_hi, t_lo))
     obj = np.where(ok, cv * cv + t * t, np.inf)
     best = np.full(N, np.inf)
     np.minimum.at(best, col, obj)
     # Ties are one point (the optimum is unique), so any winner will do.
-    w = np.flatnonzero(ok & (obj == best[col]))
-    x[0, col[w]] = px[w] - t[w] * cy[w]
-    x[1, col[w]] = py[w] + t[w] * cx[w]
-    feasible[rest] = np.isfinite(best[rest])
-    # A problem with no violated constraint (to tolerance) keeps its nominal.
-    has_line = np.zeros(N, dtype=bool)
-    has_line[col] = True
-    lineless = rest[~has_line[rest]]
-    x[:, lineless] = a_nom[:, lineless]
-    feasible[lineless] = True
+    w = np.flatnonzero(ok & (obj == best.take(col)))
+    cw, tw, vw = col[w], t[w], cv[w]
+    x[0, cw] = ax.take(cw) - vw * cx[w] - tw * cy[w]
+    x[1, cw] = ay.take(cw) - vw * cy[w] + tw * cx[w]
+    feasible[rest] = np.isfinite(best.take(rest))
     return x, feasible
 
 
