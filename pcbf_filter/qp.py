@@ -524,9 +524,14 @@ class CBFQP:
         action = np.minimum(np.maximum(ap, lo), hi)
         inaccurate = np.zeros(N, dtype=bool)
 
-        # Most steps the nominal action is already safe: no solve needed.
-        unsafe = np.any(_plane_dot(An, action) > bn + _FEAS_TOL, axis=0)
-        todo = np.flatnonzero(unsafe)
+        if backend == "exact":
+            # The closed forms handle safe nominal actions themselves (as
+            # cheaply as checking them first would).
+            todo = np.arange(N)
+        else:
+            # Most steps the nominal action is already safe: no solve needed.
+            unsafe = np.any(_plane_dot(An, action) > bn + _FEAS_TOL, axis=0)
+            todo = np.flatnonzero(unsafe)
         if todo.size == N:  # no copies when every problem needs a solve
             an, Ant, bnt = ap, An, bn
         elif todo.size:
@@ -734,15 +739,14 @@ def _exact_hard(
     r *= cv
     r -= V
     pos, neg = s > _PARALLEL, s < -_PARALLEL
-    ratio = GX
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(r, s, out=ratio)
+    moving = pos | neg
+    ratio = np.divide(r, s, out=GX, where=moving)  # parallel entries: masked below
     t_hi = np.min(np.where(pos, ratio, np.inf), axis=0)
     t_lo = np.max(np.where(neg, ratio, -np.inf), axis=0)
     ok = t_lo <= t_hi + _FEAS_TOL
-    # A parallel constraint the line lies outside of makes the line infeasible.
-    parallel = ~(pos | neg)
-    ok &= ~np.any(parallel & (r < -_FEAS_TOL), axis=0)
+    if not moving.all():
+        # A parallel constraint the line lies outside of makes it infeasible.
+        ok &= ~np.any(~moving & (r < -_FEAS_TOL), axis=0)
     t = np.minimum(np.maximum(t_lo, 0.0), np.maximum(t_hi, t_lo))
     obj = np.where(ok, cv * cv + t * t, np.inf)
     best = np.full(N, np.inf)
