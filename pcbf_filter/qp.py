@@ -512,7 +512,8 @@ class CBFQP:
         norms = np.sqrt(np.sum(Ap * Ap, axis=0))
         ctrl = norms > _ZERO_ROW
         relaxed = np.zeros(N, dtype=bool)
-        if ctrl.all():
+        all_ctrl = bool(ctrl.all())
+        if all_ctrl:
             An, bn = Ap / norms, bp / norms
         else:
             # Rows the action cannot influence are dropped from the optimisation;
@@ -587,7 +588,10 @@ class CBFQP:
         resid = _plane_dot(Ap, action) - bp
         slack = np.maximum(resid, 0.0)
         violation = slack.max(axis=0) if m else np.zeros(N)
-        active = ((resid / norms >= -1e-7) & ctrl) | (slack > 0.0)
+        # Active: binding to 1e-7 in action units, or violated.
+        active = resid >= -1e-7 * norms
+        if not all_ctrl:
+            active = (active & ctrl) | (resid > 0.0)
         status = _all_optimal(N).copy()
         status[inaccurate] = FilterStatus.INACCURATE.value
         status[relaxed] = FilterStatus.INFEASIBLE_RELAXED.value
@@ -705,7 +709,8 @@ def _exact_hard(
     done &= (y1 >= lo[1] - _FEAS_TOL) & (y1 <= hi[1] + _FEAS_TOL)
     x[0], x[1] = x1, y1
     unviolated = v1 <= _FEAS_TOL  # feasible to tolerance: keep the nominal
-    x[:, unviolated] = a_nom[:, unviolated]
+    if unviolated.any():
+        x[:, unviolated] = a_nom[:, unviolated]
     rest = np.flatnonzero(~(done | unviolated))
     if rest.size == 0:
         return x, feasible
