@@ -289,8 +289,8 @@ def rows_unchecked(
     :func:`noise_quantile` of the config.
     """
     if pe.ndim == 1 and po.shape[0] <= _SCALAR_MAX_K:
-        return _rows_scalar(pe, ve, po, vo, me, ce, mo, co, r_safe, alpha, q, dt,
-                            mode, M, u0)  # fmt: skip
+        arrays = (pe, ve, po, vo, me, ce, mo, co)
+        return _rows_scalar(arrays, r_safe, alpha, q, dt, mode, M, u0)
     dp = pe[..., None, :] - po  # (..., k, 2)
     dv = ve[..., None, :] - vo
     dmean = me[..., None, :] - mo
@@ -332,14 +332,7 @@ _SCALAR_MAX_K = 8
 
 
 def _rows_scalar(
-    pe: FloatArray,
-    ve: FloatArray,
-    po: FloatArray,
-    vo: FloatArray,
-    me: FloatArray,
-    ce: FloatArray,
-    mo: FloatArray,
-    co: FloatArray,
+    arrays: tuple[FloatArray, ...],
     r_safe: float,
     alpha: float,
     q: float,
@@ -352,8 +345,10 @@ def _rows_scalar(
 
     The same arithmetic as the vectorised path, term for term (a test holds
     them equal): for the handful of vehicles of one env step, a few dozen float
-    operations cost less than the numpy calls' overhead.
+    operations cost less than the numpy calls' overhead. ``arrays`` are
+    ``(pe, ve, po, vo, me, ce, mo, co)`` as :func:`rows_unchecked` takes them.
     """
+    pe, ve, po, vo, me, ce, mo, co = arrays
     ex, ey = pe.tolist()
     evx, evy = ve.tolist()
     mex, mey = me.tolist()
