@@ -278,11 +278,13 @@ class CBFQP:
         self._hi: list[float] = self.a_max.tolist()
 
     def _bound(self, name: str, value: Any) -> FloatArray:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = as_finite_array(name, value)
         if arr.ndim == 0:
             arr = np.full(self.n, float(arr))
-        arr = as_finite_array(name, arr)
         check_shape(name, arr, (self.n,))
+        # A read-only copy: the single-problem path keeps the bounds as floats.
+        arr = arr.copy()
+        arr.setflags(write=False)
         return arr
 
     @property
