@@ -698,6 +698,8 @@ def _exact_hard(
         gx, gy, v = An[0], An[1], v_all[:m]
     x = a_nom.copy()
     feasible = np.ones(N, dtype=bool)
+    if c == 0:  # no rows, every nominal inside the box
+        return x, feasible
 
     # Stage 1. The projection onto the most violated constraint alone, if
     # feasible, is the optimum (it is the closest point of a half-space that

@@ -169,6 +169,21 @@ def test_no_rows_clips_to_bounds():
     assert res.intervened and res.status is FilterStatus.OPTIMAL
 
 
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("outside", [False, True])
+def test_batch_without_rows_clips_to_bounds(n, backend, outside):
+    a_nom = np.array([[0.5, -0.2], [0.1, 0.3]])[:, :n]
+    if outside:
+        a_nom[1] = 3.0
+    res = CBFQP(n, -1, 1, backend=backend).solve_batch(
+        a_nom, np.zeros((2, 0, n)), np.zeros((2, 0))
+    )
+    np.testing.assert_allclose(res.action, np.clip(a_nom, -1, 1))
+    assert list(res.intervened) == [False, outside]
+    assert set(res.status) == {"optimal"} and res.slack.shape == (2, 0)
+
+
 @pytest.mark.parametrize(
     ("make", "err", "argument"),
     [
