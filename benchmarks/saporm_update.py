@@ -85,16 +85,9 @@ def time_updates(
     dst.full, dst.generator_ready, dst.pos = True, False, src.pos
     snapshot = {k: v.clone() for k, v in sap.policy.state_dict().items()}
     src_arrays = {n: getattr(src, n).copy() for n in src.ARRAY_FIELDS}
+    # TRPO's plain RolloutBuffer holds SAPORM's fields without the CBF rows.
     dst_arrays = {
-        n: getattr(dst, n).copy()
-        for n in (
-            "observations",
-            "actions",
-            "values",
-            "log_probs",
-            "advantages",
-            "returns",
-        )
+        n: getattr(dst, n).copy() for n in src.ARRAY_FIELDS if not n.startswith("cbf_")
     }
 
     def restore(model, buf, arrays):

@@ -497,6 +497,24 @@ def fit_noise_model(
 # --------------------------------------------------------------------------- coverage
 
 
+def _model_etas_residuals(
+    model: Any, eta: float | Iterable[float], residuals: Any, empty: str
+) -> tuple[FloatArray, FloatArray]:
+    """The checked inputs of :func:`residual_coverage` and
+    :func:`calibrate_noise_model`: the confidence levels and the residuals as a
+    non-empty finite (n, 2) array (``empty``: the message when there are none)."""
+    if not isinstance(model, NoiseModel):
+        raise InvalidArgumentError(
+            "model", f"expected a NoiseModel, got {type(model).__name__}"
+        )
+    etas = _etas(eta)
+    x = as_finite_array("residuals", residuals)
+    check_shape("residuals", x, (None, 2))
+    if x.shape[0] == 0:
+        raise InvalidArgumentError("residuals", empty)
+    return etas, x
+
+
 def _etas(eta: float | Iterable[float]) -> FloatArray:
     values = [eta] if isinstance(eta, (int, float)) else list(eta)
     if not values:
@@ -652,16 +670,8 @@ def residual_coverage(
     -------
     CoverageReport
     """
-    if not isinstance(model, NoiseModel):
-        raise InvalidArgumentError(
-            "model", f"expected a NoiseModel, got {type(model).__name__}"
-        )
-    etas = _etas(eta)
-    x = as_finite_array("residuals", residuals)
-    check_shape("residuals", x, (None, 2))
+    etas, x = _model_etas_residuals(model, eta, residuals, "no residuals to check")
     n = x.shape[0]
-    if n == 0:
-        raise InvalidArgumentError("residuals", "no residuals to check")
     d = _direction_rows("directions", directions, n)
     z = _scores(model, x, d)
     quant = ndtri(etas)
@@ -759,15 +769,9 @@ def calibrate_noise_model(
         If no finite inflation reaches eta (a residual lies off the mean along a
         direction in which ``Sigma`` is zero).
     """
-    if not isinstance(model, NoiseModel):
-        raise InvalidArgumentError(
-            "model", f"expected a NoiseModel, got {type(model).__name__}"
-        )
-    etas = _etas(eta)
-    x = as_finite_array("residuals", residuals)
-    check_shape("residuals", x, (None, 2))
-    if x.shape[0] == 0:
-        raise InvalidArgumentError("residuals", "no residuals to calibrate on")
+    etas, x = _model_etas_residuals(
+        model, eta, residuals, "no residuals to calibrate on"
+    )
     d = _direction_rows("directions", directions, x.shape[0])
     # One column per direction: each direction must reach eta on its own, so the
     # promise holds whichever way the other vehicle lies.

@@ -791,11 +791,10 @@ def _solve_2d(
     vmax = max(v)
     if vmax <= _FEAS_TOL:
         return ax, ay, True
-    if v.count(vmax) == 1:  # ties go to the line stage
-        gx, gy, _ = cons[v.index(vmax)]
-        x1, y1 = ax - vmax * gx, ay - vmax * gy
-        if all(kx * x1 + ky * y1 <= hk + _FEAS_TOL for kx, ky, hk in cons):
-            return x1, y1, True
+    gx, gy, _ = cons[v.index(vmax)]
+    x1, y1 = ax - vmax * gx, ay - vmax * gy
+    if all(kx * x1 + ky * y1 <= hk + _FEAS_TOL for kx, ky, hk in cons):
+        return x1, y1, True
     best, bx, by = math.inf, ax, ay
     for (gx, gy, _), vj in zip(cons, v, strict=True):
         if vj <= _FEAS_TOL:

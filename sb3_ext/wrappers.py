@@ -103,6 +103,31 @@ def _noise_handler(noise_model: Any) -> tuple[NoiseModel | None, bool]:
     )
 
 
+def _filter_parts(
+    box: gym.spaces.Box,
+    alpha: float,
+    eta: float,
+    dt: float,
+    r_safe: float,
+    mode: str,
+    noise_form: str,
+    backend: str,
+    strict: bool,
+) -> tuple[FilterConfig, CBFQP]:
+    """The rows' config and the QP of a filter over the action Box ``box``."""
+    # The string options are validated by FilterConfig and CBFQP themselves.
+    config = FilterConfig(
+        r_safe=r_safe,
+        alpha=alpha,
+        eta=eta,
+        dt=dt,
+        mode=mode,  # type: ignore[arg-type]
+        noise_form=noise_form,  # type: ignore[arg-type]
+    )
+    qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
+    return config, qp
+
+
 def _info_entry(res: FilterResult) -> dict[str, Any]:
     return {
         "nominal_action": res.nominal.copy(),
@@ -175,10 +200,9 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
                 f"env: {type(env.unwrapped).__name__} has no safety_state() method; "
                 "PCBFWrapper needs it to build the CBF rows"
             )
-        self.config = FilterConfig(
-            r_safe=r_safe, alpha=alpha, eta=eta, dt=dt, mode=mode, noise_form=noise_form
-        )  # type: ignore[arg-type]
-        self.qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
+        self.config, self.qp = _filter_parts(
+            box, alpha, eta, dt, r_safe, mode, noise_form, backend, strict
+        )
         self._fixed_noise, online = _noise_handler(noise_model)
         self._online = _OnlineNoise() if online else None
         self.last_result: FilterResult | None = None
@@ -251,10 +275,9 @@ class PCBFVecEnvFilter(VecEnvWrapper):
         box = _check_box(venv.action_space, "venv.action_space")
         if not venv.has_attr("safety_state"):
             raise TypeError("venv: every sub-env must expose safety_state()")
-        self.config = FilterConfig(
-            r_safe=r_safe, alpha=alpha, eta=eta, dt=dt, mode=mode, noise_form=noise_form
-        )  # type: ignore[arg-type]
-        self.qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
+        self.config, self.qp = _filter_parts(
+            box, alpha, eta, dt, r_safe, mode, noise_form, backend, strict
+        )
         self._fixed_noise, online = _noise_handler(noise_model)
         self._online = (
             [_OnlineNoise() for _ in range(self.num_envs)] if online else None

@@ -113,7 +113,7 @@ _OUT_DTYPES: dict[str, str] = {
     "preceding": "int32",
     "following": "int32",
 }
-_FEET_COLUMNS = (
+FEET_COLUMNS = (
     "Local_X",
     "Local_Y",
     "Global_X",
@@ -440,7 +440,7 @@ def _convert_chunk(chunk: pd.DataFrame) -> pd.DataFrame:
     out = {}
     for col in RAW_COLUMNS:
         s = chunk[col]
-        if col in _FEET_COLUMNS:
+        if col in FEET_COLUMNS:
             s = s * FT_TO_M
         name = col.lower()
         if name in _OUT_DTYPES:

@@ -47,6 +47,19 @@ def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
     return out
 
 
+def _save_road_plot(
+    fig: Any, ax: Any, title: str, path: str | os.PathLike[str]
+) -> Path:
+    """Road-frame axes (Local_Y along, Local_X across, lanes top to bottom as
+    in the NGSIM drawings), title and legend, then :func:`_save`."""
+    ax.invert_yaxis()
+    ax.set_xlabel("Local_Y, longitudinal [m]")
+    ax.set_ylabel("Local_X, lateral [m]")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
 def plot_dataset(
     episodes: Sequence[MergeEpisode],
     path: str | os.PathLike[str],
@@ -110,12 +123,8 @@ def plot_dataset(
             ms=2.5,
             label="merge frame" if i == 0 else None,
         )
-    ax.invert_yaxis()
-    ax.set_xlabel("Local_Y, longitudinal [m]")
-    ax.set_ylabel("Local_X, lateral [m]")
-    ax.set_title(title or f"NGSIM I-80 one-on-one merges ({len(eps)} episodes)")
-    ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    title = title or f"NGSIM I-80 one-on-one merges ({len(eps)} episodes)"
+    return _save_road_plot(fig, ax, title, path)
 
 
 def plot_policy(
@@ -163,12 +172,8 @@ def plot_policy(
     d = np.linalg.norm(
         episode.host_p[start : start + len(p)][: end - start] - p[: end - start], axis=1
     )
-    ax.invert_yaxis()
-    ax.set_xlabel("Local_Y, longitudinal [m]")
-    ax.set_ylabel("Local_X, lateral [m]")
-    ax.set_title(title or f"{episode.episode_id}: min distance {d.min():.1f} m")
-    ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    title = title or f"{episode.episode_id}: min distance {d.min():.1f} m"
+    return _save_road_plot(fig, ax, title, path)
 
 
 def rollout_policy(

@@ -34,7 +34,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .loader import COMBINED_EXTRA, FT_TO_M, INT_COLUMNS, RAW_COLUMNS
+from .loader import (
+    COMBINED_EXTRA,
+    FEET_COLUMNS,
+    FT_TO_M,
+    INT_COLUMNS,
+    RAW_COLUMNS,
+)
 
 __all__ = [
     "PERIOD_START_MS",
@@ -163,18 +169,7 @@ class _Builder:
         df = pd.DataFrame(arr, columns=list(RAW_COLUMNS))
         for col in INT_COLUMNS:
             df[col] = df[col].astype(np.int64)
-        for col in (
-            "Local_X",
-            "Local_Y",
-            "Global_X",
-            "Global_Y",
-            "v_Length",
-            "v_Width",
-            "v_Vel",
-            "v_Acc",
-            "Space_Headway",
-            "Time_Headway",
-        ):
+        for col in (*FEET_COLUMNS, "Time_Headway"):
             df[col] = df[col].round(3)
         return df
 

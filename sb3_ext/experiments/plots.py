@@ -48,6 +48,15 @@ def _pyplot() -> Any:
     return plt
 
 
+def _save(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """Lay out, write and close ``fig``; returns the path written."""
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out, dpi=dpi)
+    _pyplot().close(fig)
+    return out
+
+
 def _episode_axes(axes: Sequence[Any], trace: Mapping[str, Any], r_safe: float) -> None:
     t = np.asarray(trace["t"])
     ax_d, ax_v, ax_u = axes
@@ -100,11 +109,7 @@ def plot_episode(
     _episode_axes(axes, trace, r_safe)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, path)
 
 
 def _one_trace(
@@ -166,11 +171,7 @@ def plot_host_speed_panels(
     for row, (v, tr) in zip(axes, zip(speeds_kmh, traces, strict=True), strict=True):
         _episode_axes(row, tr, fs.r_safe)
         row[0].set_title(f"host {v:g} km/h ({'PCBF' if filtered else 'no filter'})")
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return _save(fig, path, dpi=100)
 
 
 def merge_order(trace: Mapping[str, Any]) -> str:
@@ -240,11 +241,7 @@ def plot_alpha_study(
         ax.legend(fontsize=7, loc="best")
     if host_speed_kmh is not None:
         fig.suptitle(f"alpha study, host {host_speed_kmh:g} km/h, PCBF deployment")
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out, order
+    return _save(fig, path), order
 
 
 def _curve_on_grid(
@@ -310,11 +307,7 @@ def plot_learning_curves(
                 ha="center",
                 transform=ax.transAxes,
             )
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, path)
 
 
 class _ignore_nan_warnings:
@@ -352,11 +345,7 @@ def plot_metric_bars(summary: Any, path: str | os.PathLike[str]) -> Path:
         ax.bar(x, np.nan_to_num(mean), yerr=std, color=colors, capsize=3)
         ax.set_xticks(x, labels, fontsize=7)
         ax.set_title(name, fontsize=9)
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, path)
 
 
 def ngsim_plots(
