@@ -83,7 +83,12 @@ def check_keys(config_cls: type, changes: dict[str, Any]) -> None:
 
 
 class ConfigMixin:
-    """``field_names`` and a validated ``replace`` for the envs' frozen configs."""
+    """``field_names``, a validated ``replace`` and ``_put`` (for normalising
+    fields in ``__post_init__``) for the envs' frozen configs."""
+
+    def _put(self, name: str, value: Any) -> None:
+        """Set a field of the frozen instance (only from ``__post_init__``)."""
+        object.__setattr__(self, name, value)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

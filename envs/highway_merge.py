@@ -25,7 +25,6 @@ from ``self.np_random``, so ``reset(seed=s)`` reproduces an episode exactly.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -45,7 +44,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from envs._config import pair, positive
+from envs._config import ConfigMixin, check_keys, make_config, pair, positive
 from envs.noise_presets import resolve_noise
 from pcbf_filter import SafetyState
 from pcbf_filter.errors import InvalidArgumentError
@@ -77,7 +76,7 @@ _MERGED_TOLERANCE = 1.0
 
 
 @dataclass(frozen=True)
-class HighwayRampMergeConfig:
+class HighwayRampMergeConfig(ConfigMixin):
     """Parameters of :class:`HighwayRampMergeEnv` (validated; frozen).
 
     Parameters
@@ -164,14 +163,11 @@ class HighwayRampMergeConfig:
     screen_height: int = 150
 
     def __post_init__(self) -> None:
-        def put(name: str, value: Any) -> None:
-            object.__setattr__(self, name, value)
-
         for name in ("n_hosts", "policy_frequency", "simulation_frequency"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise InvalidArgumentError(name, f"expected an int, got {value!r}")
-            put(name, int(value))
+            self._put(name, int(value))
         if self.n_hosts < 0:
             raise InvalidArgumentError("n_hosts", f"must be >= 0, got {self.n_hosts}")
         if self.simulation_frequency < 1:
@@ -185,18 +181,18 @@ class HighwayRampMergeConfig:
                 f"must be >= 1 and divide simulation_frequency="
                 f"{self.simulation_frequency}, got {self.policy_frequency}",
             )
-        put("duration", positive("duration", self.duration))
+        self._put("duration", positive("duration", self.duration))
         for name in ("u_min", "u_max"):
             x = float(getattr(self, name))
             if not math.isfinite(x):
                 raise InvalidArgumentError(name, f"must be finite, got {x}")
-            put(name, x)
+            self._put(name, x)
         if not self.u_min < 0.0 < self.u_max:
             raise InvalidArgumentError(
                 "u_min", f"need u_min < 0 < u_max, got {self.u_min}, {self.u_max}"
             )
-        put("desired_speed", positive("desired_speed", self.desired_speed))
-        put("ego_max_speed", positive("ego_max_speed", self.ego_max_speed))
+        self._put("desired_speed", positive("desired_speed", self.desired_speed))
+        self._put("ego_max_speed", positive("ego_max_speed", self.ego_max_speed))
         if self.ego_max_speed > Vehicle.MAX_SPEED:
             raise InvalidArgumentError(
                 "ego_max_speed", f"must be <= {Vehicle.MAX_SPEED} (highway-env's cap)"
@@ -206,17 +202,19 @@ class HighwayRampMergeConfig:
             raise InvalidArgumentError(
                 "ego_start_range", f"must lie on the {_BEFORE:.0f} m on-ramp"
             )
-        put("ego_start_range", start)
+        self._put("ego_start_range", start)
         ego_speed = pair("ego_speed_range", self.ego_speed_range, 0.0)
         if ego_speed[1] > self.ego_max_speed:
             raise InvalidArgumentError("ego_speed_range", "must be <= ego_max_speed")
-        put("ego_speed_range", ego_speed)
-        put("host_spawn_range", pair("host_spawn_range", self.host_spawn_range, None))
-        put(
+        self._put("ego_speed_range", ego_speed)
+        self._put(
+            "host_spawn_range", pair("host_spawn_range", self.host_spawn_range, None)
+        )
+        self._put(
             "host_speed_range",
             pair("host_speed_range", self.host_speed_range, 0.0),
         )
-        put("host_min_gap", positive("host_min_gap", self.host_min_gap))
+        self._put("host_min_gap", positive("host_min_gap", self.host_min_gap))
         try:
             lanes = tuple(int(lane) for lane in self.host_lanes)
         except (TypeError, ValueError):
@@ -227,7 +225,7 @@ class HighwayRampMergeConfig:
             raise InvalidArgumentError(
                 "host_lanes", f"needs ids in {list(range(_LANES))}, got {lanes!r}"
             )
-        put("host_lanes", tuple(sorted(set(lanes))))
+        self._put("host_lanes", tuple(sorted(set(lanes))))
         lo, hi = self.host_spawn_range
         # Worst case: every host on one lane, spaced host_min_gap apart.
         if self.n_hosts > 1 and hi - lo < (self.n_hosts - 1) * self.host_min_gap:
@@ -237,15 +235,15 @@ class HighwayRampMergeConfig:
             )
         if not isinstance(self.host_lane_change, (bool, np.bool_)):
             raise InvalidArgumentError("host_lane_change", "expected a bool")
-        put("host_lane_change", bool(self.host_lane_change))
-        put(
+        self._put("host_lane_change", bool(self.host_lane_change))
+        self._put(
             "host_perturbation_sigma",
             positive(
                 "host_perturbation_sigma", self.host_perturbation_sigma, allow_zero=True
             ),
         )
         # Resolve now so a bad spec fails at construction, not at the first step.
-        put(
+        self._put(
             "host_noise",
             resolve_noise(
                 self.host_noise, NoiseModel.isotropic(self.host_perturbation_sigma)
@@ -256,17 +254,17 @@ class HighwayRampMergeConfig:
             raise InvalidArgumentError(
                 "merge_offset", f"must be <= {_PARALLEL - 20.0:.0f} m, got {offset}"
             )
-        put("merge_offset", offset)
-        put("r_safe", positive("r_safe", self.r_safe, allow_zero=True))
+        self._put("merge_offset", offset)
+        self._put("r_safe", positive("r_safe", self.r_safe, allow_zero=True))
         for name in ("w_progress", "w_speed", "collision_penalty"):
-            put(name, positive(name, getattr(self, name), allow_zero=True))
+            self._put(name, positive(name, getattr(self, name), allow_zero=True))
         for name in ("screen_width", "screen_height"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise InvalidArgumentError(name, f"expected an int, got {value!r}")
             if value < 16:
                 raise InvalidArgumentError(name, f"must be >= 16 px, got {value}")
-            put(name, int(value))
+            self._put(name, int(value))
 
     @property
     def dt(self) -> float:
@@ -277,9 +275,6 @@ class HighwayRampMergeConfig:
     def max_steps(self) -> int:
         """Steps before truncation."""
         return max(1, round(self.duration * self.policy_frequency))
-
-
-_CONFIG_FIELDS = frozenset(f.name for f in dataclasses.fields(HighwayRampMergeConfig))
 
 
 class _LaneKeepingVehicle(ControlledVehicle):
@@ -415,26 +410,10 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         render_mode: str | None = None,
         **kwargs: Any,
     ) -> None:
-        unknown = sorted(set(kwargs) - _CONFIG_FIELDS)
-        if unknown:
-            raise TypeError(
-                f"HighwayRampMergeEnv got an unknown keyword {unknown[0]!r}; "
-                f"valid: {sorted(_CONFIG_FIELDS)}"
-            )
         if isinstance(config, dict):
-            bad = sorted(set(config) - _CONFIG_FIELDS)
-            if bad:
-                raise TypeError(f"config: unknown key {bad[0]!r}")
+            check_keys(HighwayRampMergeConfig, config)
             config = HighwayRampMergeConfig(**config)
-        if config is None:
-            config = HighwayRampMergeConfig(**kwargs)
-        elif not isinstance(config, HighwayRampMergeConfig):
-            raise TypeError(
-                f"config: expected HighwayRampMergeConfig, dict or None, "
-                f"got {type(config).__name__}"
-            )
-        elif kwargs:
-            config = dataclasses.replace(config, **kwargs)
+        config = make_config(HighwayRampMergeConfig, config, kwargs)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode: expected one of {self.metadata['render_modes']} or "

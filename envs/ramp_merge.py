@@ -161,9 +161,6 @@ class RampMergeConfig(ConfigMixin):
     ego_noise_model: NoiseModel = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        def put(name: str, value: Any) -> None:
-            object.__setattr__(self, name, value)
-
         for name in (
             "dt",
             "u_max",
@@ -184,7 +181,7 @@ class RampMergeConfig(ConfigMixin):
             "path_kd",
             "max_lateral_error",
         ):
-            put(name, positive(name, getattr(self, name)))
+            self._put(name, positive(name, getattr(self, name)))
         for name in (
             "w_distance",
             "w_speed",
@@ -195,7 +192,7 @@ class RampMergeConfig(ConfigMixin):
             "spawn_offset",
             "host_ki",
         ):
-            put(name, positive(name, getattr(self, name), allow_zero=True))
+            self._put(name, positive(name, getattr(self, name), allow_zero=True))
         try:
             u_min = float(self.u_min)
         except (TypeError, ValueError):
@@ -204,7 +201,7 @@ class RampMergeConfig(ConfigMixin):
             raise InvalidArgumentError(
                 "u_min", f"must be finite and < 0, got {self.u_min!r}"
             )
-        put("u_min", u_min)
+        self._put("u_min", u_min)
         if self.ramp_angle_deg >= 80.0:
             raise InvalidArgumentError(
                 "ramp_angle_deg", f"must be < 80 deg, got {self.ramp_angle_deg}"
@@ -219,15 +216,15 @@ class RampMergeConfig(ConfigMixin):
             raise InvalidArgumentError(
                 "n_hosts", f"must be in [1, 16], got {self.n_hosts}"
             )
-        put("n_hosts", int(self.n_hosts))
+        self._put("n_hosts", int(self.n_hosts))
         if self.action_mode not in ("longitudinal", "2d"):
             raise InvalidArgumentError(
                 "action_mode",
                 f"must be 'longitudinal' or '2d', got {self.action_mode!r}",
             )
-        put("ego_speed_range", pair("ego_speed_range", self.ego_speed_range, 0.1))
-        put("ego_start_range", pair("ego_start_range", self.ego_start_range))
-        put("host_gap_range", pair("host_gap_range", self.host_gap_range))
+        self._put("ego_speed_range", pair("ego_speed_range", self.ego_speed_range, 0.1))
+        self._put("ego_start_range", pair("ego_start_range", self.ego_start_range))
+        self._put("host_gap_range", pair("host_gap_range", self.host_gap_range))
         if self.ego_start_range[
             1
         ] >= self.ramp_entry_length + self.ramp_radius * math.radians(
@@ -241,8 +238,8 @@ class RampMergeConfig(ConfigMixin):
                 "host_gap_range", "the smallest gap must exceed vehicle_length"
             )
         host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
-        put("host_noise_model", host_model)
-        put("ego_noise_model", ego_model)
+        self._put("host_noise_model", host_model)
+        self._put("ego_noise_model", ego_model)
 
     def geometry(self) -> RampGeometry:
         """The road described by this config."""

@@ -288,23 +288,22 @@ class FilterConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> FilterConfig:
         """Build a config from a mapping, rejecting unknown (e.g. misspelt) keys."""
-        unknown = sorted(set(values) - set(_CONFIG_FIELDS))
-        if unknown:
-            raise InvalidArgumentError(
-                unknown[0],
-                f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}",
-            )
+        _check_config_keys(values)
         return cls(**values)
 
     def replace(self, **changes: Any) -> FilterConfig:
         """A copy with ``changes`` applied (validated; unknown keys raise)."""
-        unknown = sorted(set(changes) - set(_CONFIG_FIELDS))
-        if unknown:
-            raise InvalidArgumentError(
-                unknown[0],
-                f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}",
-            )
+        _check_config_keys(changes)
         return dataclasses.replace(self, **changes)
+
+
+def _check_config_keys(keys: Any) -> None:
+    """Raise naming the first key that is not a :class:`FilterConfig` field."""
+    unknown = sorted(set(keys) - set(_CONFIG_FIELDS))
+    if unknown:
+        raise InvalidArgumentError(
+            unknown[0], f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}"
+        )
 
 
 def _stack(arrays: list[Any]) -> FloatArray:

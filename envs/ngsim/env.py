@@ -113,15 +113,12 @@ class NGSIMMergeConfig(ConfigMixin):
     ego_noise_model: NoiseModel = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        def put(name: str, value: Any) -> None:
-            object.__setattr__(self, name, value)
-
         if self.data_dir is not None:
             if not isinstance(self.data_dir, (str, os.PathLike)):
                 raise TypeError(
                     f"data_dir: expected a path, got {type(self.data_dir).__name__}"
                 )
-            put("data_dir", str(self.data_dir))
+            self._put("data_dir", str(self.data_dir))
         if self.split not in SPLITS:
             raise InvalidArgumentError(
                 "split", f"must be one of {SPLITS}, got {self.split!r}"
@@ -138,15 +135,15 @@ class NGSIMMergeConfig(ConfigMixin):
                 raise InvalidArgumentError(
                     "rollout_length", f"must be >= 1, got {self.rollout_length}"
                 )
-            put("rollout_length", int(self.rollout_length))
+            self._put("rollout_length", int(self.rollout_length))
         u_min = finite("u_min", self.u_min)
         u_max = finite("u_max", self.u_max)
         if not u_min < u_max:
             raise InvalidArgumentError(
                 "u_min", f"must be < u_max ({u_max}), got {u_min}"
             )
-        put("u_min", u_min)
-        put("u_max", u_max)
+        self._put("u_min", u_min)
+        self._put("u_max", u_max)
         for name in (
             "w_position",
             "w_velocity",
@@ -154,14 +151,14 @@ class NGSIMMergeConfig(ConfigMixin):
             "r_safe",
             "heading_alignment",
         ):
-            put(name, positive(name, getattr(self, name), allow_zero=True))
-        put(
+            self._put(name, positive(name, getattr(self, name), allow_zero=True))
+        self._put(
             "collision_distance",
             positive("collision_distance", self.collision_distance),
         )
         host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
-        put("host_noise_model", host_model)
-        put("ego_noise_model", ego_model)
+        self._put("host_noise_model", host_model)
+        self._put("ego_noise_model", ego_model)
 
     def resolved_data_dir(self) -> Path:
         """``data_dir``, else ``$PCBF_NGSIM_DATA``, else the shipped dataset."""
