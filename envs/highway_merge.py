@@ -425,6 +425,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         self._prev_x = 0.0
         self._policy_steps = 0
         self._reached_end = False
+        self._path: np.ndarray | None = None
         super().__init__(config=self._highway_config(), render_mode=render_mode)
 
     # ------------------------------------------------------------------ set-up
@@ -660,17 +661,28 @@ class HighwayRampMergeEnv(MergeGenericEnv):
 
         Positions and velocities (``speed * (cos, sin)(heading)``) come straight
         from highway-env; the hosts are the ``n_hosts`` spawned IDM vehicles in
-        spawn order, each with the ``host_noise`` model. The action map covers the
+        spawn order, each with the ``host_noise`` model and its last commanded
+        IDM acceleration along its heading. The action map covers the
         longitudinal acceleration only: ``M = t (u_max - u_min) / 2``,
         ``u0 = t (u_max + u_min) / 2`` with ``t`` the ego's heading unit vector;
         the lateral motion comes from highway-env's steering, which the filter
-        does not control.
+        does not control. ``path`` is the centre line the lane keeping follows
+        (ramp, converging section, parallel lane, then the right main lane from
+        ``merge_offset`` into the parallel lane, reached 20 m later: the
+        measured lane change); ``speed_max`` is ``ego_max_speed``; every host
+        yields (IDM brakes for a vehicle ahead in its lane).
         """
         c = self.cfg
         ego = self.vehicle
         t = np.array([math.cos(ego.heading), math.sin(ego.heading)])
         k = len(self.hosts)
         noise = c.host_noise
+        accel = np.zeros((k, 2))
+        for j, h in enumerate(self.hosts):
+            a = float((getattr(h, "action", None) or {}).get("acceleration", 0.0))
+            accel[j] = a * math.cos(h.heading), a * math.sin(h.heading)
+        path = self._ego_path()
+        i0 = max(int(np.searchsorted(path[:, 0], float(ego.position[0]))) - 1, 0)
         return SafetyState(
             p_ego=np.array(ego.position, dtype=float),
             v_ego=np.array(ego.velocity, dtype=float),
@@ -687,4 +699,28 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             dt=c.dt,
             mean_others=np.tile(noise.mean, (k, 1)),
             cov_others=np.tile(noise.cov, (k, 1, 1)),
+            accel_others=accel,
+            path=path[i0:],
+            speed_max=c.ego_max_speed,
+            # IDM drivers brake for a vehicle ahead in their lane.
+            others_yield=np.ones(k, dtype=bool),
         )
+
+    def _ego_path(self) -> np.ndarray:
+        """The polyline the ego's lane keeping follows, shape (P, 2) [m]
+        (computed once: the road does not change)."""
+        if self._path is None:
+            net = self.road.network
+            converge = net.get_lane(("k", "b", 0))
+            x_switch = _X_MERGE_START + self.cfg.merge_offset
+            pts = [(-100.0, _Y_RAMP), (_BEFORE, _Y_RAMP)]
+            pts += [
+                tuple(converge.position(float(s), 0.0))
+                for s in np.linspace(5.0, _CONVERGE, 16)
+            ]
+            pts += [(x_switch, _LANES * StraightLane.DEFAULT_WIDTH)]
+            pts += [(x_switch + 20.0, _Y_MERGE_LANE), (_X_END + 2000.0, _Y_MERGE_LANE)]
+            path = np.array(pts, dtype=float)
+            path.flags.writeable = False
+            self._path = path
+        return self._path

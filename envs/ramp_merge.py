@@ -335,8 +335,15 @@ class RampMergeEnv(gym.Env):
         self._cov_others = _frozen(np.tile(hn.cov, (k, 1, 1)))
         self._action_low = _frozen(np.full(n_a, -1.0))
         self._action_high = _frozen(np.full(n_a, 1.0))
+        self._others_yield = _frozen(np.zeros(k, dtype=bool))  # non-reactive hosts
         if self._two_d:
             self._M2d = _frozen(np.diag([self._half, c.u_lat_max]))
+        # The ego's path as a polyline (straights by their ends, the arc every
+        # 1.5 m); safety_state() hands out the part from the ego onwards.
+        arc = np.arange(g.s_arc, g.s_merge, 1.5)
+        knots = np.concatenate([[-50.0], arc, [g.s_merge, g.s_dest + 400.0]])
+        self._path_s = knots
+        self._path = _frozen(np.array([g.point(float(k))[:2] for k in knots]))
         self._canvas: Any = None
         self._reset_state_placeholders()
 
@@ -715,13 +722,24 @@ class RampMergeEnv(gym.Env):
             if self._two_d
             else [self._tx * self._half, self._ty * self._half, self._brake_limit()]
         )
-        buf = np.array(head + self._hx + self._hy + self._hvx + self._hvy + tail)
+        buf = np.array(
+            head
+            + self._hx
+            + self._hy
+            + self._hvx
+            + self._hvy
+            + self._host_accels()
+            + [0.0] * k
+            + tail
+        )
         buf.flags.writeable = False  # before any view is taken: views inherit it
         if self._two_d:
             M, low = self._M2d, self._action_low
         else:
-            M, low = buf[6 + 4 * k : 8 + 4 * k, None], buf[8 + 4 * k :]
-        hosts = buf[6 : 6 + 4 * k].reshape(4, k)
+            M, low = buf[6 + 6 * k : 8 + 6 * k, None], buf[8 + 6 * k :]
+        hosts = buf[6 : 6 + 6 * k].reshape(6, k)
+        # The path from the knot behind the ego (a read-only view).
+        i0 = max(int(np.searchsorted(self._path_s, self._s)) - 1, 0)
         return SafetyState.unchecked(
             p_ego=buf[0:2],
             v_ego=buf[2:4],
@@ -736,7 +754,22 @@ class RampMergeEnv(gym.Env):
             cov_ego=self._cov_ego,
             mean_others=self._mean_others,
             cov_others=self._cov_others,
+            accel_others=hosts[4:6].T,
+            path=self._path[i0:],
+            others_yield=self._others_yield,
         )
+
+    def _host_accels(self) -> list[float]:
+        """Each host's acceleration [m/s^2] over the next step: its PI speed
+        controller's output, as :meth:`step` will compute it."""
+        c, vh, dt = self.config, self._v_host, self._dt
+        umax = c.host_u_max
+        out = []
+        for j in range(self._k):
+            err = vh - self._hvx[j]
+            ah = c.host_kp * err + c.host_ki * (self._hint[j] + err * dt)
+            out.append(umax if ah > umax else (-umax if ah < -umax else ah))
+        return out
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:

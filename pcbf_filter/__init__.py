@@ -8,6 +8,8 @@ pairwise_constraints
     Probabilistic CBF rows ``A u <= b`` (paper Eq. 3).
 CBFQP
     The QP of paper App. A Eq. 5, solved with OSQP or an exact batched solver.
+SafetyFilter
+    Rows, QP and the look-ahead backup check put together (what wrappers call).
 SafetyState, FilterConfig, constraints_from_state
     The interface environments expose and the one place rows are built from it.
 """
@@ -20,6 +22,8 @@ from .errors import (
     NonFiniteError,
     PCBFError,
 )
+from .filter import SafetyFilter
+from .lookahead import LookaheadChoice, backup_names, lookahead_margins
 from .noise import (
     CoverageReport,
     NoiseModel,
@@ -48,16 +52,20 @@ __all__ = [
     "InfeasibleSafetyError",
     "InvalidArgumentError",
     "InvalidShapeError",
+    "LookaheadChoice",
     "NoiseModel",
     "NonFiniteError",
     "OnlineNoiseEstimator",
     "PCBFError",
+    "SafetyFilter",
     "SafetyState",
+    "backup_names",
     "calibrate_noise_model",
     "constraints_from_state",
     "constraints_from_states",
     "coverage_check",
     "fit_noise_model",
+    "lookahead_margins",
     "noise_quantile",
     "noise_residuals",
     "pairwise_constraints",

@@ -19,6 +19,51 @@ Notation (paper symbols, documented once here and used throughout the package):
     The paper's "time unit" [s]: ``h_dot`` is evaluated at the one-step velocity
     ``v_e + u dt``, which is how the control enters the condition. It is a filter
     parameter, not the simulator step.
+``order``
+    Relative degree of the barrier the rows enforce. ``order=1`` is the paper's
+    one-step condition (Eq. 3, as printed): ``h_dot + alpha h >= 0`` with the
+    action entering only through ``v_e + u dt``, so ``A = -2 dt dp^T``.
+    ``order=2`` is the high-order (exponential) CBF of the double integrator,
+    in which the acceleration enters with full weight (below).
+``alpha1``, ``alpha2``
+    Gains of the order-2 barrier [1/s].
+
+Order-2 barrier
+---------------
+``h = |dp|^2 - r_safe^2`` has relative degree 2 in the acceleration. With the
+noisy relative velocity ``w = dv + d_eps``, ``d_eps ~ N(d_mean, dSigma)`` (Eq. 1)::
+
+    h_dot   = 2 dp^T w
+    psi     = h_dot + alpha1 h
+    psi_dot = 2 |w|^2 + 2 dp^T (u_e - u_m) + alpha1 h_dot
+
+and the row is ``psi_dot + alpha2 psi >= 0``. Its exponential-CBF reading:
+``h`` may shrink no faster than ``exp(-alpha1 t)`` once ``psi >= 0``, and ``psi``
+recovers at rate ``alpha2``. ``psi >= 0`` lets the distance ``d`` close at most at
+``alpha1 (d^2 - r_safe^2) / (2 d)`` [m/s]: a vehicle that passes at relative
+speed ``w`` with closest distance ``d_pass > r_safe`` keeps ``psi >= 0`` only if
+``alpha1 >= w / sqrt(d_pass^2 - r_safe^2)``. Small gains therefore forbid an
+ego to wait close to a lane that hosts drive by (the row becomes infeasible as
+they pass), large gains leave the anticipation to the look-ahead
+(:mod:`pcbf_filter.lookahead`) and keep the row as the last-moment condition.
+
+The condition is quadratic in the noise through ``|w|^2``. Writing ``w = w_bar +
+xi`` with ``w_bar = dv + d_mean`` and ``xi ~ N(0, dSigma)``,
+``|w|^2 = |w_bar|^2 + 2 w_bar^T xi + |xi|^2 >= |w_bar|^2 + 2 w_bar^T xi``, so
+the linear condition ``L(xi) = L_bar + c^T xi >= 0`` with
+``c = 4 w_bar + 2 (alpha1 + alpha2) dp`` implies the true one for every ``xi``. Its
+chance constraint ``Pr(L >= 0) >= eta`` is exact (Blackmore et al. 2011):
+``L_bar >= Phi^-1(eta) sqrt(c^T dSigma c)``; hence the true condition holds with
+probability at least ``eta``, the gap being ``Pr`` of ``|xi|^2`` rescuing an
+otherwise violated ``L``. The row, in ``u_e``::
+
+    A_em = -2 dp^T
+    b_em = 2 |w_bar|^2 - 2 dp^T u_m + 2 (alpha1 + alpha2) dp^T w_bar
+           + alpha1 alpha2 h - Phi^-1(eta) sqrt(c^T dSigma c)
+
+``u_m`` is the other vehicle's acceleration as the state reports it (an
+estimate; the look-ahead of :mod:`pcbf_filter.lookahead` covers what it misses).
+In ``"decoupled"`` mode the same holds per axis with ``h_x = dx^2 - r_safe^2``.
 """
 
 from __future__ import annotations
@@ -42,6 +87,7 @@ from .errors import InvalidArgumentError, InvalidShapeError
 __all__ = [
     "Mode",
     "NoiseForm",
+    "check_order",
     "noise_quantile",
     "pairwise_constraints",
     "rows_per_vehicle",
@@ -62,8 +108,12 @@ def rows_per_vehicle(mode: str) -> int:
     return 1 if mode == "coupled" else 2
 
 
-def noise_quantile(eta: float, noise_form: str = "exact") -> float:
-    """Multiplier of ``sqrt(dp^T dSigma dp)`` in the rows' noise margin.
+def noise_quantile(eta: float, noise_form: str = "exact", order: int = 1) -> float:
+    """Multiplier of the rows' noise margin.
+
+    For ``order=1`` it multiplies ``sqrt(dp^T dSigma dp)``; for ``order=2`` it is
+    ``Phi^-1(eta)``, multiplying ``sqrt(c^T dSigma c)`` (see the module
+    docstring), and only ``noise_form="exact"`` is defined.
 
     The deterministic equivalent of ``Pr(a^T c <= b) >= eta`` with
     ``a ~ N(a_bar, Sigma)`` is ``b - a_bar^T c >= Phi^-1(eta) sqrt(c^T Sigma c)``
@@ -78,19 +128,38 @@ def noise_quantile(eta: float, noise_form: str = "exact") -> float:
         Confidence level in (0.5, 1).
     noise_form : {"exact", "paper"}
         Which margin to use.
+    order : {1, 2}
+        Barrier order, see :func:`check_order`.
 
     Returns
     -------
     float
-        ``2 Phi^-1(eta)`` (exact) or ``Phi^-1(eta)`` (paper).
+        ``order=1``: ``2 Phi^-1(eta)`` (exact) or ``Phi^-1(eta)`` (paper).
+        ``order=2``: ``Phi^-1(eta)``.
     """
     eta = check_eta(eta)
     if noise_form not in _NOISE_FORMS:
         raise InvalidArgumentError(
             "noise_form", f"must be one of {_NOISE_FORMS}, got {noise_form!r}"
         )
+    order = check_order(order)
     z = float(ndtri(eta))
+    if order == 2:
+        if noise_form != "exact":
+            raise InvalidArgumentError(
+                "noise_form", "'paper' is the printed form of order=1 only"
+            )
+        return z
     return 2.0 * z if noise_form == "exact" else z
+
+
+def check_order(order: Any) -> int:
+    """Return the barrier order, 1 (paper Eq. 3) or 2 (high-order CBF)."""
+    if isinstance(order, bool) or not isinstance(order, (int, np.integer)):
+        raise InvalidArgumentError("order", f"expected the int 1 or 2, got {order!r}")
+    if order not in (1, 2):
+        raise InvalidArgumentError("order", f"must be 1 or 2, got {order}")
+    return int(order)
 
 
 def _broadcast_vec(
@@ -134,9 +203,13 @@ def pairwise_constraints(
     v_others: Any,
     *,
     r_safe: float,
-    alpha: float,
     eta: float,
-    dt: float,
+    alpha: float | None = None,
+    dt: float | None = None,
+    order: int = 1,
+    alpha1: float | None = None,
+    alpha2: float | None = None,
+    accel_others: Any = None,
     mean_ego: Any = None,
     cov_ego: Any = None,
     mean_others: Any = None,
@@ -145,23 +218,27 @@ def pairwise_constraints(
     action_map: tuple[Any, Any] | None = None,
     noise_form: NoiseForm = "exact",
 ) -> tuple[FloatArray, FloatArray]:
-    """Linear rows ``A u <= b`` of the pairwise probabilistic CBF (paper Eq. 3).
+    """Linear rows ``A u <= b`` of the pairwise probabilistic CBF.
 
     For ego ``e`` and each other vehicle ``m``, with ``dp = p_e - p_m``,
     ``dv = v_e - v_m``, ``d_mean = mean_e - mean_m`` and ``dSigma = Sigma_e + Sigma_m``
-    (independent noises), the chance constraint
+    (independent noises), ``order=1`` is paper Eq. 3: the chance constraint
     ``Pr(h_dot + alpha h >= 0) >= eta`` on ``h = |dp|^2 - r_safe^2`` with ``h_dot``
     taken at the one-step velocity ``v_e + u dt`` is equivalent to::
 
         A_em = -2 dt dp^T
         b_em = 2 dp^T (dv + d_mean) + alpha h - q sqrt(dp^T dSigma dp)
 
-    with ``q = noise_quantile(eta, noise_form)``. In ``"decoupled"`` mode the same
-    construction is applied per axis (``h_x = dx^2 - r_safe^2``, ``h_y = dy^2 -
-    r_safe^2``, the paper's J_x / J_y), giving two rows per vehicle.
+    with ``q = noise_quantile(eta, noise_form)``. ``order=2`` gives the rows of
+    the high-order barrier ``psi_dot + alpha2 psi >= 0`` derived in the module
+    docstring (``A_em = -2 dp^T``, the acceleration with full weight). In
+    ``"decoupled"`` mode the same construction is applied per axis (``h_x = dx^2
+    - r_safe^2``, ``h_y = dy^2 - r_safe^2``, the paper's J_x / J_y), giving two
+    rows per vehicle.
 
-    Coincident vehicles (``dp = 0``) give the row ``0 u <= -alpha r_safe^2``: an
-    infeasible row, which the QP flags rather than hides.
+    Coincident vehicles (``dp = 0``) give an action-independent row ``0 u <= b``
+    with ``b < 0`` whenever they are not separating: infeasible, which the QP
+    flags rather than hides.
 
     Parameters
     ----------
@@ -172,12 +249,19 @@ def pairwise_constraints(
         Positions [m] and velocities [m/s] of the ``k`` other vehicles.
     r_safe : float
         Safety radius [m], ``>= 0``.
-    alpha : float
-        CBF gain [1/s], ``> 0``.
     eta : float
         Confidence level in (0.5, 1).
-    dt : float
-        Time unit of the one-step velocity approximation [s], ``> 0``.
+    alpha : float, optional
+        CBF gain [1/s], ``> 0``; required for ``order=1``.
+    dt : float, optional
+        Time unit of the one-step velocity approximation [s], ``> 0``; required
+        for ``order=1``, unused by ``order=2``.
+    order : {1, 2}, default 1
+        Barrier order: the paper's one-step form or the high-order CBF.
+    alpha1, alpha2 : float, optional
+        Gains of the order-2 barrier [1/s], ``> 0``; required for ``order=2``.
+    accel_others : array_like, shape (k, 2) or (N, k, 2), optional
+        The others' accelerations [m/s^2] (``order=2``); ``None`` means zero.
     mean_ego : array_like, shape (2,) or (N, 2), optional
         Mean of the ego velocity noise [m/s]; ``None`` means zero.
     cov_ego : array_like, shape (2, 2) or (N, 2, 2), optional
@@ -196,14 +280,15 @@ def pairwise_constraints(
         unit], ``u0`` shape (2,) or (N, 2) [m/s^2]. The rows are returned in action
         space: ``A M a <= b - A u0``. ``None`` means ``u = a`` (n_a = 2).
     noise_form : {"exact", "paper"}
-        Noise margin, see :func:`noise_quantile`.
+        Noise margin, see :func:`noise_quantile` (``"paper"``: order 1 only).
 
     Returns
     -------
     A : ndarray, shape (rows, n_a) or (N, rows, n_a)
         Constraint matrix; ``rows = k`` (coupled) or ``2 k`` (decoupled).
     b : ndarray, shape (rows,) or (N, rows)
-        Right-hand side [same units as ``A a``, m^2/s].
+        Right-hand side [same units as ``A a``: m^2/s for order 1, m^2/s^2 for
+        order 2].
 
     Raises
     ------
@@ -215,9 +300,24 @@ def pairwise_constraints(
         For NaN or infinity anywhere.
     """
     r_safe = positive_scalar("r_safe", r_safe, allow_zero=True)
-    alpha = positive_scalar("alpha", alpha)
-    dt = positive_scalar("dt", dt)
-    q = noise_quantile(eta, noise_form)
+    order = check_order(order)
+    required = (
+        {"alpha": alpha, "dt": dt}
+        if order == 1
+        else {"alpha1": alpha1, "alpha2": alpha2}
+    )
+    for name, value in required.items():
+        if value is None:
+            raise InvalidArgumentError(name, f"is required for order={order}")
+    if order == 1:
+        gain = positive_scalar("alpha", alpha)
+        dt = positive_scalar("dt", dt)
+        alpha2_f = 0.0
+    else:
+        gain = positive_scalar("alpha1", alpha1)
+        alpha2_f = positive_scalar("alpha2", alpha2)
+        dt = 0.0
+    q = noise_quantile(eta, noise_form, order)
     rows_per_vehicle(mode)  # validates mode before any work
 
     pe = as_finite_array("p_ego", p_ego)
@@ -240,6 +340,7 @@ def pairwise_constraints(
     mo = _broadcast_vec("mean_others", mean_others, lead, k)
     ce = _broadcast_cov("cov_ego", cov_ego, lead, None)
     co = _broadcast_cov("cov_others", cov_others, lead, k)
+    ao = _broadcast_vec("accel_others", accel_others, lead, k)
 
     M = u0 = None
     if action_map is not None:
@@ -254,12 +355,15 @@ def pairwise_constraints(
         mo,
         co,
         r_safe=r_safe,
-        alpha=alpha,
+        alpha=gain,
         q=q,
         dt=dt,
         mode=mode,
         M=M,
         u0=u0,
+        order=order,
+        alpha2=alpha2_f,
+        ao=ao,
     )
 
 
@@ -280,45 +384,72 @@ def rows_unchecked(
     mode: str,
     M: FloatArray | None = None,
     u0: FloatArray | None = None,
+    order: int = 1,
+    alpha2: float = 0.0,
+    ao: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """The arithmetic of :func:`pairwise_constraints` on validated arrays.
 
     Internal: callers guarantee shapes, finiteness and PSD covariances (e.g.
     :func:`pcbf_filter.constraints_from_state`, whose :class:`SafetyState` and
-    :class:`FilterConfig` were validated on construction). ``q`` is
-    :func:`noise_quantile` of the config.
+    :class:`FilterConfig` were validated on construction). ``alpha`` is the
+    first gain (``alpha`` for order 1, ``alpha1`` for order 2); ``q`` is
+    :func:`noise_quantile` of the config (for its order); ``ao`` the others'
+    accelerations (order 2; ``None`` is zero).
     """
     if pe.ndim == 1 and po.shape[0] <= _SCALAR_MAX_K:
         arrays = (pe, ve, po, vo, me, ce, mo, co)
-        return _rows_scalar(arrays, r_safe, alpha, q, dt, mode, M, u0)
+        gains = (r_safe, alpha, alpha2, q, dt)
+        return _rows_scalar(arrays, ao, gains, order, mode, M, u0)
     dp = pe[..., None, :] - po  # (..., k, 2)
-    dv = ve[..., None, :] - vo
-    dmean = me[..., None, :] - mo
+    w = (ve[..., None, :] - vo) + (me[..., None, :] - mo)  # mean relative velocity
     dcov = ce[..., None, :, :] + co  # (..., k, 2, 2)
     dx, dy = dp[..., 0], dp[..., 1]
-    if mode == "coupled":
-        h = dx * dx + dy * dy - r_safe**2
-        quad = (
-            dx * dx * dcov[..., 0, 0]
-            + dx * dy * (dcov[..., 0, 1] + dcov[..., 1, 0])
-            + dy * dy * dcov[..., 1, 1]
-        )
-        # Clip tiny negative round-off of a PSD quadratic form before the sqrt.
-        margin = q * np.sqrt(np.maximum(quad, 0.0))
-        rel = dv + dmean
-        b = 2.0 * (dx * rel[..., 0] + dy * rel[..., 1]) + alpha * h - margin
-        A = -2.0 * dt * dp
+    coupled = mode == "coupled"
+    if order == 1:
+        a_scale = -2.0 * dt
+        if coupled:
+            h = dx * dx + dy * dy - r_safe**2
+            margin = q * np.sqrt(np.maximum(_quad(dcov, dx, dy), 0.0))
+            b = 2.0 * (dx * w[..., 0] + dy * w[..., 1]) + alpha * h - margin
+        else:
+            var = np.stack([dcov[..., 0, 0], dcov[..., 1, 1]], axis=-1)  # (..., k, 2)
+            margin_axis = q * np.abs(dp) * np.sqrt(np.maximum(var, 0.0))
+            b_axis = 2.0 * dp * w + alpha * (dp**2 - r_safe**2) - margin_axis
+    else:
+        a_scale = -2.0
+        acc = np.zeros_like(dp) if ao is None else ao
+        g = alpha + alpha2
+        c = 4.0 * w + 2.0 * g * dp  # noise direction of the linearised condition
+        if coupled:
+            h = dx * dx + dy * dy - r_safe**2
+            margin = q * np.sqrt(np.maximum(_quad(dcov, c[..., 0], c[..., 1]), 0.0))
+            b = (
+                2.0 * np.sum(w * w, axis=-1)
+                - 2.0 * np.sum(dp * acc, axis=-1)
+                + 2.0 * g * np.sum(dp * w, axis=-1)
+                + alpha * alpha2 * h
+                - margin
+            )
+        else:
+            var = np.stack([dcov[..., 0, 0], dcov[..., 1, 1]], axis=-1)
+            margin_axis = q * np.abs(c) * np.sqrt(np.maximum(var, 0.0))
+            b_axis = (
+                2.0 * w * w
+                - 2.0 * dp * acc
+                + 2.0 * g * dp * w
+                + alpha * alpha2 * (dp**2 - r_safe**2)
+                - margin_axis
+            )
+    if coupled:
+        A = a_scale * dp
     else:
         k = dp.shape[-2]
-        var = np.stack([dcov[..., 0, 0], dcov[..., 1, 1]], axis=-1)  # (..., k, 2)
-        h_axis = dp**2 - r_safe**2
-        margin_axis = q * np.abs(dp) * np.sqrt(np.maximum(var, 0.0))
-        b_axis = 2.0 * dp * (dv + dmean) + alpha * h_axis - margin_axis
         # Row order: all x rows, then all y rows (J_x block, J_y block).
         b = np.concatenate([b_axis[..., 0], b_axis[..., 1]], axis=-1)
         A = np.zeros((*dp.shape[:-2], 2 * k, 2))
-        A[..., :k, 0] = -2.0 * dt * dx
-        A[..., k:, 1] = -2.0 * dt * dy
+        A[..., :k, 0] = a_scale * dx
+        A[..., k:, 1] = a_scale * dy
     if M is None or u0 is None:
         return A, b
     # Rows on u = M a + u0 become rows on a: A M a <= b - A u0.
@@ -327,16 +458,24 @@ def rows_unchecked(
     return A_a, b_a
 
 
+def _quad(cov: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray:
+    """``(x, y) cov (x, y)^T`` per vehicle; cov (..., k, 2, 2), x, y (..., k)."""
+    return (
+        x * x * cov[..., 0, 0]
+        + x * y * (cov[..., 0, 1] + cov[..., 1, 0])
+        + y * y * cov[..., 1, 1]
+    )
+
+
 _SCALAR_MAX_K = 8
 """Up to this many other vehicles, one state's rows are built in plain floats."""
 
 
 def _rows_scalar(
     arrays: tuple[FloatArray, ...],
-    r_safe: float,
-    alpha: float,
-    q: float,
-    dt: float,
+    ao: FloatArray | None,
+    gains: tuple[float, float, float, float, float],
+    order: int,
     mode: str,
     M: FloatArray | None,
     u0: FloatArray | None,
@@ -346,36 +485,61 @@ def _rows_scalar(
     The same arithmetic as the vectorised path, term for term (a test holds
     them equal): for the handful of vehicles of one env step, a few dozen float
     operations cost less than the numpy calls' overhead. ``arrays`` are
-    ``(pe, ve, po, vo, me, ce, mo, co)`` as :func:`rows_unchecked` takes them.
+    ``(pe, ve, po, vo, me, ce, mo, co)`` as :func:`rows_unchecked` takes them,
+    ``gains`` ``(r_safe, alpha, alpha2, q, dt)``.
     """
     pe, ve, po, vo, me, ce, mo, co = arrays
+    r_safe, alpha, alpha2, q, dt = gains
     ex, ey = pe.tolist()
     evx, evy = ve.tolist()
     mex, mey = me.tolist()
     (e00, e01), (e10, e11) = ce.tolist()
-    r2, k2 = r_safe**2, -2.0 * dt
+    r2 = r_safe**2
     coupled = mode == "coupled"
+    second = order == 2
+    k2 = -2.0 if second else -2.0 * dt
+    g, aa = alpha + alpha2, alpha * alpha2
+    acc = ao.tolist() if ao is not None else [(0.0, 0.0)] * len(po)
     rows: list[tuple[float, float]] = []
     rhs: list[float] = []
     rows_y: list[tuple[float, float]] = []
     rhs_y: list[float] = []
-    for (px, py), (vx, vy), (mx, my), ((c00, c01), (c10, c11)) in zip(
-        po.tolist(), vo.tolist(), mo.tolist(), co.tolist(), strict=True
+    for (px, py), (vx, vy), (mx, my), ((c00, c01), (c10, c11)), (ax, ay) in zip(
+        po.tolist(), vo.tolist(), mo.tolist(), co.tolist(), acc, strict=True
     ):
         dx, dy = ex - px, ey - py
-        relx, rely = (evx - vx) + (mex - mx), (evy - vy) + (mey - my)
-        s00, s11 = e00 + c00, e11 + c11
+        wx, wy = (evx - vx) + (mex - mx), (evy - vy) + (mey - my)
+        s00, s11, s01 = e00 + c00, e11 + c11, (e01 + c01) + (e10 + c10)
+        if second:
+            cx, cy = 4.0 * wx + 2.0 * g * dx, 4.0 * wy + 2.0 * g * dy
+        else:
+            cx, cy = dx, dy
         if coupled:
             h = dx * dx + dy * dy - r2
-            quad = dx * dx * s00 + dx * dy * ((e01 + c01) + (e10 + c10)) + dy * dy * s11
+            quad = cx * cx * s00 + cx * cy * s01 + cy * cy * s11
             margin = q * math.sqrt(quad if quad > 0.0 else 0.0)
-            rhs.append(2.0 * (dx * relx + dy * rely) + alpha * h - margin)
+            if second:
+                rhs.append(
+                    2.0 * (wx * wx + wy * wy)
+                    - 2.0 * (dx * ax + dy * ay)
+                    + 2.0 * g * (dx * wx + dy * wy)
+                    + aa * h
+                    - margin
+                )
+            else:
+                rhs.append(2.0 * (dx * wx + dy * wy) + alpha * h - margin)
             rows.append((k2 * dx, k2 * dy))
         else:
-            mx_ = q * abs(dx) * math.sqrt(s00 if s00 > 0.0 else 0.0)
-            my_ = q * abs(dy) * math.sqrt(s11 if s11 > 0.0 else 0.0)
-            rhs.append(2.0 * dx * relx + alpha * (dx * dx - r2) - mx_)
-            rhs_y.append(2.0 * dy * rely + alpha * (dy * dy - r2) - my_)
+            mx_ = q * abs(cx) * math.sqrt(s00 if s00 > 0.0 else 0.0)
+            my_ = q * abs(cy) * math.sqrt(s11 if s11 > 0.0 else 0.0)
+            if second:
+                bx = 2.0 * wx * wx - 2.0 * dx * ax + 2.0 * g * dx * wx
+                by = 2.0 * wy * wy - 2.0 * dy * ay + 2.0 * g * dy * wy
+                rhs.append(bx + aa * (dx * dx - r2) - mx_)
+                rhs_y.append(by + aa * (dy * dy - r2) - my_)
+            else:
+                rhs.append(2.0 * dx * wx + alpha * (dx * dx - r2) - mx_)
+                rhs_y.append(2.0 * dy * wy + alpha * (dy * dy - r2) - my_)
             rows.append((k2 * dx, 0.0))
             rows_y.append((0.0, k2 * dy))
     rows += rows_y

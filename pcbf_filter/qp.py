@@ -117,6 +117,13 @@ class FilterResult:
         Rows that bind (hold with equality) or are violated at ``action``.
     backend : str
         ``"osqp"`` or ``"exact"``.
+    fallback : str
+        ``""`` when ``action`` is the QP's; otherwise the backup manoeuvre of
+        the look-ahead (:mod:`pcbf_filter.lookahead`) that certifies the action
+        that replaced it (``"brake"``, ``"hold"`` or ``"throttle"``).
+    backup_margin : float or None, [m]
+        The look-ahead margin of ``action`` (``>= 0``: some backup keeps
+        ``R_safe`` over the horizon); ``None`` when the look-ahead did not run.
     """
 
     action: FloatArray
@@ -127,6 +134,8 @@ class FilterResult:
     slack: FloatArray
     active: BoolArray
     backend: str
+    fallback: str = ""
+    backup_margin: float | None = None
 
     @property
     def infeasible(self) -> bool:
@@ -157,6 +166,11 @@ class BatchFilterResult:
     slack : ndarray, shape (N, m)
     active : ndarray of bool, shape (N, m)
     backend : str
+    fallback : ndarray of str, shape (N,), optional
+        Per problem as :attr:`FilterResult.fallback`; ``None`` means all ``""``.
+    backup_margin : ndarray, shape (N,), optional, [m]
+        Per problem as :attr:`FilterResult.backup_margin`, NaN where the
+        look-ahead did not run; ``None`` means it ran for none.
     """
 
     action: FloatArray
@@ -167,6 +181,8 @@ class BatchFilterResult:
     slack: FloatArray
     active: BoolArray
     backend: str
+    fallback: NDArray[np.str_] | None = None
+    backup_margin: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -177,6 +193,10 @@ class BatchFilterResult:
         return np.asarray(self.status == FilterStatus.INFEASIBLE_RELAXED.value)
 
     def __getitem__(self, i: int) -> FilterResult:
+        margin = None
+        if self.backup_margin is not None:
+            m = float(self.backup_margin[i])
+            margin = None if math.isnan(m) else m
         return FilterResult._unchecked(
             action=self.action[i],
             nominal=self.nominal[i],
@@ -186,6 +206,8 @@ class BatchFilterResult:
             slack=self.slack[i],
             active=self.active[i],
             backend=self.backend,
+            fallback="" if self.fallback is None else str(self.fallback[i]),
+            backup_margin=margin,
         )
 
 

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any, cast
+from typing import Any, Literal, cast
 
 import numpy as np
+from scipy.special import ndtri
 
 from ._validation import (
     FloatArray,
@@ -26,6 +28,7 @@ from ._validation import (
 from .constraints import (
     Mode,
     NoiseForm,
+    check_order,
     noise_quantile,
     rows_per_vehicle,
     rows_unchecked,
@@ -77,6 +80,24 @@ class SafetyState:
         Means of the others' velocity noises; zero if omitted.
     cov_others : ndarray, shape (k, 2, 2), [m^2/s^2], optional
         Covariances of the others' velocity noises; zero if omitted.
+    accel_others : ndarray, shape (k, 2), [m/s^2], optional
+        The others' accelerations over the next step, as well as the env knows
+        them (commanded, or estimated from the motion); zero if omitted. The
+        order-2 rows use it; the look-ahead holds it for a second.
+    path : ndarray, shape (P, 2), [m], optional
+        The polyline the ego's own controller makes it follow, from near the
+        ego to at least as far as it can drive in the look-ahead horizon
+        (P >= 2). ``None``: the look-ahead predicts the ego in the plane with
+        its acceleration held.
+    speed_max : float, [m/s], default inf
+        The ego's speed cap (the look-ahead's throttle backup stops
+        accelerating there).
+    others_yield : ndarray of bool, shape (k,), optional
+        Which other vehicles react to an ego ahead of them (brake instead of
+        driving into it, as highway-env's IDM drivers do); ``False`` if
+        omitted (the paper's non-reactive hosts). The look-ahead does not
+        extrapolate a yielding vehicle past its horizon while it is behind the
+        ego.
 
     Notes
     -----
@@ -96,6 +117,10 @@ class SafetyState:
     cov_ego: FloatArray = field(default_factory=lambda: np.zeros((2, 2)))
     mean_others: FloatArray | None = None
     cov_others: FloatArray | None = None
+    accel_others: FloatArray | None = None
+    path: FloatArray | None = None
+    speed_max: float = math.inf
+    others_yield: Any = None
 
     def __post_init__(self) -> None:
         # Lean on purpose: envs build one state per step. Convert (copying, so
@@ -123,12 +148,17 @@ class SafetyState:
         n_a = M.shape[1] if M.ndim == 2 else 0
         arrs.setdefault("mean_others", np.zeros((k, 2)))
         arrs.setdefault("cov_others", np.zeros((k, 2, 2)))
+        arrs.setdefault("accel_others", np.zeros((k, 2)))
         shapes = {
             "p_ego": (2,), "v_ego": (2,), "p_others": (k, 2), "v_others": (k, 2),
             "action_matrix": (2, n_a), "action_offset": (2,), "action_low": (n_a,),
             "action_high": (n_a,), "mean_ego": (2,), "cov_ego": (2, 2),
-            "mean_others": (k, 2), "cov_others": (k, 2, 2),
+            "mean_others": (k, 2), "cov_others": (k, 2, 2), "accel_others": (k, 2),
         }  # fmt: skip
+        path = arrs.get("path")
+        if path is not None and (path.ndim != 2 or path.shape[1] != 2 or len(path) < 2):
+            check_shape("path", path, (None, 2))
+            raise InvalidArgumentError("path", "needs at least 2 points")
         for name, want in shapes.items():
             if arrs[name].shape != want:  # raise, naming the field and its shape
                 check_shape(name, arrs[name], (None, 2) if name == "p_others" else want)
@@ -149,6 +179,26 @@ class SafetyState:
             check_covariance("cov_ego", arrs["cov_ego"])
             check_covariance("cov_others", arrs["cov_others"])
         object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
+        try:
+            speed_max = float(self.speed_max)
+        except (TypeError, ValueError):
+            raise InvalidArgumentError(
+                "speed_max", f"expected a number, got {self.speed_max!r}"
+            ) from None
+        if not speed_max > 0.0:  # also rejects NaN; inf means no cap
+            raise InvalidArgumentError("speed_max", f"must be > 0, got {speed_max}")
+        object.__setattr__(self, "speed_max", speed_max)
+        yields = (
+            np.zeros(k, dtype=bool) if self.others_yield is None else self.others_yield
+        )
+        try:
+            yields = np.array(yields, dtype=bool)
+        except (TypeError, ValueError):
+            raise InvalidArgumentError("others_yield", "expected booleans") from None
+        if yields.shape != (k,):
+            check_shape("others_yield", yields.astype(float), (k,))
+        yields.setflags(write=False)
+        object.__setattr__(self, "others_yield", yields)
         for name, arr in arrs.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -170,6 +220,10 @@ class SafetyState:
         cov_ego: FloatArray,
         mean_others: FloatArray,
         cov_others: FloatArray,
+        accel_others: FloatArray,
+        path: FloatArray | None = None,
+        speed_max: float = math.inf,
+        others_yield: Any = None,
     ) -> SafetyState:
         """A state from values that are valid by construction, without checks.
 
@@ -196,6 +250,14 @@ class SafetyState:
             cov_ego=cov_ego,
             mean_others=mean_others,
             cov_others=cov_others,
+            accel_others=accel_others,
+            path=path,
+            speed_max=speed_max,
+            others_yield=(
+                np.zeros(p_others.shape[0], dtype=bool)
+                if others_yield is None
+                else others_yield
+            ),
         )
         return out
 
@@ -231,41 +293,82 @@ _ARRAY_FIELDS: tuple[str, ...] = (
     "cov_ego",
     "mean_others",
     "cov_others",
+    "accel_others",
+    "path",
 )
 
-_CONFIG_FIELDS: tuple[str, ...] = ("r_safe", "alpha", "eta", "dt", "mode", "noise_form")
+Lookahead = Literal["off", "fallback", "guard"]
+_LOOKAHEADS = ("off", "fallback", "guard")
 
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Parameters of the probabilistic CBF rows (paper symbols).
+    """Parameters of the safety filter (paper symbols where the paper has them).
 
     Parameters
     ----------
     r_safe : float, default 8.0
         Safety radius R_safe [m] (paper sec. 4.1.2).
     alpha : float, default 0.75
-        CBF gain [1/s] (paper app. C).
+        ``order=1`` only: the paper's CBF gain [1/s] (app. C).
     eta : float, default 0.99
         Confidence level of the chance constraint (paper app. C).
     dt : float, default 0.01
-        Time unit of the one-step velocity approximation [s] (paper app. C). It sets
-        the control authority in the rows (``A = -2 dt dp``): with ``dt = 0.01`` the
-        filter acts mostly by saturating the brake when the condition is violated;
-        a larger ``dt`` (a look-ahead of a few tenths of a second) lets it act
-        earlier and more smoothly.
+        ``order=1`` only: time unit of the one-step velocity approximation [s]
+        (paper app. C). It sets the control authority in the rows (``A = -2 dt
+        dp``): with ``dt = 0.01`` the rows act mostly by saturating the brake once
+        the condition is violated.
+    order : {1, 2}, default 2
+        Barrier order: ``1`` is the paper's one-step condition (Eq. 3 as
+        printed), ``2`` the high-order CBF in which the acceleration has full
+        authority (:mod:`pcbf_filter.constraints`).
+    alpha1 : float, default 6.0
+        ``order=2`` only: gain [1/s] of ``psi = h_dot + alpha1 h``. A host passing
+        at relative speed ``w`` with closest distance ``d`` keeps ``psi >= 0``
+        only if ``alpha1 >= w / sqrt(d^2 - r_safe^2)``; 6 lets one pass at
+        ``w = 20 m/s`` (72 km/h) at ``d = r_safe + 0.7 m`` without the row turning
+        infeasible, so waiting beside a lane stays feasible and the
+        anticipation is left to the look-ahead (see
+        :mod:`pcbf_filter.constraints`).
+    alpha2 : float, default 6.0
+        ``order=2`` only: gain [1/s] with which ``psi`` recovers (the same time
+        scale as ``alpha1``: a critically damped approach of the boundary).
     mode : {"coupled", "decoupled"}, default "coupled"
         See :func:`pcbf_filter.pairwise_constraints`.
     noise_form : {"exact", "paper"}, default "exact"
-        See :func:`pcbf_filter.noise_quantile`.
+        See :func:`pcbf_filter.noise_quantile` (``"paper"``: order 1 only).
+    lookahead : {"off", "fallback", "guard"}, default "guard"
+        The look-ahead backup check of :mod:`pcbf_filter.lookahead`. ``"off"``:
+        an infeasible QP returns the least-violating action (the first
+        release's behaviour). ``"fallback"``: an infeasible QP returns the
+        action whose best backup keeps the largest margin over the horizon.
+        ``"guard"``: as ``"fallback"``, and every QP action is also checked;
+        one that leaves no backup able to keep ``R_safe`` is replaced by the
+        nearest action that does.
+    horizon : float, default 6.0
+        Look-ahead horizon [s] after the current control step.
+    lookahead_step : float, default 0.2
+        Sampling step of the look-ahead prediction [s] (closest approach between
+        samples is exact for the linearised motion).
+    lookahead_margin : float, default 0.5
+        Distance [m] the look-ahead keeps beyond ``r_safe`` and the noise margin,
+        for what its prediction leaves out (other vehicles' changes of
+        acceleration, the ego's path-following error).
     """
 
     r_safe: float = 8.0
     alpha: float = 0.75
     eta: float = 0.99
     dt: float = 0.01
+    order: int = 2
+    alpha1: float = 6.0
+    alpha2: float = 6.0
     mode: Mode = "coupled"
     noise_form: NoiseForm = "exact"
+    lookahead: Lookahead = "guard"
+    horizon: float = 6.0
+    lookahead_step: float = 0.2
+    lookahead_margin: float = 0.5
 
     def __post_init__(self) -> None:
         object.__setattr__(
@@ -274,16 +377,43 @@ class FilterConfig:
         object.__setattr__(self, "alpha", positive_scalar("alpha", self.alpha))
         object.__setattr__(self, "eta", check_eta(self.eta))
         object.__setattr__(self, "dt", positive_scalar("dt", self.dt))
+        object.__setattr__(self, "order", check_order(self.order))
+        object.__setattr__(self, "alpha1", positive_scalar("alpha1", self.alpha1))
+        object.__setattr__(self, "alpha2", positive_scalar("alpha2", self.alpha2))
         rows_per_vehicle(self.mode)
-        if self.noise_form not in ("exact", "paper"):
+        # Validates noise_form against the order.
+        noise_quantile(self.eta, self.noise_form, self.order)
+        if self.lookahead not in _LOOKAHEADS:
             raise InvalidArgumentError(
-                "noise_form", f"must be 'exact' or 'paper', got {self.noise_form!r}"
+                "lookahead", f"must be one of {_LOOKAHEADS}, got {self.lookahead!r}"
             )
+        object.__setattr__(self, "horizon", positive_scalar("horizon", self.horizon))
+        step = positive_scalar("lookahead_step", self.lookahead_step)
+        if step > self.horizon:
+            raise InvalidArgumentError(
+                "lookahead_step", f"must be <= horizon ({self.horizon}), got {step}"
+            )
+        object.__setattr__(self, "lookahead_step", step)
+        object.__setattr__(
+            self,
+            "lookahead_margin",
+            positive_scalar("lookahead_margin", self.lookahead_margin, allow_zero=True),
+        )
 
     @functools.cached_property
     def quantile(self) -> float:
-        """Multiplier of the noise margin, :func:`pcbf_filter.noise_quantile`."""
-        return noise_quantile(self.eta, self.noise_form)
+        """Multiplier of the rows' noise margin, :func:`pcbf_filter.noise_quantile`."""
+        return noise_quantile(self.eta, self.noise_form, self.order)
+
+    @property
+    def gain(self) -> float:
+        """The rows' first gain: ``alpha`` (order 1) or ``alpha1`` (order 2)."""
+        return self.alpha if self.order == 1 else self.alpha1
+
+    @functools.cached_property
+    def z(self) -> float:
+        """``Phi^-1(eta)``, the look-ahead's one-sided noise quantile."""
+        return float(ndtri(self.eta))
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> FilterConfig:
@@ -295,6 +425,9 @@ class FilterConfig:
         """A copy with ``changes`` applied (validated; unknown keys raise)."""
         _check_config_keys(changes)
         return dataclasses.replace(self, **changes)
+
+
+_CONFIG_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(FilterConfig))
 
 
 def _check_config_keys(keys: Any) -> None:
@@ -335,12 +468,15 @@ def constraints_from_state(
         cast(FloatArray, state.mean_others),  # set to arrays in __post_init__
         cast(FloatArray, state.cov_others),
         r_safe=config.r_safe,
-        alpha=config.alpha,
+        alpha=config.gain,
         q=config.quantile,
         dt=config.dt,
         mode=config.mode,
         M=state.action_matrix,
         u0=state.action_offset,
+        order=config.order,
+        alpha2=config.alpha2,
+        ao=cast(FloatArray, state.accel_others),
     )
 
 
@@ -375,12 +511,14 @@ def constraints_from_states(
         v_o = _stack([s.v_others for s in states])
         m_o = _stack([s.mean_others for s in states])
         c_o = _stack([s.cov_others for s in states])
+        a_o = _stack([s.accel_others for s in states])
         present = np.ones((n, k_max), dtype=bool)
     else:
         p_o = np.empty((n, k_max, 2))
         v_o = np.zeros((n, k_max, 2))
         m_o = np.zeros((n, k_max, 2))
         c_o = np.zeros((n, k_max, 2, 2))
+        a_o = np.zeros((n, k_max, 2))
         present = np.zeros((n, k_max), dtype=bool)
         for i, s in enumerate(states):
             k = s.n_others
@@ -390,6 +528,7 @@ def constraints_from_states(
             v_o[i, :k] = s.v_others
             m_o[i, :k] = s.mean_others
             c_o[i, :k] = s.cov_others
+            a_o[i, :k] = s.accel_others
             present[i, :k] = True
     A, b = rows_unchecked(
         _stack([s.p_ego for s in states]),
@@ -401,12 +540,15 @@ def constraints_from_states(
         m_o,
         c_o,
         r_safe=config.r_safe,
-        alpha=config.alpha,
+        alpha=config.gain,
         q=config.quantile,
         dt=config.dt,
         mode=config.mode,
         M=_stack([s.action_matrix for s in states]),
         u0=_stack([s.action_offset for s in states]),
+        order=config.order,
+        alpha2=config.alpha2,
+        ao=a_o,
     )
     valid = np.tile(present, (1, rows_per_vehicle(config.mode)))
     if min(ks) < k_max:

@@ -2,8 +2,8 @@
 
 :class:`PCBFWrapper` filters one env's actions; :class:`PCBFVecEnvFilter` filters
 all sub-envs of a VecEnv in one batched QP call. Both read only
-``env.unwrapped.safety_state()`` and build rows with
-:func:`pcbf_filter.constraints_from_state` / ``constraints_from_states``.
+``env.unwrapped.safety_state()`` and hand it to one
+:class:`pcbf_filter.SafetyFilter` (rows, QP, look-ahead).
 """
 
 from __future__ import annotations
@@ -21,9 +21,8 @@ from pcbf_filter import (
     BatchFilterResult,
     FilterConfig,
     FilterResult,
+    SafetyFilter,
     SafetyState,
-    constraints_from_state,
-    constraints_from_states,
 )
 from pcbf_filter.noise import NoiseModel
 
@@ -105,27 +104,21 @@ def _noise_handler(noise_model: Any) -> tuple[NoiseModel | None, bool]:
 
 def _filter_parts(
     box: gym.spaces.Box,
-    alpha: float,
-    eta: float,
-    dt: float,
-    r_safe: float,
-    mode: str,
-    noise_form: str,
+    config: FilterConfig | None,
+    overrides: dict[str, Any],
     backend: str,
     strict: bool,
-) -> tuple[FilterConfig, CBFQP]:
-    """The rows' config and the QP of a filter over the action Box ``box``."""
-    # The string options are validated by FilterConfig and CBFQP themselves.
-    config = FilterConfig(
-        r_safe=r_safe,
-        alpha=alpha,
-        eta=eta,
-        dt=dt,
-        mode=mode,  # type: ignore[arg-type]
-        noise_form=noise_form,  # type: ignore[arg-type]
-    )
+) -> SafetyFilter:
+    """The safety filter over the action Box ``box``: ``config`` (default
+    :class:`FilterConfig`) with ``overrides`` applied (unknown keys raise)."""
+    if config is None:
+        config = FilterConfig()
+    elif not isinstance(config, FilterConfig):
+        raise TypeError(f"config: expected a FilterConfig or None, got {config!r}")
+    if overrides:
+        config = config.replace(**overrides)
     qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
-    return config, qp
+    return SafetyFilter(config, qp)
 
 
 def _info_entry(res: FilterResult) -> dict[str, Any]:
@@ -135,63 +128,70 @@ def _info_entry(res: FilterResult) -> dict[str, Any]:
         "intervened": res.intervened,
         "status": res.status.value,
         "violation": res.violation,
+        "fallback": res.fallback,
+        "backup_margin": res.backup_margin,
     }
 
 
 class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorArgs):
-    """Filter every action through the chance-constrained CBF-QP.
+    """Filter every action through the chance-constrained CBF-QP and look-ahead.
 
     Parameters
     ----------
     env : gym.Env
         An env whose ``unwrapped`` exposes ``safety_state() -> SafetyState`` and
         whose action space is a finite 1-D ``Box``.
-    alpha, eta, dt, r_safe, mode, noise_form
-        Filter parameters (:class:`pcbf_filter.FilterConfig`); defaults are the
-        paper's: ``alpha=0.75`` [1/s], ``eta=0.99``, ``dt=0.01`` [s], ``r_safe=8``
-        [m]. ``dt`` is the CBF's time unit (how far ahead the velocity change of
-        ``u`` is taken into account), not the env step.
+    config : FilterConfig, optional
+        Filter parameters; ``None`` is :class:`pcbf_filter.FilterConfig`'s
+        defaults (order-2 rows, look-ahead guard, ``r_safe=8`` [m],
+        ``eta=0.99``).
     backend : {"auto", "osqp", "exact"}
         QP solver, see :class:`pcbf_filter.CBFQP`.
     strict : bool
-        Raise on an infeasible safety problem instead of applying the
-        least-violating action.
+        Raise on an infeasible safety QP instead of applying the fallback.
     noise_model : None, NoiseModel or "online"
         ``None`` uses the noise the env declares; a ``NoiseModel`` replaces every
         other vehicle's; ``"online"`` estimates it from the observed hosts.
+    **overrides
+        :class:`pcbf_filter.FilterConfig` fields applied on top of ``config``
+        (e.g. ``alpha=0.75, order=1, dt=0.01`` for the paper's one-step rows);
+        a misspelt name raises :class:`pcbf_filter.InvalidArgumentError`.
 
     Notes
     -----
     ``info["pcbf"]`` carries ``nominal_action``, ``safe_action``, ``intervened``,
-    ``status`` and ``violation`` for the step; :attr:`last_result` the full
-    :class:`pcbf_filter.FilterResult`.
+    ``status`` (of the QP), ``violation`` (of the rows by the applied action),
+    ``fallback`` (``""``, or the backup that certifies an action the look-ahead
+    put in place of the QP's) and ``backup_margin`` [m] for the step;
+    :attr:`last_result` the full :class:`pcbf_filter.FilterResult`.
+
+    Examples
+    --------
+    >>> import gymnasium as gym, envs
+    >>> env = PCBFWrapper(gym.make("RampMerge-v0"))
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, r, term, trunc, info = env.step(env.action_space.sample())
+    >>> sorted(info["pcbf"])[:3]
+    ['backup_margin', 'fallback', 'intervened']
     """
 
     def __init__(
         self,
         env: gym.Env[Any, Any],
+        config: FilterConfig | None = None,
         *,
-        alpha: float = 0.75,
-        eta: float = 0.99,
-        dt: float = 0.01,
-        r_safe: float = 8.0,
-        mode: str = "coupled",
-        noise_form: str = "exact",
         backend: str = "auto",
         strict: bool = False,
         noise_model: Any = None,
+        **overrides: Any,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
-            alpha=alpha,
-            eta=eta,
-            dt=dt,
-            r_safe=r_safe,
-            mode=mode,
-            noise_form=noise_form,
+            config=config,
             backend=backend,
             strict=strict,
             noise_model=noise_model,
+            **overrides,
         )
         gym.ActionWrapper.__init__(self, env)
         box = _check_box(env.action_space, "env.action_space")
@@ -200,9 +200,9 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
                 f"env: {type(env.unwrapped).__name__} has no safety_state() method; "
                 "PCBFWrapper needs it to build the CBF rows"
             )
-        self.config, self.qp = _filter_parts(
-            box, alpha, eta, dt, r_safe, mode, noise_form, backend, strict
-        )
+        self.safety_filter = _filter_parts(box, config, overrides, backend, strict)
+        self.config = self.safety_filter.config
+        self.qp = self.safety_filter.qp
         self._fixed_noise, online = _noise_handler(noise_model)
         self._online = _OnlineNoise() if online else None
         self.last_result: FilterResult | None = None
@@ -225,8 +225,7 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
 
     def filter(self, action: Any) -> FilterResult:
         """Filter ``action`` at the current state without stepping."""
-        A, b = constraints_from_state(self.current_state(), self.config)
-        return self.qp.solve(np.asarray(action, dtype=np.float64).reshape(-1), A, b)
+        return self.safety_filter.filter(self.current_state(), action)
 
     def action(self, action: Any) -> Any:
         res = self.filter(action)
@@ -260,24 +259,20 @@ class PCBFVecEnvFilter(VecEnvWrapper):
     def __init__(
         self,
         venv: VecEnv,
+        config: FilterConfig | None = None,
         *,
-        alpha: float = 0.75,
-        eta: float = 0.99,
-        dt: float = 0.01,
-        r_safe: float = 8.0,
-        mode: str = "coupled",
-        noise_form: str = "exact",
         backend: str = "auto",
         strict: bool = False,
         noise_model: Any = None,
+        **overrides: Any,
     ) -> None:
         super().__init__(venv)
         box = _check_box(venv.action_space, "venv.action_space")
         if not venv.has_attr("safety_state"):
             raise TypeError("venv: every sub-env must expose safety_state()")
-        self.config, self.qp = _filter_parts(
-            box, alpha, eta, dt, r_safe, mode, noise_form, backend, strict
-        )
+        self.safety_filter = _filter_parts(box, config, overrides, backend, strict)
+        self.config = self.safety_filter.config
+        self.qp = self.safety_filter.qp
         self._fixed_noise, online = _noise_handler(noise_model)
         self._online = (
             [_OnlineNoise() for _ in range(self.num_envs)] if online else None
@@ -299,9 +294,8 @@ class PCBFVecEnvFilter(VecEnvWrapper):
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
-        A, b, _ = constraints_from_states(self._states(), self.config)
         nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
-        self.last_result = self.qp.solve_batch(nominal, A, b)
+        self.last_result = self.safety_filter.filter_batch(self._states(), nominal)
         safe = self.last_result.action.astype(self.action_space.dtype, copy=False)
         self.venv.step_async(safe.reshape(np.shape(actions)))
 

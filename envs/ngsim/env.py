@@ -262,7 +262,6 @@ class NGSIMMergeEnv(gym.Env):
         self._mean_others = hn.mean[None, :].copy()
         self._cov_others = hn.cov[None, :, :].copy()
         self._ego_chol = _sqrt_psd(c.ego_noise_model.cov)
-        self._action_low = np.array([-1.0])
         self._action_high = np.array([1.0])
         self._ep: MergeEpisode = self.episodes[0]
         self._ep_index = 0
@@ -342,6 +341,8 @@ class NGSIMMergeEnv(gym.Env):
             )
         if not np.all(np.isfinite(a)):
             raise InvalidArgumentError("action", "must be finite")
+        # Brakes stop the ego, they do not reverse it.
+        a = np.maximum(np.clip(a, -1.0, 1.0), self._brake_limit())
         u = self.ego_acceleration(a)
         en = self.config.ego_noise_model
         eps = en.mean + self._ego_chol @ self.np_random.standard_normal(2)
@@ -372,6 +373,21 @@ class NGSIMMergeEnv(gym.Env):
         )
 
     # --------------------------------------------------------------- helpers
+    def _brake_limit(self) -> float:
+        """Smallest action this step: braking may bring the speed along the
+        dataset heading to zero within the frame, not below (no reversing)."""
+        v_t = max(float(self._v @ self._heading()), 0.0)
+        low = (-v_t / FRAME_DT - self._mid) / self._half
+        return min(max(low, -1.0), 1.0)
+
+    def _host_acceleration(self) -> np.ndarray:
+        """The host's acceleration [m/s^2] as seen so far: the backward
+        difference of its recorded velocity (zero at the first frame)."""
+        k, v = self._k, self._ep.host_v
+        if k == 0:
+            return np.zeros(2)
+        return (v[k] - v[k - 1]) / FRAME_DT
+
     def _distance(self) -> float:
         return float(np.linalg.norm(self._ep.host_p[self._k] - self._p))
 
@@ -444,7 +460,14 @@ class NGSIMMergeEnv(gym.Env):
         return (t * self._half)[:, None], u0
 
     def safety_state(self) -> SafetyState:
-        """The current state for the probabilistic CBF filter."""
+        """The current state for the probabilistic CBF filter.
+
+        The host's acceleration is estimated causally from its recorded
+        velocities (the filter does not see the recording's future); the action
+        bounds include the no-reverse brake limit. There is no ``path``: the
+        ego's velocity keeps its direction unless the action turns it, so the
+        look-ahead predicts it in the plane.
+        """
         M, u0 = self.action_map()
         en = self.config.ego_noise_model
         k = self._k
@@ -455,8 +478,9 @@ class NGSIMMergeEnv(gym.Env):
             v_others=self._ep.host_v[k][None, :],
             action_matrix=M,
             action_offset=u0,
-            action_low=self._action_low,
+            action_low=np.array([self._brake_limit()]),
             action_high=self._action_high,
+            accel_others=self._host_acceleration()[None, :],
             dt=FRAME_DT,
             mean_ego=en.mean,
             cov_ego=en.cov,

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.state import FilterConfig
 
 __all__ = [
     "ALGOS",
@@ -140,39 +141,24 @@ def check_env_id(env_id: str) -> str:
 
 
 @dataclass(frozen=True)
-class FilterSettings:
-    """Keywords of :class:`sb3_ext.PCBFWrapper` (paper symbols, app. C).
+class FilterSettings(FilterConfig):
+    """What the experiments deploy: a :class:`pcbf_filter.FilterConfig` (every
+    field, validated there) plus the QP ``backend`` of
+    :class:`sb3_ext.PCBFWrapper`.
 
     Parameters
     ----------
-    alpha : float, [1/s]
-    eta : float
-        Chance-constraint confidence level, in (0, 1).
-    dt : float, [s]
-        The filter's one-step time unit.
-    r_safe : float, [m]
-    mode : {"coupled", "decoupled"}
+    **FilterConfig fields
+        ``r_safe``, ``eta``, ``order``, ``alpha1``, ``alpha2``, ``lookahead``, ...
+        with :class:`pcbf_filter.FilterConfig`'s defaults (order-2 rows and the
+        look-ahead guard); ``order=1, lookahead="off"`` is the paper's filter.
     backend : {"auto", "osqp", "exact"}
     """
 
-    alpha: float = 0.75
-    eta: float = 0.99
-    dt: float = 0.01
-    r_safe: float = 8.0
-    mode: str = "coupled"
     backend: str = "auto"
 
     def __post_init__(self) -> None:
-        from pcbf_filter import FilterConfig
-
-        # FilterConfig owns the domain checks; building one validates ours.
-        FilterConfig(
-            r_safe=self.r_safe,
-            alpha=self.alpha,
-            eta=self.eta,
-            dt=self.dt,
-            mode=self.mode,
-        )
+        super().__post_init__()
         if self.backend not in ("auto", "osqp", "exact"):
             raise InvalidArgumentError(
                 "backend", f"must be 'auto', 'osqp' or 'exact', got {self.backend!r}"
@@ -180,7 +166,7 @@ class FilterSettings:
 
     def as_kwargs(self) -> dict[str, Any]:
         """Keywords for ``PCBFWrapper(env, **kwargs)``."""
-        return dataclasses.asdict(self)
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FilterSettings:

@@ -31,6 +31,7 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "mean_speed": "mean ego speed over all steps [m/s]",
     "intervention_rate": "fraction of steps the filter changed the action",
     "qp_infeasible_rate": "fraction of steps the QP was infeasible",
+    "fallback_rate": "fraction of steps the look-ahead replaced the QP's action",
 }
 METRICS: tuple[str, ...] = tuple(METRIC_DESCRIPTIONS)
 
@@ -74,6 +75,7 @@ class _EpisodeStats:
     speed_sum: float = 0.0
     interventions: int = 0
     infeasible: int = 0
+    fallbacks: int = 0
     dt: float = float("nan")
 
 
@@ -110,6 +112,9 @@ def metrics_from_episodes(
         "qp_infeasible_rate": (
             sum(e.infeasible for e in episodes) / n_steps if filtered else nan
         ),
+        "fallback_rate": (
+            sum(e.fallbacks for e in episodes) / n_steps if filtered else nan
+        ),
     }
 
 
@@ -143,7 +148,9 @@ def evaluate_policy(
     Parameters
     ----------
     model : object with ``predict(obs, deterministic=...) -> (action, state)``
-        An SB3 model (or anything with the same ``predict``).
+        An SB3 model (or anything with the same ``predict``), or a scripted
+        :class:`envs.drivers.Driver`, which acts on ``safety_state()`` and is
+        reset with each episode's seed.
     env_id : str
     filtered : bool
         Deploy through :class:`sb3_ext.PCBFWrapper`.
@@ -172,17 +179,23 @@ def evaluate_policy(
         raise TypeError(
             f"env: {env_id!r} has no safety_state(); cannot evaluate safety"
         )
+    scripted = not hasattr(model, "predict")
     stats: list[_EpisodeStats] = []
     traces: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     for i in range(cfg.episodes):
         seed = cfg.seed_base + i
         obs, _ = env.reset(seed=seed)
+        if scripted:
+            model.reset(seed=seed)
         ep = _EpisodeStats()
         trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
         done = False
         while not done:
-            action, _ = model.predict(obs, deterministic=cfg.deterministic)
+            if scripted:
+                action = model(base.safety_state())
+            else:
+                action, _ = model.predict(obs, deterministic=cfg.deterministic)
             obs, reward, terminated, truncated, info = env.step(action)
             done = bool(terminated or truncated)
             state = base.safety_state()
@@ -202,6 +215,7 @@ def evaluate_policy(
             if filtered and pcbf is not None:
                 ep.interventions += bool(pcbf["intervened"])
                 ep.infeasible += _status_value(pcbf["status"]) == "infeasible_relaxed"
+                ep.fallbacks += bool(pcbf.get("fallback"))
             ep.steps += 1
             if trace is not None:
                 _record(trace, ep, state, info, action, pcbf, dist, speed)

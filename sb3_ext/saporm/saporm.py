@@ -246,12 +246,14 @@ class SAPORM(OnPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        # Validate our own settings before SB3 builds anything.
+        # Validate our own settings before SB3 builds anything. The paper's
+        # one-step rows (order 1) are J_x, J_y of Eq. 4.
         self.filter_config = FilterConfig(
             r_safe=r_safe,
             alpha=alpha,
             eta=eta,
             dt=cbf_dt,
+            order=1,
             mode="decoupled",
             noise_form=noise_form,  # type: ignore[arg-type]
         )

@@ -623,7 +623,8 @@ def test_safety_states_pass_the_checked_constructor(env_id):
             np.testing.assert_array_equal(getattr(st, f.name), getattr(checked, f.name))
             value = getattr(st, f.name)
             if isinstance(value, np.ndarray):
-                assert value.dtype == np.float64 and not value.flags.writeable
+                kind = bool if f.name == "others_yield" else np.float64
+                assert value.dtype == kind and not value.flags.writeable
         np.testing.assert_array_equal(st.p_ego, [base._ex, base._ey])
         np.testing.assert_array_equal(st.p_others[:, 0], base._hx)
         np.testing.assert_array_equal(st.v_others[:, 1], base._hvy)

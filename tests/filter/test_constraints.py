@@ -256,3 +256,158 @@ def test_non_psd_covariance_detected_among_many(k):
     cov[-1] = [[1.0, 0.5], [0.4, 1.0]]
     with pytest.raises(InvalidArgumentError, match="symmetric"):
         pairwise_constraints(pe, ve, po, np.zeros((k, 2)), cov_others=cov, **BASE)
+
+
+# ---------------------------------------------------------------- order 2
+ORDER2 = dict(r_safe=8.0, eta=0.99, order=2, alpha1=2.0, alpha2=3.0)
+
+
+def test_order2_hand_computed_noise_free_row():
+    # dp = (-20, 0), w = dv = (5, 0), host accel (1, 0): h = 336,
+    # b = 2 |w|^2 - 2 dp.a_m + 2 (a1 + a2) dp.w + a1 a2 h
+    #   = 50 + 40 - 1000 + 2016 = 1106;  A = -2 dp = (40, 0).
+    A, b = pairwise_constraints(
+        [0.0, 0.0], [10.0, 0.0], [[20.0, 0.0]], [[5.0, 0.0]],
+        accel_others=[[1.0, 0.0]], **ORDER2,
+    )  # fmt: skip
+    np.testing.assert_allclose(A, [[40.0, 0.0]])
+    np.testing.assert_allclose(b, [1106.0])
+
+
+def test_order2_gives_the_action_full_authority():
+    """The acceleration enters order-2 rows with weight 2 |dp| (order 1:
+    2 dt |dp|): at the paper's dt = 0.01 the same braking moves the row 100x
+    more."""
+    kw = dict(p_ego=[0.0, 0.0], v_ego=[10.0, 0.0], p_others=[[20.0, 0.0]],
+              v_others=[[5.0, 0.0]])  # fmt: skip
+    A1, _ = pairwise_constraints(**kw, r_safe=8.0, eta=0.99, alpha=0.75, dt=0.01)
+    A2, _ = pairwise_constraints(**kw, **ORDER2)
+    assert np.linalg.norm(A2) == pytest.approx(100.0 * np.linalg.norm(A1))
+
+
+def test_order2_decoupled_rows_are_the_per_axis_barrier():
+    pe, ve = np.array([0.0, 0.0]), np.array([10.0, 1.0])
+    po, vo = np.array([[20.0, 3.0]]), np.array([[5.0, 0.0]])
+    A, b = pairwise_constraints(pe, ve, po, vo, mode="decoupled", **ORDER2)
+    dp, w, g, aa = pe - po[0], ve - vo[0], 5.0, 6.0
+    expect = [
+        2 * w[i] ** 2 + 2 * g * dp[i] * w[i] + aa * (dp[i] ** 2 - 64) for i in (0, 1)
+    ]
+    np.testing.assert_allclose(b, expect)
+    np.testing.assert_allclose(A, [[-2 * dp[0], 0.0], [0.0, -2 * dp[1]]])
+
+
+@pytest.mark.parametrize("mode", ["coupled", "decoupled"])
+def test_order2_monte_carlo_coverage_at_boundary(mode):
+    """At an acceleration on the row's boundary, the linearised condition
+    L(xi) = L_bar + c^T xi >= 0 holds with frequency eta (exact), and the true
+    condition psi_dot + alpha2 psi >= 0, quadratic in the noise, at least as
+    often (the linearisation drops |xi|^2 >= 0)."""
+    rng = np.random.default_rng(1)
+    pe, ve = np.array([0.0, 0.0]), np.array([10.0, 0.5])
+    pm, vm, am = np.array([18.0, 2.0]), np.array([6.0, 0.0]), np.array([0.3, -0.1])
+    ce, cm = np.diag([0.3, 0.1]), np.array([[0.5, 0.1], [0.1, 0.2]])
+    me, mm = np.array([0.1, 0.0]), np.array([-0.2, 0.05])
+    eta, a1, a2 = 0.95, 1.5, 2.5
+    A, b = pairwise_constraints(
+        pe, ve, [pm], [vm], accel_others=[am], mean_ego=me, cov_ego=ce,
+        mean_others=[mm], cov_others=[cm], r_safe=8.0, eta=eta, order=2,
+        alpha1=a1, alpha2=a2, mode=mode,
+    )  # fmt: skip
+    row = 0  # the x row in decoupled mode
+    u = A[row] * b[row] / (A[row] @ A[row])  # on the boundary A u = b
+    n = 400_000
+    xi = rng.multivariate_normal(me, ce, n) - rng.multivariate_normal(mm, cm, n)
+    dp = pe - pm
+    w = (ve - vm) + xi  # noisy relative velocity
+    du = u - am
+    if mode == "coupled":
+        h = dp @ dp - 64.0
+        wbar = ve - vm + me - mm
+        exact = (
+            2 * np.sum(w * w, 1) + 2 * dp @ du + 2 * (a1 + a2) * (w @ dp) + a1 * a2 * h
+        )
+        lin = (
+            2 * wbar @ wbar + 4 * (w - wbar) @ wbar + 2 * dp @ du
+            + 2 * (a1 + a2) * (w @ dp) + a1 * a2 * h
+        )  # fmt: skip
+    else:
+        h = dp[0] ** 2 - 64.0
+        wbar = (ve - vm + me - mm)[0]
+        wx = w[:, 0]
+        exact = 2 * wx**2 + 2 * dp[0] * du[0] + 2 * (a1 + a2) * dp[0] * wx + a1 * a2 * h
+        lin = (
+            2 * wbar**2 + 4 * wbar * (wx - wbar) + 2 * dp[0] * du[0]
+            + 2 * (a1 + a2) * dp[0] * wx + a1 * a2 * h
+        )  # fmt: skip
+    se = np.sqrt(eta * (1 - eta) / n)
+    assert abs(np.mean(lin >= 0) - eta) <= 4 * se
+    assert np.mean(exact >= 0) >= eta - 4 * se
+    assert np.all(exact >= lin - 1e-9)  # the linearisation is a lower bound
+
+
+def test_order2_float_path_equals_vectorised_path():
+    rng = np.random.default_rng(3)
+    for k, mode in [(1, "coupled"), (3, "decoupled"), (5, "coupled"), (0, "coupled")]:
+        pe, ve = rng.normal(0, 20, 2), rng.normal(0, 5, 2)
+        po, vo, ao = (
+            rng.normal(0, 20, (k, 2)),
+            rng.normal(0, 5, (k, 2)),
+            rng.normal(0, 2, (k, 2)),
+        )
+        Lo = rng.normal(size=(k, 2, 2))
+        noise = dict(
+            mean_others=rng.normal(0, 0.3, (k, 2)),
+            cov_others=Lo @ np.swapaxes(Lo, -1, -2),
+        )
+        amap = (rng.normal(size=(2, 1)), rng.normal(size=2))
+        A1, b1 = pairwise_constraints(
+            pe,
+            ve,
+            po,
+            vo,
+            accel_others=ao,
+            mode=mode,
+            action_map=amap,
+            **noise,
+            **ORDER2,
+        )
+        AN, bN = pairwise_constraints(
+            pe[None], ve[None], po[None], vo[None], accel_others=ao[None], mode=mode,
+            action_map=(amap[0][None], amap[1][None]),
+            **{key: v[None] for key, v in noise.items()}, **ORDER2,
+        )  # fmt: skip
+        np.testing.assert_allclose(A1, AN[0], rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(b1, bN[0], rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("kw", "argument"),
+    [
+        ({"order": 3}, "order"),
+        ({"order": True}, "order"),
+        ({"alpha1": None}, "alpha1"),
+        ({"alpha2": -1.0}, "alpha2"),
+        ({"noise_form": "paper"}, "noise_form"),
+        ({"accel_others": [[np.nan, 0.0]]}, "accel_others"),
+        ({"accel_others": [0.0, 0.0, 0.0]}, "accel_others"),
+    ],
+)
+def test_order2_bad_input_names_argument(kw, argument):
+    args = {**ORDER2, **kw}
+    with pytest.raises(ValueError) as info:
+        pairwise_constraints(
+            [0.0, 0.0], [1.0, 0.0], [[20.0, 0.0]], [[0.0, 0.0]], **args
+        )
+    assert info.value.argument == argument
+
+
+def test_order1_needs_alpha_and_dt():
+    for missing in ("alpha", "dt"):
+        kw = dict(r_safe=8.0, eta=0.99, alpha=0.75, dt=0.01)
+        del kw[missing]
+        with pytest.raises(InvalidArgumentError) as info:
+            pairwise_constraints(
+                [0.0, 0.0], [1.0, 0.0], [[20.0, 0.0]], [[0.0, 0.0]], **kw
+            )
+        assert info.value.argument == missing

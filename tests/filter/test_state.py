@@ -74,8 +74,21 @@ def test_state_validation(field, value, err):
     assert info.value.argument == field
 
 
-def test_constraints_from_state_is_pairwise_constraints_on_the_state():
-    s, cfg = make_state(), FilterConfig(dt=0.2, eta=0.95)
+@pytest.mark.parametrize(
+    ("cfg", "gains"),
+    [
+        (FilterConfig(order=1, dt=0.2, eta=0.95), dict(order=1, alpha=0.75, dt=0.2)),
+        (
+            FilterConfig(order=2, alpha1=3.0, alpha2=5.0, eta=0.95),
+            dict(order=2, alpha1=3.0, alpha2=5.0),
+        ),
+    ],
+)
+def test_constraints_from_state_is_pairwise_constraints_on_the_state(cfg, gains):
+    s = make_state()
+    s = SafetyState(
+        **{**s.__dict__, "accel_others": np.array([[0.5, -0.2], [1.0, 0.3]])}
+    )
     A, b = constraints_from_state(s, cfg)
     A2, b2 = pairwise_constraints(
         s.p_ego,
@@ -83,12 +96,12 @@ def test_constraints_from_state_is_pairwise_constraints_on_the_state():
         s.p_others,
         s.v_others,
         r_safe=8.0,
-        alpha=0.75,
         eta=0.95,
-        dt=0.2,
         mean_others=s.mean_others,
         cov_others=s.cov_others,
+        accel_others=s.accel_others,
         action_map=(s.action_matrix, s.action_offset),
+        **gains,
     )
     np.testing.assert_array_equal(A, A2)
     np.testing.assert_array_equal(b, b2)

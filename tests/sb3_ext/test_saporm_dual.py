@@ -58,7 +58,8 @@ def test_feasibility_dual_matches_primal_qp(C, L, z):
     # KKT of the dual QP: complementary slackness and sign of the gradient.
     grad = z - S @ sol.nu
     assert np.all(grad <= 1e-7 * (1 + np.abs(z).max()))
-    assert np.allclose(sol.nu * grad, 0.0, atol=1e-7)
+    # Complementary slackness, to the precision of the products' scale.
+    assert np.allclose(sol.nu * grad, 0.0, atol=1e-7 * (1 + sol.nu.max()))
     # The primal: min 1/2 D^T H D s.t. z + C^T D <= 0, solved by scipy.
     res = _slsqp(
         lambda d: 0.5 * d @ H @ d,

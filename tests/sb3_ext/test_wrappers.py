@@ -16,7 +16,13 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-from pcbf_filter import CBFQP, FilterConfig, SafetyState, constraints_from_state
+from pcbf_filter import (
+    CBFQP,
+    FilterConfig,
+    SafetyFilter,
+    SafetyState,
+    constraints_from_state,
+)
 from pcbf_filter.noise import NoiseModel
 from sb3_ext import PCBFVecEnvFilter, PCBFWrapper, SafetyLoggingCallback
 
@@ -96,24 +102,41 @@ def run(env, steps, action=1.0):
 def test_wrapper_prevents_the_crash_of_full_throttle():
     bare = run(Follow(), 150)
     assert any(i["collision"] for i in bare)
-    # dt = 0.5 s look-ahead gives the row enough authority to brake in time.
-    filt = run(PCBFWrapper(Follow(), dt=0.5), 150)
-    assert not any(i["collision"] for i in filt)
-    assert min(i["min_distance"] for i in filt) > 8.0
-    assert any(i["pcbf"]["intervened"] for i in filt)
+    # The paper's rows with a dt = 0.5 s look-ahead have the authority to brake
+    # in time; the default filter (order-2 rows, look-ahead guard) does too.
+    for filt in (
+        run(PCBFWrapper(Follow(), order=1, dt=0.5, lookahead="off"), 150),
+        run(PCBFWrapper(Follow()), 150),
+    ):
+        assert not any(i["collision"] for i in filt)
+        assert min(i["min_distance"] for i in filt) > 8.0
+        assert any(i["pcbf"]["intervened"] for i in filt)
 
 
-def test_wrapper_action_is_the_qp_solution_at_the_state():
-    env = PCBFWrapper(Follow(), dt=0.3, eta=0.95)
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(order=1, dt=0.3, eta=0.95, lookahead="off"),
+        dict(eta=0.95, lookahead="off"),
+        dict(eta=0.95),
+    ],
+)
+def test_wrapper_action_is_the_filter_solution_at_the_state(kw):
+    env = PCBFWrapper(Follow(), **kw)
     env.reset(seed=3)
+    cfg = FilterConfig(**kw)
     for _ in range(40):
         state = env.unwrapped.safety_state()
-        A, b = constraints_from_state(state, FilterConfig(dt=0.3, eta=0.95))
-        expected = CBFQP(1, -1.0, 1.0).solve([1.0], A, b)
+        A, b = constraints_from_state(state, cfg)
+        qp = CBFQP(1, -1.0, 1.0).solve([1.0], A, b)
+        expected = SafetyFilter(cfg, CBFQP(1, -1.0, 1.0)).filter(state, [1.0])
+        if cfg.lookahead == "off":
+            assert expected.action == qp.action and expected.fallback == ""
         _, _, term, _, info = env.step(np.array([1.0], np.float32))
         np.testing.assert_allclose(info["pcbf"]["safe_action"], expected.action)
-        assert info["pcbf"]["status"] == expected.status.value
+        assert info["pcbf"]["status"] == qp.status.value
         assert info["pcbf"]["intervened"] == expected.intervened
+        assert info["pcbf"]["fallback"] == expected.fallback
         np.testing.assert_array_equal(info["pcbf"]["nominal_action"], [1.0])
         if term:
             break

@@ -1,0 +1,407 @@
+"""Is the filter safe for every policy? Scripted drivers and a trained PPO,
+unfiltered and behind each barrier form, on every env id and host speed.
+
+For each env id x host-speed setting x policy x filter form it runs the same
+seeded episodes (seeds ``5000 + i``) and reports collisions, the R_safe
+violation-step rate (``info["cost"]``), the QP-infeasible, intervention and
+look-ahead-fallback rates, merge success, time to merge and mean speed. Forms:
+
+``none``
+    unfiltered;
+``paper``
+    the paper's one-step rows (Eq. 3, ``order=1``, alpha 0.75, dt 0.01) with the
+    first release's least-violation fallback (``lookahead="off"``);
+``order2``
+    the default filter: order-2 rows and the look-ahead guard.
+
+``--forms`` also takes ablations: ``order2-off`` (order-2 rows, least
+violation), ``order2-fallback`` (look-ahead only when the QP is infeasible),
+``paper-guard`` (one-step rows with the guard).
+
+The targets (issue 12) are checked for ``order2`` in every row: no collision;
+violation-step rate <= 1 - eta and <= the unfiltered run's; QP infeasible on
+<= 1 % of steps; for policies that merge safely unfiltered (no collision, no
+violation, some success) time to merge within 15 % of unfiltered.
+
+Usage::
+
+    python benchmarks/filter_safety.py [--episodes 100] [--jobs 2]
+        [--envs RampMerge-v0,...] [--drivers full_brake,...] [--forms none,...]
+        [--ppo-steps 50000] [--quick]
+
+Writes ``benchmarks/results/filter_safety.json`` / ``.md`` and
+``docs/figures/filter_safety_violation.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+FIGURE = ROOT / "docs" / "figures" / "filter_safety_violation.png"
+SEED_BASE = 5000
+
+FORMS: dict[str, dict[str, Any] | None] = {
+    "none": None,
+    "paper": {"order": 1, "alpha": 0.75, "dt": 0.01, "lookahead": "off"},
+    "order2": {},
+    "order2-off": {"lookahead": "off"},
+    "order2-fallback": {"lookahead": "fallback"},
+    "paper-guard": {"order": 1, "alpha": 0.75, "dt": 0.01},
+}
+
+DRIVERS = (
+    "full_brake",
+    "coast",
+    "hold_speed",
+    "throttle_0.3",
+    "throttle_0.6",
+    "full_throttle",
+    "slow_creep",
+    "stop_and_go",
+    "uniform_random",
+    "ppo",
+)
+
+KMH = 1.0 / 3.6
+
+
+def settings(env_id: str) -> list[tuple[str, dict[str, Any]]]:
+    """(label, env kwargs) of the host-speed settings of one env id."""
+    if env_id.startswith("RampMerge"):
+        return [
+            (f"host {s} km/h", {"host_speed_kmh": float(s)}) for s in (20, 30, 40, 60)
+        ]
+    if env_id == "HighwayRampMerge-v0":
+        return [
+            ("hosts 15-20 m/s", {"host_speed_range": (15.0, 20.0)}),
+            ("hosts 22-28 m/s", {}),
+            ("hosts 28-30 m/s", {"host_speed_range": (28.0, 30.0)}),
+            ("hosts 22-28 m/s, MOBIL", {"host_lane_change": True}),
+        ]
+    if env_id == "NGSIMMerge-v0":
+        return [("I-80 episodes (shipped data), whole", {"rollout_length": None})]
+    raise ValueError(f"env: no settings for {env_id!r}")
+
+
+ENVS = (
+    "RampMerge-v0",
+    "RampMerge2D-v0",
+    "RampMergeMulti-v0",
+    "HighwayRampMerge-v0",
+    "NGSIMMerge-v0",
+)
+
+
+def _ppo_path(cache: Path, env_id: str, steps: int) -> Path:
+    return cache / f"ppo_{env_id}_{steps}.zip"
+
+
+def train_ppo(env_id: str, steps: int, cache: Path) -> Path:
+    """An unfiltered PPO on the env's default setting (seed 0), cached."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    import envs  # noqa: F401
+
+    path = _ppo_path(cache, env_id, steps)
+    if not path.exists():
+        cache.mkdir(parents=True, exist_ok=True)
+        kwargs = {"rollout_length": None} if env_id == "NGSIMMerge-v0" else {}
+        model = PPO("MlpPolicy", gym.make(env_id, **kwargs), seed=0, verbose=0)
+        model.learn(steps)
+        model.save(path)
+    return path
+
+
+def run_one(job: dict[str, Any]) -> dict[str, Any]:
+    """One (env, setting, driver, form) row."""
+    import envs  # noqa: F401
+    from envs.drivers import make_driver
+    from sb3_ext.experiments.config import EvalConfig, FilterSettings
+    from sb3_ext.experiments.evaluate import evaluate_policy
+
+    if job["driver"] == "ppo":
+        from stable_baselines3 import PPO
+
+        policy: Any = PPO.load(job["ppo_path"], device="cpu")
+    else:
+        policy = make_driver(job["driver"])
+    form = FORMS[job["form"]]
+    t0 = time.perf_counter()
+    res = evaluate_policy(
+        policy,
+        job["env_id"],
+        filtered=form is not None,
+        filter_settings=None if form is None else FilterSettings(**form),
+        env_kwargs=job["env_kwargs"],
+        eval_config=EvalConfig(
+            episodes=job["episodes"],
+            seed_base=SEED_BASE,
+            deterministic=True,
+            record_episodes=0,
+        ),
+    )
+    m = res.metrics
+    return {
+        **{k: job[k] for k in ("env_id", "setting", "driver", "form")},
+        "collisions": round(m["collision_rate"] * m["episodes"]),
+        **{k: float(v) for k, v in m.items()},
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def check_targets(
+    rows: list[dict[str, Any]], eta: float = 0.99
+) -> list[dict[str, Any]]:
+    """Per (env, setting, driver): the order-2 row against issue 12's targets."""
+    by = {(r["env_id"], r["setting"], r["driver"], r["form"]): r for r in rows}
+    out = []
+    for (env_id, setting, driver, form), r in by.items():
+        if form != "order2":
+            continue
+        u = by.get((env_id, setting, driver, "none"))
+        checks = {
+            "no collision": r["collisions"] == 0,
+            "violation <= 1 - eta": r["cost_rate"] <= 1.0 - eta + 1e-12,
+            "QP infeasible <= 1 %": r["qp_infeasible_rate"] <= 0.01,
+        }
+        if u is not None:
+            checks["violation <= unfiltered"] = r["cost_rate"] <= u["cost_rate"] + 1e-12
+            safe_merge = (
+                u["collisions"] == 0 and u["cost_rate"] == 0 and u["success_rate"] > 0
+            )
+            if safe_merge and np.isfinite(u["time_to_merge_s"]):
+                checks["time to merge <= 1.15 x"] = bool(
+                    r["time_to_merge_s"] <= 1.15 * u["time_to_merge_s"]
+                )
+        out.append(
+            {
+                "env_id": env_id,
+                "setting": setting,
+                "driver": driver,
+                "checks": checks,
+                "met": all(checks.values()),
+            }
+        )
+    return out
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _order2_cell(r: dict[str, Any], u: dict[str, Any] | None) -> str:
+    def both(key: str, digits: int) -> str:
+        other = _fmt(u[key], digits) if u else "-"
+        return f"{_fmt(r[key], digits)} ({other})"
+
+    return (
+        f"{_fmt(r['intervention_rate'], 2)} / {both('success_rate', 2)} / "
+        f"{both('time_to_merge_s', 1)} / {both('mean_speed', 1)}"
+    )
+
+
+def _target_cell(t: dict[str, Any]) -> str:
+    if t["met"]:
+        return "yes"
+    return "no: " + ", ".join(n for n, ok in t["checks"].items() if not ok)
+
+
+def markdown(
+    rows: list[dict[str, Any]], targets: list[dict[str, Any]], meta: dict
+) -> str:
+    forms = [f for f in FORMS if any(r["form"] == f for r in rows)]
+    lines = [
+        "# Filter safety: every policy, every env",
+        "",
+        f"`{meta['command']}` ({meta['episodes']} episodes per row, seeds "
+        f"{SEED_BASE}+, {meta['date']}, {meta['wall_min']:.1f} min on "
+        f"{meta['machine']}).",
+        "",
+        "Per form: collisions / episodes, R_safe violation-step rate, then for the "
+        "filtered forms QP-infeasible and look-ahead-fallback step rates; for "
+        "`order2` also intervention rate, merge success, time to merge [s] and mean "
+        "speed [m/s] (unfiltered in brackets). Target: the `order2` row meets "
+        "issue 12's targets (yes/no, failed checks named).",
+        "",
+    ]
+    tmap = {(t["env_id"], t["setting"], t["driver"]): t for t in targets}
+    by = {(r["env_id"], r["setting"], r["driver"], r["form"]): r for r in rows}
+    keys = sorted(
+        {(r["env_id"], r["setting"], r["driver"]) for r in rows},
+        key=lambda k: (
+            ENVS.index(k[0]) if k[0] in ENVS else 99,
+            k[1],
+            DRIVERS.index(k[2]),
+        ),
+    )
+    for env_id in dict.fromkeys(k[0] for k in keys):
+        for setting in dict.fromkeys(k[1] for k in keys if k[0] == env_id):
+            lines += [f"## {env_id}, {setting}", ""]
+            head = ["policy"] + [
+                f"{f}: coll / viol" + ("" if f == "none" else " / infeas / fb")
+                for f in forms
+            ]
+            head += ["order2: interv / success / t merge / speed", "target"]
+            lines.append("| " + " | ".join(head) + " |")
+            lines.append("|" + "---|" * len(head))
+            for k in keys:
+                if k[:2] != (env_id, setting):
+                    continue
+                cells = [k[2]]
+                for f in forms:
+                    r = by.get((*k, f))
+                    if r is None:
+                        cells.append("")
+                        continue
+                    n = int(r["episodes"])
+                    c = f"{r['collisions']}/{n} / {_fmt(r['cost_rate'])}"
+                    if f != "none":
+                        infeas = _fmt(r["qp_infeasible_rate"])
+                        c += f" / {infeas} / {_fmt(r['fallback_rate'])}"
+                    cells.append(c)
+                r, u = by.get((*k, "order2")), by.get((*k, "none"))
+                cells.append("" if r is None else _order2_cell(r, u))
+                t = tmap.get(k)
+                cells.append("" if t is None else _target_cell(t))
+                lines.append("| " + " | ".join(cells) + " |")
+            lines.append("")
+    met = sum(t["met"] for t in targets)
+    lines += [f"Targets met in {met} of {len(targets)} rows.", ""]
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    forms = [
+        f for f in ("none", "paper", "order2") if any(r["form"] == f for r in rows)
+    ]
+    drivers = [d for d in DRIVERS if any(r["driver"] == d for r in rows)]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    width = 0.8 / len(forms)
+    labels = {
+        "none": "unfiltered",
+        "paper": "paper one-step rows",
+        "order2": "order-2 rows + look-ahead",
+    }
+    for i, f in enumerate(forms):
+        vals = []
+        for d in drivers:
+            sel = [r for r in rows if r["driver"] == d and r["form"] == f]
+            steps = sum(r["steps"] for r in sel)
+            vals.append(
+                100 * sum(r["cost_rate"] * r["steps"] for r in sel) / steps
+                if steps
+                else 0
+            )
+        ax.bar(
+            np.arange(len(drivers)) + (i - (len(forms) - 1) / 2) * width,
+            vals,
+            width,
+            label=labels[f],
+        )
+    ax.axhline(1.0, color="k", lw=0.8, ls="--", label="1 - eta = 1 %")
+    ax.set_xticks(np.arange(len(drivers)), drivers, rotation=25, ha="right")
+    ax.set_ylabel("steps inside R_safe [%]")
+    ax.set_title(
+        "R_safe violation-step rate per policy, pooled over every env id and host speed"
+    )
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--envs", default=",".join(ENVS))
+    p.add_argument("--drivers", default=",".join(DRIVERS))
+    p.add_argument("--forms", default="none,paper,order2")
+    p.add_argument("--ppo-steps", type=int, default=50_000)
+    p.add_argument("--cache", type=Path, default=ROOT / "runs" / "filter_safety")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--figure", type=Path, default=FIGURE)
+    p.add_argument("--quick", action="store_true", help="one setting per env")
+    args = p.parse_args(argv)
+    env_ids = [e for e in args.envs.split(",") if e]
+    drivers = [d for d in args.drivers.split(",") if d]
+    forms = [f for f in args.forms.split(",") if f]
+    for f in forms:
+        if f not in FORMS:
+            p.error(f"--forms: unknown form {f!r}; one of {list(FORMS)}")
+    t0 = time.perf_counter()
+    ppo = {}
+    if "ppo" in drivers:
+        for env_id in env_ids:
+            ppo[env_id] = str(train_ppo(env_id, args.ppo_steps, args.cache))
+    jobs = []
+    for env_id in env_ids:
+        sets = settings(env_id)
+        if args.quick:
+            sets = sets[-1:] if env_id.startswith("RampMerge") else sets[:1]
+        for label, kwargs in sets:
+            for d in drivers:
+                for f in forms:
+                    jobs.append(
+                        {
+                            "env_id": env_id,
+                            "setting": label,
+                            "env_kwargs": kwargs,
+                            "driver": d,
+                            "form": f,
+                            "episodes": args.episodes,
+                            "ppo_path": ppo.get(env_id),
+                        }
+                    )
+    # Slow jobs first so the pool stays busy to the end.
+    jobs.sort(key=lambda j: (j["env_id"] != "HighwayRampMerge-v0", j["form"] == "none"))
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            rows = list(pool.map(run_one, jobs))
+    else:
+        rows = [run_one(j) for j in jobs]
+    targets = check_targets(rows)
+    meta = {
+        "command": "python benchmarks/filter_safety.py "
+        + " ".join(a for a in (argv if argv is not None else os.sys.argv[1:])),
+        "episodes": args.episodes,
+        "date": time.strftime("%Y-%m-%d"),
+        "wall_min": (time.perf_counter() - t0) / 60,
+        "machine": f"{os.cpu_count()} cores, {platform.python_version()}",
+        "ppo_steps": args.ppo_steps,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "filter_safety.json").write_text(
+        json.dumps(
+            {"meta": meta, "rows": rows, "targets": targets}, indent=1, default=float
+        )
+    )
+    text = markdown(rows, targets, meta)
+    (args.out / "filter_safety.md").write_text(text)
+    plot(rows, args.figure)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,203 @@
+"""The whole safety filter: rows from a state, the CBF-QP, the look-ahead check.
+
+:class:`SafetyFilter` is what the gym wrapper, the VecEnv filter and the
+examples call; it is the only place the three steps are put together::
+
+    A, b   = constraints_from_state(state, config)        # pcbf_filter.state
+    result = CBFQP.solve(a_nom, A, b)                      # pcbf_filter.qp
+    result = look-ahead check of result.action             # pcbf_filter.lookahead
+
+``config.lookahead`` decides the last step: ``"off"`` keeps the QP's answer
+(the least-violating action when the QP is infeasible); ``"fallback"`` replaces
+the answer of an infeasible QP by the action whose best backup keeps the
+largest margin over the horizon; ``"guard"`` does that too and also checks
+every feasible answer, replacing one that leaves no backup able to keep
+``R_safe`` by the nearest action that does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ._validation import FloatArray, as_finite_array, check_shape
+from .lookahead import choose_action
+from .qp import CBFQP, BatchFilterResult, FilterResult
+from .state import (
+    FilterConfig,
+    SafetyState,
+    constraints_from_state,
+    constraints_from_states,
+)
+
+__all__ = ["SafetyFilter"]
+
+_INTERVENTION_TOL = 1e-9
+
+
+class SafetyFilter:
+    """Filter actions of one action space at :class:`SafetyState`\\ s.
+
+    Parameters
+    ----------
+    config : FilterConfig
+        Rows, QP fallback and look-ahead parameters.
+    qp : CBFQP
+        The QP over the action box (its bounds are the action space's).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pcbf_filter import CBFQP, FilterConfig, SafetyFilter, SafetyState
+    >>> state = SafetyState(
+    ...     p_ego=[0.0, 0.0], v_ego=[10.0, 0.0], p_others=[[20.0, 0.0]],
+    ...     v_others=[[2.0, 0.0]], action_matrix=[[4.5], [0.0]],
+    ...     action_offset=[-1.5, 0.0], action_low=[-1.0], action_high=[1.0], dt=0.1)
+    >>> f = SafetyFilter(FilterConfig(), CBFQP(1, -1.0, 1.0))
+    >>> res = f.filter(state, [1.0])   # full throttle at a slow car 20 m ahead
+    >>> bool(res.action[0] < 0.0), res.fallback in ("", "brake")
+    (True, True)
+    """
+
+    def __init__(self, config: FilterConfig, qp: CBFQP) -> None:
+        if not isinstance(config, FilterConfig):
+            raise TypeError(f"config: expected a FilterConfig, got {config!r}")
+        if not isinstance(qp, CBFQP):
+            raise TypeError(f"qp: expected a CBFQP, got {qp!r}")
+        self.config = config
+        self.qp = qp
+        c = config
+        self._look = dict(
+            r_safe=c.r_safe,
+            z=c.z,
+            horizon=c.horizon,
+            step=c.lookahead_step,
+            margin=c.lookahead_margin,
+        )
+
+    def filter(self, state: SafetyState, action: Any) -> FilterResult:
+        """Filter one action at ``state``.
+
+        Parameters
+        ----------
+        state : SafetyState
+        action : array_like, shape (n_a,)
+            The nominal action.
+
+        Returns
+        -------
+        FilterResult
+            ``fallback`` and ``backup_margin`` report the look-ahead.
+        """
+        A, b = constraints_from_state(state, self.config)
+        res = self.qp.solve(np.asarray(action, dtype=np.float64).reshape(-1), A, b)
+        return self._check(state, res, A, b)
+
+    def filter_batch(
+        self, states: Sequence[SafetyState], actions: Any
+    ) -> BatchFilterResult:
+        """Filter ``N`` actions at ``N`` states: one batched QP, then the
+        look-ahead per state where the configuration asks for it.
+
+        Parameters
+        ----------
+        states : sequence of SafetyState, length N
+        actions : array_like, shape (N, n_a)
+
+        Returns
+        -------
+        BatchFilterResult
+            Per problem equal to :meth:`filter` (padding rows of states that see
+            fewer vehicles are inactive and reported as such).
+        """
+        A, b, _ = constraints_from_states(states, self.config)
+        nominal = as_finite_array("actions", actions)
+        check_shape("actions", nominal, (len(states), self.qp.n))
+        batch = self.qp.solve_batch(nominal, A, b)
+        mode = self.config.lookahead
+        if mode == "off":
+            return batch
+        todo: list[int] = (
+            list(range(len(states)))
+            if mode == "guard"
+            else np.flatnonzero(batch.infeasible).tolist()
+        )
+        fallback = np.full(len(states), "", dtype="<U16")
+        margin = np.full(len(states), np.nan)
+        action = batch.action.copy()
+        replaced = []
+        infeasible = batch.infeasible
+        for i in todo:
+            choice = choose_action(
+                states[i], batch.action[i], safest=bool(infeasible[i]), **self._look
+            )
+            margin[i] = choice.margin
+            if choice.replaced:
+                fallback[i] = choice.backup
+                action[i] = choice.action
+                replaced.append(i)
+        if not replaced:
+            return _with_lookahead(batch, fallback, margin)
+        idx = np.array(replaced)
+        resid = np.einsum("nij,nj->ni", A[idx], action[idx]) - b[idx]
+        slack = batch.slack.copy()
+        active = batch.active.copy()
+        violation = batch.violation.copy()
+        intervened = batch.intervened.copy()
+        norms = np.linalg.norm(A[idx], axis=-1)
+        slack[idx] = np.maximum(resid, 0.0)
+        active[idx] = (resid > 0.0) | ((norms > 1e-12) & (resid >= -1e-7 * norms))
+        violation[idx] = slack[idx].max(axis=1) if A.shape[1] else 0.0
+        intervened[idx] = np.any(
+            np.abs(action[idx] - nominal[idx]) > _INTERVENTION_TOL, axis=1
+        )
+        return BatchFilterResult(
+            action=action,
+            nominal=batch.nominal,
+            intervened=intervened,
+            status=batch.status,
+            violation=violation,
+            slack=slack,
+            active=active,
+            backend=batch.backend,
+            fallback=fallback,
+            backup_margin=margin,
+        )
+
+    def _check(
+        self, state: SafetyState, res: FilterResult, A: FloatArray, b: FloatArray
+    ) -> FilterResult:
+        mode = self.config.lookahead
+        if mode == "off" or (mode == "fallback" and not res.infeasible):
+            return res
+        choice = choose_action(state, res.action, safest=res.infeasible, **self._look)
+        if not choice.replaced:
+            return FilterResult._unchecked(
+                **{**res.__dict__, "backup_margin": choice.margin, "fallback": ""}
+            )
+        x = choice.action
+        resid = A @ x - b
+        norms = np.linalg.norm(A, axis=1)
+        slack = np.maximum(resid, 0.0)
+        return FilterResult._unchecked(
+            action=x,
+            nominal=res.nominal,
+            intervened=bool(np.any(np.abs(x - res.nominal) > _INTERVENTION_TOL)),
+            status=res.status,
+            violation=float(slack.max()) if slack.size else 0.0,
+            slack=slack,
+            active=(resid > 0.0) | ((norms > 1e-12) & (resid >= -1e-7 * norms)),
+            backend=res.backend,
+            fallback=choice.backup,
+            backup_margin=choice.margin,
+        )
+
+
+def _with_lookahead(
+    batch: BatchFilterResult, fallback: Any, margin: FloatArray
+) -> BatchFilterResult:
+    out = object.__new__(BatchFilterResult)
+    out.__dict__.update(batch.__dict__, fallback=fallback, backup_margin=margin)
+    return out

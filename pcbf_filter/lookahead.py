@@ -1,0 +1,521 @@
+"""Look-ahead backup check: does an action leave the ego a way to stay clear?
+
+A CBF row only looks at the present instant. On a ramp the ego can get into a
+state from which no admissible acceleration keeps ``R_safe``: beside a host,
+with the path curving into its lane, or stopped where the next host passes
+within ``R_safe``. This module predicts, for a candidate action held over one
+control step ``state.dt``, what each *backup manoeuvre* does afterwards. A
+backup drives the ego along its path at the hardest acceleration or braking the
+action box allows until it reaches a *goal speed*, then holds that speed:
+
+``"brake"``
+    goal speed 0: brake to a stop and stand (brakes never reverse the ego);
+``"hold"``
+    goal the current speed (constant speed);
+``"throttle"``
+    goal ``state.speed_max``: full throttle;
+``"match_j"``
+    goal the predicted speed of other vehicle ``j``: slot in behind (or stay
+    ahead of) it.
+
+The ego moves along ``state.path`` (the polyline its own controller follows;
+its lateral offset from the path decays with time constant
+:data:`LATERAL_TAU`), or, without a path, along the straight line of its
+heading. Every other vehicle keeps its reported acceleration for at most
+:data:`ACCEL_HOLD` seconds (never reversing), then its velocity.
+
+Margin
+------
+The predicted relative positions are sampled every ``step`` seconds from the
+end of the first control step to ``horizon``; between samples the relative
+motion is taken as linear and its closest approach is exact, and after
+``horizon`` both vehicles keep their velocities for another :data:`TAIL`
+seconds (a closed-form tail: a stopped ego is safe only if no host will pass
+it within ``R_safe`` in that time; a vehicle that ``state.others_yield`` says
+reacts to an ego ahead of it is not extrapolated while it is behind the ego).
+The margin of candidate ``c`` and backup
+``b`` is::
+
+    m(c, b) = min over vehicles and times of
+              d_min - r_safe - Phi^-1(eta) sqrt(lambda_max(dSigma) dt t) - margin
+
+[m]: the velocity noise of Eq. 1 is redrawn every control step ``dt``, so after
+``t`` seconds the relative position has covariance ``dSigma dt t``. An action is
+*recoverable* when ``max_b m(c, b) >= 0``; the backup attaining the max names it.
+The current instant is not part of the margin (no action changes it), so a
+state already inside ``R_safe`` still ranks actions by what follows.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any, cast
+
+import numpy as np
+
+from ._validation import FloatArray
+from .state import SafetyState
+
+__all__ = [
+    "ACCEL_HOLD",
+    "LATERAL_TAU",
+    "TAIL",
+    "LookaheadChoice",
+    "backup_actions",
+    "backup_names",
+    "choose_action",
+    "lookahead_margins",
+    "tangential_action",
+    "tangential_range",
+]
+
+LATERAL_TAU = 1.0
+"""Time constant [s] with which the ego's offset from ``state.path`` decays in
+the prediction (its own path follower or lane keeping closes it)."""
+
+ACCEL_HOLD = 1.0
+"""How long [s] another vehicle is predicted to keep its reported acceleration."""
+
+TAIL = 4.0
+"""How long [s] after the horizon both vehicles are extrapolated at constant
+velocity. Long enough to see a host that will pass a stopped ego; finite,
+because with constant velocities any two vehicles on one lane at different
+speeds collide *eventually*, which says nothing about the next seconds."""
+
+_STOP_SPEED = 0.1  # [m/s] below this the ego's velocity gives no heading
+_GRID = 21  # candidates of the scan along the tangential acceleration
+_REFINE = 8  # extra candidates between the nearest safe grid point and ``first``
+_FAR = 1e5  # [m] the path is extended this far beyond its ends
+_V_CAP = 1e3  # [m/s] stands for "no speed cap"
+_PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
+_PATH_KD = 4.0  # [1/s]
+
+
+def backup_names(n_others: int) -> tuple[str, ...]:
+    """Names of the backups of a state with ``n_others`` other vehicles, in the
+    column order of :func:`lookahead_margins`."""
+    return ("brake", "hold", "throttle", *(f"match_{j}" for j in range(n_others)))
+
+
+@dataclass(frozen=True)
+class LookaheadChoice:
+    """Outcome of :func:`choose_action`.
+
+    Attributes
+    ----------
+    action : ndarray, shape (n,)
+        The action to apply.
+    backup : str
+        The backup whose prediction certifies ``action`` (or, when none does,
+        keeps the largest margin).
+    margin : float, [m]
+        ``max_b m(action, b)``; ``>= 0`` means recoverable.
+    replaced : bool
+        Whether ``action`` differs from the candidate that was checked first.
+    """
+
+    action: FloatArray
+    backup: str
+    margin: float
+    replaced: bool
+
+
+class _Ego:
+    """The ego's path, heading and limits at one state."""
+
+    def __init__(self, state: SafetyState) -> None:
+        s = state
+        self.pe, self.ve = s.p_ego, s.v_ego
+        self.M, self.u0 = s.action_matrix, s.action_offset
+        self.lo, self.hi = s.action_low, s.action_high
+        self.dt = float(s.dt)
+        self.steers = s.path is not None and self.M.shape[1] > 1
+        if s.path is not None:
+            self._set_path(s.path)
+        else:
+            speed = math.hypot(*self.ve.tolist())
+            if speed > _STOP_SPEED:
+                t0 = self.ve / speed
+            else:
+                col = self.M[:, 0]
+                norm = math.hypot(*col.tolist())
+                t0 = col / norm if norm > 0.0 else np.array([1.0, 0.0])
+            self._set_path(np.array([self.pe - t0, self.pe + t0]))
+        tx, ty = self.t0.tolist()
+        self.n0 = np.array([-ty, tx])
+        # Signed: an env whose action box lets the ego reverse (its action_low
+        # does not stop it at zero) may already be rolling backwards.
+        self.v_t = float(self.ve @ self.t0)
+        # A finite cap (no inf arithmetic downstream): 1 km/s is no cap here.
+        self.v_max = min(max(float(s.speed_max), abs(self.v_t)), _V_CAP)
+        # Tangential acceleration of an action: a @ gain_t + u0_t [m/s^2].
+        self.gain_t = self.M.T @ self.t0
+        self.u0_t = float(self.u0 @ self.t0)
+        self._set_range()
+
+    def _set_range(self) -> None:
+        """Tangential acceleration range of the action box. A 1-D action
+        accelerates along its map (its lateral part is fixed by ``u0``). A 2-D
+        action must also supply the lateral acceleration that keeps the ego on
+        its path (``u_lat``), so the range is that of ``ut`` on the line
+        ``M a + u0 = t0 ut + n0 u_lat`` inside the box; when the lateral demand
+        cannot be met, the box's corners bound it."""
+        M, lo, hi = self.M, self.lo, self.hi
+        self.u_lat = 0.0
+        if M.shape[1] == 1:
+            ut = (np.array([lo, hi]) @ M.T + self.u0) @ self.t0
+            self.ut_lo, self.ut_hi = float(ut.min()), float(ut.max())
+            return
+        if self.steers:
+            e = float(self.offset @ self.n0)
+            v_n = float(self.ve @ self.n0)
+            self.u_lat = self.kappa * self.v_t**2 - _PATH_KP * e - _PATH_KD * v_n
+        P = np.linalg.pinv(M)
+        base = P @ (self.n0 * self.u_lat - self.u0)
+        slope = P @ self.t0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (lo - base) / slope, (hi - base) / slope
+        moves = np.abs(slope) > 1e-12
+        inside = np.all(moves | ((lo <= base) & (base <= hi)))
+        ut_lo = float(np.max(np.where(moves, np.minimum(a, b), -np.inf)))
+        ut_hi = float(np.min(np.where(moves, np.maximum(a, b), np.inf)))
+        if inside and ut_lo <= ut_hi:
+            self.ut_lo, self.ut_hi = ut_lo, ut_hi
+            return
+        n = lo.shape[0]
+        pick = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1)
+        corners = np.where(pick.T == 0, lo, hi)
+        ut = (corners @ M.T + self.u0) @ self.t0
+        self.ut_lo, self.ut_hi = float(ut.min()), float(ut.max())
+
+    def _set_path(self, path: FloatArray) -> None:
+        seg = np.diff(path, axis=0)
+        length = np.hypot(seg[:, 0], seg[:, 1])
+        if not np.all(length > 1e-9):  # repeated points carry no direction
+            keep = length > 1e-9
+            path = np.concatenate([path[:-1][keep], path[-1:]])
+            seg, length = seg[keep], length[keep]
+        start = path[:-1]
+        rel = self.pe - start
+        tau = np.clip(np.einsum("ij,ij->i", rel, seg) / length**2, 0.0, 1.0)
+        foot = start + tau[:, None] * seg
+        gap = self.pe - foot
+        i = int(np.argmin(np.einsum("ij,ij->i", gap, gap)))
+        cum = np.concatenate([[0.0], np.cumsum(length)])
+        self.s0 = float(cum[i] + tau[i] * length[i])
+        self.t0 = seg[i] / length[i]
+        self.offset = gap[i]
+        # Extend both end segments far enough that np.interp never clamps.
+        back = path[0] - _FAR * seg[0] / length[0]
+        far = path[-1] + _FAR * seg[-1] / length[-1]
+        self.px = np.concatenate([[back[0]], path[:, 0], [far[0]]])
+        self.py = np.concatenate([[back[1]], path[:, 1], [far[1]]])
+        self.ps = np.concatenate([[-_FAR], cum, [cum[-1] + _FAR]])
+        self.kappa = 0.0
+        if i + 1 < len(seg):
+            (ax, ay), (bx, by) = self.t0.tolist(), (seg[i + 1] / length[i + 1]).tolist()
+            turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
+            self.kappa = turn / (0.5 * float(length[i] + length[i + 1]))
+
+    def realise(self, ut: float) -> FloatArray:
+        """The action in the box whose acceleration best matches ``t0 ut`` (plus
+        the path follower's lateral term for actions that steer)."""
+        if self.M.shape[1] == 1:
+            gain = float(self.M[:, 0] @ self.t0)
+            a1 = (ut - float(self.u0 @ self.t0)) / gain if gain != 0.0 else 0.0
+            return np.asarray(np.clip(np.array([a1]), self.lo, self.hi))
+        target = self.t0 * ut + self.n0 * self.u_lat - self.u0
+        a, *_ = np.linalg.lstsq(self.M, target, rcond=None)
+        return np.asarray(np.clip(a, self.lo, self.hi))
+
+    def tangential_line(self, a: FloatArray) -> Any:
+        """``ut -> actions``: ``a`` with only its tangential acceleration
+        changed to ``ut`` (its lateral part kept), clipped to the box."""
+        direction = np.linalg.pinv(self.M) @ self.t0  # d action / d ut
+        ut_a = float((self.M @ a + self.u0) @ self.t0)
+
+        def line(ut: FloatArray) -> FloatArray:
+            moved = a + (ut[:, None] - ut_a) * direction
+            return np.asarray(np.clip(moved, self.lo, self.hi))
+
+        return line
+
+    def step_ut(self, goal: float) -> float:
+        """Tangential acceleration of one control step towards speed ``goal``."""
+        return min(max((goal - self.v_t) / self.dt, self.ut_lo), self.ut_hi)
+
+
+def tangential_range(state: SafetyState) -> tuple[float, float]:
+    """Smallest and largest acceleration [m/s^2] along the ego's path (or
+    heading) that the state's action box allows."""
+    ego = _Ego(state)
+    return ego.ut_lo, ego.ut_hi
+
+
+def tangential_action(state: SafetyState, ut: float) -> FloatArray:
+    """The action, shape (n_a,), whose acceleration along the ego's path is
+    ``ut`` [m/s^2] (clipped to the box; with a 2-D action it also follows the
+    path, with the look-ahead's own lateral PD gains)."""
+    return _Ego(state).realise(float(ut))
+
+
+@functools.lru_cache(maxsize=32)
+def _grid(horizon: float, step: float, dt: float) -> tuple[FloatArray, FloatArray]:
+    n = max(math.ceil(horizon / step - 1e-9), 1)
+    t = np.linspace(0.0, n * step, n + 1)
+    t.flags.writeable = False
+    t_abs = t + dt
+    t_abs.flags.writeable = False
+    return t, t_abs
+
+
+class _Prediction:
+    """Everything of one state's look-ahead that does not depend on the action."""
+
+    def __init__(
+        self,
+        state: SafetyState,
+        r_safe: float,
+        z: float,
+        horizon: float,
+        step: float,
+        margin: float,
+    ) -> None:
+        self.ego = ego = _Ego(state)
+        self.k = k = state.n_others
+        self.names = backup_names(k)
+        self.threshold = r_safe + margin
+        self.t, self.t_abs = _grid(horizon, step, ego.dt)
+        t_abs = self.t_abs
+        po, vo, ao = state.p_others, state.v_others, state.accel_others
+        if ao is None:
+            ao = np.zeros_like(po)
+        speeds = np.hypot(vo[:, 0], vo[:, 1])
+        # Others: acceleration for ACCEL_HOLD (or until they stop), then
+        # constant velocity; (k, J, 2) after the first control step.
+        along = np.einsum("ij,ij->i", ao, vo) / np.maximum(speeds, 1e-12)
+        t_acc = np.where(
+            along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
+            ACCEL_HOLD,
+        )  # fmt: skip
+        ta = np.minimum(t_abs[None, :], t_acc[:, None])
+        self.p_o = (
+            po[:, None, :]
+            + vo[:, None, :] * t_abs[None, :, None]
+            + ao[:, None, :] * (ta * (t_abs[None, :] - 0.5 * ta))[..., None]
+        )
+        v_end = vo + ao * t_acc[:, None]
+        self.xo, self.yo = self.p_o[..., 0], self.p_o[..., 1]  # (k, J)
+        self.vxo, self.vyo = v_end[:, 0], v_end[:, 1]
+        # Heading of each other vehicle at the horizon (for yielding ones).
+        end_speed = np.maximum(np.hypot(self.vxo, self.vyo), 1e-12)
+        self.hxo, self.hyo = self.vxo / end_speed, self.vyo / end_speed
+        yields = state.others_yield
+        self.yields = (
+            np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
+        )
+        # Goal speeds: stop, (hold: NaN = the speed after the first step), cap,
+        # the others' predicted speeds.
+        end_speeds = np.hypot(v_end[:, 0], v_end[:, 1])
+        self.goals = np.concatenate(
+            [[0.0, np.nan, ego.v_max], np.minimum(end_speeds, ego.v_max)]
+        )
+        self.hold = np.isnan(self.goals)
+        decay = np.exp(-t_abs / LATERAL_TAU)
+        self.off_x, self.off_y = decay * ego.offset[0], decay * ego.offset[1]
+        if k == 0:
+            return
+        cov = cast(FloatArray, state.cov_others) + state.cov_ego
+        a, d = cov[:, 0, 0], cov[:, 1, 1]
+        b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
+        lam = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
+        # Noise margin at each segment's later end, (k, J - 1).
+        self.noise = z * np.sqrt(lam[:, None] * ego.dt * t_abs[None, 1:])
+        self.noise_tail = z * np.sqrt(lam * ego.dt * (t_abs[-1] + TAIL))
+        self.noise = self.noise[None, None]  # broadcast over (C, B)
+
+    def backup_actions(self) -> FloatArray:
+        ego = self.ego
+        goals = np.where(np.isnan(self.goals), ego.v_t, self.goals)
+        return np.stack([ego.realise(ego.step_ut(float(g))) for g in goals])
+
+    def margins(self, actions: FloatArray) -> FloatArray:
+        """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B)."""
+        ego, t = self.ego, self.t
+        acts = np.clip(actions, ego.lo, ego.hi)
+        C = acts.shape[0]
+        if self.k == 0:
+            return np.full((C, self.goals.shape[0]), np.inf)
+        # First control step: plain kinematics (the state's action bounds, to
+        # which the candidate is clipped, carry the env's no-reverse limit).
+        u_t = acts @ ego.gain_t + ego.u0_t  # (C,)
+        v1 = np.minimum(ego.v_t + u_t * ego.dt, ego.v_max)
+        s1 = 0.5 * (ego.v_t + v1) * ego.dt
+        # Then each backup: full acceleration or braking to its goal speed.
+        goal = np.where(self.hold, v1[:, None], self.goals)  # (C, B)
+        dv = goal - v1[:, None]
+        ut = np.where(dv > 0.0, ego.ut_hi, ego.ut_lo)
+        t_end = np.where(ut * dv > 0.0, dv / np.where(ut == 0.0, 1.0, ut), 0.0)
+        tt = np.minimum(t, t_end[..., None])  # (C, B, J)
+        ut3, v13 = ut[..., None], v1[:, None, None]
+        s = (ego.s0 + s1)[:, None, None] + v13 * tt + 0.5 * ut3 * tt * tt
+        s += (v13 + ut3 * tt) * (t - tt)
+        x = np.interp(s, ego.ps, ego.px)
+        y = np.interp(s, ego.ps, ego.py)
+        # End-of-horizon velocity along the path's direction there.
+        s_end = s[..., -1]
+        hx = np.interp(s_end + 0.5, ego.ps, ego.px) - x[..., -1]
+        hy = np.interp(s_end + 0.5, ego.ps, ego.py) - y[..., -1]
+        v_end = np.where(t_end < t[-1], goal, v1[:, None] + ut * t[-1])
+        scale = v_end / np.maximum(np.hypot(hx, hy), 1e-12)
+        x += self.off_x  # the lateral offset, decaying
+        y += self.off_y
+        # Closest approach on each segment between samples, (C, B, k, J - 1).
+        rx = x[:, :, None, :] - self.xo
+        ry = y[:, :, None, :] - self.yo
+        r0x, r0y = rx[..., :-1], ry[..., :-1]
+        drx, dry = rx[..., 1:] - r0x, ry[..., 1:] - r0y
+        tau = np.clip(
+            -(r0x * drx + r0y * dry) / np.maximum(drx * drx + dry * dry, 1e-18),
+            0.0,
+            1.0,
+        )
+        cx, cy = r0x + tau * drx, r0y + tau * dry
+        d_seg = (np.sqrt(cx * cx + cy * cy) - self.noise).min(axis=-1)
+        # Tail: constant velocities for TAIL seconds after the horizon, except
+        # for a yielding vehicle that is then behind the ego (it brakes).
+        ex, ey = rx[..., -1], ry[..., -1]  # (C, B, k)
+        wx = (hx * scale)[..., None] - self.vxo
+        wy = (hy * scale)[..., None] - self.vyo
+        span: Any = TAIL
+        if self.yields.any():
+            behind = self.yields & (ex * self.hxo + ey * self.hyo > 0.0)
+            span = np.where(behind, 0.0, TAIL)
+        tau = np.clip(
+            -(ex * wx + ey * wy) / np.maximum(wx * wx + wy * wy, 1e-18), 0.0, span
+        )
+        cx, cy = ex + tau * wx, ey + tau * wy
+        d_tail = np.sqrt(cx * cx + cy * cy) - self.noise_tail
+        return np.asarray(np.minimum(d_seg, d_tail).min(axis=-1) - self.threshold)
+
+
+def backup_actions(state: SafetyState) -> FloatArray:
+    """First-step actions of the backups at ``state``, shape (3 + k, n_a), in
+    :func:`backup_names` order."""
+    return _Prediction(state, 0.0, 0.0, 1.0, 1.0, 0.0).backup_actions()
+
+
+def lookahead_margins(
+    state: SafetyState,
+    actions: Any,
+    *,
+    r_safe: float,
+    z: float,
+    horizon: float,
+    step: float,
+    margin: float,
+) -> FloatArray:
+    """Margins ``m(c, b)`` [m] of candidate actions, see the module docstring.
+
+    Parameters
+    ----------
+    state : SafetyState
+        The current state (its ``path``, ``accel_others`` and ``speed_max`` are
+        used).
+    actions : array_like, shape (C, n_a)
+        Candidate actions (clipped to the state's action bounds).
+    r_safe : float, [m]
+    z : float
+        ``Phi^-1(eta)``: the one-sided quantile of the noise margin.
+    horizon, step : float, [s]
+        Prediction horizon and sampling step after the first control step.
+    margin : float, [m]
+        Extra distance required beyond ``r_safe`` and the noise margin.
+
+    Returns
+    -------
+    ndarray, shape (C, 3 + k)
+        Columns in :func:`backup_names` order; ``+inf`` when there are no
+        others.
+    """
+    pred = _Prediction(state, r_safe, z, horizon, step, margin)
+    return pred.margins(np.atleast_2d(np.asarray(actions, dtype=np.float64)))
+
+
+def choose_action(
+    state: SafetyState,
+    first: Any,
+    *,
+    r_safe: float,
+    z: float,
+    horizon: float,
+    step: float,
+    margin: float,
+    safest: bool = False,
+) -> LookaheadChoice:
+    """Keep ``first`` if it is recoverable, else the recoverable action nearest
+    to it; with ``safest`` (or when nothing is recoverable) the action whose
+    best backup keeps the largest margin.
+
+    The candidates are ``first`` with its tangential acceleration set to each of
+    a grid over the box's range (its lateral part, if any, kept; refined between
+    the nearest recoverable one and ``first``) and the backups' own first
+    actions.
+
+    Parameters
+    ----------
+    state : SafetyState
+    first : array_like, shape (n_a,)
+        The action to check first (the CBF-QP's).
+    r_safe, z, horizon, step, margin
+        As in :func:`lookahead_margins`.
+    safest : bool
+        Choose the largest margin outright (what an infeasible QP asks for: its
+        least-violating action says nothing about the next seconds).
+
+    Returns
+    -------
+    LookaheadChoice
+    """
+    pred = _Prediction(state, r_safe, z, horizon, step, margin)
+    first = np.asarray(first, dtype=np.float64).reshape(-1)
+    if not safest:
+        m0 = pred.margins(first[None])[0]
+        best0 = int(np.argmax(m0))
+        if m0[best0] >= 0.0:
+            return LookaheadChoice(first, pred.names[best0], float(m0[best0]), False)
+    ego = pred.ego
+    line = ego.tangential_line(first)
+    cands = np.concatenate(
+        [
+            first[None],
+            line(np.linspace(ego.ut_lo, ego.ut_hi, _GRID)),
+            pred.backup_actions(),
+        ]
+    )
+    m = pred.margins(cands)
+    score = m.max(axis=1)
+    dist = np.linalg.norm(cands - first, axis=1)
+    ok = score >= 0.0
+    if ok.any() and not safest:
+        i = int(np.argmin(np.where(ok, dist, np.inf)))
+        a_best, m_best = cands[i], m[i]
+        # The boundary lies between the nearest recoverable candidate and
+        # ``first``: walk towards ``first`` while the candidates stay so.
+        frac = np.linspace(0.0, 1.0, _REFINE + 2)[1:-1, None]
+        fine = a_best + frac * (first - a_best)
+        mf = pred.margins(fine)
+        bad = np.flatnonzero(mf.max(axis=1) < 0.0)
+        last = (bad[0] if bad.size else len(fine)) - 1
+        if last >= 0:
+            a_best, m_best = fine[last], mf[last]
+        b = int(np.argmax(m_best))
+        return LookaheadChoice(np.array(a_best), pred.names[b], float(m_best[b]), True)
+    # The largest margin; within 5 cm of it, the candidate nearest ``first``.
+    near_best = score >= score.max() - 0.05
+    i = int(np.argmin(np.where(near_best, dist, np.inf)))
+    b = int(np.argmax(m[i]))
+    replaced = bool(np.any(cands[i] != first))
+    return LookaheadChoice(np.array(cands[i]), pred.names[b], float(m[i, b]), replaced)

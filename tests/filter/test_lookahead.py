@@ -1,0 +1,230 @@
+"""The look-ahead backup check against closed-form oracles, and the filter that
+uses it choosing the only safe action."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pcbf_filter import (
+    CBFQP,
+    FilterConfig,
+    SafetyFilter,
+    SafetyState,
+    backup_names,
+    lookahead_margins,
+)
+from pcbf_filter.lookahead import TAIL, choose_action, tangential_range
+
+KW = dict(r_safe=8.0, z=0.0, horizon=6.0, step=0.2, margin=0.0)
+BRAKE, HOLD, THROTTLE = 0, 1, 2
+
+
+def straight(p_o, v_o, v_e=10.0, a_o=None, **extra):
+    """Ego at the origin driving +x at ``v_e``; 1-D action a -> u = 4.5 a - 1.5
+    (the RampMerge map: -6 .. 3 m/s^2)."""
+    k = len(p_o)
+    return SafetyState(
+        p_ego=[0.0, 0.0],
+        v_ego=[v_e, 0.0],
+        p_others=np.reshape(p_o, (k, 2)),
+        v_others=np.reshape(v_o, (k, 2)),
+        accel_others=None if a_o is None else np.reshape(a_o, (k, 2)),
+        action_matrix=[[4.5], [0.0]],
+        action_offset=[-1.5, 0.0],
+        action_low=[-1.0],
+        action_high=[1.0],
+        dt=0.1,
+        **extra,
+    )
+
+
+def test_brake_margin_is_the_stopping_distance_oracle():
+    # First step at a = -1 (u = -6): 10 * 0.1 - 3 * 0.01 = 0.97 m, v = 9.4;
+    # then 9.4^2 / 12 m to the stop: 0.97 + 7.363 = 8.333 m travelled.
+    m = lookahead_margins(straight([[50.0, 0.0]], [[0.0, 0.0]]), [[-1.0]], **KW)[0]
+    assert m[BRAKE] == pytest.approx(50.0 - (0.97 + 9.4**2 / 12.0) - 8.0)
+    assert m[HOLD] == pytest.approx(-8.0)  # drives into the standing host
+    assert m[THROTTLE] == pytest.approx(-8.0)
+    assert m[3] == pytest.approx(m[BRAKE])  # matching a standing host = stopping
+
+
+def test_faster_host_behind_needs_throttle_or_matching():
+    s = straight([[-50.0, 0.0]], [[20.0, 0.0]])
+    m = lookahead_margins(s, [[1.0]], **KW)[0]
+    assert m[BRAKE] < 0 and m[HOLD] < 0  # rear-ended
+    assert m[THROTTLE] > 0 and m[3] > 0  # full throttle / speed up to 20 m/s
+    # Matching 20 m/s from 10.3 m/s at 3 m/s^2 (3.23 s): the gap shrinks by the
+    # area between the speed profiles, then stays.
+    v1, t_up = 10.3, (20.0 - 10.3) / 3.0
+    closing = 50.0 - (20.0 - 10.0) * 0.1 - 0.5 * (20.0 - v1) * t_up + 0.005 * 0
+    assert m[3] == pytest.approx(closing - 8.0, abs=0.05)
+
+
+def test_stopped_ego_beside_a_lane_sees_the_next_host_in_the_tail():
+    """A stopped ego 6 m beside a lane: a host passing within the horizon plus
+    TAIL violates; one that passes later is not seen (by design)."""
+    lane_y = 6.0
+    soon = straight([[-100.0, lane_y]], [[20.0, 0.0]], v_e=0.0)  # passes at 5 s
+    late = straight([[-20.0 * (6.1 + TAIL + 3.0), lane_y]], [[20.0, 0.0]], v_e=0.0)
+    m_soon = lookahead_margins(soon, [[-1.0]], **KW)[0]
+    m_late = lookahead_margins(late, [[-1.0]], **KW)[0]
+    assert m_soon[BRAKE] == pytest.approx(lane_y - 8.0, abs=1e-6)
+    assert m_late[BRAKE] > 0
+
+
+def test_noise_margin_grows_with_time():
+    s = straight([[50.0, 0.0]], [[0.0, 0.0]], cov_others=[np.eye(2) * 0.25])
+    m0 = lookahead_margins(s, [[-1.0]], **KW)[0, BRAKE]
+    m1 = lookahead_margins(s, [[-1.0]], **{**KW, "z": 2.0})[0, BRAKE]
+    # The ego stops at ~1.6 s but the tail ends at 6.1 + TAIL s: the margin is
+    # taken at the closest approach's (latest) segment.
+    assert m0 - m1 == pytest.approx(2.0 * np.sqrt(0.25 * 0.1 * (6.1 + TAIL)), rel=1e-6)
+
+
+def test_speed_cap_limits_the_throttle_backup():
+    s = straight([[-40.0, 0.0]], [[20.0, 0.0]])
+    capped = straight([[-40.0, 0.0]], [[20.0, 0.0]], speed_max=12.0)
+    assert lookahead_margins(s, [[1.0]], **KW)[0, THROTTLE] > 0
+    assert lookahead_margins(capped, [[1.0]], **KW)[0, THROTTLE] < 0
+
+
+def test_path_is_followed():
+    """On a path that turns 90 degrees left after 20 m, a host standing 30 m
+    straight ahead is never reached; one on the path is."""
+    path = np.array([[-5.0, 0.0], [20.0, 0.0], [20.0, 200.0]])
+    off = straight([[50.0, 0.0]], [[0.0, 0.0]], path=path)
+    on = straight([[20.0, 40.0]], [[0.0, 0.0]], path=path)
+    assert lookahead_margins(off, [[1.0]], **KW)[0, THROTTLE] > 15.0
+    assert lookahead_margins(on, [[1.0]], **KW)[0, THROTTLE] == pytest.approx(-8.0)
+
+
+def test_backup_names_and_ranges():
+    assert backup_names(2) == ("brake", "hold", "throttle", "match_0", "match_1")
+    lo, hi = tangential_range(straight([[50.0, 0.0]], [[0.0, 0.0]]))
+    assert (lo, hi) == pytest.approx((-6.0, 3.0))
+    m = lookahead_margins(straight(np.zeros((0, 2)), np.zeros((0, 2))), [[0.0]], **KW)
+    assert m.shape == (1, 3) and np.all(np.isinf(m))
+
+
+def test_choose_keeps_a_recoverable_action_and_replaces_one_that_is_not():
+    s = straight([[45.0, 0.0]], [[0.0, 0.0]])
+    kept = choose_action(s, [0.0], **KW)
+    assert not kept.replaced and kept.margin >= 0
+    s = straight([[17.5, 0.0]], [[0.0, 0.0]])  # full throttle now: too close
+    c = choose_action(s, [1.0], **KW)
+    assert c.replaced and c.backup in ("brake", "match_0") and c.margin >= 0
+    assert c.action[0] < 0.9
+    # The nearest recoverable action to full throttle: a little more throttle
+    # would not stop in time.
+    m_more = lookahead_margins(s, [[c.action[0] + 0.1]], **KW)[0].max()
+    assert m_more < 0
+
+
+THETA = np.radians(30.0)
+T_DIR = np.array([np.cos(THETA), np.sin(THETA)])
+
+
+def crossing_state(s_e, v_e, x_host):
+    """An ego on a straight path that meets a lane (``y = 0``) at the origin at
+    30 degrees, ``s_e`` metres before it at ``v_e``; a host on the lane at
+    ``x_host`` driving 15 m/s towards the meeting point."""
+    v = max(v_e, 0.0)
+    return SafetyState(
+        p_ego=-s_e * T_DIR,
+        v_ego=v * T_DIR,
+        p_others=[[x_host, 0.0]],
+        v_others=[[15.0, 0.0]],
+        action_matrix=(4.5 * T_DIR)[:, None],
+        action_offset=-1.5 * T_DIR,
+        action_low=[-1.0 if v > 0.6 else (-v / 0.1 + 1.5) / 4.5],  # no reversing
+        action_high=[1.0],
+        dt=0.1,
+        path=np.array([-80.0 * T_DIR, 80.0 * T_DIR]),
+    )
+
+
+def closed_loop_min_distance(f):
+    """Drive the crossing 8 s with a driver who wants half throttle."""
+    s_e, v_e, x_h, d_min = 30.0, 10.0, -40.0, np.inf
+    for _ in range(80):
+        res = f.filter(crossing_state(s_e, v_e, x_h), [0.5])
+        u = max(4.5 * float(res.action[0]) - 1.5, -v_e / 0.1)
+        s_e -= v_e * 0.1 + 0.5 * u * 0.01
+        v_e = max(v_e + u * 0.1, 0.0)
+        x_h += 1.5
+        d_min = min(d_min, float(np.hypot(*(-s_e * T_DIR - [x_h, 0.0]))))
+    return d_min
+
+
+def test_infeasible_qp_falls_back_to_braking_not_to_the_least_violation():
+    """The paper's one-step rows at dt = 0.01 are infeasible at this crossing;
+    their least-violating action keeps accelerating towards the host, the
+    look-ahead fallback brakes to a stop short of the lane, the only backup
+    that stays clear."""
+    s = crossing_state(30.0, 10.0, -40.0)
+    kw = {**KW, "z": FilterConfig().z, "margin": FilterConfig().lookahead_margin}
+    m = lookahead_margins(s, [[-1.0]], **kw)[0]
+    assert m[BRAKE] > 0 and np.all(m[1:] < 0)  # braking is the only way out
+    paper = dict(order=1, alpha=0.75, dt=0.01)
+    off = SafetyFilter(FilterConfig(**paper, lookahead="off"), CBFQP(1, -1.0, 1.0))
+    fb = SafetyFilter(FilterConfig(**paper, lookahead="fallback"), CBFQP(1, -1.0, 1.0))
+    r_off, r_fb = off.filter(s, [0.5]), fb.filter(s, [0.5])
+    assert r_off.infeasible and r_fb.infeasible
+    assert r_off.fallback == "" and r_off.backup_margin is None
+    assert r_off.action[0] > 0.5  # the least violation accelerates
+    assert r_fb.fallback == "brake" and r_fb.backup_margin >= 0
+    assert r_fb.action[0] < 0.0
+    assert closed_loop_min_distance(off) < 8.0
+    assert closed_loop_min_distance(fb) > 8.0
+    guard = SafetyFilter(FilterConfig(), CBFQP(1, -1.0, 1.0))
+    assert closed_loop_min_distance(guard) > 8.0
+
+
+@pytest.mark.parametrize("mode", ["fallback", "guard"])
+def test_filter_and_filter_batch_agree(mode):
+    rng = np.random.default_rng(0)
+    states, actions = [], []
+    for i in range(60):
+        k = int(rng.integers(0, 3))
+        if i % 2:
+            s = straight(
+                rng.normal([30.0, 0.0], [25.0, 4.0], (k, 2)),
+                rng.normal([8.0, 0.0], [4.0, 0.5], (k, 2)),
+                v_e=float(rng.uniform(0.0, 15.0)),
+            )
+        else:
+            s = crossing_state(
+                rng.uniform(15.0, 40.0), rng.uniform(5.0, 15.0), rng.uniform(-60, -20)
+            )
+        states.append(s)
+        actions.append(rng.uniform(-1.0, 1.0, 1))
+    f = SafetyFilter(FilterConfig(lookahead=mode), CBFQP(1, -1.0, 1.0))
+    batch = f.filter_batch(states, np.array(actions))
+    n_replaced = 0
+    for i, (s, a) in enumerate(zip(states, actions, strict=True)):
+        one = f.filter(s, a)
+        np.testing.assert_allclose(batch.action[i], one.action, atol=1e-9)
+        assert batch[i].fallback == one.fallback
+        assert batch[i].status == one.status
+        np.testing.assert_allclose(batch.violation[i], one.violation, atol=1e-7)
+        n_replaced += one.fallback != ""
+    if mode == "guard":
+        assert n_replaced > 0  # the test covers replaced actions
+
+
+@pytest.mark.parametrize("n_a", [1, 2])
+def test_margins_are_finite_at_the_limits(n_a):
+    """No NaN from the uncapped speed or a box with no throttle left (0 * inf)."""
+    M = [[4.5], [0.0]] if n_a == 1 else [[4.5, 0.0], [0.0, 3.0]]
+    for high, v in [(1.0, 12.0), (1.0 / 3.0, 0.0), (1.0 / 3.0, 30.0)]:
+        s = SafetyState(
+            p_ego=[0.0, 0.0], v_ego=[v, 0.0], p_others=[[30.0, 1.0], [-40.0, 0.0]],
+            v_others=[[5.0, 0.0], [25.0, 0.0]], action_matrix=M,
+            action_offset=[-1.5, 0.0], action_low=[-1.0] * n_a,
+            action_high=[high] * n_a, dt=0.1,
+        )  # fmt: skip
+        m = lookahead_margins(s, np.linspace(-1, 1, 5)[:, None].repeat(n_a, 1), **KW)
+        assert np.all(np.isfinite(m))
+        c = choose_action(s, np.zeros(n_a), **KW)
+        assert np.all(np.isfinite(c.action)) and np.isfinite(c.margin)
