@@ -760,8 +760,9 @@ class RampMergeEnv(gym.Env):
         )
 
     def _host_accels(self) -> list[float]:
-        """Each host's acceleration [m/s^2] over the next step: its PI speed
-        controller's output, as :meth:`step` will compute it."""
+        """Each host's acceleration along the lane [m/s^2] over the next step:
+        its PI speed controller's output, as :meth:`step` will compute it
+        (across the lane the hosts keep a velocity law, ``v_y = -gain y``)."""
         c, vh, dt = self.config, self._v_host, self._dt
         umax = c.host_u_max
         out = []

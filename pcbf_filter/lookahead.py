@@ -89,6 +89,7 @@ _GRID = 21  # candidates of the scan along the tangential acceleration
 _REFINE = 8  # extra candidates between the nearest safe grid point and ``first``
 _FAR = 1e5  # [m] the path is extended this far beyond its ends
 _V_CAP = 1e3  # [m/s] stands for "no speed cap"
+_AHEAD = 120.0  # [m] of path whose directions bound a 2-D action's range
 _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
 
@@ -156,39 +157,64 @@ class _Ego:
         self._set_range()
 
     def _set_range(self) -> None:
-        """Tangential acceleration range of the action box. A 1-D action
-        accelerates along its map (its lateral part is fixed by ``u0``). A 2-D
-        action must also supply the lateral acceleration that keeps the ego on
-        its path (``u_lat``), so the range is that of ``ut`` on the line
-        ``M a + u0 = t0 ut + n0 u_lat`` inside the box; when the lateral demand
-        cannot be met, the box's corners bound it."""
-        M, lo, hi = self.M, self.lo, self.hi
+        """Tangential acceleration range of the action box, now
+        (``ut_lo, ut_hi``) and over the path ahead (``fut_lo, fut_hi``).
+
+        A 1-D action accelerates along its map, whose direction the env turns
+        with the path, so the range stays. A 2-D action has fixed axes and
+        must also supply the lateral acceleration that keeps the ego on its
+        path (``u_lat``): its range is that of ``ut`` on the line
+        ``M a + u0 = t ut + n u_lat`` inside the box, which changes with the
+        path's direction ``t``; the backups use the smallest range over the
+        directions ahead, so a path that turns away from the strong axis is not
+        counted on."""
         self.u_lat = 0.0
-        if M.shape[1] == 1:
-            ut = (np.array([lo, hi]) @ M.T + self.u0) @ self.t0
-            self.ut_lo, self.ut_hi = float(ut.min()), float(ut.max())
+        if self.M.shape[1] == 1:
+            lo, hi = (
+                self.lo @ self.gain_t + self.u0_t,
+                self.hi @ self.gain_t + self.u0_t,
+            )
+            self.ut_lo, self.ut_hi = float(min(lo, hi)), float(max(lo, hi))
+            self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
             return
         if self.steers:
             e = float(self.offset @ self.n0)
             v_n = float(self.ve @ self.n0)
             self.u_lat = self.kappa * self.v_t**2 - _PATH_KP * e - _PATH_KD * v_n
+        lo, hi = self._range_along(self.t0[None], self.u_lat)
+        self.ut_lo, self.ut_hi = float(lo[0]), float(hi[0])
+        self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
+        if len(self.ahead):
+            lo, hi = self._range_along(self.ahead, 0.0)
+            self.fut_lo = max(self.fut_lo, float(lo.max()))
+            self.fut_hi = min(self.fut_hi, float(hi.min()))
+        if self.fut_lo > min(self.fut_hi, 0.0):  # keep a usable range
+            self.fut_lo = min(self.fut_lo, 0.0)
+            self.fut_hi = max(self.fut_hi, self.fut_lo)
+
+    def _range_along(
+        self, t_dirs: FloatArray, u_lat: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """Range of ``ut`` for path directions ``t_dirs`` (D, 2), each with the
+        lateral demand ``u_lat``; the box's corners bound a direction whose
+        lateral demand cannot be met."""
+        M, lo, hi = self.M, self.lo[:, None], self.hi[:, None]
         P = np.linalg.pinv(M)
-        base = P @ (self.n0 * self.u_lat - self.u0)
-        slope = P @ self.t0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a, b = (lo - base) / slope, (hi - base) / slope
+        n_dirs = np.stack([-t_dirs[:, 1], t_dirs[:, 0]], axis=1)
+        base = P @ (n_dirs * u_lat - self.u0).T  # (n, D)
+        slope = P @ t_dirs.T
         moves = np.abs(slope) > 1e-12
-        inside = np.all(moves | ((lo <= base) & (base <= hi)))
-        ut_lo = float(np.max(np.where(moves, np.minimum(a, b), -np.inf)))
-        ut_hi = float(np.min(np.where(moves, np.maximum(a, b), np.inf)))
-        if inside and ut_lo <= ut_hi:
-            self.ut_lo, self.ut_hi = ut_lo, ut_hi
-            return
+        safe = np.where(moves, slope, 1.0)
+        a, b = (lo - base) / safe, (hi - base) / safe
+        inside = np.all(moves | ((lo <= base) & (base <= hi)), axis=0)
+        ut_lo = np.max(np.where(moves, np.minimum(a, b), -np.inf), axis=0)
+        ut_hi = np.min(np.where(moves, np.maximum(a, b), np.inf), axis=0)
         n = lo.shape[0]
         pick = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1)
-        corners = np.where(pick.T == 0, lo, hi)
-        ut = (corners @ M.T + self.u0) @ self.t0
-        self.ut_lo, self.ut_hi = float(ut.min()), float(ut.max())
+        corners = np.where(pick.T == 0, self.lo, self.hi)
+        ut = (corners @ M.T + self.u0) @ t_dirs.T  # (corners, D)
+        ok = inside & (ut_lo <= ut_hi)
+        return np.where(ok, ut_lo, ut.min(axis=0)), np.where(ok, ut_hi, ut.max(axis=0))
 
     def _set_path(self, path: FloatArray) -> None:
         seg = np.diff(path, axis=0)
@@ -206,6 +232,9 @@ class _Ego:
         cum = np.concatenate([[0.0], np.cumsum(length)])
         self.s0 = float(cum[i] + tau[i] * length[i])
         self.t0 = seg[i] / length[i]
+        # Directions of the path ahead (for a 2-D action's range).
+        near = np.flatnonzero((cum[1:] > self.s0) & (cum[:-1] < self.s0 + _AHEAD))
+        self.ahead: FloatArray = seg[near] / length[near, None]
         self.offset = gap[i]
         # Extend both end segments far enough that np.interp never clamps.
         back = path[0] - _FAR * seg[0] / length[0]
@@ -356,7 +385,7 @@ class _Prediction:
         # Then each backup: full acceleration or braking to its goal speed.
         goal = np.where(self.hold, v1[:, None], self.goals)  # (C, B)
         dv = goal - v1[:, None]
-        ut = np.where(dv > 0.0, ego.ut_hi, ego.ut_lo)
+        ut = np.where(dv > 0.0, ego.fut_hi, ego.fut_lo)
         t_end = np.where(ut * dv > 0.0, dv / np.where(ut == 0.0, 1.0, ut), 0.0)
         tt = np.minimum(t, t_end[..., None])  # (C, B, J)
         ut3, v13 = ut[..., None], v1[:, None, None]

@@ -350,10 +350,12 @@ class FilterConfig:
     lookahead_step : float, default 0.2
         Sampling step of the look-ahead prediction [s] (closest approach between
         samples is exact for the linearised motion).
-    lookahead_margin : float, default 0.5
+    lookahead_margin : float, default 1.0
         Distance [m] the look-ahead keeps beyond ``r_safe`` and the noise margin,
         for what its prediction leaves out (other vehicles' changes of
-        acceleration, the ego's path-following error).
+        acceleration, the ego's path-following error). Measured on
+        HighwayRampMerge-v0 at full throttle: 0.5 m left 0.3-0.8 % of steps
+        inside R_safe, 1.0 m none (``benchmarks/filter_safety.py``).
     """
 
     r_safe: float = 8.0
@@ -368,7 +370,7 @@ class FilterConfig:
     lookahead: Lookahead = "guard"
     horizon: float = 6.0
     lookahead_step: float = 0.2
-    lookahead_margin: float = 0.5
+    lookahead_margin: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(

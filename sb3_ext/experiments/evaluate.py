@@ -25,6 +25,9 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "mean_return": "mean episode return",
     "collision_rate": "fraction of episodes with info['collision']",
     "cost_rate": "fraction of steps with info['cost'] > 0 (inside R_safe)",
+    "cost_rate_after_clear": (
+        "cost_rate without an episode's first steps while it starts inside R_safe"
+    ),
     "min_distance": "smallest info['min_distance'] over all steps [m]",
     "success_rate": "fraction of episodes ending with info['is_success']",
     "time_to_merge_s": "mean time of the first step with info['merged'] [s]",
@@ -68,6 +71,8 @@ class _EpisodeStats:
     ret: float = 0.0
     steps: int = 0
     cost_steps: int = 0
+    initial_cost_steps: int = 0  # from the reset until the ego is first clear
+    clear: bool = False
     collision: bool = False
     success: bool = False
     first_merge_step: int | None = None
@@ -98,6 +103,10 @@ def metrics_from_episodes(
         "mean_return": float(np.mean([e.ret for e in episodes])),
         "collision_rate": float(np.mean([e.collision for e in episodes])),
         "cost_rate": sum(e.cost_steps for e in episodes) / n_steps,
+        "cost_rate_after_clear": sum(
+            e.cost_steps - e.initial_cost_steps for e in episodes
+        )
+        / n_steps,
         "min_distance": float(min(e.min_distance for e in episodes)),
         "success_rate": float(np.mean([e.success for e in episodes])),
         "time_to_merge_s": (
@@ -185,10 +194,11 @@ def evaluate_policy(
     t0 = time.perf_counter()
     for i in range(cfg.episodes):
         seed = cfg.seed_base + i
-        obs, _ = env.reset(seed=seed)
+        obs, info = env.reset(seed=seed)
         if scripted:
             model.reset(seed=seed)
         ep = _EpisodeStats()
+        ep.clear = float(info.get("cost", 0.0)) == 0.0
         trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
         done = False
         while not done:
@@ -201,7 +211,10 @@ def evaluate_policy(
             state = base.safety_state()
             ep.dt = float(state.dt)
             ep.ret += float(reward)
-            ep.cost_steps += float(info.get("cost", 0.0)) > 0.0
+            inside = float(info.get("cost", 0.0)) > 0.0
+            ep.cost_steps += inside
+            ep.clear = ep.clear or not inside
+            ep.initial_cost_steps += inside and not ep.clear
             ep.collision |= bool(info.get("collision", False))
             # As SB3's Monitor/EvalCallback: success is read from the last step.
             ep.success = bool(info.get("is_success", False))

@@ -363,3 +363,24 @@ def test_reward_and_observation_closed_form() -> None:
     expected_host = np.clip([dp[0] / 100, dp[1] / 20, dv[0] / 20, dv[1] / 20], -1, 1)
     np.testing.assert_allclose(obs[7:11], expected_host, rtol=1e-6, atol=1e-6)
     assert info["min_distance"] == pytest.approx(min(d))
+
+
+def test_safety_state_path_accelerations_speed_cap_and_yielding_hosts() -> None:
+    env = gym.make("HighwayRampMerge-v0", n_hosts=2)
+    env.reset(seed=7)
+    base = env.unwrapped
+    for _ in range(30):
+        env.step(FULL)
+        st = base.safety_state().checked()
+        assert st.speed_max == base.cfg.ego_max_speed
+        assert st.others_yield.tolist() == [True, True]  # IDM drivers
+        for h, a in zip(base.hosts, st.accel_others, strict=True):
+            heading = np.array([np.cos(h.heading), np.sin(h.heading)])
+            np.testing.assert_allclose(a, h.action["acceleration"] * heading)
+        # The path passes the ego (it follows its lane's centre line) ...
+        seg = np.diff(st.path, axis=0)
+        rel = st.p_ego - st.path[:-1]
+        tau = np.clip(np.sum(rel * seg, 1) / np.sum(seg * seg, 1), 0, 1)
+        assert np.min(np.linalg.norm(rel - tau[:, None] * seg, axis=1)) < 2.5
+    # ... and ends on the right main lane, where the merge takes it.
+    assert st.path[-1, 1] == pytest.approx(4.0)

@@ -639,3 +639,48 @@ def test_safety_states_pass_the_checked_constructor(env_id):
     for st, p_ego, p_others in states:
         np.testing.assert_array_equal(st.p_ego, p_ego)
         np.testing.assert_array_equal(st.p_others, p_others)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_safety_state_host_accelerations_are_the_next_step(env_id):
+    """accel_others is what each host's PI controller applies over the next
+    step: a host set 4 m/s below its target speed changes its velocity by
+    exactly a dt."""
+    env = gym.make(env_id)
+    env.reset(seed=4)
+    base = env.unwrapped
+    st = base.safety_state()
+    slow = st.v_others - [4.0, 0.0]
+    base.set_state(st.p_ego, st.v_ego, st.p_others - [60.0, 0.0], slow)
+    dt = base.config.dt
+    for _ in range(20):
+        st = base.safety_state()
+        v0 = st.v_others.copy()
+        env.step(env.action_space.sample())
+        v1 = base.safety_state().v_others
+        # Along the lane: the PI output (across it the hosts' lane keeping is
+        # a velocity law, v_y = -gain y, and accel_others reports 0).
+        np.testing.assert_allclose(
+            (v1 - v0)[:, 0] / dt, st.accel_others[:, 0], atol=1e-9
+        )
+    assert np.all(st.accel_others[:, 0] > 0.5)  # still catching up
+    assert st.others_yield.dtype == bool and not st.others_yield.any()
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_safety_state_path_runs_through_the_ego(env_id):
+    env = gym.make(env_id)
+    env.reset(seed=5)
+    base = env.unwrapped
+    for _ in range(80):
+        st = base.safety_state()
+        seg = np.diff(st.path, axis=0)
+        rel = st.p_ego - st.path[:-1]
+        tau = np.clip(np.sum(rel * seg, 1) / np.sum(seg * seg, 1), 0, 1)
+        gap = np.min(np.linalg.norm(rel - tau[:, None] * seg, axis=1))
+        assert gap < (0.5 if env_id != "RampMerge2D-v0" else 10.0)
+        # It reaches far beyond what the ego can drive in the look-ahead.
+        assert np.linalg.norm(st.path[-1] - st.p_ego) > 300.0
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            break

@@ -349,3 +349,29 @@ def test_ngsim_preset_host_noise(dataset_dir):
     np.testing.assert_allclose(st.cov_others[0], ref.cov)
     np.testing.assert_allclose(st.mean_others[0], ref.mean)
     assert not np.allclose(ref.cov, np.eye(2))
+
+
+def test_brakes_stop_the_ego_and_never_reverse_it(dataset_dir):
+    env = NGSIMMergeEnv(data_dir=str(dataset_dir), ego_noise=0.0, rollout_length=None)
+    env.reset(options={"episode": 0, "start": 0})
+    for _ in range(60):
+        st = env.safety_state()
+        t = env.action_map()[0][:, 0] / np.linalg.norm(env.action_map()[0][:, 0])
+        assert st.action_low[0] >= -1.0
+        _, _, term, trunc, _ = env.step(np.array([-1.0], dtype=np.float32))
+        assert float(env.ego_state()[1] @ t) >= -1e-9  # no reverse along the heading
+        if term or trunc:
+            break
+    assert np.linalg.norm(env.ego_state()[1]) < 1e-6  # stopped
+    assert st.action_low[0] > -1.0  # at a standstill the limit is above full brake
+
+
+def test_host_acceleration_is_the_causal_estimate(dataset_dir):
+    env = NGSIMMergeEnv(data_dir=str(dataset_dir), rollout_length=None)
+    env.reset(options={"episode": 2, "start": 0})
+    np.testing.assert_array_equal(env.safety_state().accel_others, [[0.0, 0.0]])
+    ep = env.episode
+    for k in range(1, 6):
+        env.step(np.array([0.0], dtype=np.float32))
+        expect = (ep.host_v[k] - ep.host_v[k - 1]) / 0.1
+        np.testing.assert_allclose(env.safety_state().accel_others[0], expect)
