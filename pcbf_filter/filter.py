@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ._validation import FloatArray, as_finite_array, check_shape
 from .lookahead import choose_action
@@ -141,15 +142,11 @@ class SafetyFilter:
         if not replaced:
             return _with_lookahead(batch, fallback, margin)
         idx = np.array(replaced)
-        resid = np.einsum("nij,nj->ni", A[idx], action[idx]) - b[idx]
         slack = batch.slack.copy()
         active = batch.active.copy()
         violation = batch.violation.copy()
         intervened = batch.intervened.copy()
-        norms = np.linalg.norm(A[idx], axis=-1)
-        slack[idx] = np.maximum(resid, 0.0)
-        active[idx] = (resid > 0.0) | ((norms > 1e-12) & (resid >= -1e-7 * norms))
-        violation[idx] = slack[idx].max(axis=1) if A.shape[1] else 0.0
+        slack[idx], active[idx], violation[idx] = _rows_at(A[idx], b[idx], action[idx])
         intervened[idx] = np.any(
             np.abs(action[idx] - nominal[idx]) > _INTERVENTION_TOL, axis=1
         )
@@ -178,21 +175,32 @@ class SafetyFilter:
                 **{**res.__dict__, "backup_margin": choice.margin, "fallback": ""}
             )
         x = choice.action
-        resid = A @ x - b
-        norms = np.linalg.norm(A, axis=1)
-        slack = np.maximum(resid, 0.0)
+        slack, active, violation = _rows_at(A[None], b[None], x[None])
         return FilterResult._unchecked(
             action=x,
             nominal=res.nominal,
             intervened=bool(np.any(np.abs(x - res.nominal) > _INTERVENTION_TOL)),
             status=res.status,
-            violation=float(slack.max()) if slack.size else 0.0,
-            slack=slack,
-            active=(resid > 0.0) | ((norms > 1e-12) & (resid >= -1e-7 * norms)),
+            violation=float(violation[0]),
+            slack=slack[0],
+            active=active[0],
             backend=res.backend,
             fallback=choice.backup,
             backup_margin=choice.margin,
         )
+
+
+def _rows_at(
+    A: FloatArray, b: FloatArray, x: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
+    """Slack ``(A x - b)^+``, active rows and violation of problems (N, m, n)
+    at actions (N, n), as the QP reports them for its own solutions."""
+    resid = np.einsum("nij,nj->ni", A, x) - b
+    norms = np.linalg.norm(A, axis=-1)
+    slack = np.maximum(resid, 0.0)
+    active = (resid > 0.0) | ((norms > 1e-12) & (resid >= -1e-7 * norms))
+    violation = slack.max(axis=1) if A.shape[1] else np.zeros(len(x))
+    return slack, active, violation
 
 
 def _with_lookahead(

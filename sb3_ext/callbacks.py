@@ -24,6 +24,9 @@ class SafetyLoggingCallback(BaseCallback):
         Fraction of this rollout's steps where the filter changed the action.
     ``safety/qp_infeasible_rate``
         Fraction of this rollout's steps whose safety QP was infeasible.
+    ``safety/fallback_rate``
+        Fraction of this rollout's steps where the look-ahead replaced the QP's
+        action (``info["pcbf"]["fallback"]`` not empty).
     ``rollout/ep_cost_mean``
         Mean per-episode sum of ``info["cost"]`` over the last ``window`` episodes.
     ``safety/min_distance``
@@ -61,6 +64,7 @@ class SafetyLoggingCallback(BaseCallback):
         self._filtered_steps = 0
         self._interventions = 0
         self._infeasible = 0
+        self._fallbacks = 0
 
     def _init_callback(self) -> None:
         n = self.training_env.num_envs if self.training_env is not None else 1
@@ -81,6 +85,7 @@ class SafetyLoggingCallback(BaseCallback):
                 self._filtered_steps += 1
                 self._interventions += bool(pcbf["intervened"])
                 self._infeasible += pcbf["status"] == _INFEASIBLE
+                self._fallbacks += bool(pcbf.get("fallback"))
             self._cost[i] += float(info.get("cost", 0.0))
             if "min_distance" in info:
                 self._min_d[i] = min(self._min_d[i], float(info["min_distance"]))
@@ -102,6 +107,9 @@ class SafetyLoggingCallback(BaseCallback):
             )
             self.logger.record(
                 "safety/qp_infeasible_rate", self._infeasible / self._filtered_steps
+            )
+            self.logger.record(
+                "safety/fallback_rate", self._fallbacks / self._filtered_steps
             )
         if self.ep_costs:
             self.logger.record("rollout/ep_cost_mean", float(np.mean(self.ep_costs)))

@@ -79,7 +79,7 @@ def _seeds(text: str) -> tuple[int, ...]:
 
 def _filter_settings(args: argparse.Namespace, base: Any = None) -> Any:
     """Filter settings from the options; unset options keep ``base``'s values
-    (the paper's defaults, or what a saved model was trained with)."""
+    (the defaults, or what a saved model was trained with)."""
     import dataclasses
 
     from sb3_ext.experiments.config import FilterSettings
@@ -91,17 +91,47 @@ def _filter_settings(args: argparse.Namespace, base: Any = None) -> Any:
             ("eta", args.eta),
             ("dt", args.filter_dt),
             ("r_safe", args.r_safe),
+            ("order", args.filter_order),
+            ("alpha1", args.alpha1),
+            ("alpha2", args.alpha2),
+            ("lookahead", args.lookahead),
         )
         if value is not None
     }
     return dataclasses.replace(base or FilterSettings(), **chosen)
 
 
+def describe_filter(settings: Any) -> str:
+    """One line naming the filter's form and parameters."""
+    s = settings
+    rows = (
+        f"order-1 rows (alpha={s.alpha:g}, dt={s.dt:g})"
+        if s.order == 1
+        else f"order-2 rows (alpha1={s.alpha1:g}, alpha2={s.alpha2:g})"
+    )
+    return f"PCBF ({rows}, eta={s.eta:g}, look-ahead {s.lookahead})"
+
+
 def _add_filter_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("PCBF filter (paper app. C)")
-    g.add_argument("--alpha", type=float, help="CBF gain [1/s] (default 0.75)")
+    g = p.add_argument_group(
+        "PCBF filter (pcbf_filter.FilterConfig; the paper's: --filter-order 1 "
+        "--lookahead off)"
+    )
+    g.add_argument(
+        "--filter-order", type=int, choices=(1, 2), help="barrier order (default 2)"
+    )
+    g.add_argument(
+        "--lookahead",
+        choices=("off", "fallback", "guard"),
+        help="look-ahead backup check (default guard)",
+    )
+    g.add_argument("--alpha", type=float, help="order-1 CBF gain [1/s] (default 0.75)")
+    g.add_argument("--alpha1", type=float, help="order-2 gain [1/s] (default 6)")
+    g.add_argument("--alpha2", type=float, help="order-2 gain [1/s] (default 6)")
     g.add_argument("--eta", type=float, help="confidence level (default 0.99)")
-    g.add_argument("--filter-dt", type=float, help="filter dt [s] (default 0.01)")
+    g.add_argument(
+        "--filter-dt", type=float, help="order-1 time unit dt [s] (default 0.01)"
+    )
     g.add_argument("--r-safe", type=float, help="R_safe [m] (default 8)")
 
 
@@ -218,11 +248,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             env_kwargs=env_kwargs,
             eval_config=EvalConfig(episodes=args.episodes, seed_base=args.seed_base),
         )
-    deployment = (
-        f"PCBF (alpha={settings.alpha:g}, eta={settings.eta:g}, dt={settings.dt:g})"
-        if args.filter
-        else "no filter"
-    )
+    deployment = describe_filter(settings) if args.filter else "no filter"
     lines = [
         f"{model_path} on {env_id}, {deployment}, "
         f"{args.episodes} episodes (env seeds {args.seed_base}..."

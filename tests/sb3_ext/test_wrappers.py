@@ -229,6 +229,7 @@ def test_safety_callback_logs_the_keys(tmp_path):
     for key in (
         "safety/intervention_rate",
         "safety/qp_infeasible_rate",
+        "safety/fallback_rate",
         "rollout/ep_cost_mean",
         "safety/min_distance",
         "safety/collision_rate",
@@ -241,6 +242,8 @@ def test_safety_callback_logs_the_keys(tmp_path):
         if r["safety/intervention_rate"]
     ]
     assert rates and all(0.0 <= x <= 1.0 for x in rates)
+    fb = [float(r["safety/fallback_rate"]) for r in rows if r["safety/fallback_rate"]]
+    assert fb and all(0.0 <= x <= 1.0 for x in fb)
     # The callback's episode bookkeeping matches the episodes it saw.
     assert len(cb.ep_costs) == len(cb.ep_collisions) >= 1
 
