@@ -193,15 +193,15 @@ class _Ego:
             self.fut_hi = max(self.fut_hi, self.fut_lo)
 
     def _range_along(
-        self, t_dirs: FloatArray, u_lat: float
+        self, t_dirs: FloatArray, u_lat: Any
     ) -> tuple[FloatArray, FloatArray]:
         """Range of ``ut`` for path directions ``t_dirs`` (D, 2), each with the
-        lateral demand ``u_lat``; the box's corners bound a direction whose
-        lateral demand cannot be met."""
+        lateral demand ``u_lat`` (scalar or (D,)); the box's corners bound a
+        direction whose lateral demand cannot be met."""
         M, lo, hi = self.M, self.lo[:, None], self.hi[:, None]
         P = np.linalg.pinv(M)
         n_dirs = np.stack([-t_dirs[:, 1], t_dirs[:, 0]], axis=1)
-        base = P @ (n_dirs * u_lat - self.u0).T  # (n, D)
+        base = P @ (n_dirs * np.reshape(u_lat, (-1, 1)) - self.u0).T  # (n, D)
         slope = P @ t_dirs.T
         moves = np.abs(slope) > 1e-12
         safe = np.where(moves, slope, 1.0)
@@ -247,6 +247,34 @@ class _Ego:
             (ax, ay), (bx, by) = self.t0.tolist(), (seg[i + 1] / length[i + 1]).tolist()
             turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
             self.kappa = turn / (0.5 * float(length[i] + length[i + 1]))
+        self.curve_s = self.curve_v = None
+        if self.M.shape[1] > 1 and len(seg) > 1:
+            self._set_curve_limits(seg / length[:, None], length, cum)
+
+    def _set_curve_limits(
+        self, unit: FloatArray, length: FloatArray, cum: FloatArray
+    ) -> None:
+        """Speeds above which an ego with fixed action axes cannot follow the
+        path's bends and still brake: ``sqrt(u_n / |kappa|)`` at each inner
+        knot, with ``u_n`` the normal acceleration the box allows there while
+        it also brakes at half its capacity along the path (a 1-D action's
+        lateral part is the env's own path follower, with no such limit)."""
+        cross = unit[:-1, 0] * unit[1:, 1] - unit[:-1, 1] * unit[1:, 0]
+        dot = np.einsum("ij,ij->i", unit[:-1], unit[1:])
+        kappa = np.abs(np.arctan2(cross, dot)) / (0.5 * (length[:-1] + length[1:]))
+        bends = kappa > 1e-4
+        if not bends.any():
+            return
+        tangents = unit[1:][bends]
+        normals = np.stack([-tangents[:, 1], tangents[:, 0]], axis=1)
+        # The normal's own normal is -tangent: a lateral demand of +b on it is
+        # braking at b along the path.
+        brake, _ = self._range_along(tangents, 0.0)
+        lo, hi = self._range_along(normals, 0.5 * np.abs(brake))
+        u_n = np.minimum(np.abs(lo), np.abs(hi))
+        self.curve_s = cum[1:-1][bends]
+        # The limit of the next bend ahead; none after the last one.
+        self.curve_v = np.append(np.sqrt(u_n / kappa[bends]), np.inf)
 
     def realise(self, ut: float) -> FloatArray:
         """The action in the box whose acceleration best matches ``t0 ut`` (plus
@@ -393,6 +421,13 @@ class _Prediction:
         s += (v13 + ut3 * tt) * (t - tt)
         x = np.interp(s, ego.ps, ego.px)
         y = np.interp(s, ego.ps, ego.py)
+        over = 0.0
+        if ego.curve_s is not None:
+            # A backup that reaches a bend faster than the ego can turn there
+            # leaves its path: not a way out (by how much, in m/s).
+            v = v13 + ut3 * tt
+            limit = ego.curve_v[np.searchsorted(ego.curve_s, s)]
+            over = np.maximum(v - limit, 0.0).max(axis=-1)  # (C, B)
         # End-of-horizon velocity along the path's direction there.
         s_end = s[..., -1]
         hx = np.interp(s_end + 0.5, ego.ps, ego.px) - x[..., -1]
@@ -427,7 +462,8 @@ class _Prediction:
         )
         cx, cy = ex + tau * wx, ey + tau * wy
         d_tail = np.sqrt(cx * cx + cy * cy) - self.noise_tail
-        return np.asarray(np.minimum(d_seg, d_tail).min(axis=-1) - self.threshold)
+        margin = np.minimum(d_seg, d_tail).min(axis=-1) - self.threshold
+        return np.asarray(np.where(over > 0.0, np.minimum(margin, -over), margin))
 
 
 def backup_actions(state: SafetyState) -> FloatArray:
