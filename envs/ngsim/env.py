@@ -212,7 +212,9 @@ class NGSIMMergeEnv(gym.Env):
     velocity (2) [m/s], dataset ego velocity (2) [m/s], ``cos psi, sin psi`` of
     the dataset heading, host position and velocity relative to the ego (2 + 2),
     centre distance [m]. ``reset(options={"episode": i or episode_id,
-    "start": k})`` picks a specific episode / start index.
+    "start": k})`` picks a specific episode / start index; without ``start`` the
+    rollout starts at a random recorded state whose centre distance is at least
+    ``collision_distance`` (recorded cars side by side can be closer).
 
     info: ``cost`` (1.0 if the distance < r_safe), ``min_distance`` [m],
     ``collision``, ``merged`` (the dataset time is past the merge frame),
@@ -300,7 +302,15 @@ class NGSIMMergeEnv(gym.Env):
                 )
             self._k = int(start)
         else:
-            self._k = int(self.np_random.integers(last_start + 1))
+            # A random recorded state that is not already a collision (two
+            # recorded cars side by side can be closer than collision_distance:
+            # such a rollout would end before any action).
+            clear = np.flatnonzero(
+                ep.distance()[: last_start + 1] >= self.config.collision_distance
+            )
+            if clear.size == 0:
+                clear = np.arange(last_start + 1)
+            self._k = int(clear[self.np_random.integers(clear.size)])
         self._steps = 0
         self._p = ep.ego_p[self._k].copy()
         self._v = ep.ego_v[self._k].copy()

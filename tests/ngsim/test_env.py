@@ -375,3 +375,10 @@ def test_host_acceleration_is_the_causal_estimate(dataset_dir):
         env.step(np.array([0.0], dtype=np.float32))
         expect = (ep.host_v[k] - ep.host_v[k - 1]) / 0.1
         np.testing.assert_allclose(env.safety_state().accel_others[0], expect)
+
+
+def test_random_starts_are_never_a_collision(dataset_dir):
+    env = NGSIMMergeEnv(data_dir=str(dataset_dir), rollout_length=None)
+    for seed in range(200):
+        _, info = env.reset(seed=seed)
+        assert info["min_distance"] >= env.config.collision_distance
