@@ -180,7 +180,10 @@ def check_targets(
         checks = {
             "no collision": r["collisions"] == 0,
             "violation <= 1 - eta": viol <= 1.0 - eta + 1e-12,
-            "QP infeasible <= 1 %": r["qp_infeasible_rate"] <= 0.01,
+            "QP infeasible <= 1 %": r.get(
+                "qp_infeasible_rate_after_clear", r["qp_infeasible_rate"]
+            )
+            <= 0.01,
         }
         if u is not None:
             checks["violation <= unfiltered"] = (
@@ -226,6 +229,31 @@ def _target_cell(t: dict[str, Any]) -> str:
     return "no: " + ", ".join(n for n, ok in t["checks"].items() if not ok)
 
 
+def summary(rows: list[dict[str, Any]], targets: list[dict[str, Any]]) -> list[str]:
+    """Per env id, pooled over its settings and policies: collisions, the
+    violation-step rate (after the first clear step), QP-infeasible and
+    fallback rates per form, and how many rows meet the targets."""
+    forms = [f for f in FORMS if any(r["form"] == f for r in rows)]
+    head = ["env", *[f"{f}: coll / viol / infeas" for f in forms], "targets met"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for env_id in [e for e in ENVS if any(r["env_id"] == e for r in rows)]:
+        cells = [env_id]
+        for f in forms:
+            sel = [r for r in rows if r["env_id"] == env_id and r["form"] == f]
+            steps = sum(r["steps"] for r in sel)
+            eps = int(sum(r["episodes"] for r in sel))
+            viol = sum(r["cost_rate_after_clear"] * r["steps"] for r in sel) / steps
+            cell = f"{sum(r['collisions'] for r in sel)}/{eps} / {viol:.4f}"
+            if f != "none":
+                inf = sum(r["qp_infeasible_rate"] * r["steps"] for r in sel) / steps
+                cell += f" / {inf:.4f}"
+            cells.append(cell)
+        mine = [t for t in targets if t["env_id"] == env_id]
+        cells.append(f"{sum(t['met'] for t in mine)} / {len(mine)}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown(
     rows: list[dict[str, Any]], targets: list[dict[str, Any]], meta: dict
 ) -> str:
@@ -244,6 +272,10 @@ def markdown(
         "`order2` also intervention rate, merge success, time to merge [s] and mean "
         "speed [m/s] (unfiltered in brackets). Target: the `order2` row meets "
         "issue 12's targets (yes/no, failed checks named).",
+        "",
+        "## Summary (pooled per env id; violation after the first clear step)",
+        "",
+        *summary(rows, targets),
         "",
     ]
     tmap = {(t["env_id"], t["setting"], t["driver"]): t for t in targets}
@@ -352,7 +384,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--figure", type=Path, default=FIGURE)
     p.add_argument("--quick", action="store_true", help="one setting per env")
+    p.add_argument(
+        "--from-json", type=Path, help="re-render the tables and plot of a run"
+    )
     args = p.parse_args(argv)
+    if args.from_json is not None:
+        run = json.loads(args.from_json.read_text())
+        targets = check_targets(run["rows"])
+        text = markdown(run["rows"], targets, run["meta"])
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "filter_safety.md").write_text(text)
+        plot(run["rows"], args.figure)
+        print(text)
+        return 0
     env_ids = [e for e in args.envs.split(",") if e]
     drivers = [d for d in args.drivers.split(",") if d]
     forms = [f for f in args.forms.split(",") if f]

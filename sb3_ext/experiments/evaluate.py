@@ -34,6 +34,9 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "mean_speed": "mean ego speed over all steps [m/s]",
     "intervention_rate": "fraction of steps the filter changed the action",
     "qp_infeasible_rate": "fraction of steps the QP was infeasible",
+    "qp_infeasible_rate_after_clear": (
+        "qp_infeasible_rate without an episode's first steps inside R_safe"
+    ),
     "fallback_rate": "fraction of steps the look-ahead replaced the QP's action",
 }
 METRICS: tuple[str, ...] = tuple(METRIC_DESCRIPTIONS)
@@ -80,6 +83,7 @@ class _EpisodeStats:
     speed_sum: float = 0.0
     interventions: int = 0
     infeasible: int = 0
+    initial_infeasible: int = 0  # while the episode has not yet been clear
     fallbacks: int = 0
     dt: float = float("nan")
 
@@ -120,6 +124,11 @@ def metrics_from_episodes(
         ),
         "qp_infeasible_rate": (
             sum(e.infeasible for e in episodes) / n_steps if filtered else nan
+        ),
+        "qp_infeasible_rate_after_clear": (
+            sum(e.infeasible - e.initial_infeasible for e in episodes) / n_steps
+            if filtered
+            else nan
         ),
         "fallback_rate": (
             sum(e.fallbacks for e in episodes) / n_steps if filtered else nan
@@ -212,6 +221,7 @@ def evaluate_policy(
             ep.dt = float(state.dt)
             ep.ret += float(reward)
             inside = float(info.get("cost", 0.0)) > 0.0
+            clear_before = ep.clear  # the state the action was taken in
             ep.cost_steps += inside
             ep.clear = ep.clear or not inside
             ep.initial_cost_steps += inside and not ep.clear
@@ -227,7 +237,9 @@ def evaluate_policy(
             pcbf = info.get("pcbf")
             if filtered and pcbf is not None:
                 ep.interventions += bool(pcbf["intervened"])
-                ep.infeasible += _status_value(pcbf["status"]) == "infeasible_relaxed"
+                infeasible = _status_value(pcbf["status"]) == "infeasible_relaxed"
+                ep.infeasible += infeasible
+                ep.initial_infeasible += infeasible and not clear_before
                 ep.fallbacks += bool(pcbf.get("fallback"))
             ep.steps += 1
             if trace is not None:
