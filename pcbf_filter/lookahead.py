@@ -247,7 +247,8 @@ class _Ego:
             (ax, ay), (bx, by) = self.t0.tolist(), (seg[i + 1] / length[i + 1]).tolist()
             turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
             self.kappa = turn / (0.5 * float(length[i] + length[i + 1]))
-        self.curve_s = self.curve_v = None
+        self.curve_s: FloatArray | None = None
+        self.curve_v: FloatArray | None = None
         if self.M.shape[1] > 1 and len(seg) > 1:
             self._set_curve_limits(seg / length[:, None], length, cum)
 
@@ -422,7 +423,7 @@ class _Prediction:
         x = np.interp(s, ego.ps, ego.px)
         y = np.interp(s, ego.ps, ego.py)
         over = 0.0
-        if ego.curve_s is not None:
+        if ego.curve_s is not None and ego.curve_v is not None:
             # A backup that reaches a bend faster than the ego can turn there
             # leaves its path: not a way out (by how much, in m/s).
             v = v13 + ut3 * tt
