@@ -305,9 +305,9 @@ def test_filter_prevents_collisions_50_episodes() -> None:
     safe = _collisions(50, 1000, filtered=True)
     assert raw["collisions"] >= 5
     assert safe["collisions"] == 0
-    # The default dt = 0.01 gives the rows little authority: the filter works by
-    # saturating the action where the CBF condition cannot hold.
-    assert 0.0 < safe["violation_rate"] < 0.5
+    # The default order-2 rows give the action full authority: the QP is
+    # infeasible on few steps (the paper's one-step rows: on a third of them).
+    assert safe["violation_rate"] < 0.02
 
 
 def test_ppo_with_filter_learns_a_few_hundred_steps() -> None:
