@@ -25,6 +25,7 @@ from ``self.np_random``, so ``reset(seed=s)`` reproduces an episode exactly.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import dataclass
@@ -44,7 +45,14 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from envs._config import ConfigMixin, check_keys, make_config, pair, positive
+from envs._config import (
+    ConfigMixin,
+    check_keys,
+    finite,
+    make_config,
+    pair,
+    positive,
+)
 from envs.noise_presets import resolve_noise
 from pcbf_filter import SafetyState
 from pcbf_filter.errors import InvalidArgumentError
@@ -73,6 +81,41 @@ _N_EGO_FEATURES = 7
 _N_HOST_FEATURES = 4
 # A merged ego is within this lateral distance of the main lane's centre [m].
 _MERGED_TOLERANCE = 1.0
+
+# highway-env configuration keys (``config=``, ``configure()``, ``reset(options=
+# {"config": ...})`` or ``env.config[key] = ...`` then ``reset()``).
+# Same meaning under the same name as a HighwayRampMergeConfig field:
+_SHARED_KEYS = (
+    "simulation_frequency",
+    "policy_frequency",
+    "duration",
+    "screen_width",
+    "screen_height",
+)
+# highway-env name -> field:
+_ALIAS_KEYS = {"vehicles_count": "n_hosts", "collision_reward": "collision_penalty"}
+# Drawing only; kept in the highway-env dict, read by its viewer.
+_RENDER_KEYS = ("centering_position", "scaling", "show_trajectories", "render_agent")
+# Keys that shape the road, the spaces or the reward of this env; a change raises.
+_FIXED_KEYS = {
+    "observation": "the observation is this env's own (see the class docstring)",
+    "action": "the action is the longitudinal acceleration (see the class docstring)",
+    "other_vehicles_type": "hosts are IDMVehicle (host_lane_change toggles MOBIL)",
+    "manual_control": "the ego is driven by the policy",
+    "offscreen_rendering": "rendering is offscreen (render_mode='rgb_array')",
+    "real_time_rendering": "rendering is offscreen (render_mode='rgb_array')",
+    "neighbour_vehicles_connected_lanes": "the road's neighbour search is fixed",
+    "lanes_count": f"the road has {_LANES} main lanes",
+    "before_merge_length": f"the on-ramp is {_BEFORE:.0f} m",
+    "converge_merge_length": f"the converging section is {_CONVERGE:.0f} m",
+    "parallel_merge_length": f"the parallel lane is {_PARALLEL:.0f} m",
+    "after_merge_length": f"the road after the merge is {_AFTER:.0f} m",
+    "right_lane_reward": "the reward uses w_progress, w_speed, collision_penalty",
+    "high_speed_reward": "the reward uses w_progress, w_speed, collision_penalty",
+    "reward_speed_range": "the reward uses desired_speed",
+    "merging_speed_reward": "the reward uses w_progress, w_speed, collision_penalty",
+    "lane_change_reward": "the reward uses w_progress, w_speed, collision_penalty",
+}
 
 
 @dataclass(frozen=True)
@@ -277,6 +320,113 @@ class HighwayRampMergeConfig(ConfigMixin):
         return max(1, round(self.duration * self.policy_frequency))
 
 
+def _highway_keys(cfg: HighwayRampMergeConfig) -> dict[str, Any]:
+    """highway-env's keys for the values of ``cfg``."""
+    return {
+        **{name: getattr(cfg, name) for name in _SHARED_KEYS},
+        "vehicles_count": cfg.n_hosts,
+        "collision_reward": -cfg.collision_penalty,
+    }
+
+
+def _translate(
+    config: Any, current: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, str]]:
+    """Split a highway-env style dict into config fields and drawing keys.
+
+    Parameters
+    ----------
+    config : dict
+        Field names and/or highway-env keys.
+    current : dict
+        The highway-env dict in force; a fixed key may only repeat its value.
+
+    Returns
+    -------
+    fields : dict
+        :class:`HighwayRampMergeConfig` changes (aliases translated).
+    render : dict
+        Changes of the drawing keys, validated.
+    aliased : dict
+        Field name -> the highway-env key it was given as.
+    """
+    if not isinstance(config, dict):
+        raise TypeError(f"config: expected a dict, got {type(config).__name__}")
+    names = HighwayRampMergeConfig.field_names()
+    fields: dict[str, Any] = {}
+    render: dict[str, Any] = {}
+    aliased: dict[str, str] = {}
+    for key, value in config.items():
+        if key in _FIXED_KEYS:
+            if value != current.get(key):
+                raise InvalidArgumentError(
+                    key,
+                    f"cannot change in HighwayRampMerge-v0 ({_FIXED_KEYS[key]}); "
+                    f"fixed at {current.get(key)!r}, got {value!r}",
+                )
+            continue
+        if key in _RENDER_KEYS:
+            render[key] = _check_render_key(key, value)
+            continue
+        if key == "collision_reward":
+            reward = finite(key, value)
+            if reward > 0.0:
+                raise InvalidArgumentError(
+                    key, f"must be <= 0 (the reward of a crash), got {value!r}"
+                )
+            name, value = "collision_penalty", -reward
+        elif key in _ALIAS_KEYS:
+            name = _ALIAS_KEYS[key]
+        elif key in names:
+            name = key
+        else:
+            valid = (*names, *_ALIAS_KEYS, *_RENDER_KEYS, *_FIXED_KEYS)
+            raise TypeError(
+                f"{key}: unknown HighwayRampMerge-v0 config key; valid keys: "
+                + ", ".join(valid)
+            )
+        if name in fields and fields[name] != value:
+            raise InvalidArgumentError(
+                key, f"conflicts with {name}={fields[name]!r} in the same config"
+            )
+        fields[name] = value
+        if name != key:
+            aliased[name] = key
+    return fields, render, aliased
+
+
+def _check_render_key(key: str, value: Any) -> Any:
+    if key == "scaling":
+        return positive(key, value)
+    if key == "centering_position":
+        try:
+            x, y = (finite(key, v) for v in value)
+        except (TypeError, ValueError):
+            x = y = math.nan
+        if not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0):
+            raise InvalidArgumentError(
+                key, f"must be a pair of fractions in [0, 1], got {value!r}"
+            )
+        return [x, y]
+    if not isinstance(value, (bool, np.bool_)):
+        raise InvalidArgumentError(key, f"expected a bool, got {value!r}")
+    return bool(value)
+
+
+def _build_config(
+    raw: dict[str, Any], aliased: dict[str, str]
+) -> HighwayRampMergeConfig:
+    """``HighwayRampMergeConfig(**raw)``; an error in a field given through a
+    highway-env key (``aliased``: field -> key) names that key too."""
+    try:
+        return HighwayRampMergeConfig(**raw)
+    except InvalidArgumentError as err:
+        if err.argument in aliased:
+            key = aliased[err.argument]
+            raise InvalidArgumentError(f"{key} ({err.argument})", str(err)) from err
+        raise
+
+
 class _LaneKeepingVehicle(ControlledVehicle):
     """Ego whose acceleration is commanded and whose steering keeps its lane.
 
@@ -369,7 +519,9 @@ class HighwayRampMergeEnv(MergeGenericEnv):
     Parameters
     ----------
     config : HighwayRampMergeConfig or dict, optional
-        Full configuration; mutually exclusive with keyword overrides.
+        A config, or a dict of its fields and/or highway-env keys (see
+        :meth:`default_config`); keyword arguments override it. After
+        construction, :meth:`configure` changes it from the next reset.
     render_mode : {"rgb_array"} or None
         ``"rgb_array"`` renders offscreen through highway-env's viewer.
     **kwargs
@@ -410,49 +562,118 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         render_mode: str | None = None,
         **kwargs: Any,
     ) -> None:
-        if isinstance(config, dict):
-            check_keys(HighwayRampMergeConfig, config)
-            config = HighwayRampMergeConfig(**config)
-        config = make_config(HighwayRampMergeConfig, config, kwargs)
+        defaults = self.default_config()
+        render: dict[str, Any] = {}
+        aliased: dict[str, str] = {}
+        if isinstance(config, HighwayRampMergeConfig):
+            raw = {name: getattr(config, name) for name in config.field_names()}
+        elif config is None:
+            raw = {}
+        elif isinstance(config, dict):
+            raw, render, aliased = _translate(config, defaults)
+            config = None
+        else:
+            raise TypeError(
+                "config: expected a HighwayRampMergeConfig or a dict, got "
+                f"{type(config).__name__}"
+            )
+        check_keys(HighwayRampMergeConfig, kwargs)
+        raw = {**raw, **kwargs}
+        if config is None:
+            config = _build_config(raw, aliased)
+        else:
+            config = make_config(HighwayRampMergeConfig, config, kwargs)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode: expected one of {self.metadata['render_modes']} or "
                 f"None, got {render_mode!r}"
             )
         self.cfg: HighwayRampMergeConfig = config
+        # configure() stages a config for the next reset(), as in highway-env;
+        # _raw keeps the fields as given so that a derived default (host_noise
+        # None -> host_perturbation_sigma) follows later changes.
+        self._next_cfg = config
+        self._raw = raw
+        self._config_seen = defaults
+        self._viewer_stale = False
         self.hosts: list[IDMVehicle] = []
         self._host_eps = np.zeros((config.n_hosts, 2))
         self._prev_x = 0.0
         self._policy_steps = 0
         self._reached_end = False
         self._path: np.ndarray | None = None
-        super().__init__(config=self._highway_config(), render_mode=render_mode)
+        super().__init__(
+            config={**_highway_keys(config), **render}, render_mode=render_mode
+        )
 
     # ------------------------------------------------------------------ set-up
-    def _highway_config(self) -> dict[str, Any]:
-        c = self.cfg
-        return {
-            "simulation_frequency": c.simulation_frequency,
-            "policy_frequency": c.policy_frequency,
-            "lanes_count": _LANES,
-            "vehicles_count": c.n_hosts,
-            "before_merge_length": _BEFORE,
-            "converge_merge_length": _CONVERGE,
-            "parallel_merge_length": _PARALLEL,
-            "after_merge_length": _AFTER,
-            "screen_width": c.screen_width,
-            "screen_height": c.screen_height,
-            "offscreen_rendering": True,
-            "centering_position": [0.3, 0.5],
-            "scaling": 3.0,
-            "other_vehicles_type": "highway_env.vehicle.behavior.IDMVehicle",
-        }
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        """highway-env's configuration dict of this env (defaults).
+
+        Keys that mean something here can be changed with ``config=``,
+        :meth:`configure`, ``reset(options={"config": ...})`` or by editing
+        ``env.config`` before ``reset()``: the :class:`HighwayRampMergeConfig`
+        fields, ``vehicles_count`` (= ``n_hosts``), ``collision_reward``
+        (= ``-collision_penalty``), and the drawing keys ``centering_position``,
+        ``scaling``, ``show_trajectories``, ``render_agent``. The others (road
+        geometry, observation, action, highway-env's reward terms) are fixed.
+        """
+        config: dict[str, Any] = super().default_config()
+        config.update(
+            {
+                "observation": {"type": "RampKinematics"},
+                "action": {"type": "LongitudinalAcceleration"},
+                "lanes_count": _LANES,
+                "before_merge_length": _BEFORE,
+                "converge_merge_length": _CONVERGE,
+                "parallel_merge_length": _PARALLEL,
+                "after_merge_length": _AFTER,
+                "offscreen_rendering": True,
+                "centering_position": [0.3, 0.5],
+                "scaling": 3.0,
+                "other_vehicles_type": "highway_env.vehicle.behavior.IDMVehicle",
+                **_highway_keys(HighwayRampMergeConfig()),
+            }
+        )
+        return config
+
+    def configure(self, config: dict[str, Any] | None) -> None:
+        """Change the configuration from the next :meth:`reset` on.
+
+        Parameters
+        ----------
+        config : dict or None
+            :class:`HighwayRampMergeConfig` fields and/or highway-env keys (see
+            :meth:`default_config`). Validated now: an unknown key raises
+            ``TypeError`` naming it, a bad value or a change of a fixed key
+            raises :class:`~pcbf_filter.errors.InvalidArgumentError` (a
+            ``ValueError``) naming it. ``env.config`` shows the new values at
+            once; ``env.cfg``, the spaces and the scene change at ``reset()``.
+        """
+        if config:
+            changes, render, aliased = _translate(config, self._config_seen)
+            raw = {**self._raw, **changes}
+            self._next_cfg = _build_config(raw, aliased)
+            self._raw = raw
+            update = {**_highway_keys(self._next_cfg), **render}
+            drawn = ("screen_width", "screen_height", *_RENDER_KEYS)
+            if any(k in update and update[k] != self.config.get(k) for k in drawn):
+                self._viewer_stale = True
+            config = update
+        super().configure(config)
+        self._config_seen = copy.deepcopy(self.config)
 
     def define_spaces(self) -> None:
         self.action_type = _LongitudinalAction(self)
         self.observation_type = _RampKinematics(self)
-        self.action_space = self.action_type.space()
-        self.observation_space = self.observation_type.space()
+        # highway-env rebuilds the spaces on every reset; keep the objects (and
+        # so a user's action_space.seed()) unless the shape really changes.
+        if self.action_space is None:
+            self.action_space = self.action_type.space()
+        obs_space = self.observation_type.space()
+        if self.observation_space is None or self.observation_space != obs_space:
+            self.observation_space = obs_space
 
     def update_metadata(self, video_real_time_ratio: int = 2) -> None:
         # highway-env writes render_fps into the class-level dict; keep it per
@@ -512,15 +733,44 @@ class HighwayRampMergeEnv(MergeGenericEnv):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode; ``options`` is not supported (must be empty)."""
-        if options:
-            raise ValueError(
-                f"options: HighwayRampMergeEnv takes no reset options, got "
-                f"{sorted(options)}"
+        """Start an episode.
+
+        ``options={"config": {...}}`` is :meth:`configure` before the reset (as
+        in highway-env); edits of ``env.config`` since the last reset are
+        applied the same way. Pending configuration takes effect here.
+        """
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"config"})
+        if unknown:
+            raise InvalidArgumentError(
+                "options", f"unknown key {unknown[0]!r}; valid: 'config'"
             )
+        if "config" in options:
+            self.configure(options["config"])
+        edited = {
+            k: v
+            for k, v in self.config.items()
+            if k not in self._config_seen or self._config_seen[k] != v
+        }
+        if edited:
+            self.configure(edited)
+        if self._next_cfg is not self.cfg:
+            self.cfg = self._next_cfg
+            self._path = None
+        if self._viewer_stale and self.viewer is not None:
+            self.viewer.close()
+            self.viewer = None
+        self._viewer_stale = False
         self._policy_steps = 0
         self._reached_end = False
-        obs, info = super().reset(seed=seed)
+        # highway-env's reset samples the action space for its info dict; let
+        # it draw from a scratch space so the user's seeded one is untouched.
+        action_space = self.action_space
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32, seed=0)
+        try:
+            obs, info = super().reset(seed=seed)
+        finally:
+            self.action_space = action_space
         self._prev_x = float(self.vehicle.position[0])
         return obs, info
 

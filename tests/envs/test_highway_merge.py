@@ -80,7 +80,7 @@ def test_config_is_frozen_and_noise_resolved() -> None:
 def test_bad_reset_options_and_actions_raise() -> None:
     env = HighwayRampMergeEnv(n_hosts=1)
     with pytest.raises(ValueError, match="options"):
-        env.reset(seed=0, options={"config": {}})
+        env.reset(seed=0, options={"episode": 0})
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(np.zeros(2))
@@ -88,6 +88,101 @@ def test_bad_reset_options_and_actions_raise() -> None:
         env.step(np.array([np.nan]))
     with pytest.raises(ValueError, match="render_mode"):
         HighwayRampMergeEnv(render_mode="human")
+
+
+# ------------------------------------------------- highway-env configuration
+def test_highway_env_keys_in_config_are_applied() -> None:
+    env = gym.make(
+        "HighwayRampMerge-v0",
+        config={"vehicles_count": 2, "collision_reward": -3.0, "scaling": 4.0},
+    )
+    u = env.unwrapped
+    assert u.cfg.n_hosts == 2 and u.cfg.collision_penalty == 3.0
+    assert u.config["vehicles_count"] == 2 and u.config["scaling"] == 4.0
+    env.reset(seed=0)
+    assert len(u.hosts) == 2 and env.observation_space.shape == (7 + 4 * 2,)
+    # A fixed key may repeat its value (a copied highway-env config).
+    HighwayRampMergeEnv(config={"lanes_count": 2, "n_hosts": 1})
+
+
+@pytest.mark.parametrize(
+    ("config", "error", "match"),
+    [
+        ({"vehicle_count": 2}, TypeError, "vehicle_count"),
+        ({"lanes_count": 3}, ValueError, "lanes_count"),
+        ({"observation": {"type": "Kinematics"}}, ValueError, "observation"),
+        ({"right_lane_reward": 1.0}, ValueError, "right_lane_reward"),
+        ({"vehicles_count": -1}, ValueError, "vehicles_count"),
+        ({"collision_reward": 2.0}, ValueError, "collision_reward"),
+        ({"scaling": 0.0}, ValueError, "scaling"),
+        ({"centering_position": [0.3]}, ValueError, "centering_position"),
+        ({"n_hosts": 2, "vehicles_count": 3}, ValueError, "vehicles_count"),
+    ],
+)
+def test_bad_highway_env_keys_raise_naming_the_key(config, error, match) -> None:
+    with pytest.raises(error, match=match):
+        HighwayRampMergeEnv(config=config)
+    env = HighwayRampMergeEnv(n_hosts=1)
+    with pytest.raises(error, match=match):
+        env.configure(config)
+    # A rejected configure leaves the env as it was.
+    env.reset(seed=0)
+    assert env.cfg.n_hosts == 1 and env.config["vehicles_count"] == 1
+
+
+def test_configure_takes_effect_at_next_reset() -> None:
+    env = gym.make("HighwayRampMerge-v0")
+    u = env.unwrapped
+    u.configure({"vehicles_count": 1, "r_safe": 3.0, "policy_frequency": 3})
+    # As in highway-env: the dict shows the change now, the scene at reset.
+    assert u.config["vehicles_count"] == 1 and u.cfg.n_hosts == 3
+    env.reset(seed=0)
+    assert u.cfg.n_hosts == 1 and len(u.hosts) == 1
+    assert u.cfg.r_safe == 3.0 and u.cfg.dt == pytest.approx(1 / 3)
+    assert env.observation_space.shape == (7 + 4,)
+    obs, *_ = env.step(FULL)
+    assert obs.shape == (11,)
+    # highway-env's other two routes: reset options and editing the dict.
+    env.reset(seed=0, options={"config": {"vehicles_count": 2}})
+    assert len(u.hosts) == 2
+    u.config["vehicles_count"] = 0
+    env.reset(seed=0)
+    assert u.hosts == [] and u.cfg.n_hosts == 0
+    u.config["lanes_count"] = 4
+    with pytest.raises(ValueError, match="lanes_count"):
+        env.reset(seed=0)
+
+
+def test_configure_keeps_derived_host_noise_default() -> None:
+    env = HighwayRampMergeEnv(n_hosts=1)
+    env.configure({"host_perturbation_sigma": 1.0})
+    env.reset(seed=0)
+    # host_noise=None means "the true model", so it follows the new sigma.
+    np.testing.assert_allclose(env.safety_state().cov_others[0], np.eye(2))
+
+
+def test_screen_size_change_recreates_viewer() -> None:
+    env = HighwayRampMergeEnv(n_hosts=1, render_mode="rgb_array")
+    env.reset(seed=0)
+    assert env.render().shape == (150, 600, 3)
+    env.configure({"screen_width": 300, "screen_height": 100})
+    env.reset(seed=0)
+    assert env.render().shape == (100, 300, 3)
+    env.close()
+
+
+def test_action_space_seed_survives_reset() -> None:
+    env = gym.make("HighwayRampMerge-v0")
+    space = env.action_space
+    env.action_space.seed(3)
+    expected = env.action_space.sample()
+    env.action_space.seed(3)
+    env.reset(seed=0)
+    assert env.action_space is space
+    np.testing.assert_array_equal(env.action_space.sample(), expected)
+    env.unwrapped.configure({"vehicles_count": 1})
+    env.reset(seed=1)
+    assert env.action_space is space
 
 
 # ---------------------------------------------------------------- checkers
