@@ -50,6 +50,10 @@ __all__ = ["DATA_ENV_VAR", "NGSIMMergeConfig", "NGSIMMergeEnv", "default_data_di
 DATA_ENV_VAR = "PCBF_NGSIM_DATA"
 _POS_BOUND = 500.0
 _VEL_BOUND = 60.0
+# Drawing only: I-80's 12 ft lanes and a typical car footprint [m] (the
+# extracted episodes keep positions, not vehicle sizes).
+_LANE_WIDTH = 3.66
+_CAR_LENGTH, _CAR_WIDTH = 4.5, 1.8
 
 
 def default_data_dir() -> Path:
@@ -201,8 +205,11 @@ class NGSIMMergeEnv(gym.Env):
     Parameters
     ----------
     config : NGSIMMergeConfig, optional
-    render_mode : None
-        No rendering; use :mod:`envs.ngsim.plot`.
+    render_mode : {"rgb_array"} or None
+        ``"rgb_array"``: :meth:`render` returns a 600 x 150 px top view that
+        follows the ego (80 m x 20 m): the simulated ego (blue) with its
+        ``r_safe`` ring, the recorded ego now (pale) and its path (dots), the
+        replayed host (orange). Trajectory plots: :mod:`envs.ngsim.plot`.
     **overrides
         Any :class:`NGSIMMergeConfig` field. A misspelt name raises ``TypeError``.
 
@@ -222,7 +229,10 @@ class NGSIMMergeEnv(gym.Env):
     ``tracking_error`` [m], ``episode_index``, ``data_index``.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array"],
+        "render_fps": round(1.0 / FRAME_DT),
+    }
 
     def __init__(
         self,
@@ -232,12 +242,13 @@ class NGSIMMergeEnv(gym.Env):
     ) -> None:
         super().__init__()
         config = make_config(NGSIMMergeConfig, config, overrides)
-        if render_mode is not None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InvalidArgumentError(
-                "render_mode", f"NGSIMMerge-v0 does not render, got {render_mode!r}"
+                "render_mode", f"must be None or 'rgb_array', got {render_mode!r}"
             )
         self.config = c = config
-        self.render_mode = None
+        self.render_mode = render_mode
+        self._view: tuple[int, Any] | None = None
         self.data_dir = c.resolved_data_dir()
         self.dataset = _dataset(self.data_dir)
         self.episodes: tuple[MergeEpisode, ...] = self.dataset.split(c.split)
@@ -434,6 +445,45 @@ class NGSIMMergeEnv(gym.Env):
             "episode_index": self._ep_index,
             "data_index": self._k,
         }
+
+    def render(self) -> np.ndarray | None:
+        """The current frame, shape (150, 600, 3), uint8 (``render_mode=
+        "rgb_array"``); ``None`` with a warning without a render mode."""
+        if self.render_mode is None:
+            gym.logger.warn(
+                "render() called without render_mode; pass render_mode='rgb_array'"
+            )
+            return None
+        from envs._render import FollowView
+
+        ep, k = self._ep, self._k
+        if self._view is None or self._view[0] != self._ep_index:
+            # Image rows grow downwards and NGSIM's Local_X to the right of the
+            # travel direction: draw y = -Local_X so the view is not mirrored.
+            lat = -np.concatenate([ep.ego_p[:, 1], ep.host_p[:, 1]])
+            view = FollowView((float(lat.min()), float(lat.max())), _LANE_WIDTH)
+            self._view = (self._ep_index, view)
+        view = self._view[1]
+        speed = float(np.linalg.norm(self._v))
+        if speed > 1e-6:
+            c, s = float(self._v[0]) / speed, float(self._v[1]) / speed
+        else:
+            c, s = (float(v) for v in self._heading())
+
+        def pose(p: np.ndarray, psi: float) -> tuple[float, float, float, float]:
+            return (float(p[0]), -float(p[1]), math.cos(psi), -math.sin(psi))
+
+        track = ep.ego_p * np.array([1.0, -1.0])
+        frame: np.ndarray = view.draw(
+            (float(self._p[0]), -float(self._p[1]), c, -s),
+            [pose(ep.host_p[k], float(ep.host_psi[k]))],
+            pose(ep.ego_p[k], float(ep.ego_psi[k])),
+            track,
+            _CAR_LENGTH,
+            _CAR_WIDTH,
+            self.config.r_safe,
+        )
+        return frame
 
     # ------------------------------------------------------------ interfaces
     @property

@@ -382,3 +382,55 @@ def test_random_starts_are_never_a_collision(dataset_dir):
     for seed in range(200):
         _, info = env.reset(seed=seed)
         assert info["min_distance"] >= env.config.collision_distance
+
+
+# ------------------------------------------------------------------ render
+def test_render_rgb_array_follows_the_ego():
+    env = gym.make("NGSIMMerge-v0", render_mode="rgb_array", rollout_length=None)
+    assert "rgb_array" in env.metadata["render_modes"]
+    env.reset(seed=0, options={"episode": 0, "start": 0})
+    first = env.render()
+    assert isinstance(first, np.ndarray) and first.dtype == np.uint8
+    assert first.shape == (150, 600, 3)
+    colours = {tuple(c) for c in np.unique(first.reshape(-1, 3), axis=0)}
+    # Ego (blue), host (orange) and the r_safe ring (red) are all drawn.
+    assert {(40, 110, 230), (230, 170, 30), (220, 40, 40)} <= colours
+    for _ in range(10):
+        env.step(np.array([1.0], dtype=np.float32))
+    # The window follows the ego: the frame changes, its size does not.
+    assert env.render().shape == first.shape
+    assert not np.array_equal(env.render(), first)
+    env.close()
+
+
+def test_render_without_mode_warns_and_bad_mode_raises():
+    env = NGSIMMergeEnv()
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert env.render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        NGSIMMergeEnv(render_mode="human")
+
+
+def test_sb3_builds_from_the_env_id():
+    """SB3 makes a string env with render_mode="rgb_array" (retrying only on a
+    TypeError); the env must accept it."""
+    import torch as th
+    from stable_baselines3 import PPO
+
+    th.set_num_threads(1)
+    model = PPO(
+        "MlpPolicy",
+        "NGSIMMerge-v0",
+        n_steps=32,
+        batch_size=16,
+        n_epochs=1,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [8]},
+    )
+    model.learn(64)
+    assert model.num_timesteps >= 64
+    assert model.env.render_mode == "rgb_array"
+    frame = model.env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
