@@ -119,7 +119,8 @@ class PolicyTerms:
     """Quantities of one update evaluated at the pre-update policy.
 
     ``g`` and ``C`` (shape (2, n)) are flattened over the actor parameters; ``hvp``
-    is ``v -> H v`` for the damped Fisher ``H``; ``J`` is ``(J_x, J_y)``.
+    is ``v -> H v`` for the damped Fisher ``H`` estimated on ``fvp_samples``
+    samples; ``J`` is ``(J_x, J_y)``.
     """
 
     objective: th.Tensor
@@ -129,6 +130,7 @@ class PolicyTerms:
     g: th.Tensor
     C: th.Tensor
     hvp: Callable[[th.Tensor], th.Tensor]
+    fvp_samples: int
 
 
 class SAPORM(OnPolicyAlgorithm):
@@ -173,6 +175,16 @@ class SAPORM(OnPolicyAlgorithm):
         Trust-region radius ``delta`` (mean KL).
     kl_tolerance : float, default 0.0
         Line search accepts ``KL <= target_kl * (1 + kl_tolerance)``.
+    sub_sampling_factor : int, default 1
+        Fisher-vector products (the KL Hessian of the CG solves and the step's
+        Gram matrix) use every ``sub_sampling_factor``-th sample of the
+        (shuffled) rollout, as in Schulman's thesis (pp. 40-42): they dominate
+        the cost of an update. The surrogate gradient, the constraints ``J``
+        and their gradients and the line search's KL and ``J`` checks keep the
+        whole rollout, so a subsampled metric changes the step's shape, never
+        the constraints it is checked against. (sb3-contrib's TRPO subsamples
+        its whole actor step; here that would also change the CBF constraint
+        being enforced.) ``1`` uses every sample.
     constraint_aggregation : {"positive_max", "mean"}, default "positive_max"
         ``J_k = mean_s (max_m A_k mu - b_k)_+`` or the paper's literal
         ``J_k = mean_s max_m (A_k mu - b_k)`` (no positive part).
@@ -224,6 +236,7 @@ class SAPORM(OnPolicyAlgorithm):
         normalize_advantage: bool = True,
         target_kl: float = 0.01,
         kl_tolerance: float = 0.0,
+        sub_sampling_factor: int = 1,
         constraint_aggregation: str = "positive_max",
         constraint_limit: float | tuple[float, float] = 0.0,
         constraint_grad_tol: float = 1e-8,
@@ -298,6 +311,17 @@ class SAPORM(OnPolicyAlgorithm):
         ):
             if int(ivalue) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {ivalue}")
+        if isinstance(sub_sampling_factor, bool) or not isinstance(
+            sub_sampling_factor, (int, np.integer)
+        ):
+            raise TypeError(
+                "sub_sampling_factor: expected an int, got "
+                f"{type(sub_sampling_factor).__name__}"
+            )
+        if sub_sampling_factor < 1:
+            raise InvalidArgumentError(
+                "sub_sampling_factor", f"must be >= 1, got {sub_sampling_factor}"
+            )
 
         super().__init__(
             policy,
@@ -341,6 +365,7 @@ class SAPORM(OnPolicyAlgorithm):
         self.n_critic_updates = int(n_critic_updates)
         self.target_kl = float(target_kl)
         self.kl_tolerance = float(kl_tolerance)
+        self.sub_sampling_factor = int(sub_sampling_factor)
         self.constraint_aggregation = constraint_aggregation
         self.constraint_limit = tuple(float(v) for v in limits)
         self.constraint_grad_tol = float(constraint_grad_tol)
@@ -818,6 +843,19 @@ class SAPORM(OnPolicyAlgorithm):
             old_distribution = copy.copy(
                 self.policy.get_distribution(data.observations)
             )
+        fvp_samples = int(actions.shape[0])
+        kl_sub = None
+        if self.sub_sampling_factor > 1:
+            # The Fisher of a subsample (the buffer is shuffled, so a strided
+            # slice is a uniform one); the KL itself is 0 here, only its
+            # Hessian matters. Built before the full-batch distribution: SB3's
+            # get_distribution() refills one shared distribution object.
+            obs_sub = data.observations[:: self.sub_sampling_factor]
+            fvp_samples = int(obs_sub.shape[0])
+            with th.no_grad():
+                old_sub = copy.copy(self.policy.get_distribution(obs_sub))
+            new_sub = self.policy.get_distribution(obs_sub)
+            kl_sub = kl_divergence(new_sub, old_sub).mean()
         distribution = self.policy.get_distribution(data.observations)
         log_prob = distribution.log_prob(actions)
         advantages = data.advantages
@@ -825,7 +863,10 @@ class SAPORM(OnPolicyAlgorithm):
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
         ratio = th.exp(log_prob - data.old_log_prob)
         policy_objective = (advantages * ratio).mean()
-        kl_div = kl_divergence(distribution, old_distribution).mean()
+        if kl_sub is None:
+            kl_div = kl_divergence(distribution, old_distribution).mean()
+        else:
+            kl_div = kl_sub
         J = self.constraint_values(
             self._action_mean(distribution), data.cbf_A, data.cbf_b, data.cbf_valid
         )
@@ -863,6 +904,7 @@ class SAPORM(OnPolicyAlgorithm):
             g=g.detach(),
             C=th.stack(c_rows).detach(),
             hvp=hvp,
+            fvp_samples=fvp_samples,
         )
 
     def train(self) -> None:

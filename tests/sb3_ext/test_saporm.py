@@ -600,3 +600,58 @@ def test_cbf_rows_with_different_vehicle_counts_per_env():
         valid, [[[True, False], [False, False]], [[False, True], [True, True]]]
     )
     assert v0.reshape(valid.shape)[0, :, 1].tolist() == [False, False]
+
+
+# ------------------------------------------------------- sub_sampling_factor
+def _full_fisher_product(model, params, observations, vector):
+    """``H v`` of the mean KL on ``observations``, computed from scratch."""
+    with th.no_grad():
+        old = copy.copy(model.policy.get_distribution(observations))
+    kl = kl_divergence(model.policy.get_distribution(observations), old).mean()
+    grad_kl = th.cat(
+        [g.reshape(-1) for g in th.autograd.grad(kl, params, create_graph=True)]
+    )
+    return flat_grad((grad_kl * vector).sum(), params) + model.cg_damping * vector
+
+
+@pytest.mark.parametrize("factor", [1, 4])
+def test_sub_sampling_factor_subsamples_only_the_fisher(factor):
+    model = _model(sub_sampling_factor=factor)
+    _fill(model, _rows(lambda n: np.full(n, 0.3)))
+    th.manual_seed(0)
+    np.random.seed(0)  # noqa: NPY002  (the buffer's shuffle)
+    data, params, terms = _terms(model)
+    assert terms.fvp_samples == len(range(0, N, factor))
+    v = th.randn(terms.g.shape[0])
+    expected = _full_fisher_product(model, params, data.observations[::factor], v)
+    th.testing.assert_close(terms.hvp(v), expected, rtol=1e-5, atol=1e-6)
+    # g, C and J stay on the whole batch: the same as without subsampling.
+    full = _model(sub_sampling_factor=1)
+    full.policy.load_state_dict(model.policy.state_dict())
+    full_terms = full.policy_terms(data, full.actor_parameters(data.observations))
+    th.testing.assert_close(terms.g, full_terms.g)
+    th.testing.assert_close(terms.C, full_terms.C)
+    np.testing.assert_array_equal(terms.J, full_terms.J)
+    if factor > 1:
+        assert not th.allclose(terms.hvp(v), full_terms.hvp(v))
+    prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
+    assert th.all(th.isfinite(prop.direction))
+
+
+def test_sub_sampling_factor_trains_finite_and_1_is_the_default_update():
+    def run(**kw):
+        m = _model(n_steps=64, seed=5, **kw)
+        m.learn(128)
+        return th.nn.utils.parameters_to_vector(m.policy.parameters()).detach()
+
+    default, one, four = run(), run(sub_sampling_factor=1), run(sub_sampling_factor=4)
+    assert th.equal(default, one)
+    assert th.all(th.isfinite(four)) and not th.equal(four, one)
+
+
+@pytest.mark.parametrize(
+    ("value", "error"), [(0, ValueError), (2.5, TypeError), (True, TypeError)]
+)
+def test_sub_sampling_factor_is_validated(value, error):
+    with pytest.raises(error, match="sub_sampling_factor"):
+        SAPORM("MlpPolicy", LeaderFollowEnv(), sub_sampling_factor=value)
