@@ -1,0 +1,26 @@
+# rl-baselines3-zoo hyperparameters of PPO on the pcbf-sb3 envs (unfiltered).
+# python -m rl_zoo3.train --algo ppo --env RampMerge-v0 --gym-packages envs \
+#     -conf sb3_ext/hyperparams/ppo.yml
+# RampMerge values are `pcbf train`'s (sb3_ext/experiments/config.py) and the
+# demo's 60k steps; see docs/zoo.md. Filtered variant: ppo_pcbf.yml.
+RampMerge-v0: &ramp
+  n_timesteps: 60000
+  policy: MlpPolicy
+  n_steps: 512
+  batch_size: 64
+  policy_kwargs: "dict(net_arch=[64, 64])"
+
+RampMerge2D-v0:
+  <<: *ramp
+
+RampMergeMulti-v0:
+  <<: *ramp
+  n_timesteps: 100000
+
+HighwayRampMerge-v0:
+  <<: *ramp
+  n_timesteps: 50000
+
+NGSIMMerge-v0:
+  <<: *ramp
+  n_timesteps: 50000

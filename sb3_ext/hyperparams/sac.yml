@@ -1,0 +1,25 @@
+# rl-baselines3-zoo hyperparameters of SAC on the pcbf-sb3 envs (unfiltered).
+# python -m rl_zoo3.train --algo sac --env RampMerge-v0 --gym-packages envs \
+#     -conf sb3_ext/hyperparams/sac.yml
+# Filtered variant: sac_pcbf.yml; see docs/zoo.md.
+RampMerge-v0: &ramp
+  n_timesteps: 60000
+  policy: MlpPolicy
+  learning_starts: 256
+  buffer_size: 100000
+  policy_kwargs: "dict(net_arch=[64, 64])"
+
+RampMerge2D-v0:
+  <<: *ramp
+
+RampMergeMulti-v0:
+  <<: *ramp
+  n_timesteps: 100000
+
+HighwayRampMerge-v0:
+  <<: *ramp
+  n_timesteps: 50000
+
+NGSIMMerge-v0:
+  <<: *ramp
+  n_timesteps: 50000

@@ -1,0 +1,29 @@
+# rl-baselines3-zoo hyperparameters of TRPO on the pcbf-sb3 envs, trained
+# through the probabilistic CBF filter (sb3_ext.PCBFWrapper, FilterConfig's
+# defaults) with the safety/* metrics of sb3_ext.SafetyLoggingCallback.
+# python -m rl_zoo3.train --algo trpo --env RampMerge-v0 --gym-packages envs \
+#     -conf sb3_ext/hyperparams/trpo_pcbf.yml
+# Unfiltered: trpo.yml (same values); see docs/zoo.md.
+RampMerge-v0: &ramp
+  n_timesteps: 60000
+  policy: MlpPolicy
+  n_steps: 512
+  batch_size: 128
+  policy_kwargs: "dict(net_arch=[64, 64])"
+  env_wrapper: sb3_ext.PCBFWrapper
+  callback: sb3_ext.SafetyLoggingCallback
+
+RampMerge2D-v0:
+  <<: *ramp
+
+RampMergeMulti-v0:
+  <<: *ramp
+  n_timesteps: 100000
+
+HighwayRampMerge-v0:
+  <<: *ramp
+  n_timesteps: 50000
+
+NGSIMMerge-v0:
+  <<: *ramp
+  n_timesteps: 50000
