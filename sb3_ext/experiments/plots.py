@@ -7,8 +7,14 @@
 - :func:`plot_alpha_study`: Fig. 7 -- filtered deployment with two CBF gains
   (0.75 vs 15): distance and longitudinal gap (merge behind vs ahead).
 - :func:`plot_learning_curves`: episode return and cost during training.
-- :func:`plot_metric_bars`: the main metrics of the table, mean ± std.
+- :func:`plot_metric_bars`: the main metrics of the table; rates with 95 %
+  Wilson score intervals (:func:`wilson_interval`), stated in the figure.
 - :func:`ngsim_plots`: Figs. 4, 7, 8 via ``envs.ngsim.plot`` when present.
+
+Speeds are drawn in m/s, as in the tables and the envs (the env keyword
+``host_speed_kmh`` only names the paper's host-speed conditions). A host
+respawn (RampMerge: a host that reached the destination is put back upstream)
+is marked with a dotted vertical line, and the distance line is broken there.
 
 Featured-run figures (host speeds, alpha study, NGSIM) use the first seed's
 SAPORM model if SAPORM is compared, else the first algorithm trained through
@@ -28,12 +34,14 @@ from .config import EvalConfig, FilterSettings
 
 __all__ = [
     "compare_plots",
+    "host_respawns",
     "ngsim_plots",
     "plot_alpha_study",
     "plot_episode",
     "plot_host_speed_panels",
     "plot_learning_curves",
     "plot_metric_bars",
+    "wilson_interval",
 ]
 
 KMH = 1.0 / 3.6  # m/s per km/h
@@ -50,36 +58,114 @@ def _pyplot() -> Any:
 
 def _save(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
     """Lay out, write and close ``fig``; returns the path written."""
-    fig.tight_layout()
+    captioned = any(t.get_gid() == "caption" for t in fig.texts)
+    # Keep the axes above a caption (see _caption).
+    fig.tight_layout(rect=(0.0, 0.09 if captioned else 0.0, 1.0, 1.0))
     out = Path(path)
     fig.savefig(out, dpi=dpi)
     _pyplot().close(fig)
     return out
 
 
+def host_respawns(trace: Mapping[str, Any]) -> np.ndarray:
+    """Indices of the steps where the traced host was respawned.
+
+    A respawn is a jump of the host position that its speed cannot explain:
+    ``|p_k - p_{k-1}| > 3 max(v_{k-1}, v_k) (t_k - t_{k-1}) + 5 m``.
+
+    Parameters
+    ----------
+    trace : dict
+        An :class:`~sb3_ext.experiments.evaluate.EpisodeTrace` dict (``t`` [s],
+        ``host_xy`` [m], ``host_speed`` [m/s]); without ``host_xy`` nothing is
+        detected.
+
+    Returns
+    -------
+    ndarray of int, shape (r,)
+        ``k`` such that the host was respawned between steps ``k - 1`` and ``k``.
+    """
+    xy = np.asarray(trace.get("host_xy", []), dtype=float)
+    if xy.ndim != 2 or len(xy) < 2:
+        return np.zeros(0, dtype=int)
+    t = np.asarray(trace["t"], dtype=float)
+    v = np.asarray(trace.get("host_speed", np.zeros(len(xy))), dtype=float)
+    with np.errstate(invalid="ignore"):
+        jump = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        reach = 3.0 * np.fmax(v[:-1], v[1:]) * np.abs(np.diff(t)) + 5.0
+        hit = jump > np.nan_to_num(reach, nan=5.0)
+    return np.flatnonzero(hit) + 1
+
+
+def _broken(y: Any, at: np.ndarray) -> np.ndarray:
+    """``y`` as floats with a NaN before each index of ``at`` (a gap in a line
+    plot instead of a vertical segment)."""
+    out = np.asarray(y, dtype=float)
+    return np.insert(out, at, np.nan) if at.size else out
+
+
+def _mark_respawns(
+    axes: Sequence[Any], t: np.ndarray, at: np.ndarray, *, label: bool
+) -> None:
+    for i, k in enumerate(at):
+        x = 0.5 * (t[k - 1] + t[k])
+        for j, ax in enumerate(axes):
+            ax.axvline(
+                x,
+                color="0.35",
+                ls=":",
+                lw=1.0,
+                label="host respawns" if (label and i == 0 and j == 0) else None,
+            )
+
+
+_EPISODE_CAPTION = (
+    "Control: applied (solid) and the policy's nominal action (dashed; they "
+    "coincide where the filter did not intervene). Dotted vertical line: the "
+    "host respawns upstream (the distance line is broken there). Speeds in m/s."
+)
+
+
 def _episode_axes(axes: Sequence[Any], trace: Mapping[str, Any], r_safe: float) -> None:
-    t = np.asarray(trace["t"])
+    t = np.asarray(trace["t"], dtype=float)
+    respawn = host_respawns(trace)
+    t_gap = _broken(t, respawn)
     ax_d, ax_v, ax_u = axes
-    ax_d.plot(t, trace["distance"], color="k", lw=1.2, label="ego-host distance")
+    ax_d.plot(
+        t_gap,
+        _broken(trace["distance"], respawn),
+        color="k",
+        lw=1.2,
+        label="ego-host distance",
+    )
     ax_d.axhline(r_safe, color="r", ls="--", lw=1.0, label=f"R_safe = {r_safe:g} m")
     ax_d.set_ylim(bottom=0.0)
-    ax_d.set_xlabel("t [s]")
     ax_d.set_ylabel("distance [m]")
-    ax_d.legend(fontsize=7, loc="best")
-    ax_v.plot(t, np.asarray(trace["host_speed"]) / KMH, color="tab:blue", label="host")
-    ax_v.plot(t, np.asarray(trace["ego_speed"]) / KMH, color="tab:green", label="ego")
-    ax_v.set_xlabel("t [s]")
-    ax_v.set_ylabel("speed [km/h]")
-    ax_v.legend(fontsize=7, loc="best")
+    ax_v.plot(
+        t_gap,
+        _broken(trace["host_speed"], respawn),
+        color="tab:blue",
+        label="host",
+    )
+    ax_v.plot(
+        t, np.asarray(trace["ego_speed"], dtype=float), color="tab:green", label="ego"
+    )
+    ax_v.set_ylabel("speed [m/s]")
     nominal = np.asarray(trace["nominal"], dtype=float)
     applied = np.asarray(trace["action"], dtype=float)
     if nominal.size:
-        ax_u.plot(t, nominal[:, 0], color="0.6", lw=1.0, label="nominal (policy)")
-        ax_u.plot(t, applied[:, 0], color="tab:orange", lw=1.2, label="applied")
+        # Applied underneath and wider, nominal dashed on top: both stay
+        # visible where the filter did not change the action.
+        ax_u.plot(t, applied[:, 0], color="tab:orange", lw=2.2, label="applied")
+        ax_u.plot(
+            t, nominal[:, 0], color="k", ls="--", lw=0.9, label="nominal (policy)"
+        )
     ax_u.set_ylim(-1.1, 1.1)
-    ax_u.set_xlabel("t [s]")
     ax_u.set_ylabel("ego control a (-1 brake, +1 throttle)")
-    ax_u.legend(fontsize=7, loc="best")
+    _mark_respawns(axes, t, respawn, label=True)
+    for ax in axes:
+        ax.set_xlabel("t [s]")
+        ax.legend(fontsize=7, loc="best")
 
 
 def plot_episode(
@@ -109,6 +195,7 @@ def plot_episode(
     _episode_axes(axes, trace, r_safe)
     if title:
         fig.suptitle(title)
+    _caption(fig, _EPISODE_CAPTION)
     return _save(fig, path)
 
 
@@ -170,7 +257,11 @@ def plot_host_speed_panels(
     )
     for row, (v, tr) in zip(axes, zip(speeds_kmh, traces, strict=True), strict=True):
         _episode_axes(row, tr, fs.r_safe)
-        row[0].set_title(f"host {v:g} km/h ({'PCBF' if filtered else 'no filter'})")
+        row[0].set_title(
+            f"host {v * KMH:.1f} m/s (host_speed_kmh={v:g}), "
+            f"{'PCBF' if filtered else 'no filter'}"
+        )
+    _caption(fig, _EPISODE_CAPTION)
     return _save(fig, path, dpi=100)
 
 
@@ -197,16 +288,22 @@ def plot_alpha_study(
     """Fig. 7: filtered deployment of one policy with different CBF gains.
 
     Panels: distance (with R_safe), longitudinal gap host x - ego x (> 0: the
-    host is ahead, i.e. the ego merges behind it) and the applied control.
+    host is ahead, i.e. the ego merges behind it) and the control (applied and
+    nominal).
+
+    The varied gain is the rows' first gain (``FilterConfig.gain``): ``alpha``
+    for the paper's order-1 rows, ``alpha1`` for order-2 rows (where ``alpha``
+    is unused, so varying it would draw one deployment twice).
 
     Returns
     -------
     path : Path
-    order : dict of alpha -> {"behind", "ahead", "no merge"}
+    order : dict of gain -> {"behind", "ahead", "no merge"}
     """
     import dataclasses
 
     fs = filter_settings or FilterSettings()
+    gain = "alpha" if fs.order == 1 else "alpha1"
     kw = dict(env_kwargs or {})
     if host_speed_kmh is not None:
         kw["host_speed_kmh"] = float(host_speed_kmh)
@@ -215,32 +312,54 @@ def plot_alpha_study(
             model,
             env_id,
             filtered=True,
-            filter_settings=dataclasses.replace(fs, alpha=float(a)),
+            filter_settings=dataclasses.replace(fs, **{gain: float(a)}),
             env_kwargs=kw,
             seed=seed,
         )
         for a in alphas
     }
     plt = _pyplot()
-    fig, (ax_d, ax_g, ax_u) = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax_d, ax_g, ax_u = axes
     order = {}
+    respawned = False
     for a, tr in traces.items():
         order[a] = merge_order(tr)
-        lab = f"alpha = {a:g} (merges {order[a]})"
-        ax_d.plot(tr["t"], tr["distance"], label=lab)
-        ax_g.plot(tr["t"], tr["gap"], label=lab)
-        ax_u.plot(tr["t"], np.asarray(tr["action"])[:, 0], label=lab)
+        outcome = "no merge" if order[a] == "no merge" else f"merges {order[a]}"
+        lab = f"{gain} = {a:g}: {outcome}"
+        t = np.asarray(tr["t"], dtype=float)
+        at = host_respawns(tr)
+        (line,) = ax_d.plot(_broken(t, at), _broken(tr["distance"], at), label=lab)
+        color = line.get_color()
+        ax_g.plot(_broken(t, at), _broken(tr["gap"], at), color=color, label=lab)
+        ax_u.plot(t, np.asarray(tr["action"])[:, 0], color=color, lw=2.0, label=lab)
+        ax_u.plot(
+            t,
+            np.asarray(tr["nominal"])[:, 0],
+            color=color,
+            ls="--",
+            lw=0.9,
+            alpha=0.9,
+            label=f"{gain} = {a:g}: nominal (policy)",
+        )
+        _mark_respawns(axes, t, at, label=not respawned)
+        respawned = respawned or bool(at.size)
     ax_d.axhline(fs.r_safe, color="r", ls="--", lw=1.0, label="R_safe")
     ax_d.set_ylim(bottom=0.0)
     ax_g.axhline(0.0, color="0.5", lw=0.8)
     ax_d.set_ylabel("ego-host distance [m]")
     ax_g.set_ylabel("host x - ego x [m] (> 0: host ahead)")
-    ax_u.set_ylabel("applied control a")
-    for ax in (ax_d, ax_g, ax_u):
+    ax_u.set_ylabel("ego control a (-1 brake, +1 throttle)")
+    ax_u.set_ylim(-1.1, 1.1)
+    for ax in axes:
         ax.set_xlabel("t [s]")
         ax.legend(fontsize=7, loc="best")
     if host_speed_kmh is not None:
-        fig.suptitle(f"alpha study, host {host_speed_kmh:g} km/h, PCBF deployment")
+        fig.suptitle(
+            f"{gain} study (order-{fs.order} rows), host {host_speed_kmh * KMH:.1f} "
+            f"m/s (host_speed_kmh={host_speed_kmh:g}), PCBF deployment"
+        )
+    _caption(fig, _EPISODE_CAPTION)
     return _save(fig, path), order
 
 
@@ -290,9 +409,10 @@ def plot_learning_curves(
                 mean = np.nanmean(ys, axis=0)
                 std = np.nanstd(ys, axis=0)
             (line,) = ax.plot(grid, mean, label=label)
-            ax.fill_between(
-                grid, mean - std, mean + std, color=line.get_color(), alpha=0.2
-            )
+            low = mean - std
+            if key == "cost":
+                low = np.maximum(low, 0.0)  # a count of steps
+            ax.fill_between(grid, low, mean + std, color=line.get_color(), alpha=0.2)
     ax_r.set_ylabel("episode return")
     ax_c.set_ylabel("episode cost (steps inside R_safe)")
     for ax in (ax_r, ax_c):
@@ -307,6 +427,11 @@ def plot_learning_curves(
                 ha="center",
                 transform=ax.transAxes,
             )
+    _caption(
+        fig,
+        f"Lines: mean over seeds of a {window}-episode moving average; "
+        "bands: +/- one std over seeds (the cost band is cut at 0).",
+    )
     return _save(fig, path)
 
 
@@ -322,29 +447,154 @@ class _ignore_nan_warnings:
         self._ctx.__exit__(*exc)
 
 
+def _caption(fig: Any, text: str) -> None:
+    """A caption under the axes (``_save`` leaves room for figure texts)."""
+    fig.text(
+        0.01, 0.01, text, fontsize=7, ha="left", va="bottom", wrap=True, gid="caption"
+    )
+
+
+def wilson_interval(
+    successes: Any, trials: Any, confidence: float = 0.95
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval of a binomial proportion, inside [0, 1].
+
+    Parameters
+    ----------
+    successes, trials : array_like
+        Counts ``k`` and ``n`` (broadcast); ``n = 0`` gives ``(nan, nan)``.
+    confidence : float, default 0.95
+        Two-sided level, in (0, 1).
+
+    Returns
+    -------
+    low, high : ndarray
+        ``(p + z^2/2n -/+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``,
+        ``p = k / n``, ``z`` the normal quantile of ``(1 + confidence) / 2``.
+
+    Raises
+    ------
+    InvalidArgumentError
+        If a count is negative or non-finite, ``k > n``, or ``confidence`` is
+        outside (0, 1).
+    """
+    from scipy.stats import norm
+
+    from pcbf_filter.errors import InvalidArgumentError
+
+    if not 0.0 < float(confidence) < 1.0:
+        raise InvalidArgumentError(
+            "confidence", f"must be in (0, 1), got {confidence!r}"
+        )
+    k, n = np.broadcast_arrays(
+        np.asarray(successes, dtype=float), np.asarray(trials, dtype=float)
+    )
+    if not (np.all(np.isfinite(k)) and np.all(np.isfinite(n))):
+        raise InvalidArgumentError("successes", "counts must be finite")
+    if np.any(k < 0) or np.any(n < 0):
+        raise InvalidArgumentError("successes", "counts must be >= 0")
+    if np.any(k > n):
+        raise InvalidArgumentError("successes", "must be <= trials")
+    z = float(norm.ppf(0.5 + 0.5 * float(confidence)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = k / n
+        denom = 1.0 + z * z / n
+        centre = (p + z * z / (2.0 * n)) / denom
+        half = z * np.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n)) / denom
+    # The bounds are exactly 0 at k = 0 and 1 at k = n; say so, not 1 - 1e-16.
+    low = np.where(k == 0, 0.0, np.clip(centre - half, 0.0, 1.0))
+    high = np.where(k == n, 1.0, np.clip(centre + half, 0.0, 1.0))
+    low = np.where(n > 0, low, np.nan)
+    high = np.where(n > 0, high, np.nan)
+    return low, high
+
+
+#: (column, panel title, y label, denominator column) of :func:`plot_metric_bars`;
+#: rates get Wilson intervals over the pooled denominator.
 _BAR_METRICS = (
-    ("mean_return", "mean return"),
-    ("collision_rate", "collision rate"),
-    ("cost_rate", "R_safe-violation step rate"),
-    ("success_rate", "merge success rate"),
+    ("mean_return", "mean return", "episode return", None),
+    ("collision_rate", "collision rate", "fraction of episodes", "episodes"),
+    ("cost_rate", "R_safe-violation step rate", "fraction of steps", "steps"),
+    ("success_rate", "merge success rate", "fraction of episodes", "episodes"),
 )
 
 
-def plot_metric_bars(summary: Any, path: str | os.PathLike[str]) -> Path:
-    """Bars of the main metrics per (algo, filter), error bars = std over seeds."""
+def plot_metric_bars(rows: Any, path: str | os.PathLike[str]) -> Path:
+    """Bars of the main metrics per (algo, filter).
+
+    Parameters
+    ----------
+    rows : pandas.DataFrame
+        One row per evaluated (run, deployment), as ``results.csv``: ``algo``,
+        ``filter``, ``episodes``, ``steps`` and the metric columns.
+    path : path
+
+    Notes
+    -----
+    Rates are pooled over seeds (``k / n`` with ``k = rate * n`` summed over the
+    rows, ``n`` the episodes or steps) with 95 % Wilson score intervals, which
+    stay inside [0, 1]; the step rate's interval treats steps as independent,
+    so it is narrower than an interval over episodes would be. The return is
+    the mean over seeds +/- one std. The figure's caption says so.
+
+    Raises
+    ------
+    InvalidArgumentError
+        If a needed column is missing.
+    """
+    import pandas as pd
+
+    from pcbf_filter.errors import InvalidArgumentError
+
+    df = pd.DataFrame(rows)
+    need = ["algo", "filter", "episodes", "steps", *(m[0] for m in _BAR_METRICS)]
+    missing = [c for c in need if c not in df.columns]
+    if missing:
+        raise InvalidArgumentError(
+            "rows", f"missing column(s) {missing}; pass results.csv rows"
+        )
+    groups = list(df.groupby(["algo", "filter"], sort=False))
     plt = _pyplot()
-    labels = [f"{a}\n{'PCBF' if f else 'none'}" for a, f in summary.index]
+    labels = [f"{a}\n{'PCBF' if f else 'none'}" for (a, f), _ in groups]
+    colors = ["tab:orange" if f else "tab:blue" for (_, f), _ in groups]
     x = np.arange(len(labels))
     fig, axes = plt.subplots(
-        1, len(_BAR_METRICS), figsize=(3.3 * len(_BAR_METRICS), 3.6)
+        1, len(_BAR_METRICS), figsize=(3.3 * len(_BAR_METRICS), 3.9)
     )
-    for ax, (key, name) in zip(axes, _BAR_METRICS, strict=True):
-        mean = summary[f"{key}_mean"].to_numpy(dtype=float)
-        std = np.nan_to_num(summary[f"{key}_std"].to_numpy(dtype=float))
-        colors = ["tab:orange" if f else "tab:blue" for _, f in summary.index]
-        ax.bar(x, np.nan_to_num(mean), yerr=std, color=colors, capsize=3)
+    for ax, (key, name, ylabel, denom) in zip(axes, _BAR_METRICS, strict=True):
+        if denom is None:
+            vals = [pd.to_numeric(g[key], errors="coerce").dropna() for _, g in groups]
+            height = np.array([v.mean() if len(v) else np.nan for v in vals])
+            std = np.array([v.std(ddof=1) if len(v) > 1 else 0.0 for v in vals])
+            err: Any = np.nan_to_num(std)
+        else:
+            n = np.array([g[denom].to_numpy(float).sum() for _, g in groups])
+            k = np.array(
+                [
+                    np.round(g[key].to_numpy(float) * g[denom].to_numpy(float)).sum()
+                    for _, g in groups
+                ]
+            )
+            with np.errstate(invalid="ignore", divide="ignore"):
+                height = k / n
+            low, high = wilson_interval(k, n)
+            err = np.maximum(
+                np.nan_to_num(np.vstack([height - low, high - height])), 0.0
+            )
+            ax.set_ylim(0.0, 1.05)
+        ax.bar(x, np.nan_to_num(height), yerr=err, color=colors, capsize=3)
         ax.set_xticks(x, labels, fontsize=7)
         ax.set_title(name, fontsize=9)
+        ax.set_ylabel(ylabel)
+    seeds = sorted({len(g) for _, g in groups})
+    episodes = sorted({int(v) for v in df["episodes"]})
+    _caption(
+        fig,
+        f"Rates pooled over the seeds ({'/'.join(map(str, seeds))} per bar, "
+        f"{'/'.join(map(str, episodes))} evaluation episodes each) with 95 % Wilson "
+        "score intervals (the step rate's treats steps as independent); "
+        "return: mean over seeds +/- one std.",
+    )
     return _save(fig, path)
 
 
@@ -418,8 +668,6 @@ def compare_plots(
     """
     import pandas as pd
 
-    from .compare import aggregate
-
     paths: dict[str, Path] = {}
     fs = config.filter_settings
     curves: dict[str, list[list[dict[str, Any]]]] = {}
@@ -448,9 +696,7 @@ def compare_plots(
         curves, out / "learning_curves.png", total_timesteps=config.timesteps
     )
     rows = [r for job in jobs for r in results[job.name]["rows"]]
-    paths["metrics.png"] = plot_metric_bars(
-        aggregate(pd.DataFrame(rows)), out / "metrics.png"
-    )
+    paths["metrics.png"] = plot_metric_bars(pd.DataFrame(rows), out / "metrics.png")
     paths.update(_featured_plots(out, config, jobs))
     return paths
 
