@@ -14,6 +14,8 @@ over one step is exactly ``u dt``; the affine map ``u = M a + u0`` reported by
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -35,7 +37,13 @@ from ._config import (
 )
 from ._geometry import RampGeometry
 
-__all__ = ["RampMergeConfig", "RampMergeEnv", "conflict_shares", "hold_speed_action"]
+__all__ = [
+    "RampMergeConfig",
+    "RampMergeEnv",
+    "RampMergeState",
+    "conflict_shares",
+    "hold_speed_action",
+]
 
 ActionMode = Literal["longitudinal", "2d"]
 
@@ -251,6 +259,66 @@ class RampMergeConfig(ConfigMixin):
         )
 
 
+@dataclass(frozen=True, eq=False)
+class RampMergeState:
+    """Full snapshot of a :class:`RampMergeEnv`, from :meth:`RampMergeEnv.get_state`.
+
+    Plain, picklable data (numpy arrays and python scalars, all copies). Restore
+    with ``env.reset(options={"state": state})``: the same actions then give
+    bit-identical observations, rewards and infos.
+
+    Attributes
+    ----------
+    n_hosts : int
+    action_mode : {"longitudinal", "2d"}
+        Structure of the env it came from; restoring into another raises.
+    ego : ndarray, shape (4,), [m], [m/s]
+        ``(x, y, vx, vy)``.
+    hosts : ndarray, shape (n_hosts, 4), [m], [m/s]
+        ``(x, y, vx, vy)`` per host.
+    host_integrators : ndarray, shape (n_hosts,), [m]
+        Integral of each host's speed error (its PI controller's state).
+    steps : int
+        Steps taken since the episode's ordinary reset.
+    merged, collided : bool
+        Episode flags (``info["merged"]``, ``info["collision"]``).
+    rng_state : dict or None
+        ``env.np_random.bit_generator.state``; None for a state without its
+        noise stream (:meth:`without_stream`).
+    noise : ndarray, shape (512, 2 + 2 n_hosts) or None, [m/s]
+        The buffer of pre-drawn per-step velocity noises.
+    noise_index : int
+        Next unused row of ``noise``.
+    """
+
+    n_hosts: int
+    action_mode: str
+    ego: np.ndarray
+    hosts: np.ndarray
+    host_integrators: np.ndarray
+    steps: int
+    merged: bool
+    collided: bool
+    rng_state: dict[str, Any] | None
+    noise: np.ndarray | None
+    noise_index: int
+
+    @property
+    def has_stream(self) -> bool:
+        """Whether the state carries its noise stream (RNG state and buffer)."""
+        return self.rng_state is not None and self.noise is not None
+
+    def without_stream(self) -> RampMergeState:
+        """The vehicles and flags only (a few hundred bytes instead of ~16 kB).
+
+        Such a state is restored with ``reset(seed=s, options={"state": ...})``:
+        the noise stream then starts afresh from ``s``.
+        """
+        return dataclasses.replace(
+            self, rng_state=None, noise=None, noise_index=0
+        )
+
+
 def _frozen(arr: np.ndarray) -> np.ndarray:
     arr.flags.writeable = False
     return arr
@@ -401,7 +469,6 @@ class RampMergeEnv(gym.Env):
         self._hint = [0.0] * k
         self._noise: list[list[float]] = []
         self._noise_i = 0
-        self._terminal = False
         self._collided = False
         self._merged = False
         self._steps = 0
@@ -448,7 +515,23 @@ class RampMergeEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode: the initial distribution, or a saved state.
+
+        Parameters
+        ----------
+        seed : int, optional
+            Seeds ``np_random`` (initial state, respawns, velocity noise).
+        options : dict, optional
+            ``{"state": RampMergeState}`` restores a :meth:`get_state` snapshot
+            instead of sampling. With ``seed=None`` the restore is exact (noise
+            stream included); with a seed the vehicles, integrators, counters
+            and flags are restored and the noise stream starts afresh from
+            ``seed`` (needed for a state saved :meth:`RampMergeState.without_stream`).
+        """
+        state = self._checked_state(options)
         super().reset(seed=seed)
+        if state is not None:
+            return self._restore(state, fresh_stream=seed is not None)
         c, g, rng, k = self.config, self.geometry, self.np_random, self._k
         self._reset_state_placeholders()
         for _ in range(100):
@@ -479,6 +562,116 @@ class RampMergeEnv(gym.Env):
                 break
         self._update_path()
         self._draw_noise()
+        return self._observation(), self._info()
+
+    def get_state(self, *, with_stream: bool = True) -> RampMergeState:
+        """Snapshot of everything :meth:`step` depends on (a deep copy).
+
+        Parameters
+        ----------
+        with_stream : bool, default True
+            Include the noise stream (RNG state and the ~16 kB noise buffer) so
+            that ``reset(options={"state": s})`` is exact; False gives
+            :meth:`RampMergeState.without_stream` without copying the buffer.
+
+        Raises
+        ------
+        gymnasium.error.ResetNeeded
+            Before the first :meth:`reset`.
+        """
+        if not self._noise:
+            raise gym.error.ResetNeeded("get_state: call reset() first")
+        k = self._k
+        return RampMergeState(
+            n_hosts=k,
+            action_mode=self.config.action_mode,
+            ego=np.array([self._ex, self._ey, self._evx, self._evy]),
+            hosts=np.array([self._hx, self._hy, self._hvx, self._hvy]).T.copy(),
+            host_integrators=np.array(self._hint),
+            steps=self._steps,
+            merged=self._merged,
+            collided=self._collided,
+            rng_state=(
+                copy.deepcopy(self.np_random.bit_generator.state)
+                if with_stream
+                else None
+            ),
+            noise=np.array(self._noise) if with_stream else None,
+            noise_index=self._noise_i if with_stream else 0,
+        )
+
+    def _checked_state(self, options: dict[str, Any] | None) -> RampMergeState | None:
+        """``options["state"]`` validated against this env, or None."""
+        if options is None or "state" not in options:
+            return None
+        arg = 'options["state"]'
+        state = options["state"]
+        if not isinstance(state, RampMergeState):
+            raise TypeError(
+                f"{arg}: expected a RampMergeState, got {type(state).__name__}"
+            )
+        k = self._k
+        if state.n_hosts != k or state.action_mode != self.config.action_mode:
+            raise InvalidArgumentError(
+                arg,
+                f"saved from an env with n_hosts={state.n_hosts}, action_mode="
+                f"{state.action_mode!r}; this env has n_hosts={k}, "
+                f"action_mode={self.config.action_mode!r}",
+            )
+        for name, value, shape in (
+            ("ego", state.ego, (4,)),
+            ("hosts", state.hosts, (k, 4)),
+            ("host_integrators", state.host_integrators, (k,)),
+        ):
+            arr = np.asarray(value)
+            if arr.shape != shape or not np.all(np.isfinite(arr)):
+                raise InvalidArgumentError(
+                    arg, f"{name} must be finite with shape {shape}, got {arr.shape}"
+                )
+        if state.has_stream:
+            assert state.rng_state is not None  # for mypy: has_stream checked it
+            bit_generator = type(self.np_random.bit_generator).__name__
+            if state.rng_state.get("bit_generator") != bit_generator:
+                raise InvalidArgumentError(
+                    arg, f"rng_state must be the state of a {bit_generator}"
+                )
+            noise = np.asarray(state.noise)
+            if noise.shape != (_NOISE_BUFFER, 2 + 2 * k):
+                raise InvalidArgumentError(
+                    arg, f"noise must have shape {(_NOISE_BUFFER, 2 + 2 * k)}"
+                )
+            if not 0 <= int(state.noise_index) <= _NOISE_BUFFER:
+                raise InvalidArgumentError(
+                    arg, f"noise_index must be in [0, {_NOISE_BUFFER}]"
+                )
+        return state
+
+    def _restore(
+        self, state: RampMergeState, *, fresh_stream: bool
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if not (fresh_stream or state.has_stream):
+            raise InvalidArgumentError(
+                'options["state"]',
+                "has no noise stream (saved without_stream()); pass seed= to "
+                "start a fresh one",
+            )
+        self._ex, self._ey, self._evx, self._evy = (float(v) for v in state.ego)
+        hosts = np.asarray(state.hosts, dtype=np.float64)
+        self._hx, self._hy, self._hvx, self._hvy = (
+            [float(v) for v in hosts[:, i]] for i in range(4)
+        )
+        self._hint = [float(v) for v in state.host_integrators]
+        self._steps = int(state.steps)
+        self._merged = bool(state.merged)
+        self._collided = bool(state.collided)
+        self._update_path()
+        if fresh_stream:
+            self._draw_noise()  # np_random was just seeded by super().reset
+        else:
+            # The setter validates the dict (and copies it into the generator).
+            self.np_random.bit_generator.state = copy.deepcopy(state.rng_state)
+            self._noise = np.asarray(state.noise, dtype=np.float64).tolist()
+            self._noise_i = int(state.noise_index)
         return self._observation(), self._info()
 
     def set_state(

@@ -684,3 +684,122 @@ def test_safety_state_path_runs_through_the_ego(env_id):
         _, _, term, trunc, _ = env.step(env.action_space.sample())
         if term or trunc:
             break
+
+
+# ------------------------------------------------------------ snapshots
+def _trace(env, actions):
+    out = []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        out.append((obs.tobytes(), r, term, trunc, sorted(info.items())))
+        if term or trunc:
+            break
+    return out
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_get_state_round_trip_gives_the_same_trajectory(env_id):
+    import pickle
+
+    env = gym.make(env_id, max_episode_steps=1000)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    # Small lateral actions in 2d so the ego stays on the road for the whole trace.
+    scale = np.array([1.0, 0.05])[: env.action_space.shape[0]]
+    for a in rng.uniform(-1, 1, size=(37, *env.action_space.shape)) * scale:
+        env.step(a.astype(np.float32))
+    # Pickled and reloaded: the snapshot is plain data, not a view of the env.
+    state = pickle.loads(pickle.dumps(env.unwrapped.get_state()))
+    actions = (rng.uniform(-1, 1, size=(120, *env.action_space.shape)) * scale).astype(
+        np.float32
+    )
+    first = _trace(env, actions)
+    obs, info = env.reset(options={"state": state})
+    assert info["min_distance"] == pytest.approx(
+        float(np.min(np.hypot(*(state.hosts[:, :2] - state.ego[:2]).T)))
+    )
+    second = _trace(env, actions)
+    assert first == second
+    assert len(first) >= 20  # (2d ends in a collision: the terminal step is compared too)
+
+
+def test_round_trip_across_a_host_respawn_and_a_noise_refill():
+    env = gym.make("RampMergeMulti-v0", max_episode_steps=2000)
+    env.reset(seed=1)
+    base = env.unwrapped
+    brake = -np.ones(1, dtype=np.float32)  # the ego waits on the ramp, hosts pass
+    for _ in range(600):
+        if max(base._hx) > base.geometry.x_dest - 3.0:
+            break
+        _, _, term, _, _ = env.step(brake)
+        assert not term
+    state = base.get_state()
+    hx_before = list(base._hx)
+    first = _trace(env, [brake] * 700)
+    assert len(first) == 700  # crosses the end of the 512-step noise buffer
+    assert min(base._hx) < min(hx_before) - 50.0  # a host respawned upstream
+    env.reset(options={"state": state})
+    assert _trace(env, [brake] * 700) == first
+
+
+def test_snapshot_is_a_deep_copy():
+    env = gym.make("RampMerge-v0")
+    env.reset(seed=0)
+    state = env.unwrapped.get_state()
+    ego, noise = state.ego.copy(), state.noise.copy()
+    rng_state = dict(state.rng_state)
+    for _ in range(5):
+        env.step(np.ones(1, np.float32))
+    np.testing.assert_array_equal(state.ego, ego)
+    np.testing.assert_array_equal(state.noise, noise)
+    assert state.rng_state == rng_state
+    assert state.steps == 0 and env.unwrapped.get_state().steps == 5
+
+
+def test_state_with_seed_keeps_vehicles_and_draws_a_fresh_stream():
+    env = gym.make("RampMerge-v0")
+    env.reset(seed=0)
+    full = env.unwrapped.get_state()
+    bare = env.unwrapped.get_state(with_stream=False)
+    assert not bare.has_stream and bare.noise is None
+    np.testing.assert_array_equal(bare.ego, full.ego)
+    obs_a, _ = env.reset(seed=5, options={"state": bare})
+    obs_b, _ = env.reset(seed=5, options={"state": full})  # seed wins over the stream
+    np.testing.assert_array_equal(obs_a, obs_b)
+    a = np.ones(1, np.float32)
+    step_b = env.step(a)[0]
+    env.reset(seed=5, options={"state": bare})
+    np.testing.assert_array_equal(env.step(a)[0], step_b)
+    env.reset(seed=6, options={"state": bare})
+    assert not np.array_equal(env.step(a)[0], step_b)  # another noise draw
+    with pytest.raises(ValueError, match=r'options\["state"\].*seed='):
+        env.reset(options={"state": bare})
+
+
+def test_state_from_another_config_is_rejected():
+    single = gym.make("RampMerge-v0")
+    single.reset(seed=0)
+    state = single.unwrapped.get_state()
+    for other in ("RampMergeMulti-v0", "RampMerge2D-v0"):
+        env = gym.make(other)
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match=r'options\["state"\]') as err:
+            env.reset(options={"state": state})
+        assert err.value.argument == 'options["state"]'
+    with pytest.raises(TypeError, match=r'options\["state"\]'):
+        single.reset(options={"state": {"ego": [0, 0, 0, 0]}})
+    bad = dataclasses.replace(state, ego=np.array([0.0, np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="ego"):
+        single.reset(options={"state": bad})
+    with pytest.raises(gym.error.ResetNeeded):
+        gym.make("RampMerge-v0").unwrapped.get_state()
+
+
+def test_set_state_still_replays_a_saved_initial_state():
+    env = gym.make("RampMerge-v0")
+    env.reset(seed=0)
+    obs = env.unwrapped.set_state([0.0, 0.0], [10.0, 0.0], [[-40.0, 0.0]], [[11.0, 0.0]])
+    assert obs[0] == pytest.approx(env.unwrapped._s)
+    state = env.unwrapped.get_state()
+    np.testing.assert_array_equal(state.hosts, [[-40.0, 0.0, 11.0, 0.0]])
+    np.testing.assert_array_equal(state.host_integrators, [0.0])
