@@ -314,9 +314,7 @@ class RampMergeState:
         Such a state is restored with ``reset(seed=s, options={"state": ...})``:
         the noise stream then starts afresh from ``s``.
         """
-        return dataclasses.replace(
-            self, rng_state=None, noise=None, noise_index=0
-        )
+        return dataclasses.replace(self, rng_state=None, noise=None, noise_index=0)
 
 
 def _frozen(arr: np.ndarray) -> np.ndarray:

@@ -40,6 +40,7 @@ from torch import nn
 from pcbf_filter import FilterConfig, constraints_from_states
 from pcbf_filter.errors import InvalidArgumentError
 
+from ..start_states import StartStateSampler, with_start_states
 from .buffers import N_AXES, SAPORMRolloutBuffer, SAPORMRolloutBufferSamples
 from .dual import solve_feasibility_dual, solve_trust_region_dual
 
@@ -194,6 +195,12 @@ class SAPORM(OnPolicyAlgorithm):
         measures only the violation the policy can avoid (see docs/saporm.md).
     r_safe, alpha, eta, cbf_dt, noise_form
         :class:`pcbf_filter.FilterConfig` fields (``cbf_dt`` is its ``dt``).
+    start_states : StartStateSampler or None, default None
+        Training episodes start from this sampler's saved states and merge-region
+        distribution (the paper's MBPO-style rollouts): ``env`` is wrapped in
+        :class:`sb3_ext.start_states.SavedStateStarts` (a VecEnv must already be,
+        see :func:`~sb3_ext.start_states.with_start_states`). Not saved with the
+        model; evaluation envs keep their ordinary reset.
     use_sde, sde_sample_freq, rollout_buffer_class, rollout_buffer_kwargs,
     stats_window_size, tensorboard_log, policy_kwargs, verbose, seed, device
         As for sb3-contrib's TRPO. ``rollout_buffer_class`` must subclass
@@ -234,6 +241,7 @@ class SAPORM(OnPolicyAlgorithm):
         eta: float = 0.99,
         cbf_dt: float = 0.01,
         noise_form: str = "exact",
+        start_states: StartStateSampler | None = None,
         use_sde: bool = False,
         sde_sample_freq: int = -1,
         rollout_buffer_class: type[RolloutBuffer] | None = None,
@@ -299,9 +307,10 @@ class SAPORM(OnPolicyAlgorithm):
             if int(ivalue) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {ivalue}")
 
+        self.start_states = start_states
         super().__init__(
             policy,
-            env,
+            with_start_states(env, start_states),
             learning_rate=learning_rate,
             n_steps=n_steps,
             gamma=gamma,
@@ -972,7 +981,13 @@ class SAPORM(OnPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # The last proposal holds tensors of this run; it is diagnostics only.
-        return [*super()._excluded_save_params(), "_last_proposal", "_last_line_search"]
+        # The start-state pool belongs to the training run, like the env.
+        return [
+            *super()._excluded_save_params(),
+            "_last_proposal",
+            "_last_line_search",
+            "start_states",
+        ]
 
     def learn(
         self: SelfSAPORM,

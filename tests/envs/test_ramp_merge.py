@@ -714,13 +714,14 @@ def test_get_state_round_trip_gives_the_same_trajectory(env_id):
         np.float32
     )
     first = _trace(env, actions)
-    obs, info = env.reset(options={"state": state})
+    _, info = env.reset(options={"state": state})
     assert info["min_distance"] == pytest.approx(
         float(np.min(np.hypot(*(state.hosts[:, :2] - state.ego[:2]).T)))
     )
     second = _trace(env, actions)
     assert first == second
-    assert len(first) >= 20  # (2d ends in a collision: the terminal step is compared too)
+    # (2d ends in a collision: the terminal step is compared too)
+    assert len(first) >= 20
 
 
 def test_round_trip_across_a_host_respawn_and_a_noise_refill():
@@ -798,7 +799,9 @@ def test_state_from_another_config_is_rejected():
 def test_set_state_still_replays_a_saved_initial_state():
     env = gym.make("RampMerge-v0")
     env.reset(seed=0)
-    obs = env.unwrapped.set_state([0.0, 0.0], [10.0, 0.0], [[-40.0, 0.0]], [[11.0, 0.0]])
+    obs = env.unwrapped.set_state(
+        [0.0, 0.0], [10.0, 0.0], [[-40.0, 0.0]], [[11.0, 0.0]]
+    )
     assert obs[0] == pytest.approx(env.unwrapped._s)
     state = env.unwrapped.get_state()
     np.testing.assert_array_equal(state.hosts, [[-40.0, 0.0, 11.0, 0.0]])

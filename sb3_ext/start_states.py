@@ -1,0 +1,389 @@
+"""Saved-state starts: rollouts that begin where the merge is contested.
+
+The paper trains on short rollouts (100 trajectories x 20 steps per epoch)
+"sampled from various initial states, similar to MBPO". From the env's ordinary
+reset a 20-step (2 s) rollout never reaches the merge: the ego starts 80-90 m
+up the ramp. :class:`StartStateSampler` therefore draws each training episode's
+start from a mixture of
+
+* **saved states** -- snapshots of states visited in earlier rollouts
+  (MBPO's pool of real states), kept in a ring buffer of ``capacity``;
+* the **approach-and-merge distribution** (:meth:`StartStateSampler.region_state`):
+  the ego on the last part of the ramp or just past the merge point, and the
+  hosts placed so that one of them reaches the ego's (constant-speed) position
+  within the rollout, so every such rollout is a merge conflict;
+* the env's **ordinary reset** (so the early approach seen in evaluation is
+  trained on too).
+
+:class:`SavedStateStarts` is the ``gym.Wrapper`` that resets from these starts
+and records visited states into the sampler. Only the training env is wrapped;
+evaluation always uses the env's ordinary reset. It works with the RampMerge
+family (``get_state()`` / ``reset(options={"state": s})``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from envs.ramp_merge import RampMergeEnv, RampMergeState
+from pcbf_filter.errors import InvalidArgumentError
+
+__all__ = ["SavedStateStarts", "StartStateSampler", "with_start_states"]
+
+#: Values of ``info["start_state"]`` after a reset of :class:`SavedStateStarts`.
+START_SOURCES = ("saved", "region", "reset")
+
+
+def _probability(name: str, value: Any) -> float:
+    p = float(value)
+    if not 0.0 <= p <= 1.0:
+        raise InvalidArgumentError(name, f"must be in [0, 1], got {value!r}")
+    return p
+
+
+def _range(name: str, value: Any, low: float = -math.inf) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected a pair of numbers, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b) and low <= a <= b):
+        raise InvalidArgumentError(
+            name, f"must be finite with {low} <= low <= high, got {value!r}"
+        )
+    return a, b
+
+
+class StartStateSampler:
+    """Where training episodes start: saved states, the merge region, or reset.
+
+    Parameters
+    ----------
+    capacity : int, default 10_000
+        Saved states kept (oldest dropped first). States are stored without
+        their noise stream (~0.5 kB each); a start draws a fresh one.
+    p_saved : float, default 0.5
+        Probability of starting from a uniformly drawn saved state (once any is
+        saved; before that the remaining sources share its mass).
+    p_reset : float, default 0.2
+        Probability of the env's ordinary reset. The rest,
+        ``1 - p_saved - p_reset``, is :meth:`region_state`.
+    ego_s_range : (float, float), default (-30.0, 5.0), [m]
+        Ego arc position relative to the merge point. The ramp's last ~31 m run
+        within 8 m of the host lane, so this is the region where a host can be
+        inside R_safe.
+    ego_speed_range : (float, float), default (5.0, 12.0), [m/s]
+        Ego speed along its path.
+    conflict_time_range : (float, float), default (0.0, 2.0), [s]
+        When the contested host passes the ego's constant-speed position; 2 s is
+        a 20-step rollout at the env's dt = 0.1 s.
+    host_offset : float, default 8.0, [m]
+        Uniform longitudinal offset in ``[-host_offset, host_offset]`` of that
+        passing point (a host exactly on the ego's path would be a collision
+        course, one R_safe off a near miss).
+
+    Notes
+    -----
+    The sampler holds no random generator: :meth:`sample` takes one, so one
+    sampler (one pool of saved states) can serve several envs of a
+    ``DummyVecEnv``, each with its own seeded generator (with ``SubprocVecEnv``
+    every process has its own copy of the pool).
+    """
+
+    def __init__(
+        self,
+        capacity: int = 10_000,
+        p_saved: float = 0.5,
+        p_reset: float = 0.2,
+        ego_s_range: tuple[float, float] = (-30.0, 5.0),
+        ego_speed_range: tuple[float, float] = (5.0, 12.0),
+        conflict_time_range: tuple[float, float] = (0.0, 2.0),
+        host_offset: float = 8.0,
+        start_margin: float = 4.0,
+    ) -> None:
+        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)):
+            raise TypeError(f"capacity: expected an int, got {capacity!r}")
+        if capacity < 1:
+            raise InvalidArgumentError("capacity", f"must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self.p_saved = _probability("p_saved", p_saved)
+        self.p_reset = _probability("p_reset", p_reset)
+        if self.p_saved + self.p_reset > 1.0:
+            raise InvalidArgumentError(
+                "p_reset", f"p_saved + p_reset must be <= 1, got {p_saved} + {p_reset}"
+            )
+        self.ego_s_range = _range("ego_s_range", ego_s_range)
+        self.ego_speed_range = _range("ego_speed_range", ego_speed_range, low=0.0)
+        self.conflict_time_range = _range(
+            "conflict_time_range", conflict_time_range, low=0.0
+        )
+        offset = float(host_offset)
+        if not (math.isfinite(offset) and offset >= 0.0):
+            raise InvalidArgumentError(
+                "host_offset", f"must be finite and >= 0, got {host_offset!r}"
+            )
+        self.host_offset = offset
+        margin = float(start_margin)
+        if not (math.isfinite(margin) and margin >= 0.0):
+            raise InvalidArgumentError(
+                "start_margin", f"must be finite and >= 0, got {start_margin!r}"
+            )
+        self.start_margin = margin
+        self._states: list[RampMergeState] = []
+        self._next = 0  # ring position once the buffer is full
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+    def add(self, state: RampMergeState) -> None:
+        """Save one visited state (its noise stream is dropped)."""
+        if not isinstance(state, RampMergeState):
+            raise TypeError(f"state: expected a RampMergeState, got {state!r}")
+        if state.has_stream:
+            state = state.without_stream()
+        if len(self._states) < self.capacity:
+            self._states.append(state)
+        else:
+            self._states[self._next] = state
+            self._next = (self._next + 1) % self.capacity
+
+    def clear(self) -> None:
+        """Forget all saved states."""
+        self._states.clear()
+        self._next = 0
+
+    def sample(
+        self, env: gym.Env[Any, Any], rng: np.random.Generator
+    ) -> tuple[str, RampMergeState | None]:
+        """Draw the next start.
+
+        Parameters
+        ----------
+        env : gym.Env
+            A RampMerge env (``env.unwrapped`` is used).
+        rng : numpy.random.Generator
+
+        Returns
+        -------
+        source : {"saved", "region", "reset"}
+        state : RampMergeState or None
+            None for ``"reset"`` (the env's ordinary reset).
+        """
+        base = _ramp_merge(env, "env")
+        p_saved = self.p_saved if self._states else 0.0
+        p_reset = self.p_reset
+        if p_saved == 0.0 and self.p_saved > 0.0:
+            # Nothing saved yet: the other two sources keep their proportions.
+            rest = 1.0 - self.p_saved
+            p_reset = self.p_reset / rest if rest > 0.0 else 0.0
+        u = float(rng.uniform())
+        if u < p_saved:
+            return "saved", self._states[int(rng.integers(len(self._states)))]
+        if u < p_saved + p_reset:
+            return "reset", None
+        return "region", self.region_state(base, rng)
+
+    def region_state(
+        self, env: RampMergeEnv, rng: np.random.Generator, max_tries: int = 1000
+    ) -> RampMergeState:
+        """A start from the approach-and-merge distribution (see the class doc).
+
+        The ego is placed on its path at ``s_merge + U(ego_s_range)`` with speed
+        ``U(ego_speed_range)`` along the tangent. With ``tau =
+        U(conflict_time_range)`` and ``x_c`` the x of the ego's path position
+        after driving ``tau`` at constant speed, a random host ("contested",
+        as in the env's reset) is put at ``x_c + U(-host_offset, host_offset) -
+        v_host tau`` on the lane centre at the hosts' target speed; the others
+        follow at the env's ``host_gap_range``, and a host beyond the
+        destination goes behind the last one (as a respawn would). Draws whose
+        ego starts within ``r_safe + start_margin`` of a host are redrawn (up to
+        ``max_tries``, then the draw with the largest clearance is kept). The
+        distribution is therefore the one above conditioned on that clearance;
+        measured acceptance per draw: 5.4 % with one host, 4.3 % with the three
+        hosts of RampMergeMulti-v0 (a 20-40 m gap keeps a host near the merge).
+        """
+        c, g, k = env.config, env.geometry, env.config.n_hosts
+        v_host = c.host_speed_kmh / 3.6
+        best: tuple[float, np.ndarray, np.ndarray, bool] | None = None
+        for _ in range(max(int(max_tries), 1)):
+            s0 = g.s_merge + float(rng.uniform(*self.ego_s_range))
+            v0 = float(rng.uniform(*self.ego_speed_range))
+            x, y, tx, ty = g.point(s0)
+            ego = np.array([x, y, v0 * tx, v0 * ty])
+            tau = float(rng.uniform(*self.conflict_time_range))
+            x_c = g.point(s0 + v0 * tau)[0]
+            contested = int(rng.integers(k))
+            gaps = rng.uniform(*c.host_gap_range, size=max(k - 1, 1))
+            xs = np.zeros(k)
+            xs[contested] = (
+                x_c
+                + float(rng.uniform(-self.host_offset, self.host_offset))
+                - v_host * tau
+            )
+            for j in range(contested + 1, k):  # behind the contested host
+                xs[j] = xs[j - 1] - gaps[j - 1]
+            for j in range(contested - 1, -1, -1):  # ahead of it
+                xs[j] = xs[j + 1] + gaps[j]
+            for j in range(k):
+                if xs[j] >= g.x_dest:
+                    xs[j] = xs.min() - float(rng.uniform(*c.host_gap_range))
+            hosts = np.zeros((k, 4))
+            hosts[:, 0] = xs
+            hosts[:, 2] = v_host
+            d = float(np.min(np.hypot(hosts[:, 0] - ego[0], hosts[:, 1] - ego[1])))
+            if best is None or d > best[0]:
+                best = (d, ego, hosts, s0 >= g.s_merge)
+            if d > c.r_safe + self.start_margin:
+                break
+        assert best is not None  # at least one try ran
+        _, ego, hosts, merged = best
+        return RampMergeState(
+            n_hosts=k,
+            action_mode=c.action_mode,
+            ego=ego,
+            hosts=hosts,
+            host_integrators=np.zeros(k),
+            steps=0,
+            merged=bool(merged),
+            collided=False,
+            rng_state=None,
+            noise=None,
+            noise_index=0,
+        )
+
+
+def _ramp_merge(env: gym.Env[Any, Any], argument: str) -> RampMergeEnv:
+    base = env.unwrapped
+    if not isinstance(base, RampMergeEnv):
+        raise TypeError(
+            f"{argument}: saved-state starts need a RampMerge env "
+            f"(get_state / reset(options={{'state': s}})), got {type(base).__name__}"
+        )
+    return base
+
+
+class SavedStateStarts(
+    gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs
+):
+    """Reset from :class:`StartStateSampler` starts; save visited states into it.
+
+    Wrap the *training* env outside its ``TimeLimit`` (so the limit counts from
+    each start)::
+
+        sampler = StartStateSampler()
+        env = SavedStateStarts(gym.make("RampMerge-v0", max_episode_steps=20), sampler)
+        model = PPO("MlpPolicy", env, seed=0)   # or SAPORM(..., start_states=sampler)
+
+    Parameters
+    ----------
+    env : gym.Env
+        A RampMerge env (possibly wrapped).
+    sampler : StartStateSampler
+        Shared pool and distribution; several wrappers may share one.
+    save_every : int, default 1
+        Save every ``save_every``-th non-terminal state visited (0: never).
+
+    Notes
+    -----
+    ``reset(seed=s)`` seeds the wrapper's generator, which then draws each
+    start and the seed of the env's noise stream for that episode, so a seeded
+    run is reproducible (SB3 passes the algorithm's seed to the first reset).
+    ``reset(options={"state": ...})`` restores that state and bypasses the
+    sampler. The reset info carries ``"start_state"``: ``"saved"``,
+    ``"region"``, ``"reset"`` or ``"given"``.
+    """
+
+    def __init__(
+        self, env: gym.Env[Any, Any], sampler: StartStateSampler, save_every: int = 1
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, sampler=sampler, save_every=save_every
+        )
+        gym.Wrapper.__init__(self, env)
+        _ramp_merge(env, "env")
+        if not isinstance(sampler, StartStateSampler):
+            raise TypeError(f"sampler: expected a StartStateSampler, got {sampler!r}")
+        if isinstance(save_every, bool) or int(save_every) < 0:
+            raise InvalidArgumentError(
+                "save_every", f"must be an int >= 0, got {save_every!r}"
+            )
+        self.sampler = sampler
+        self.save_every = int(save_every)
+        self._rng = np.random.default_rng()
+        self._steps = 0
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._steps = 0
+        if options is not None and "state" in options:
+            obs, info = self.env.reset(seed=seed, options=options)
+            return obs, {**info, "start_state": "given"}
+        source, state = self.sampler.sample(self.env, self._rng)
+        env_seed = int(self._rng.integers(2**32))
+        if state is not None:
+            options = {**(options or {}), "state": state}
+        obs, info = self.env.reset(seed=env_seed, options=options)
+        return obs, {**info, "start_state": source}
+
+    def step(
+        self, action: Any
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        if self.save_every and not terminated and self._steps % self.save_every == 0:
+            self.sampler.add(self.env.unwrapped.get_state(with_stream=False))  # type: ignore[attr-defined]
+        return obs, reward, terminated, truncated, info
+
+
+def with_start_states(env: Any, sampler: StartStateSampler | None) -> Any:
+    """``env`` whose episodes start from ``sampler`` (an algorithm's env argument).
+
+    Parameters
+    ----------
+    env : str, gym.Env or VecEnv
+        A str is made with :func:`gymnasium.make`; a gym env is wrapped in
+        :class:`SavedStateStarts` (unless it already is); a VecEnv must already
+        have every sub-env wrapped (e.g. ``make_vec_env(id,
+        wrapper_class=SavedStateStarts, wrapper_kwargs={"sampler": s})``).
+    sampler : StartStateSampler or None
+        None returns ``env`` unchanged.
+
+    Raises
+    ------
+    TypeError
+        For a VecEnv whose sub-envs are not wrapped, or a non-RampMerge env.
+    """
+    if sampler is None:
+        return env
+    if not isinstance(sampler, StartStateSampler):
+        raise TypeError(
+            f"start_states: expected a StartStateSampler or None, got {sampler!r}"
+        )
+    from stable_baselines3.common.vec_env import VecEnv
+
+    if isinstance(env, VecEnv):
+        if not all(env.env_is_wrapped(SavedStateStarts)):
+            raise TypeError(
+                "start_states: wrap each sub-env of the VecEnv in SavedStateStarts "
+                "(make_vec_env(..., wrapper_class=SavedStateStarts, "
+                "wrapper_kwargs={'sampler': sampler})) or pass a gym env / id"
+            )
+        return env
+    if isinstance(env, str):
+        env = gym.make(env)
+    wrapper: Any = env
+    while isinstance(wrapper, gym.Wrapper):
+        if isinstance(wrapper, SavedStateStarts):
+            if wrapper.sampler is not sampler:
+                raise InvalidArgumentError(
+                    "start_states", "env already resets from another sampler"
+                )
+            return env
+        wrapper = wrapper.env
+    return SavedStateStarts(env, sampler)
