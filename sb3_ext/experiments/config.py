@@ -81,6 +81,11 @@ ALGOS: dict[str, AlgoSpec] = {
         ),
         AlgoSpec("trpo", "sb3_contrib:TRPO", {"n_steps": 512, "batch_size": 128}),
         AlgoSpec(
+            "ppo-lag",
+            "sb3_ext.ppo_lagrangian:PPOLagrangian",
+            {"n_steps": 512, "batch_size": 64},
+        ),
+        AlgoSpec(
             "saporm",
             "sb3_ext.saporm:SAPORM",
             {"n_steps": 512, "batch_size": 128},

@@ -115,6 +115,47 @@ class LeaderFollowEnv(gym.Env):
         )
 
 
+class CostToyEnv(gym.Env):
+    """Episodes of ``length`` steps with a known cost.
+
+    The reward is the action ``a`` (so an unconstrained policy pushes it up);
+    ``info["cost"]`` is ``constant_cost`` every step if given, else ``1`` when
+    ``a > 0``. The observation is the normalised time ``t / length``. Episodes
+    end truncated, or terminated if ``terminal``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(
+        self,
+        length: int = 5,
+        constant_cost: float | None = None,
+        terminal: bool = False,
+    ) -> None:
+        self.length = int(length)
+        self.terminal = bool(terminal)
+        self.constant_cost = constant_cost
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._t = 0
+
+    def _obs(self) -> np.ndarray:
+        return np.array([self._t / self.length], dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self._t = 0
+        return self._obs(), {}
+
+    def step(self, action: np.ndarray):
+        a = float(np.clip(np.asarray(action).reshape(-1)[0], -1.0, 1.0))
+        self._t += 1
+        cost = self.constant_cost if self.constant_cost is not None else float(a > 0)
+        end = self._t >= self.length
+        info = {"cost": cost}
+        return self._obs(), a, end and self.terminal, end and not self.terminal, info
+
+
 class NoSafetyEnv(gym.Env):
     """An env without ``safety_state()``."""
 
@@ -140,3 +181,9 @@ def leader_env_cls() -> type[LeaderFollowEnv]:
 def no_safety_env_cls() -> type[NoSafetyEnv]:
     """An env class without ``safety_state()``."""
     return NoSafetyEnv
+
+
+@pytest.fixture
+def cost_env_cls() -> type[CostToyEnv]:
+    """A toy env with a known per-step cost."""
+    return CostToyEnv
