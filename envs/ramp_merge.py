@@ -590,7 +590,7 @@ class RampMergeEnv(gym.Env):
             merged=self._merged,
             collided=self._collided,
             rng_state=(
-                copy.deepcopy(self.np_random.bit_generator.state)
+                dict(copy.deepcopy(self.np_random.bit_generator.state))
                 if with_stream
                 else None
             ),
@@ -666,7 +666,7 @@ class RampMergeEnv(gym.Env):
         if fresh_stream:
             self._draw_noise()  # np_random was just seeded by super().reset
         else:
-            # The setter validates the dict (and copies it into the generator).
+            assert state.rng_state is not None  # has_stream, checked above
             self.np_random.bit_generator.state = copy.deepcopy(state.rng_state)
             self._noise = np.asarray(state.noise, dtype=np.float64).tolist()
             self._noise_i = int(state.noise_index)

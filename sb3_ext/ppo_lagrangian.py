@@ -96,7 +96,7 @@ class CostRolloutBuffer(RolloutBuffer):
             )
         super().reset()
 
-    def add(  # type: ignore[override]
+    def add(
         self,
         *args: Any,
         cost: np.ndarray | None = None,
@@ -111,7 +111,7 @@ class CostRolloutBuffer(RolloutBuffer):
         self.cost_values[self.pos] = cost_value.clone().cpu().numpy().flatten()
         super().add(*args, **kwargs)
 
-    def compute_returns_and_advantage(  # type: ignore[override]
+    def compute_returns_and_advantage(
         self,
         last_values: th.Tensor,
         dones: np.ndarray,
@@ -187,7 +187,8 @@ class CostActorCriticPolicy(ActorCriticPolicy):
     def predict_costs(self, obs: th.Tensor) -> th.Tensor:
         """Cost value ``V_c(s)`` [cost units per episode remainder], shape (n, 1)."""
         features = BasePolicy.extract_features(self, obs, self.vf_features_extractor)
-        return self.cost_net(features.detach())
+        out: th.Tensor = self.cost_net(features.detach())
+        return out
 
 
 class PPOLagrangian(PPO):
@@ -350,16 +351,16 @@ class PPOLagrangian(PPO):
                         infos[idx]["terminal_observation"]
                     )[0]
                     with th.no_grad():
-                        terminal_value = self.policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
+                        terminal_value = self.policy.predict_values(terminal_obs)[0]
                         terminal_cost = self.policy.predict_costs(terminal_obs)[0]  # type: ignore[arg-type]
                     rewards[idx] += self.gamma * terminal_value
                     costs[idx] += self.gamma * float(terminal_cost)
 
             rollout_buffer.add(
-                self._last_obs,  # type: ignore[arg-type]
+                self._last_obs,
                 actions,
                 rewards,
-                self._last_episode_starts,  # type: ignore[arg-type]
+                self._last_episode_starts,
                 values,
                 log_probs,
                 cost=costs,
@@ -370,7 +371,7 @@ class PPOLagrangian(PPO):
 
         with th.no_grad():
             obs_tensor = obs_as_tensor(new_obs, self.device)  # type: ignore[arg-type]
-            values = self.policy.predict_values(obs_tensor)  # type: ignore[arg-type]
+            values = self.policy.predict_values(obs_tensor)
             last_cost_values = self.policy.predict_costs(obs_tensor)  # type: ignore[arg-type]
         rollout_buffer.compute_returns_and_advantage(
             last_values=values, dones=dones, last_cost_values=last_cost_values
@@ -415,7 +416,8 @@ class PPOLagrangian(PPO):
             adv_r = (adv_r - adv_r.mean()) / (adv_r.std() + 1e-8)
         adv_c = buf.cost_advantages - buf.cost_advantages.mean()
         lam = self.lagrange_multiplier
-        return ((adv_r - lam * adv_c) / (1.0 + lam)).astype(np.float32)
+        out: np.ndarray = ((adv_r - lam * adv_c) / (1.0 + lam)).astype(np.float32)
+        return out
 
     def train(self) -> None:
         """Multiplier step, PPO's update on the penalised advantage, cost critic."""
@@ -434,10 +436,10 @@ class PPOLagrangian(PPO):
         losses = []
         for _ in range(self.n_epochs):
             for data in self.rollout_buffer.get(self.batch_size):
-                pred = self.policy.predict_costs(data.observations).flatten()  # type: ignore[attr-defined]
-                loss = 0.5 * ((data.cost_returns - pred) ** 2).mean()  # type: ignore[attr-defined]
+                pred = self.policy.predict_costs(data.observations).flatten()
+                loss = 0.5 * ((data.cost_returns - pred) ** 2).mean()
                 self.policy.optimizer.zero_grad()
-                loss.backward()
+                loss.backward()  # type: ignore[no-untyped-call]
                 th.nn.utils.clip_grad_norm_(cost_params, self.max_grad_norm)
                 self.policy.optimizer.step()
                 losses.append(loss.item())
