@@ -1,5 +1,5 @@
 """stable-baselines3 glue: PCBFWrapper, the batched VecEnv filter, the safety
-callback, and the SAPORM algorithm.
+callback, the SAPORM and PPO-Lagrangian algorithms, and saved-state starts.
 
 Names are imported lazily so ``import sb3_ext`` stays cheap.
 """
@@ -14,6 +14,9 @@ _LAZY = {
     "PCBFVecEnvFilter": "sb3_ext.wrappers",
     "SafetyLoggingCallback": "sb3_ext.callbacks",
     "SAPORM": "sb3_ext.saporm",
+    "PPOLagrangian": "sb3_ext.ppo_lagrangian",
+    "StartStateSampler": "sb3_ext.start_states",
+    "SavedStateStarts": "sb3_ext.start_states",
 }
 
 __all__ = sorted(_LAZY)

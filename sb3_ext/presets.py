@@ -180,9 +180,15 @@ class Preset:
         timesteps: int = 200_000,
         filter: bool = False,
     ) -> TrainConfig:
-        """The :class:`TrainConfig` of a run (its env is time-limited; the
-        saved-state starts are not part of ``TrainConfig``: wrap the env with
-        :meth:`make_sampler` / :class:`SavedStateStarts`, see docs/saporm.md)."""
+        """The :class:`TrainConfig` of a run: algorithm keywords, networks,
+        filter and the env keywords shared by training and evaluation.
+
+        ``env_kwargs`` deliberately has no time limit: :mod:`sb3_ext.experiments`
+        evaluates with the training config's ``env_kwargs``, and evaluation keeps
+        the ordinary reset and limit. The *training* env of such a run is
+        :meth:`make_env` (20-step episodes from saved-state starts), which
+        ``TrainConfig`` does not describe by itself.
+        """
         kwargs = self.algo_kwargs(algo)
         policy_kwargs = kwargs.pop("policy_kwargs")
         return TrainConfig(
@@ -191,7 +197,7 @@ class Preset:
             filter=filter,
             seed=seed,
             timesteps=timesteps,
-            env_kwargs=self.training_env_kwargs(),
+            env_kwargs=dict(self.env_kwargs),
             filter_settings=self.filter_settings,
             algo_kwargs=kwargs,
             policy_kwargs=policy_kwargs,

@@ -74,11 +74,15 @@ def test_baselines_get_the_same_rollout_and_networks():
         PAPER_PRESET.algo_kwargs("sac")
 
 
-def test_train_config_round_trips_and_time_limits_the_env():
+def test_train_config_round_trips_and_keeps_evaluation_ordinary():
     cfg = PAPER_PRESET.train_config("saporm", seed=2, timesteps=4000)
     assert isinstance(cfg, TrainConfig)
-    assert cfg.env_kwargs["max_episode_steps"] == 20
+    # Evaluation is built from the config's env_kwargs: no 20-step limit there.
+    assert "max_episode_steps" not in cfg.env_kwargs
+    assert cfg.env_kwargs == {"desired_speed_kmh": 35.0, "host_speed_kmh": 40.0}
+    assert PAPER_PRESET.training_env_kwargs()["max_episode_steps"] == 20
     assert cfg.algo_kwargs["n_steps"] == 2000 and cfg.algo_kwargs["cbf_dt"] == 0.01
+    assert cfg.filter_settings == PAPER_PRESET.filter_settings
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
 
 
