@@ -309,7 +309,8 @@ class RampMergeState:
         return self.rng_state is not None and self.noise is not None
 
     def without_stream(self) -> RampMergeState:
-        """The vehicles and flags only (a few hundred bytes instead of ~16 kB).
+        """The vehicles and flags only (~0.5 kB instead of 16-40 kB with the
+        ``512 x (2 + 2 n_hosts)`` noise buffer).
 
         Such a state is restored with ``reset(seed=s, options={"state": ...})``:
         the noise stream then starts afresh from ``s``.
@@ -568,7 +569,7 @@ class RampMergeEnv(gym.Env):
         Parameters
         ----------
         with_stream : bool, default True
-            Include the noise stream (RNG state and the ~16 kB noise buffer) so
+            Include the noise stream (RNG state and the 512-step noise buffer) so
             that ``reset(options={"state": s})`` is exact; False gives
             :meth:`RampMergeState.without_stream` without copying the buffer.
 

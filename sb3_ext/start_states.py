@@ -34,9 +34,6 @@ from pcbf_filter.errors import InvalidArgumentError
 
 __all__ = ["SavedStateStarts", "StartStateSampler", "with_start_states"]
 
-#: Values of ``info["start_state"]`` after a reset of :class:`SavedStateStarts`.
-START_SOURCES = ("saved", "region", "reset")
-
 
 def _probability(name: str, value: Any) -> float:
     p = float(value)
