@@ -309,8 +309,8 @@ class RampMergeState:
         return self.rng_state is not None and self.noise is not None
 
     def without_stream(self) -> RampMergeState:
-        """The vehicles and flags only (~0.5 kB instead of 16-40 kB with the
-        ``512 x (2 + 2 n_hosts)`` noise buffer).
+        """The vehicles and flags only: ~0.5 kB instead of 16 kB (one host) to
+        32 kB (three) with the ``512 x (2 + 2 n_hosts)`` noise buffer.
 
         Such a state is restored with ``reset(seed=s, options={"state": ...})``:
         the noise stream then starts afresh from ``s``.
