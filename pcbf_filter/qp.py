@@ -69,8 +69,16 @@ grows like 2^rows)."""
 Backend = Literal["auto", "osqp", "exact"]
 BoolArray = NDArray[np.bool_]
 
-# Feasibility tolerance on unit-normalised rows, i.e. in action units.
-_FEAS_TOL = 1e-9
+# Feasibility tolerance on unit-normalised rows (i.e. in action units), relative
+# to the box scale ``max(1, |a_min|, |a_max|)``: the answer lies in the box, so
+# that is the size of the numbers whose round-off the tolerance must absorb.
+_FEAS_REL = 1e-9
+# Tolerance of the checks of OSQP's answers (its eps_abs), relative to the box
+# scale as well.
+_OSQP_REL = 1e-6
+# Nominal actions and bounds beyond this magnitude are rejected: the objective
+# squares them, and beyond ~1e154 the squares overflow.
+_MAGNITUDE_MAX = 1e150
 # Rows with |A_i| below this (relative to 1) are treated as action-independent.
 _ZERO_ROW = 1e-12
 _INTERVENTION_TOL = 1e-9
@@ -211,6 +219,16 @@ class BatchFilterResult:
         )
 
 
+def _check_magnitude(name: str, arr: FloatArray) -> None:
+    """Reject entries beyond :data:`_MAGNITUDE_MAX` (their squares overflow)."""
+    if arr.size and float(np.max(np.abs(arr))) > _MAGNITUDE_MAX:
+        raise InvalidArgumentError(
+            name,
+            f"entries up to {float(np.max(np.abs(arr))):.3g} exceed "
+            f"{_MAGNITUDE_MAX:g}: the QP's objective squares them",
+        )
+
+
 @lru_cache(maxsize=16)
 def _all_optimal(N: int) -> NDArray[np.str_]:
     """Status array of ``N`` optimal results (copying it beats filling one)."""
@@ -298,12 +316,16 @@ class CBFQP:
         # The bounds as floats, for the single-problem path.
         self._lo: list[float] = self.a_min.tolist()
         self._hi: list[float] = self.a_max.tolist()
+        # Box scale and the feasibility tolerance relative to it [action units].
+        self._scale = max(1.0, *map(abs, self._lo), *map(abs, self._hi))
+        self._tol = _FEAS_REL * self._scale
 
     def _bound(self, name: str, value: Any) -> FloatArray:
         arr = as_finite_array(name, value)
         if arr.ndim == 0:
             arr = np.full(self.n, float(arr))
         check_shape(name, arr, (self.n,))
+        _check_magnitude(name, arr)
         # A read-only copy: the single-problem path keeps the bounds as floats.
         arr = arr.copy()
         arr.setflags(write=False)
@@ -345,6 +367,8 @@ class CBFQP:
         """
         a = as_finite_array("a_nom", a_nom)
         check_shape("a_nom", a, (self.n,))
+        if not all(-_MAGNITUDE_MAX <= ai <= _MAGNITUDE_MAX for ai in a.tolist()):
+            _check_magnitude("a_nom", a)
         A_arr = as_finite_array("A", A)
         if A_arr.ndim == 1 and A_arr.size == 0:
             A_arr = A_arr.reshape(0, self.n)
@@ -368,6 +392,7 @@ class CBFQP:
         """
         a = as_finite_array("a_nom", a_nom)
         check_shape("a_nom", a, (None, self.n))
+        _check_magnitude("a_nom", a)
         N = a.shape[0]
         A_arr = as_finite_array("A", A)
         check_shape("A", A_arr, (N, None, self.n))
@@ -396,7 +421,7 @@ class CBFQP:
         relaxed = inaccurate = unsafe = False
         for row, ci, nr in zip(rows, rhs, norms, strict=True):
             if nr > _ZERO_ROW:
-                unsafe = unsafe or sum(map(mul, row, clipped)) > ci + _FEAS_TOL * nr
+                unsafe = unsafe or sum(map(mul, row, clipped)) > ci + self._tol * nr
             else:  # the action cannot change this row; violated, it is infeasible
                 relaxed = relaxed or ci < 0.0
         x = clipped
@@ -409,7 +434,9 @@ class CBFQP:
                 inv = np.ones(m)
             if backend == "exact":  # n == 2 here
                 An, bn = A * inv[:, None], b * inv
-                x0, y0, feas = _solve_2d(a[0], a[1], An.tolist(), bn.tolist(), lo, hi)
+                x0, y0, feas = _solve_2d(
+                    a[0], a[1], An.tolist(), bn.tolist(), lo, hi, self._tol
+                )
                 xs = [x0, y0]
                 if not feas:
                     xs = _exact_relaxed(
@@ -460,11 +487,13 @@ class CBFQP:
             if ag > _ZERO_ROW:
                 unit_g.append(gi / ag)
                 unit_c.append(ci / ag)
-                unsafe = unsafe or gi * x > ci + _FEAS_TOL * ag
+                unsafe = unsafe or gi * x > ci + self._tol * ag
             else:  # the action cannot change this row
                 relaxed = relaxed or ci < 0.0
         if unsafe:
-            x, feasible = _solve_1d(a, unit_g, unit_c, lo, hi, self.slack_weight)
+            x, feasible = _solve_1d(
+                a, unit_g, unit_c, lo, hi, self.slack_weight, self._tol
+            )
             x = lo if x < lo else (hi if x > hi else x)
             relaxed = relaxed or not feasible
         slack, active = [], []
@@ -555,7 +584,7 @@ class CBFQP:
             todo = np.arange(N)
         else:
             # Most steps the nominal action is already safe: no solve needed.
-            unsafe = np.any(_plane_dot(An, action) > bn + _FEAS_TOL, axis=0)
+            unsafe = np.any(_plane_dot(An, action) > bn + self._tol, axis=0)
             todo = np.flatnonzero(unsafe)
         if todo.size == N:  # no copies when every problem needs a solve
             an, Ant, bnt = ap, An, bn
@@ -564,7 +593,9 @@ class CBFQP:
             Ant, bnt = np.take(An, todo, axis=2), np.take(bn, todo, axis=1)
         if todo.size:
             if backend == "exact":
-                x, feasible = _exact_hard(an, Ant, bnt, self.a_min, self.a_max)
+                x, feasible = _exact_hard(
+                    an, Ant, bnt, self.a_min, self.a_max, self._tol
+                )
                 bad = np.flatnonzero(~feasible)
                 if n == 1 and 0 < bad.size <= 64:
                     # A few infeasible 1-D problems: the closed form in floats
@@ -578,6 +609,7 @@ class CBFQP:
                             lo1,
                             hi1,
                             self.slack_weight,
+                            self._tol,
                         )[0]
                 elif bad.size:
                     x[:, bad] = _exact_relaxed(
@@ -667,7 +699,12 @@ def _plane_dot(Ap: FloatArray, x: FloatArray) -> FloatArray:
 
 
 def _exact_hard(
-    a_nom: FloatArray, An: FloatArray, bn: FloatArray, lo: FloatArray, hi: FloatArray
+    a_nom: FloatArray,
+    An: FloatArray,
+    bn: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    tol: float,
 ) -> tuple[FloatArray, BoolArray]:
     """Exact solution of the hard QP for n <= 2 on unit rows.
 
@@ -679,6 +716,8 @@ def _exact_hard(
         Unit-normalised rows as planes.
     bn : ndarray, shape (m, N)
     lo, hi : ndarray, shape (n,)
+    tol : float
+        Feasibility tolerance [action units].
 
     Returns
     -------
@@ -693,7 +732,7 @@ def _exact_hard(
             ratio = bn / g
         upper = np.min(np.where(g > 0, ratio, np.inf), axis=0, initial=hi[0])
         lower = np.max(np.where(g < 0, ratio, -np.inf), axis=0, initial=lo[0])
-        feasible = lower <= upper + _FEAS_TOL
+        feasible = lower <= upper + tol
         x1 = np.minimum(np.maximum(a_nom[0], lower), np.maximum(upper, lower))
         return x1[None], feasible
     # n == 2: the constraints g a <= h are the m rows and the four box faces
@@ -709,15 +748,17 @@ def _exact_hard(
     v_all[m + 2], v_all[m + 3] = lo[0] - ax, lo[1] - ay
     # A face only becomes a candidate (the line the optimum may lie on) when
     # some nominal action violates it; usually none does.
-    faces = np.flatnonzero(np.any(v_all[m:] > _FEAS_TOL, axis=1)).tolist()
+    faces = np.flatnonzero(np.any(v_all[m:] > tol, axis=1)).tolist()
     c = m + len(faces)
+    face_h = np.array([hi[0], hi[1], -lo[0], -lo[1]])
     if faces:
-        gx, gy = np.empty((c, N)), np.empty((c, N))
-        gx[:m], gy[:m] = An[0], An[1]
+        gx, gy, h = np.empty((c, N)), np.empty((c, N)), np.empty((c, N))
+        gx[:m], gy[:m], h[:m] = An[0], An[1], bn
         gx[m:], gy[m:] = _BOX_X[faces], _BOX_Y[faces]
+        h[m:] = face_h[faces, None]
         v = v_all[[*range(m), *(m + i for i in faces)]]
     else:
-        gx, gy, v = An[0], An[1], v_all[:m]
+        gx, gy, h, v = An[0], An[1], bn, v_all[:m]
     x = a_nom.copy()
     feasible = np.ones(N, dtype=bool)
     if c == 0:  # no rows, every nominal inside the box
@@ -726,15 +767,20 @@ def _exact_hard(
     # Stage 1. The projection onto the most violated constraint alone, if
     # feasible, is the optimum (it is the closest point of a half-space that
     # holds the feasible set); most problems stop here. Flat indices: take()
-    # on them is a few times faster than 2-D fancy indexing.
+    # on them is a few times faster than 2-D fancy indexing. The projection is
+    # taken from the line's point nearest the origin, h_j g_j, plus (a . d_j)
+    # d_j along the line (d_j = (-g_jy, g_jx)): a - v_j g_j would cancel the
+    # nominal's magnitude when it lies far outside the box.
     flat = np.argmax(v, axis=0) * N + np.arange(N)
-    v1 = v.take(flat)
-    x1, y1 = ax - v1 * gx.take(flat), ay - v1 * gy.take(flat)
-    done = np.all(An[0] * x1 + An[1] * y1 <= bn + _FEAS_TOL, axis=0)
-    done &= (x1 >= lo[0] - _FEAS_TOL) & (x1 <= hi[0] + _FEAS_TOL)
-    done &= (y1 >= lo[1] - _FEAS_TOL) & (y1 <= hi[1] + _FEAS_TOL)
+    v1, h1 = v.take(flat), h.take(flat)
+    g1x, g1y = gx.take(flat), gy.take(flat)
+    tau1 = ay * g1x - ax * g1y
+    x1, y1 = h1 * g1x - tau1 * g1y, h1 * g1y + tau1 * g1x
+    done = np.all(An[0] * x1 + An[1] * y1 <= bn + tol, axis=0)
+    done &= (x1 >= lo[0] - tol) & (x1 <= hi[0] + tol)
+    done &= (y1 >= lo[1] - tol) & (y1 <= hi[1] + tol)
     x[0], x[1] = x1, y1
-    unviolated = v1 <= _FEAS_TOL  # feasible to tolerance: keep the nominal
+    unviolated = v1 <= tol  # feasible to tolerance: keep the nominal
     if unviolated.any():
         x[:, unviolated] = a_nom[:, unviolated]
     rest = np.flatnonzero(~(done | unviolated))
@@ -746,47 +792,58 @@ def _exact_hard(
     # on the line of a constraint the nominal violates. On each such line the
     # optimum over the feasible set is a 1-D interval clip, and the best of
     # those is x*. One line per (problem, violated constraint).
-    jc, ip = np.nonzero(v[:, rest] > _FEAS_TOL)
+    jc, ip = np.nonzero(v[:, rest] > tol)
     col = rest[ip]  # (L,) problem of each line
     L = col.size
     flat = jc * N + col
-    cx, cy, cv = gx.take(flat), gy.take(flat), v.take(flat)
-    # Line: p + t d with p = a_nom - v_j g_j and d = (-g_jy, g_jx). Constraint
-    # k (all K of them) reads t s_k <= r_k with s_k = g_k . d and
-    # r_k = h_k - g_k . p = v_j (g_k . g_j) - v_k. The (K, L) arrays share one
-    # buffer: freeing many large temporaries makes the allocator return memory
-    # to the OS and fault it in again.
-    GX, GY, V, s, r = np.empty((5, K, L))
+    cx, cy, ch = gx.take(flat), gy.take(flat), h.take(flat)
+    # Line j: h_j g_j + t d_j with d_j = (-g_jy, g_jx); none of it depends on the
+    # nominal, so neither do the feasibility decisions. Constraint k (all K of
+    # them) reads t s_k <= r_k with s_k = g_k . d_j and r_k = h_k - h_j (g_k .
+    # g_j). The (K, L) arrays share one buffer: freeing many large temporaries
+    # makes the allocator return memory to the OS and fault it in again.
+    GX, GY, H, s, r = np.empty((5, K, L))
     np.take(An[0], col, axis=1, out=GX[:m])
     np.take(An[1], col, axis=1, out=GY[:m])
+    np.take(bn, col, axis=1, out=H[:m])
     GX[m:], GY[m:] = _BOX_X, _BOX_Y
-    np.take(v_all, col, axis=1, out=V)
+    H[m:] = face_h[:, None]
     np.multiply(GY, cx, out=s)
     np.multiply(GX, cy, out=r)
     s -= r
     np.multiply(GX, cx, out=r)
     GY *= cy
     r += GY
-    r *= cv
-    r -= V
+    r *= ch
+    np.subtract(H, r, out=r)
+    # The line's own constraint holds on all of it (its r_j is round-off).
+    own = jc.copy()
+    if faces:
+        on_face = jc >= m
+        own[on_face] = m + np.asarray(faces, dtype=np.intp)[jc[on_face] - m]
+    r[own, np.arange(L)] = 0.0
     pos, neg = s > _PARALLEL, s < -_PARALLEL
     moving = pos | neg
     ratio = np.divide(r, s, out=GX, where=moving)  # parallel entries: masked below
     t_hi = np.min(np.where(pos, ratio, np.inf), axis=0)
     t_lo = np.max(np.where(neg, ratio, -np.inf), axis=0)
-    ok = t_lo <= t_hi + _FEAS_TOL
+    ok = t_lo <= t_hi + tol
     if not moving.all():
         # A parallel constraint the line lies outside of makes it infeasible.
-        ok &= ~np.any(~moving & (r < -_FEAS_TOL), axis=0)
-    t = np.minimum(np.maximum(t_lo, 0.0), np.maximum(t_hi, t_lo))
-    obj = np.where(ok, cv * cv + t * t, np.inf)
+        ok &= ~np.any(~moving & (r < -tol), axis=0)
+    ax_c, ay_c = ax.take(col), ay.take(col)
+    t = np.minimum(np.maximum(t_lo, ay_c * cx - ax_c * cy), np.maximum(t_hi, t_lo))
+    px, py = ch * cx - t * cy, ch * cy + t * cx
+    # |x - a|^2 - |a|^2: the objective without the nominal's square, which
+    # would swamp the differences between candidates of a far nominal.
+    obj = np.where(ok, px * (px - 2.0 * ax_c) + py * (py - 2.0 * ay_c), np.inf)
     best = np.full(N, np.inf)
     np.minimum.at(best, col, obj)
     # Ties are one point (the optimum is unique), so any winner will do.
     w = np.flatnonzero(ok & (obj == best.take(col)))
-    cw, tw, vw = col[w], t[w], cv[w]
-    x[0, cw] = ax.take(cw) - vw * cx[w] - tw * cy[w]
-    x[1, cw] = ay.take(cw) - vw * cy[w] + tw * cx[w]
+    cw = col[w]
+    x[0, cw] = px[w]
+    x[1, cw] = py[w]
     feasible[rest] = np.isfinite(best.take(rest))
     return x, feasible
 
@@ -798,6 +855,7 @@ def _solve_2d(
     rhs: list[float],
     lo: list[float],
     hi: list[float],
+    tol: float,
 ) -> tuple[float, float, bool]:
     """Exact 2-D filter of one problem on unit rows, in plain floats.
 
@@ -811,37 +869,48 @@ def _solve_2d(
     cons.append((0.0, -1.0, -lo[1]))
     v = [gx * ax + gy * ay - h for gx, gy, h in cons]
     vmax = max(v)
-    if vmax <= _FEAS_TOL:
+    if vmax <= tol:
         return ax, ay, True
-    gx, gy, _ = cons[v.index(vmax)]
-    x1, y1 = ax - vmax * gx, ay - vmax * gy
-    if all(kx * x1 + ky * y1 <= hk + _FEAS_TOL for kx, ky, hk in cons):
+    gx, gy, hj = cons[v.index(vmax)]
+    tau = ay * gx - ax * gy
+    x1, y1 = hj * gx - tau * gy, hj * gy + tau * gx
+    if all(kx * x1 + ky * y1 <= hk + tol for kx, ky, hk in cons):
         return x1, y1, True
     best, bx, by = math.inf, ax, ay
-    for (gx, gy, _), vj in zip(cons, v, strict=True):
-        if vj <= _FEAS_TOL:
+    for j, ((gx, gy, hj), vj) in enumerate(zip(cons, v, strict=True)):
+        if vj <= tol:
             continue
-        px, py, dx, dy = ax - vj * gx, ay - vj * gy, -gy, gx
+        dx, dy = -gy, gx
         t_lo, t_hi = -math.inf, math.inf
-        for (kx, ky, _), vk in zip(cons, v, strict=True):
+        for k, (kx, ky, hk) in enumerate(cons):
+            if k == j:  # the line's own constraint holds on all of it
+                continue
             s = kx * dx + ky * dy
-            r = vj * (kx * gx + ky * gy) - vk
+            r = hk - (kx * gx + ky * gy) * hj
             if s > _PARALLEL:
                 t_hi = min(t_hi, r / s)
             elif s < -_PARALLEL:
                 t_lo = max(t_lo, r / s)
-            elif r < -_FEAS_TOL:
+            elif r < -tol:
                 break
         else:
-            if t_lo <= t_hi + _FEAS_TOL:
-                t = min(max(t_lo, 0.0), max(t_hi, t_lo))
-                if vj * vj + t * t < best:
-                    best, bx, by = vj * vj + t * t, px + t * dx, py + t * dy
+            if t_lo <= t_hi + tol:
+                t = min(max(t_lo, ay * gx - ax * gy), max(t_hi, t_lo))
+                px, py = hj * gx + t * dx, hj * gy + t * dy
+                f = px * (px - 2.0 * ax) + py * (py - 2.0 * ay)
+                if f < best:
+                    best, bx, by = f, px, py
     return bx, by, best < math.inf
 
 
 def _solve_1d(
-    a: float, g: list[float], c: list[float], lo: float, hi: float, rho: float
+    a: float,
+    g: list[float],
+    c: list[float],
+    lo: float,
+    hi: float,
+    rho: float,
+    tol: float,
 ) -> tuple[float, bool]:
     """Exact 1-D filter on unit rows ``g_i a <= c_i`` in plain floats; returns
     (action, feasible). A few rows in Python beat a dozen numpy calls."""
@@ -851,7 +920,7 @@ def _solve_1d(
             upper = min(upper, ci / gi)
         elif gi < 0.0:
             lower = max(lower, ci / gi)
-    if lower <= upper + _FEAS_TOL:
+    if lower <= upper + tol:
         return min(max(a, lower), max(upper, lower)), True
     # Relaxed: f(x) = (x - a)^2 + rho sum (g x - c)_+^2 is a convex piecewise
     # quadratic with breakpoints c_i / g_i; on each piece inside the box the
@@ -869,7 +938,8 @@ def _solve_1d(
                 q += rho * gi * gi
                 r += rho * gi * ci
         x = min(max(r / q, left), right)
-        f = (x - a) ** 2 + rho * sum(
+        # f - a^2, which a far nominal's square would otherwise swamp.
+        f = x * (x - 2.0 * a) + rho * sum(
             max(gi * x - ci, 0.0) ** 2 for gi, ci in zip(g, c, strict=True)
         )
         if f < best_f:
@@ -905,12 +975,19 @@ def _exact_relaxed(
     r = np.where(fixed[None], target[None], r)
     X = np.linalg.solve(Q, r[..., None])[..., 0]  # (N, K, n)
     resid = np.einsum("kmi,kpi->kpm", An, X) - bn[:, None, :]
-    tol = 1e-9
+    # Round-off in X grows with the nominal and the box (a looser test only
+    # admits more candidates, which the objective then ranks).
+    scale = np.maximum(
+        max(1.0, float(np.max(np.abs(lo))), float(np.max(np.abs(hi)))),
+        np.max(np.abs(a_nom), axis=1),
+    )
+    tol = (_FEAS_REL * scale)[:, None, None]
     consistent = np.all(np.where(P[None], resid >= -tol, resid <= tol), axis=2)
     in_box = np.all((X >= lo - tol) & (X <= hi + tol), axis=2)
     Xc = np.clip(X, lo, hi)
     resid_c = np.einsum("kmi,kpi->kpm", An, Xc) - bn[:, None, :]
-    f = np.sum((Xc - a_nom[:, None, :]) ** 2, axis=2) + rho * np.sum(
+    # The objective less |a_nom|^2 (which would swamp a far nominal's differences).
+    f = np.sum(Xc * (Xc - 2.0 * a_nom[:, None, :]), axis=2) + rho * np.sum(
         np.maximum(resid_c, 0.0) ** 2, axis=2
     )
     ok = consistent & in_box
@@ -967,28 +1044,49 @@ def _dense_csc(block: FloatArray) -> sp.csc_matrix:
 
 
 class _OSQPWorkspace:
-    """The hard and the relaxed QP for a fixed (n, m), each set up once."""
+    """The hard and the relaxed QP for a fixed (n, m), each set up once.
+
+    OSQP's public ``update`` does not report whether the solver took the new
+    data, and ``solve`` after a rejected update answers the previous problem.
+    So no answer is used unchecked: the hard QP's must meet the KKT conditions
+    (or, if infeasible, carry a valid infeasibility certificate) of this call's
+    problem, the relaxed QP's the optimality conditions of its penalty form
+    over the box. An answer that fails is never returned: the exact backend
+    takes over where it applies (``n <= 2``, at most :data:`EXACT_MAX_ROWS`
+    rows), otherwise the workspace is set up afresh with this call's data and
+    solved again.
+    """
 
     def __init__(
         self, n: int, m: int, lo: FloatArray, hi: FloatArray, rho: float
     ) -> None:
         self.n, self.m = n, m
         self.n_setups = 0
-        inf = np.inf
+        self._lo, self._hi, self._rho = lo, hi, rho
+        self._lo_f, self._hi_f = lo.tolist(), hi.tolist()
+        scale = max(1.0, float(np.max(np.abs(lo))), float(np.max(np.abs(hi))))
+        # Primal tolerance of the checks [action units] and the stationarity
+        # tolerance: a residual g means the answer is exact for a nominal moved
+        # by g / 2, hence within g / 2 of the true one (the filter is
+        # 1-Lipschitz in the nominal).
+        self._tol_p = _OSQP_REL * scale
+        self._tol_d = 2.0 * self._tol_p
+        self._scale = scale
+        self._tol_exact = _FEAS_REL * scale
+        self._exact_ok = n <= 2 and m <= EXACT_MAX_ROWS
+        big = float(osqp.constant("OSQP_INFTY"))
+        # Buffers updated in place each call (column-major values of the
+        # constraint matrices, i.e. their transposes' rows).
         # Hard QP: x = a; constraint matrix [An; I] (dense pattern).
-        self._hard = osqp.OSQP()
         C = np.vstack([np.ones((m, n)), np.eye(n)])
-        self._hard.setup(
-            P=sp.csc_matrix(2.0 * np.eye(n)),
-            q=np.zeros(n),
-            A=_dense_csc(C),
-            l=np.concatenate([np.full(m, -inf), lo]),
-            u=np.concatenate([np.ones(m), hi]),
-            **_OSQP_SETTINGS,
-        )
-        self.n_setups += 1
+        self._hard_AT = np.ascontiguousarray(C.T)
+        self._hard_Ax = self._hard_AT.reshape(-1)  # a view: the values OSQP reads
+        self._hard_AT_rows = self._hard_AT[:, :m]
+        self._hard_l = np.concatenate([np.full(m, -big), lo])
+        self._hard_u = np.concatenate([np.ones(m), hi])
+        self._hard_u_rows = self._hard_u[:m]
+        self._hard_q = np.zeros(n)
         # Relaxed QP: x = [a, s]; rows [An, -I; 0, I; I, 0].
-        self._relaxed = osqp.OSQP()
         R = np.block(
             [
                 [np.ones((m, n)), -np.eye(m)],
@@ -996,30 +1094,43 @@ class _OSQPWorkspace:
                 [np.eye(n), np.zeros((n, m))],
             ]
         )
-        self._relaxed.setup(
-            P=sp.csc_matrix(
-                np.diag(np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * rho)]))
-            ),
-            q=np.zeros(n + m),
-            A=_dense_csc(R),
-            l=np.concatenate([np.full(m, -inf), np.zeros(m), lo]),
-            u=np.concatenate([np.ones(m), np.full(m, inf), hi]),
+        self._relaxed_AT = np.ascontiguousarray(R.T)
+        self._relaxed_Ax = self._relaxed_AT.reshape(-1)
+        self._relaxed_l = np.concatenate([np.full(m, -big), np.zeros(m), lo])
+        self._relaxed_u = np.concatenate([np.ones(m), np.full(m, big), hi])
+        self._relaxed_q = np.zeros(n + m)
+        self._hard = self._setup_hard()
+        self._relaxed = self._setup_relaxed()
+
+    def _setup_hard(self) -> osqp.OSQP:
+        """A fresh hard-QP solver holding the current buffers."""
+        solver = osqp.OSQP()
+        solver.setup(
+            P=sp.csc_matrix(2.0 * np.eye(self.n)),
+            q=self._hard_q,
+            A=_dense_csc(self._hard_AT.T),
+            l=self._hard_l,
+            u=self._hard_u,
+            **_OSQP_SETTINGS,
+        )
+        self.n_setups += 1
+        return solver
+
+    def _setup_relaxed(self) -> osqp.OSQP:
+        """A fresh relaxed-QP solver holding the current buffers."""
+        n, m = self.n, self.m
+        weights = np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * self._rho)])
+        solver = osqp.OSQP()
+        solver.setup(
+            P=sp.csc_matrix(np.diag(weights)),
+            q=self._relaxed_q,
+            A=_dense_csc(self._relaxed_AT.T),
+            l=self._relaxed_l,
+            u=self._relaxed_u,
             **{**_OSQP_SETTINGS, "max_iter": 20000, "scaling": 10},
         )
         self.n_setups += 1
-        self._lo, self._hi, self._rho = lo, hi, rho
-        # Buffers updated in place each call (column-major values of the
-        # constraint matrices, i.e. their transposes' rows).
-        self._hard_AT = np.ascontiguousarray(C.T)
-        self._hard_Ax = self._hard_AT.reshape(-1)  # a view: the values OSQP reads
-        self._hard_AT_rows = self._hard_AT[:, :m]
-        self._hard_u = np.concatenate([np.ones(m), hi])
-        self._hard_u_rows = self._hard_u[:m]
-        self._hard_q = np.zeros(n)
-        self._relaxed_AT = np.ascontiguousarray(R.T)
-        big = float(self._relaxed.constant("OSQP_INFTY"))
-        self._relaxed_u = np.concatenate([np.ones(m), np.full(m, big), hi])
-        self._relaxed_q = np.zeros(n + m)
+        return solver
 
     def solve(
         self, a_nom: FloatArray, A: FloatArray, b: FloatArray, inv: FloatArray
@@ -1029,75 +1140,174 @@ class _OSQPWorkspace:
         Returns (x, feasible, inaccurate).
         """
         n, m = self.n, self.m
+        lo, hi = self._lo, self._hi
         # Per call only vectors and matrix values change: the rows are scaled
-        # straight into buffers that are handed to the compiled solver (the
-        # Python wrapper's per-call bookkeeping costs more than the solve for
-        # problems this small).
+        # straight into the buffers handed to the solver.
         np.multiply(A.T, inv, out=self._hard_AT_rows)
         np.multiply(b, inv, out=self._hard_u_rows)
         np.multiply(a_nom, -2.0, out=self._hard_q)
-        status, x = _update_and_solve(
-            self._hard, self._hard_q, self._hard_u, self._hard_Ax
+        An, bn = self._hard_AT_rows.T, self._hard_u_rows  # views of this call's rows
+        status, x, y, cert = _update_and_solve(
+            self._hard, self._hard_q, self._hard_l, self._hard_u, self._hard_Ax
         )
-        xs = x.tolist()
-        if status in _SOLVED and all(map(math.isfinite, xs)):
-            return xs, True, False
-        An, bn = A * inv[:, None], b * inv
-        if status not in _INFEASIBLE and n <= 2 and m <= EXACT_MAX_ROWS:
+        certified = self._hard_certified(status, x, y, cert, a_nom, An, bn)
+        if not certified and not self._exact_ok:
+            # A fresh set-up holds this call's data for sure; its status stands.
+            self._hard = self._setup_hard()
+            status, x, y, cert = _solve(self._hard)
+            certified = True
+        if certified and status in _SOLVED:
+            return x.tolist(), True, False
+        if self._exact_ok and not (certified and status in _INFEASIBLE):
             # ADMM can stall on degenerate problems (nearly parallel rows, thin
-            # feasible slivers); where the exact enumeration applies it takes over.
-            planes = An.T[..., None]
+            # feasible slivers), and an answer that failed its check is not
+            # used; where the exact enumeration applies it takes over.
             xe, fe = _exact_hard(
-                a_nom[:, None], planes, bn[:, None], self._lo, self._hi
+                a_nom[:, None], An.T[..., None], bn[:, None], lo, hi, self._tol_exact
             )
             if fe[0]:
                 return xe[:, 0].tolist(), True, False
-            xr = _exact_relaxed(
-                a_nom[None], An[None], bn[None], self._lo, self._hi, self._rho
-            )
+            xr = _exact_relaxed(a_nom[None], An[None], bn[None], lo, hi, self._rho)
             return xr[0].tolist(), False, False
         if status in _INACCURATE and np.all(np.isfinite(x)):
-            xc = np.clip(x, self._lo, self._hi)
-            if np.all(An @ xc <= bn + 1e-6):
+            xc = np.clip(x, lo, hi)
+            if np.all(An @ xc <= bn + self._tol_p):
                 return xc.tolist(), True, True
         # Infeasible (or unreliable): the least-violating action.
         self._relaxed_AT[:n, :m] = An.T
         self._relaxed_u[:m] = bn
         self._relaxed_q[:n] = -2.0 * a_nom
-        _, xs_relaxed = _update_and_solve(
-            self._relaxed, self._relaxed_q, self._relaxed_u, self._relaxed_AT.ravel()
+        _, xs, _, _ = _update_and_solve(
+            self._relaxed,
+            self._relaxed_q,
+            self._relaxed_l,
+            self._relaxed_u,
+            self._relaxed_Ax,
         )
-        xr = xs_relaxed[:n]
-        if not np.all(np.isfinite(xr)):
-            # OSQP failed outright: fall back to the exact enumeration when it
-            # applies, else the bound-clipped nominal (flagged infeasible).
-            if n <= 2 and m <= EXACT_MAX_ROWS:
-                xr = _exact_relaxed(
-                    a_nom[None], An[None], bn[None], self._lo, self._hi, self._rho
-                )[0]
+        xr = xs[:n]
+        if not self._relaxed_certified(xr, a_nom, An, bn):
+            if self._exact_ok:
+                xr = _exact_relaxed(a_nom[None], An[None], bn[None], lo, hi, self._rho)[
+                    0
+                ]
             else:
-                xr = np.clip(a_nom, self._lo, self._hi)
-        feasible = bool(np.all(An @ np.clip(xr, self._lo, self._hi) <= bn + 1e-7)) and (
-            status not in _INFEASIBLE
-        )
+                self._relaxed = self._setup_relaxed()
+                xr = _solve(self._relaxed)[1][:n]
+                if not np.all(np.isfinite(xr)):
+                    # OSQP failed outright: the bound-clipped nominal, flagged
+                    # infeasible by the caller.
+                    xr = np.clip(a_nom, lo, hi)
+        feasible = bool(np.all(An @ np.clip(xr, lo, hi) <= bn + 0.1 * self._tol_p))
+        feasible = feasible and status not in _INFEASIBLE
         # Reaching here with rows satisfied means OSQP was unsure, not infeasible.
         return xr.tolist(), feasible, feasible
 
+    def _hard_certified(
+        self,
+        status: int,
+        x: FloatArray,
+        y: FloatArray,
+        cert: FloatArray,
+        a_nom: FloatArray,
+        An: FloatArray,
+        bn: FloatArray,
+    ) -> bool:
+        """Whether the hard QP's answer provably belongs to this call's problem:
+        KKT conditions for a solution, a Farkas certificate for infeasibility."""
+        m = self.m
+        lo, hi, tol_p = self._lo, self._hi, self._tol_p
+        if status in _SOLVED:
+            # In plain floats: a few rows, where numpy calls cost more than
+            # the arithmetic.
+            xs, ys, a = x.tolist(), y.tolist(), a_nom.tolist()
+            if not all(map(math.isfinite, xs + ys)):
+                return False
+            g = [2.0 * (xi - ai) for xi, ai in zip(xs, a, strict=True)]
+            # Multipliers only where they may act (rows that bind, box faces
+            # the answer lies on); what is left must cancel the gradient.
+            for row, c, yi in zip(An.tolist(), bn.tolist(), ys[:m], strict=True):
+                r = sum(map(mul, row, xs)) - c
+                if r > tol_p:
+                    return False
+                if yi > 0.0 and r >= -tol_p:
+                    g = [gi + ri * yi for gi, ri in zip(g, row, strict=True)]
+            for i, (xi, li, ui, yi) in enumerate(
+                zip(xs, self._lo_f, self._hi_f, ys[m:], strict=True)
+            ):
+                if xi < li - tol_p or xi > ui + tol_p:
+                    return False
+                if (yi > 0.0 and xi >= ui - tol_p) or (yi < 0.0 and xi <= li + tol_p):
+                    g[i] += yi
+            # Round-off of the gradient grows with the nominal's magnitude.
+            tol_d = self._tol_d + 1e-13 * max(map(abs, a))
+            return bool(max(map(abs, g)) <= tol_d)
+        if status in _INFEASIBLE:
+            if not np.all(np.isfinite(cert)):
+                return False
+            peak = float(np.max(np.abs(cert)))
+            if peak == 0.0:
+                return False
+            d = cert / peak
+            # Rows have no lower bound: a certificate may only push them from above.
+            if m and d[:m].min() < -1e-9:
+                return False
+            dr, db = np.maximum(d[:m], 0.0), d[m:]
+            eps = An.T @ dr + db  # zero for an exact certificate
+            # For any x in the box, d^T (C x) = eps^T x <= support < 0 is then
+            # impossible, so no x satisfies the rows and the bounds.
+            support = bn @ dr + hi @ np.maximum(db, 0.0) + lo @ np.minimum(db, 0.0)
+            slack = float(np.sum(np.abs(eps))) * self._scale
+            return bool(support + slack < -tol_p)
+        return False
+
+    def _relaxed_certified(
+        self, x: FloatArray, a_nom: FloatArray, An: FloatArray, bn: FloatArray
+    ) -> bool:
+        """Whether ``x`` minimises ``|a - a_nom|^2 + rho |(An a - bn)^+|^2`` over
+        the box: its gradient vanishes, bar faces ``x`` lies on and is pushed
+        against."""
+        if not np.all(np.isfinite(x)):
+            return False
+        lo, hi, tol_p = self._lo, self._hi, self._tol_p
+        g = 2.0 * (x - a_nom) + (2.0 * self._rho) * (
+            An.T @ np.maximum(An @ x - bn, 0.0)
+        )
+        g = np.where((x >= hi - tol_p) & (g < 0.0), 0.0, g)
+        g = np.where((x <= lo + tol_p) & (g > 0.0), 0.0, g)
+        # OSQP's slack variables carry its tolerance into the penalty's
+        # gradient amplified by rho.
+        tol_d = self._tol_d * (1.0 + self._rho) + 1e-13 * float(np.max(np.abs(a_nom)))
+        return bool(np.max(np.abs(g)) <= tol_d)
+
 
 def _update_and_solve(
-    solver: osqp.OSQP, q: FloatArray, u: FloatArray, A_x: FloatArray
-) -> tuple[int, FloatArray]:
-    """Update q, u and the constraint values ``A_x`` (column-major, as set up) of
-    a workspace, then solve."""
-    core = solver._solver  # the compiled OSQPSolver behind osqp.OSQP
-    core.update_data_vec(q=q, l=None, u=u)
-    core.update_data_mat(P_x=None, P_i=None, A_x=A_x, A_i=None)
-    core.solve()
-    status = int(core.info.status_val)
+    solver: osqp.OSQP,
+    q: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    A_x: FloatArray,
+) -> tuple[int, FloatArray, FloatArray, FloatArray]:
+    """Update q, the bounds ``lower`` and ``upper`` and the constraint values
+    ``A_x`` (column-major, as set up) of a workspace, then solve (see
+    :func:`_solve`).
+
+    ``lower`` goes with ``upper`` every time: given ``u`` alone, OSQP checks it against
+    the ``l`` it holds, which its rescaling on each matrix update rounds, and
+    rejects an equality bound (``l == u``) that the rounding made cross.
+    """
+    solver.update(q=q, l=lower, u=upper, Ax=A_x)
+    return _solve(solver)
+
+
+def _solve(solver: osqp.OSQP) -> tuple[int, FloatArray, FloatArray, FloatArray]:
+    """Solve; returns (status, x, y, primal infeasibility certificate)."""
+    res = solver.solve(raise_error=False)
+    status = int(res.info.status_val)
     if status in _INACCURATE:
         # A warm start from an unrelated previous problem can stall ADMM; a
         # cold start converges in a few dozen iterations on these sizes.
-        core.warm_start(np.zeros(q.size), np.zeros(u.size))
-        core.solve()
-        status = int(core.info.status_val)
-    return status, np.array(core.solution.x, dtype=np.float64)
+        solver.warm_start(x=np.zeros(solver.n), y=np.zeros(solver.m))
+        res = solver.solve(raise_error=False)
+        status = int(res.info.status_val)
+    x = np.array(res.x, dtype=np.float64)
+    return status, x, np.asarray(res.y), np.asarray(res.prim_inf_cert)

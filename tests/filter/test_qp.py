@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
+from fractions import Fraction
+
 import numpy as np
+import osqp
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from pcbf_filter import (
@@ -15,6 +19,7 @@ from pcbf_filter import (
     InvalidShapeError,
     NonFiniteError,
 )
+from pcbf_filter.qp import EXACT_MAX_ROWS
 
 BACKENDS = ["osqp", "exact"]
 
@@ -286,3 +291,203 @@ def test_two_dimensional_single_equals_batch_on_hard_cases(m):
         np.testing.assert_allclose(single.action, batch.action[i], atol=1e-9)
         assert single.status == batch[i].status
         np.testing.assert_array_equal(single.active, batch.active[i])
+
+
+# ------------------------------------------------------------- hardening (#14)
+def _oracle(a_nom, A, b, lo, hi):
+    """Exact solution in rational arithmetic, ``None`` when infeasible.
+
+    The projection onto a polygon (interval) is the nominal itself, the foot
+    of the nominal on a constraint's line, or a vertex; the best feasible
+    candidate is the optimum.
+    """
+    n = len(a_nom)
+    a = [Fraction(float(v)) for v in a_nom]
+    cons = [
+        ([Fraction(float(g)) for g in row], Fraction(float(c)))
+        for row, c in zip(A, b, strict=True)
+    ]
+    for i in range(n):
+        e = [Fraction(int(i == j)) for j in range(n)]
+        cons += [
+            (e, Fraction(float(hi[i]))),
+            ([-v for v in e], Fraction(float(-lo[i]))),
+        ]
+
+    def dot(g, x):
+        return sum((gi * xi for gi, xi in zip(g, x, strict=True)), Fraction(0))
+
+    cands = [a]
+    for g, c in cons:
+        gg = dot(g, g)
+        cands.append(
+            [ai - (dot(g, a) - c) / gg * gi for ai, gi in zip(a, g, strict=True)]
+        )
+    if n == 2:
+        for (g, c), (k, d) in itertools.combinations(cons, 2):
+            det = g[0] * k[1] - g[1] * k[0]
+            if det != 0:
+                cands.append([(c * k[1] - d * g[1]) / det, (g[0] * d - k[0] * c) / det])
+    feasible = [x for x in cands if all(dot(g, x) <= c for g, c in cons)]
+    if not feasible:
+        return None
+    best = min(
+        feasible, key=lambda x: sum((xi - ai) ** 2 for xi, ai in zip(x, a, strict=True))
+    )
+    return np.array([float(v) for v in best])
+
+
+def _scaled_problem(rng, n, m, box, nominal, row, feasible):
+    S = 10.0**box
+    lo = -S * rng.uniform(0.5, 1.5, n)
+    hi = S * rng.uniform(0.5, 1.5, n)
+    A = rng.normal(size=(m, n)) * 10.0**row
+    norms = np.linalg.norm(A, axis=1)
+    x0 = lo + (hi - lo) * rng.uniform(0.1, 0.9, n)
+    b = A @ x0 + (1e-3 + rng.exponential(0.2, m)) * S * norms
+    if not feasible:  # row 0 misses the whole box by at least 0.05 S
+        lowest = np.sum(np.minimum(A[0] * lo, A[0] * hi))
+        b[0] = lowest - rng.uniform(0.05, 1.0) * S * norms[0]
+    a_nom = rng.normal(size=n) * 10.0 ** np.asarray(nominal)[:n]
+    return a_nom, A, b, lo, hi
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.integers(1, 2),
+    st.integers(1, 5),
+    st.integers(-3, 8),
+    st.tuples(st.integers(-3, 12), st.integers(-3, 12)),
+    st.integers(-6, 6),
+    st.booleans(),
+    st.integers(0, 2**32 - 1),
+)
+# Cases the absolute tolerance got wrong (single vs batch, OSQP, exact).
+@example(2, 1, 1, (3, 11), -4, True, 1126627218)
+@example(2, 5, -2, (8, 1), 1, True, 1189238665)
+@example(2, 5, 7, (9, 11), -3, True, 1265217524)
+def test_solve_and_solve_batch_and_backends_agree_across_scales(
+    n, m, box, nominal, row, feasible, seed
+):
+    """Boxes from 1e-3 to 1e8, nominals from 1e-3 to 1e12 (per axis), rows
+    from 1e-6 to 1e6: single and batch calls of both backends give the exact (rational)
+    optimum within a tolerance relative to the problem's scale, or all flag the
+    problem infeasible."""
+    rng = np.random.default_rng(seed)
+    a_nom, A, b, lo, hi = _scaled_problem(rng, n, m, box, nominal, row, feasible)
+    results = []
+    for backend in BACKENDS:
+        qp = CBFQP(n, lo, hi, backend=backend)
+        results.append(qp.solve(a_nom, A, b))
+        results.append(qp.solve_batch(a_nom[None], A[None], b[None])[0])
+    scale = max(1.0, np.max(np.abs(lo)), np.max(np.abs(hi)))
+    tol = 1e-6 * scale + 1e-13 * np.max(np.abs(a_nom))
+    expected = _oracle(a_nom, A, b, lo, hi)
+    assert (expected is not None) == feasible
+    for r in results:
+        assert r.infeasible == (not feasible), (r.backend, r.status)
+        assert np.all(np.isfinite(r.action))
+        assert np.all((r.action >= lo) & (r.action <= hi))
+        if feasible:
+            np.testing.assert_allclose(r.action, expected, rtol=0, atol=tol)
+            assert np.all(A @ r.action - b <= tol * np.linalg.norm(A, axis=1))
+
+
+def test_large_box_feasible_problem_is_not_flagged_infeasible():
+    # Bounds of 1e6: the absolute 1e-9 tolerance flagged this feasible problem
+    # infeasible and returned an action missing its row by 1e4 action units.
+    a_nom = np.array([5276626.275092158, 6728435.123467344])
+    A = np.array([[100821.28102419004, 215319.9096516256]])
+    b = np.array([-121736289203.11224])
+    qp = CBFQP(2, -1e6, 1e6, backend="exact")
+    expected = _oracle(a_nom, A, b, qp.a_min, qp.a_max)
+    for res in (
+        qp.solve(a_nom, A, b),
+        qp.solve_batch(a_nom[None], A[None], b[None])[0],
+    ):
+        assert res.status is FilterStatus.OPTIMAL
+        assert res.violation <= 1e-9 * 1e6
+        np.testing.assert_allclose(res.action, expected, atol=1e-3)
+
+
+def test_far_nominal_single_and_batch_agree():
+    # A nominal of -1e12 in a unit box: one path flagged the feasible problem
+    # infeasible, the other missed its answer.
+    a_nom = np.array([-1e12, 0.0])
+    A = np.array([[0.39899263, -0.97974463], [-0.57340202, 0.03658151]])
+    b = np.array([1.05919746, -0.05687359])
+    qp = CBFQP(2, -1.0, 1.0, backend="exact")
+    expected = _oracle(a_nom, A, b, qp.a_min, qp.a_max)
+    single, batch = qp.solve(a_nom, A, b), qp.solve_batch(a_nom[None], A[None], b[None])
+    for res in (single, batch[0]):
+        assert res.status is FilterStatus.OPTIMAL
+        assert res.violation <= 1e-9
+        np.testing.assert_allclose(res.action, expected, atol=1e-3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_nominal_beyond_the_float_range_of_the_objective_is_rejected(backend):
+    qp = CBFQP(2, -1.0, 1.0, backend=backend)
+    for call in (
+        lambda: qp.solve([1e200, 0.0], [[1.0, 0.0]], [0.0]),
+        lambda: qp.solve_batch([[1e200, 0.0]], [[[1.0, 0.0]]], [[0.0]]),
+    ):
+        with pytest.raises(InvalidArgumentError) as info:
+            call()
+        assert info.value.argument == "a_nom"
+    with pytest.raises(InvalidArgumentError) as info:
+        CBFQP(1, -1e200, 1.0)
+    assert info.value.argument == "a_min"
+
+
+@pytest.mark.parametrize(("n", "m"), [(1, 2), (2, 2), (2, 3), (2, 8), (3, 3)])
+def test_osqp_with_an_equality_bound_matches_exact_and_prints_nothing(n, m, capfd):
+    """a_min == a_max on one axis: OSQP rejected the workspace update (printing
+    a line) and solve() returned the previous problem's answer."""
+    lo, hi = np.full(n, -1.0), np.full(n, 1.0)
+    lo[-1] = hi[-1] = 0.2  # the last axis is fixed
+    qp = CBFQP(n, lo, hi, backend="osqp")
+    # Reference: the problem on the free axes, rows shifted by the fixed one.
+    ref = CBFQP(n - 1, lo[:-1], hi[:-1], backend="osqp") if n > 1 else None
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        a_nom = rng.uniform(-1, 1, n)
+        A, b = rng.normal(size=(m, n)), rng.normal(size=m) + 1.0
+        res = qp.solve(a_nom, A, b)
+        assert res.action[-1] == 0.2
+        if ref is None:
+            expected_status = (
+                FilterStatus.OPTIMAL if np.all(A[:, 0] * 0.2 <= b) else None
+            )
+            if expected_status is not None:
+                assert res.status is expected_status
+            continue
+        r = ref.solve(a_nom[:-1], A[:, :-1], b - A[:, -1] * 0.2)
+        assert res.status is r.status
+        if not r.infeasible:  # (the relaxed problems weigh rows differently)
+            np.testing.assert_allclose(res.action[:-1], r.action, atol=1e-5)
+        if n <= 2 and m <= EXACT_MAX_ROWS:
+            ex = CBFQP(n, lo, hi, backend="exact").solve(a_nom, A, b)
+            assert res.status is ex.status
+            np.testing.assert_allclose(res.action, ex.action, atol=1e-5)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+@pytest.mark.parametrize(("n", "m"), [(2, 3), (2, 8), (3, 3)])
+def test_osqp_answer_of_an_ignored_update_is_never_returned(n, m, monkeypatch):
+    """Whatever makes OSQP keep its old data, the filter does not return the
+    old problem's answer: every answer is checked against the call's problem."""
+    rng = np.random.default_rng(1)
+    probs = [_feasible_problem(rng, n, m) for _ in range(20)]
+    probs += [
+        (rng.uniform(-2, 2, n), rng.normal(size=(m, n)), rng.normal(size=m) - 3.0)
+        for _ in range(5)
+    ]
+    expected = [CBFQP(n, -1, 1, backend="osqp").solve(*p) for p in probs]
+    monkeypatch.setattr(osqp.OSQP, "update", lambda self, **kwargs: None)
+    qp = CBFQP(n, -1, 1, backend="osqp")
+    for p, want in zip(probs, expected, strict=True):
+        got = qp.solve(*p)
+        assert got.status is want.status
+        np.testing.assert_allclose(got.action, want.action, atol=1e-5)
