@@ -25,7 +25,9 @@ def as_finite_array(name: str, value: Any) -> FloatArray:
     if arr.size <= 16:
         finite = all(map(math.isfinite, arr.ravel().tolist()))
     else:
-        finite = math.isfinite(arr.sum()) or bool(np.isfinite(arr).all())
+        with np.errstate(over="ignore", invalid="ignore"):
+            total = arr.sum()
+        finite = math.isfinite(total) or bool(np.isfinite(arr).all())
     if not finite:
         raise NonFiniteError(name, "contains NaN or infinity")
     return arr
@@ -61,6 +63,19 @@ def positive_scalar(name: str, value: Any, *, allow_zero: bool = False) -> float
     return x
 
 
+def int_at_least(name: str, value: Any, minimum: int) -> int:
+    """Return ``value`` as an int, requiring an integral number ``>= minimum``."""
+    ok = not isinstance(value, bool)
+    try:
+        out = int(value)
+        ok = ok and out == value
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok or out < minimum:
+        raise InvalidArgumentError(name, f"must be an int >= {minimum}, got {value!r}")
+    return out
+
+
 def check_eta(value: Any) -> float:
     """Return the confidence level ``eta``, required in the open interval (0.5, 1)."""
     try:
@@ -77,7 +92,9 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
 
     Closed form for 2 x 2 blocks (this runs every env step): symmetric, and
     both diagonal entries and the determinant non-negative, to a tolerance
-    scaled by the block's magnitude.
+    scaled by the block's magnitude. The determinant is taken of the block
+    divided by that magnitude, so entries beyond ~1e154 (whose products
+    overflow) get the same verdict as any other, on both paths.
     """
     if cov.shape[-2:] != (2, 2):
         raise InvalidArgumentError(name, f"expected (2, 2) blocks, got {cov.shape}")
@@ -90,10 +107,11 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
             scale = max(abs(c00), abs(c11), 1.0)
             if abs(c01 - c10) > atol * scale + 1e-7 * abs(c01):
                 raise InvalidArgumentError(name, "covariance must be symmetric")
+            d00, d11 = c00 / scale, c11 / scale
             if (
-                c00 < -atol * scale
-                or c11 < -atol * scale
-                or c00 * c11 - c01 * c10 < -atol * scale**2
+                d00 < -atol
+                or d11 < -atol
+                or d00 * d11 - (c01 / scale) * (c10 / scale) < -atol
             ):
                 raise InvalidArgumentError(
                     name, "covariance must be positive semidefinite"
@@ -101,8 +119,12 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
         return
     a, o, t, d = blocks[:, 0], blocks[:, 1], blocks[:, 2], blocks[:, 3]
     big = np.maximum(np.maximum(np.abs(a), np.abs(d)), 1.0)
-    if (np.abs(o - t) > atol * big + 1e-7 * np.abs(o)).any():
-        raise InvalidArgumentError(name, "covariance must be symmetric")
-    det = a * d - o * t
-    if ((a < -atol * big) | (d < -atol * big) | (det < -atol * big**2)).any():
+    # Entries near the float limit: a difference may overflow to inf, which
+    # then fails the check as it should.
+    with np.errstate(over="ignore"):
+        if (np.abs(o - t) > atol * big + 1e-7 * np.abs(o)).any():
+            raise InvalidArgumentError(name, "covariance must be symmetric")
+        a, o, t, d = a / big, o / big, t / big, d / big
+        det = a * d - o * t
+    if ((a < -atol) | (d < -atol) | (det < -atol)).any():
         raise InvalidArgumentError(name, "covariance must be positive semidefinite")

@@ -401,6 +401,27 @@ def rows_unchecked(
         arrays = (pe, ve, po, vo, me, ce, mo, co)
         gains = (r_safe, alpha, alpha2, q, dt)
         return _rows_scalar(arrays, ao, gains, order, mode, M, u0)
+    inputs = (pe, ve, po, vo, me, ce, mo, co, ao, M, u0)
+    # Overflow (positions or covariances of absurd magnitude) is reported by
+    # name below, not as a numpy warning.
+    with np.errstate(over="ignore", invalid="ignore"):
+        A, b = _rows_vector(inputs, (r_safe, alpha, alpha2, q, dt), order, mode)
+    if not (np.isfinite(A).all() and np.isfinite(b).all()):
+        _raise_overflow(inputs)
+    return A, b
+
+
+def _rows_vector(
+    inputs: tuple[Any, ...],
+    gains: tuple[float, float, float, float, float],
+    order: int,
+    mode: str,
+) -> tuple[FloatArray, FloatArray]:
+    """The vectorised arithmetic of :func:`rows_unchecked`; ``inputs`` are
+    ``(pe, ve, po, vo, me, ce, mo, co, ao, M, u0)``, ``gains`` ``(r_safe,
+    alpha, alpha2, q, dt)``."""
+    pe, ve, po, vo, me, ce, mo, co, ao, M, u0 = inputs
+    r_safe, alpha, alpha2, q, dt = gains
     dp = pe[..., None, :] - po  # (..., k, 2)
     w = (ve[..., None, :] - vo) + (me[..., None, :] - mo)  # mean relative velocity
     dcov = ce[..., None, :, :] + co  # (..., k, 2, 2)
@@ -409,20 +430,20 @@ def rows_unchecked(
     if order == 1:
         a_scale = -2.0 * dt
         if coupled:
-            h = dx * dx + dy * dy - r_safe**2
+            h = dx * dx + dy * dy - r_safe * r_safe
             margin = q * np.sqrt(np.maximum(_quad(dcov, dx, dy), 0.0))
             b = 2.0 * (dx * w[..., 0] + dy * w[..., 1]) + alpha * h - margin
         else:
             var = np.stack([dcov[..., 0, 0], dcov[..., 1, 1]], axis=-1)  # (..., k, 2)
             margin_axis = q * np.abs(dp) * np.sqrt(np.maximum(var, 0.0))
-            b_axis = 2.0 * dp * w + alpha * (dp**2 - r_safe**2) - margin_axis
+            b_axis = 2.0 * dp * w + alpha * (dp**2 - r_safe * r_safe) - margin_axis
     else:
         a_scale = -2.0
         acc = np.zeros_like(dp) if ao is None else ao
         g = alpha + alpha2
         c = 4.0 * w + 2.0 * g * dp  # noise direction of the linearised condition
         if coupled:
-            h = dx * dx + dy * dy - r_safe**2
+            h = dx * dx + dy * dy - r_safe * r_safe
             margin = q * np.sqrt(np.maximum(_quad(dcov, c[..., 0], c[..., 1]), 0.0))
             b = (
                 2.0 * np.sum(w * w, axis=-1)
@@ -438,7 +459,7 @@ def rows_unchecked(
                 2.0 * w * w
                 - 2.0 * dp * acc
                 + 2.0 * g * dp * w
-                + alpha * alpha2 * (dp**2 - r_safe**2)
+                + alpha * alpha2 * (dp**2 - r_safe * r_safe)
                 - margin_axis
             )
     if coupled:
@@ -494,7 +515,7 @@ def _rows_scalar(
     evx, evy = ve.tolist()
     mex, mey = me.tolist()
     (e00, e01), (e10, e11) = ce.tolist()
-    r2 = r_safe**2
+    r2 = r_safe * r_safe
     coupled = mode == "coupled"
     second = order == 2
     k2 = -2.0 if second else -2.0 * dt
@@ -545,12 +566,58 @@ def _rows_scalar(
     rows += rows_y
     rhs += rhs_y
     if M is None or u0 is None:
-        return np.array(rows).reshape(len(rows), 2), np.array(rhs)
-    # Rows on u = M a + u0 become rows on a: A M a <= b - A u0.
-    (m0, m1), (u0x, u0y) = M.tolist(), u0.tolist()
-    A_a = [[ax * p + ay * r for p, r in zip(m0, m1, strict=True)] for ax, ay in rows]
-    b_a = [bi - (ax * u0x + ay * u0y) for (ax, ay), bi in zip(rows, rhs, strict=True)]
-    return np.array(A_a).reshape(len(rows), len(m0)), np.array(b_a)
+        A_out, b_out = np.array(rows).reshape(len(rows), 2), np.array(rhs)
+        total = sum(rhs) + sum(map(sum, rows))
+    else:
+        # Rows on u = M a + u0 become rows on a: A M a <= b - A u0.
+        (m0, m1), (u0x, u0y) = M.tolist(), u0.tolist()
+        A_a = [
+            [ax * p + ay * r for p, r in zip(m0, m1, strict=True)] for ax, ay in rows
+        ]
+        b_a = [
+            bi - (ax * u0x + ay * u0y) for (ax, ay), bi in zip(rows, rhs, strict=True)
+        ]
+        A_out, b_out = np.array(A_a).reshape(len(rows), len(m0)), np.array(b_a)
+        total = sum(b_a) + sum(map(sum, A_a))
+    # One sum is finite only if every entry is (barring a sum that overflows,
+    # which the elementwise check then clears).
+    if not math.isfinite(total) and not (
+        np.isfinite(A_out).all() and np.isfinite(b_out).all()
+    ):
+        _raise_overflow((pe, ve, po, vo, me, ce, mo, co, ao, M, u0))
+    return A_out, b_out
+
+
+_INPUT_NAMES = (
+    "p_ego",
+    "v_ego",
+    "p_others",
+    "v_others",
+    "mean_ego",
+    "cov_ego",
+    "mean_others",
+    "cov_others",
+    "accel_others",
+    "action_map[0] (M)",
+    "action_map[1] (u0)",
+)
+
+
+def _raise_overflow(inputs: tuple[Any, ...]) -> None:
+    """Raise for rows that overflowed from finite inputs, naming the input of
+    largest magnitude (the rows square positions and velocities and weigh the
+    covariances by them)."""
+    peaks = {
+        name: float(np.max(np.abs(arr)))
+        for name, arr in zip(_INPUT_NAMES, inputs, strict=True)
+        if arr is not None and np.size(arr)
+    }
+    name = max(peaks, key=peaks.__getitem__)
+    raise InvalidArgumentError(
+        name,
+        f"entries up to {peaks[name]:.3g} make the CBF rows overflow "
+        "(A or b not finite)",
+    )
 
 
 def _check_action_map(

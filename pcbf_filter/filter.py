@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._validation import FloatArray, as_finite_array, check_shape
+from .errors import InvalidArgumentError
 from .lookahead import choose_action
 from .qp import CBFQP, BatchFilterResult, FilterResult
 from .state import (
@@ -92,8 +93,17 @@ class SafetyFilter:
         FilterResult
             ``fallback`` and ``backup_margin`` report the look-ahead.
         """
+        try:
+            nominal = np.asarray(action, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError(
+                "action", f"not a numeric array ({exc})"
+            ) from None
         A, b = constraints_from_state(state, self.config)
-        res = self.qp.solve(np.asarray(action, dtype=np.float64).reshape(-1), A, b)
+        try:
+            res = self.qp.solve(nominal, A, b)
+        except InvalidArgumentError as exc:
+            raise _renamed(exc, "a_nom", "action") from None
         return self._check(state, res, A, b)
 
     def filter_batch(
@@ -116,7 +126,10 @@ class SafetyFilter:
         A, b, _ = constraints_from_states(states, self.config)
         nominal = as_finite_array("actions", actions)
         check_shape("actions", nominal, (len(states), self.qp.n))
-        batch = self.qp.solve_batch(nominal, A, b)
+        try:
+            batch = self.qp.solve_batch(nominal, A, b)
+        except InvalidArgumentError as exc:
+            raise _renamed(exc, "a_nom", "actions") from None
         mode = self.config.lookahead
         if mode == "off":
             return batch
@@ -188,6 +201,14 @@ class SafetyFilter:
             fallback=choice.backup,
             backup_margin=choice.margin,
         )
+
+
+def _renamed(exc: InvalidArgumentError, inner: str, outer: str) -> Exception:
+    """``exc`` about the QP's argument ``inner`` under the caller's name
+    ``outer`` (same type and message); other errors unchanged."""
+    if exc.argument != inner:
+        return exc
+    return type(exc)(outer, str(exc).removeprefix(f"{inner}: "))
 
 
 def _rows_at(

@@ -51,6 +51,7 @@ from ._validation import (
     check_covariance,
     check_eta,
     check_shape,
+    int_at_least,
     positive_scalar,
 )
 from .errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
@@ -120,24 +121,26 @@ class NoiseModel:
         cov = as_finite_array("cov", self.cov)
         check_shape("cov", cov, (2, 2))
         check_covariance("cov", cov)
-        if int(self.n_samples) < 0:
+        try:
+            n_samples = int(self.n_samples)
+        except (TypeError, ValueError, OverflowError):
+            n_samples = -1
+        if n_samples < 0:
             raise InvalidArgumentError(
-                "n_samples", f"must be >= 0, got {self.n_samples}"
+                "n_samples", f"must be an int >= 0, got {self.n_samples!r}"
             )
         inflation = positive_scalar("inflation", self.inflation)
         for name, arr in (("mean", mean), ("cov", cov)):
             arr = arr.copy()
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
-        object.__setattr__(self, "n_samples", int(self.n_samples))
+        object.__setattr__(self, "n_samples", n_samples)
         object.__setattr__(self, "inflation", inflation)
 
     @classmethod
     def isotropic(cls, sigma: float, mean: Any = (0.0, 0.0)) -> NoiseModel:
         """Zero-correlation model with standard deviation ``sigma`` [m/s] per axis."""
-        s = float(sigma)
-        if not np.isfinite(s) or s < 0:
-            raise InvalidArgumentError("sigma", f"must be finite and >= 0, got {sigma}")
+        s = positive_scalar("sigma", sigma, allow_zero=True)
         return cls(mean=np.asarray(mean, dtype=float), cov=np.eye(2) * s**2)
 
     def sample(self, rng: np.random.Generator, size: int | None = None) -> FloatArray:
@@ -893,44 +896,31 @@ class OnlineNoiseEstimator:
             raise InvalidArgumentError(
                 "prior", f"expected a NoiseModel, got {type(prior).__name__}"
             )
-        if n_vehicles is not None and (
-            isinstance(n_vehicles, bool)
-            or int(n_vehicles) != n_vehicles
-            or n_vehicles < 0
-        ):
-            raise InvalidArgumentError(
-                "n_vehicles", f"must be an int >= 0, got {n_vehicles!r}"
-            )
+        if n_vehicles is not None:
+            n_vehicles = int_at_least("n_vehicles", n_vehicles, 0)
         if forgetting is not None and window is not None:
             raise InvalidArgumentError(
                 "window", "give either forgetting or window, not both"
             )
         memory: float
         if window is not None:
-            if isinstance(window, bool) or int(window) != window or window < 2:
-                raise InvalidArgumentError(
-                    "window", f"must be an int >= 2, got {window!r}"
-                )
-            self._window: int | None = int(window)
+            window = int_at_least("window", window, 2)
+            self._window: int | None = window
             self._lam = 1.0
             memory = float(window)
         else:
-            lam = 0.99 if forgetting is None else float(forgetting)
+            try:
+                lam = 0.99 if forgetting is None else float(forgetting)
+            except (TypeError, ValueError):
+                lam = math.nan
             if not (0.0 < lam <= 1.0):
                 raise InvalidArgumentError(
-                    "forgetting", f"must lie in (0, 1], got {forgetting}"
+                    "forgetting", f"must lie in (0, 1], got {forgetting!r}"
                 )
             self._window = None
             self._lam = lam
             memory = math.inf if lam == 1.0 else 1.0 / (1.0 - lam)
-        if (
-            isinstance(min_samples, bool)
-            or int(min_samples) != min_samples
-            or min_samples < 2
-        ):
-            raise InvalidArgumentError(
-                "min_samples", f"must be an int >= 2, got {min_samples!r}"
-            )
+        min_samples = int_at_least("min_samples", min_samples, 2)
         if min_samples > memory + 1e-9:
             raise InvalidArgumentError(
                 "min_samples",
@@ -1015,10 +1005,16 @@ class OnlineNoiseEstimator:
                 raise InvalidArgumentError(
                     "keys", "not allowed with a fixed n_vehicles"
                 )
-            order = list(keys) if keys is not None else []
+            try:
+                order = list(keys) if keys is not None else []
+                distinct = len(set(order))
+            except TypeError:
+                raise InvalidArgumentError(
+                    "keys", f"expected a sequence of hashable keys, got {keys!r}"
+                ) from None
             if len(order) != k:
                 raise InvalidShapeError("keys", f"{len(order)} keys for {k} vehicles")
-            if len(set(order)) != k:
+            if distinct != k:
                 raise InvalidArgumentError("keys", "duplicate vehicle keys")
         else:
             want = self.n_vehicles

@@ -51,7 +51,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ._validation import FloatArray, as_finite_array, check_shape
+from ._validation import FloatArray, as_finite_array, check_shape, positive_scalar
 from .errors import InfeasibleSafetyError, InvalidArgumentError
 
 __all__ = [
@@ -306,12 +306,7 @@ class CBFQP:
             )
         self.backend: Backend = backend
         self.strict = bool(strict)
-        rho = float(slack_weight)
-        if not np.isfinite(rho) or rho <= 0:
-            raise InvalidArgumentError(
-                "slack_weight", f"must be > 0, got {slack_weight}"
-            )
-        self.slack_weight = rho
+        self.slack_weight = positive_scalar("slack_weight", slack_weight)
         self._workspaces: dict[int, _OSQPWorkspace] = {}
         # The bounds as floats, for the single-problem path.
         self._lo: list[float] = self.a_min.tolist()

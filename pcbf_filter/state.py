@@ -500,6 +500,11 @@ def constraints_from_states(
     """
     if len(states) == 0:
         raise InvalidArgumentError("states", "needs at least one SafetyState")
+    for s in states:
+        if not isinstance(s, SafetyState):
+            raise InvalidArgumentError(
+                "states", f"expected SafetyState entries, got {type(s).__name__}"
+            )
     n_a = states[0].n_actions
     if any(s.n_actions != n_a for s in states):
         raise InvalidArgumentError(

@@ -21,6 +21,7 @@ from pcbf_filter import (
     BatchFilterResult,
     FilterConfig,
     FilterResult,
+    InvalidArgumentError,
     SafetyFilter,
     SafetyState,
 )
@@ -96,9 +97,9 @@ def _noise_handler(noise_model: Any) -> tuple[NoiseModel | None, bool]:
         return noise_model, False
     if noise_model == "online":
         return None, True
-    raise ValueError(
-        "noise_model: expected None (use the env's), a NoiseModel or 'online', "
-        f"got {noise_model!r}"
+    raise InvalidArgumentError(
+        "noise_model",
+        f"expected None (use the env's), a NoiseModel or 'online', got {noise_model!r}",
     )
 
 
@@ -294,7 +295,12 @@ class PCBFVecEnvFilter(VecEnvWrapper):
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
-        nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        try:
+            nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError(
+                "actions", f"expected {self.num_envs} numeric actions ({exc})"
+            ) from None
         self.last_result = self.safety_filter.filter_batch(self._states(), nominal)
         safe = self.last_result.action.astype(self.action_space.dtype, copy=False)
         self.venv.step_async(safe.reshape(np.shape(actions)))

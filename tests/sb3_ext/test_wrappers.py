@@ -19,6 +19,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from pcbf_filter import (
     CBFQP,
     FilterConfig,
+    InvalidArgumentError,
+    NonFiniteError,
     SafetyFilter,
     SafetyState,
     constraints_from_state,
@@ -309,3 +311,37 @@ def test_sb3_algorithms_learn_on_the_wrapped_ramp_merge(env_id, algo):
     obs, _ = env.reset(seed=5)
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(action.astype(env.action_space.dtype))
+
+
+def test_wrappers_reject_bad_nominal_actions_naming_them():
+    """NaN, inf and nominals whose square overflows the QP's objective are
+    rejected at the wrapper under the caller's name; finite ones of any sane
+    magnitude are filtered (a far nominal lands on the bound)."""
+    env = PCBFWrapper(Follow())
+    env.reset(seed=0)
+    for bad, err in (
+        (np.nan, NonFiniteError),
+        (np.inf, NonFiniteError),
+        (1e200, InvalidArgumentError),
+    ):
+        with pytest.raises(err) as info:
+            env.step(np.array([bad]))
+        assert info.value.argument == "action"
+    _, _, _, _, info = env.step(np.array([-1e12]))
+    assert info["pcbf"]["safe_action"][0] == -1.0
+    venv = PCBFVecEnvFilter(DummyVecEnv([Follow, Follow]))
+    try:
+        venv.reset()
+        for bad, err in (
+            (np.array([[np.nan], [0.0]]), NonFiniteError),
+            (np.array([[1e200], [0.0]]), InvalidArgumentError),
+            (np.zeros(3), InvalidArgumentError),
+        ):
+            with pytest.raises(err) as info:
+                venv.step(bad)
+            assert info.value.argument == "actions"
+    finally:
+        venv.close()
+    with pytest.raises(InvalidArgumentError) as info:
+        PCBFWrapper(Follow(), noise_model="gaussian")
+    assert info.value.argument == "noise_model"
