@@ -76,9 +76,13 @@ _FEAS_REL = 1e-9
 # Tolerance of the checks of OSQP's answers (its eps_abs), relative to the box
 # scale as well.
 _OSQP_REL = 1e-6
-# Nominal actions and bounds beyond this magnitude are rejected: the objective
-# squares them, and beyond ~1e154 the squares overflow.
-_MAGNITUDE_MAX = 1e150
+# Nominal actions and bounds beyond this magnitude [action units] are rejected:
+# OSQP takes 1e30 for infinity, and squares of such numbers must not overflow.
+_MAGNITUDE_MAX = 1e20
+# Unit rows' right-hand sides are clipped to +-this: beyond the box and the
+# nominal by orders of magnitude, a row never binds (or is hopeless either
+# way), while its square would overflow the relaxed objective.
+_RHS_MAX = 1e25
 # Rows with |A_i| below this (relative to 1) are treated as action-independent.
 _ZERO_ROW = 1e-12
 _INTERVENTION_TOL = 1e-9
@@ -220,12 +224,12 @@ class BatchFilterResult:
 
 
 def _check_magnitude(name: str, arr: FloatArray) -> None:
-    """Reject entries beyond :data:`_MAGNITUDE_MAX` (their squares overflow)."""
+    """Reject entries beyond :data:`_MAGNITUDE_MAX`."""
     if arr.size and float(np.max(np.abs(arr))) > _MAGNITUDE_MAX:
         raise InvalidArgumentError(
             name,
             f"entries up to {float(np.max(np.abs(arr))):.3g} exceed "
-            f"{_MAGNITUDE_MAX:g}: the QP's objective squares them",
+            f"{_MAGNITUDE_MAX:g} [action units]",
         )
 
 
@@ -428,7 +432,8 @@ class CBFQP:
                 A, b = A * inv[:, None], np.where(inv > 0.0, b * inv, 1.0)
                 inv = np.ones(m)
             if backend == "exact":  # n == 2 here
-                An, bn = A * inv[:, None], b * inv
+                An = A * inv[:, None]
+                bn = np.minimum(np.maximum(b * inv, -_RHS_MAX), _RHS_MAX)
                 x0, y0, feas = _solve_2d(
                     a[0], a[1], An.tolist(), bn.tolist(), lo, hi, self._tol
                 )
@@ -481,7 +486,7 @@ class CBFQP:
             ag = abs(gi)
             if ag > _ZERO_ROW:
                 unit_g.append(gi / ag)
-                unit_c.append(ci / ag)
+                unit_c.append(min(max(ci / ag, -_RHS_MAX), _RHS_MAX))
                 unsafe = unsafe or gi * x > ci + self._tol * ag
             else:  # the action cannot change this row
                 relaxed = relaxed or ci < 0.0
@@ -557,19 +562,30 @@ class CBFQP:
         bp = np.ascontiguousarray(b.T)
         ap = np.ascontiguousarray(a_nom.T)
         lo, hi = self.a_min[:, None], self.a_max[:, None]
-        norms = np.sqrt(np.sum(Ap * Ap, axis=0))
+        if n == 1:
+            norms = np.abs(Ap[0])
+        elif n == 2:
+            norms = np.hypot(Ap[0], Ap[1])  # no overflow of huge entries' squares
+        else:
+            peak = np.max(np.abs(Ap), axis=0)
+            with np.errstate(invalid="ignore"):
+                unit = np.where(peak > 0.0, Ap / peak, 0.0)
+            norms = peak * np.sqrt(np.sum(unit * unit, axis=0))
         ctrl = norms > _ZERO_ROW
         relaxed = np.zeros(N, dtype=bool)
         all_ctrl = bool(ctrl.all())
-        if all_ctrl:
-            An, bn = Ap / norms, bp / norms
-        else:
-            # Rows the action cannot influence are dropped from the optimisation;
-            # violated ones make the problem infeasible.
-            norms = np.where(ctrl, norms, 1.0)
-            An = np.where(ctrl, Ap / norms, 0.0)
-            bn = np.where(ctrl, bp / norms, 1.0)
-            relaxed = np.any(~ctrl & (bp < 0.0), axis=0)
+        # (A huge b over a tiny |A| overflows to inf, which the clip handles.)
+        with np.errstate(over="ignore"):
+            if all_ctrl:
+                An, bn = Ap / norms, bp / norms
+            else:
+                # Rows the action cannot influence are dropped from the
+                # optimisation; violated ones make the problem infeasible.
+                norms = np.where(ctrl, norms, 1.0)
+                An = np.where(ctrl, Ap / norms, 0.0)
+                bn = np.where(ctrl, bp / norms, 1.0)
+                relaxed = np.any(~ctrl & (bp < 0.0), axis=0)
+        np.clip(bn, -_RHS_MAX, _RHS_MAX, out=bn)
         action = np.minimum(np.maximum(ap, lo), hi)
         inaccurate = np.zeros(N, dtype=bool)
 
@@ -924,6 +940,12 @@ def _solve_1d(
         {lo, hi, *(ci / gi for gi, ci in zip(g, c, strict=True) if gi != 0.0)}
     )
     pts = [x for x in cuts if lo <= x <= hi]
+    # Rows violated everywhere in the box (c_i below the least g_i x): always
+    # penalised, their constant c_i^2 is dropped from f with a^2, which would
+    # swamp the pieces' differences.
+    hopeless = [
+        ci < (gi * lo if gi > 0.0 else gi * hi) for gi, ci in zip(g, c, strict=True)
+    ]
     best_x, best_f = lo, math.inf
     for left, right in zip(pts[:-1] or pts, pts[1:] or pts, strict=True):
         mid = 0.5 * (left + right)
@@ -933,10 +955,10 @@ def _solve_1d(
                 q += rho * gi * gi
                 r += rho * gi * ci
         x = min(max(r / q, left), right)
-        # f - a^2, which a far nominal's square would otherwise swamp.
-        f = x * (x - 2.0 * a) + rho * sum(
-            max(gi * x - ci, 0.0) ** 2 for gi, ci in zip(g, c, strict=True)
-        )
+        f = x * (x - 2.0 * a)
+        for gi, ci, always in zip(g, c, hopeless, strict=True):
+            gx = gi * x
+            f += rho * (gx * (gx - 2.0 * ci) if always else max(gx - ci, 0.0) ** 2)
         if f < best_f:
             best_x, best_f = x, f
     return best_x, False
@@ -980,10 +1002,19 @@ def _exact_relaxed(
     consistent = np.all(np.where(P[None], resid >= -tol, resid <= tol), axis=2)
     in_box = np.all((X >= lo - tol) & (X <= hi + tol), axis=2)
     Xc = np.clip(X, lo, hi)
-    resid_c = np.einsum("kmi,kpi->kpm", An, Xc) - bn[:, None, :]
-    # The objective less |a_nom|^2 (which would swamp a far nominal's differences).
+    GXc = np.einsum("kmi,kpi->kpm", An, Xc)
+    # The objective less the constants |a_nom|^2 and bn_i^2 of rows violated
+    # everywhere in the box (always penalised): those would swamp the
+    # candidates' differences of a far nominal or a hopeless row.
+    hopeless = bn < np.sum(np.minimum(An * lo, An * hi), axis=2)  # (N, m)
+    bnk = bn[:, None, :]
+    penalty = np.where(
+        hopeless[:, None, :],
+        GXc * (GXc - 2.0 * bnk),
+        np.maximum(GXc - bnk, 0.0) ** 2,
+    )
     f = np.sum(Xc * (Xc - 2.0 * a_nom[:, None, :]), axis=2) + rho * np.sum(
-        np.maximum(resid_c, 0.0) ** 2, axis=2
+        penalty, axis=2
     )
     ok = consistent & in_box
     # Every problem has a consistent pattern in exact arithmetic; if round-off
@@ -1140,6 +1171,7 @@ class _OSQPWorkspace:
         # straight into the buffers handed to the solver.
         np.multiply(A.T, inv, out=self._hard_AT_rows)
         np.multiply(b, inv, out=self._hard_u_rows)
+        np.clip(self._hard_u_rows, -_RHS_MAX, _RHS_MAX, out=self._hard_u_rows)
         np.multiply(a_nom, -2.0, out=self._hard_q)
         An, bn = self._hard_AT_rows.T, self._hard_u_rows  # views of this call's rows
         status, x, y, cert = _update_and_solve(
@@ -1261,9 +1293,9 @@ class _OSQPWorkspace:
         """Whether ``x`` minimises ``|a - a_nom|^2 + rho |(An a - bn)^+|^2`` over
         the box: its gradient vanishes, bar faces ``x`` lies on and is pushed
         against."""
-        if not np.all(np.isfinite(x)):
-            return False
         lo, hi, tol_p = self._lo, self._hi, self._tol_p
+        if not np.all(np.isfinite(x)) or np.any((x < lo - tol_p) | (x > hi + tol_p)):
+            return False
         g = 2.0 * (x - a_nom) + (2.0 * self._rho) * (
             An.T @ np.maximum(An @ x - bn, 0.0)
         )

@@ -491,3 +491,25 @@ def test_osqp_answer_of_an_ignored_update_is_never_returned(n, m, monkeypatch):
         got = qp.solve(*p)
         assert got.status is want.status
         np.testing.assert_allclose(got.action, want.action, atol=1e-5)
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("b0", [-1e300, -1e200, 1e200])
+def test_rows_of_huge_magnitude_agree_everywhere(n, b0, capfd):
+    """A row no box point can (or every one does) satisfy by orders of
+    magnitude: it overflowed the relaxed objective (OverflowError, inf),
+    OSQP rejected it (printing a line), and the paths disagreed."""
+    A = np.ones((2, n))
+    A[1] *= -1.0
+    b = np.array([b0, 0.5])  # a_x + a_y <= b0 and a_x + a_y >= -0.5
+    expected = np.full(n, -1.0) if b0 < 0 else np.zeros(n)
+    for backend in BACKENDS:
+        qp = CBFQP(n, -1.0, 1.0, backend=backend)
+        single = qp.solve(np.zeros(n), A, b)
+        batch = qp.solve_batch(np.zeros((1, n)), A[None], b[None])[0]
+        for res in (single, batch):
+            assert res.infeasible == (b0 < 0)
+            np.testing.assert_allclose(res.action, expected, atol=1e-9)
+            assert res.violation == pytest.approx(max(0.0, n * -1.0 - b0))
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
