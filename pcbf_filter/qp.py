@@ -366,8 +366,6 @@ class CBFQP:
         """
         a = as_finite_array("a_nom", a_nom)
         check_shape("a_nom", a, (self.n,))
-        if not all(-_MAGNITUDE_MAX <= ai <= _MAGNITUDE_MAX for ai in a.tolist()):
-            _check_magnitude("a_nom", a)
         A_arr = as_finite_array("A", A)
         if A_arr.ndim == 1 and A_arr.size == 0:
             A_arr = A_arr.reshape(0, self.n)
@@ -412,6 +410,8 @@ class CBFQP:
             return self._solve_one_1d(a_nom, A, b)
         lo, hi = self._lo, self._hi
         a = a_nom.tolist()
+        if min(a) < -_MAGNITUDE_MAX or max(a) > _MAGNITUDE_MAX:
+            _check_magnitude("a_nom", a_nom)
         rows, rhs = A.tolist(), b.tolist()
         clipped = [
             min(max(ai, li), hi_i) for ai, li, hi_i in zip(a, lo, hi, strict=True)
@@ -432,8 +432,7 @@ class CBFQP:
                 A, b = A * inv[:, None], np.where(inv > 0.0, b * inv, 1.0)
                 inv = np.ones(m)
             if backend == "exact":  # n == 2 here
-                An = A * inv[:, None]
-                bn = np.minimum(np.maximum(b * inv, -_RHS_MAX), _RHS_MAX)
+                An, bn = A * inv[:, None], b * inv
                 x0, y0, feas = _solve_2d(
                     a[0], a[1], An.tolist(), bn.tolist(), lo, hi, self._tol
                 )
@@ -478,16 +477,19 @@ class CBFQP:
         """:meth:`_solve_one` for one action dimension, in one pass over the rows
         (the per-step path of a longitudinal-action env)."""
         a, lo, hi = float(a_nom[0]), self._lo[0], self._hi[0]
+        if not -_MAGNITUDE_MAX <= a <= _MAGNITUDE_MAX:
+            _check_magnitude("a_nom", a_nom)
         x = lo if a < lo else (hi if a > hi else a)
         g, c = A.ravel().tolist(), b.tolist()
         unit_g, unit_c = [], []
         relaxed = unsafe = False
+        tol = self._tol
         for gi, ci in zip(g, c, strict=True):
             ag = abs(gi)
             if ag > _ZERO_ROW:
                 unit_g.append(gi / ag)
-                unit_c.append(min(max(ci / ag, -_RHS_MAX), _RHS_MAX))
-                unsafe = unsafe or gi * x > ci + self._tol * ag
+                unit_c.append(ci / ag)
+                unsafe = unsafe or gi * x > ci + tol * ag
             else:  # the action cannot change this row
                 relaxed = relaxed or ci < 0.0
         if unsafe:
@@ -875,6 +877,8 @@ def _solve_2d(
     operations beat a hundred numpy calls. Returns (x, y, feasible); when
     infeasible, the nominal action is returned for the caller to relax.
     """
+    # (Huge right-hand sides need no clipping here: float arithmetic does not
+    # raise, and such rows never bind or make the problem infeasible anyway.)
     cons = [(g[0], g[1], c) for g, c in zip(rows, rhs, strict=True)]
     cons += [(1.0, 0.0, hi[0]), (0.0, 1.0, hi[1]), (-1.0, 0.0, -lo[0])]
     cons.append((0.0, -1.0, -lo[1]))
@@ -888,14 +892,15 @@ def _solve_2d(
     if all(kx * x1 + ky * y1 <= hk + tol for kx, ky, hk in cons):
         return x1, y1, True
     best, bx, by = math.inf, ax, ay
-    for j, ((gx, gy, hj), vj) in enumerate(zip(cons, v, strict=True)):
+    for (gx, gy, hj), vj in zip(cons, v, strict=True):
         if vj <= tol:
             continue
         dx, dy = -gy, gx
         t_lo, t_hi = -math.inf, math.inf
-        for k, (kx, ky, hk) in enumerate(cons):
-            if k == j:  # the line's own constraint holds on all of it
-                continue
+        # (The line's own constraint is parallel with r = h_j (1 - |g_j|^2),
+        # round-off, unless |h_j| is beyond the box by ~1e6 and the line
+        # outside it anyway.)
+        for kx, ky, hk in cons:
             s = kx * dx + ky * dy
             r = hk - (kx * gx + ky * gy) * hj
             if s > _PARALLEL:
@@ -933,6 +938,7 @@ def _solve_1d(
             lower = max(lower, ci / gi)
     if lower <= upper + tol:
         return min(max(a, lower), max(upper, lower)), True
+    c = [min(max(ci, -_RHS_MAX), _RHS_MAX) for ci in c]  # see _RHS_MAX
     # Relaxed: f(x) = (x - a)^2 + rho sum (g x - c)_+^2 is a convex piecewise
     # quadratic with breakpoints c_i / g_i; on each piece inside the box the
     # penalised rows are fixed, so clip that piece's stationary point into it.
@@ -979,6 +985,7 @@ def _exact_relaxed(
     consistent candidate of least true objective is the solution.
     """
     N, m, n = An.shape
+    bn = np.clip(bn, -_RHS_MAX, _RHS_MAX)  # see _RHS_MAX
     P, F = _relaxed_patterns(m, n)  # (K, m), (K, n)
     Pf = P.astype(np.float64)
     # Q = I + rho An_P^T An_P, r = a_nom + rho An_P^T bn_P, per (problem, pattern).
