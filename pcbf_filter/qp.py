@@ -21,7 +21,12 @@ Two backends solve it:
 ``"osqp"``
     One OSQP workspace per row count, set up once with a fixed (dense, explicit
     zeros kept) sparsity pattern; each call only ``update``\\ s the vectors and
-    matrix values and warm-starts ``solve``.
+    matrix values and warm-starts ``solve`` (OSQP's public calls only). OSQP
+    does not report a rejected update, after which ``solve`` answers the
+    previous problem, so every answer is checked against the call's own
+    problem (KKT conditions, or an infeasibility certificate) and one that
+    fails is replaced by the exact backend's where it applies, else by a
+    fresh set-up's.
 ``"exact"``
     Closed forms for ``n <= 2`` and a few rows. In 1-D the feasible set is an
     interval. In 2-D the optimum is the projection onto the most violated
@@ -34,6 +39,15 @@ Two backends solve it:
 ``"auto"``
     ``"exact"`` when it applies (``n <= 2``, at most :data:`EXACT_MAX_ROWS` rows),
     else ``"osqp"``.
+
+Tolerances are relative to the problem's scale: a row holds when
+``A_n a <= b_n + 1e-9 s`` with the box scale ``s = max(1, |a_min|, |a_max|)``
+(the answer lies in the box). The exact 2-D geometry places each line from
+its point nearest the origin rather than from the nominal action, and ranks
+candidates by ``|a - a_nom|^2 - |a_nom|^2``, so a nominal far outside the box (up to ``1e20``; beyond, and for
+bounds beyond it, :class:`~pcbf_filter.errors.InvalidArgumentError`) is
+filtered as accurately as floats allow (to ``~1e-16 |a_nom|``), by one problem
+and in a batch alike.
 """
 
 from __future__ import annotations
@@ -363,6 +377,15 @@ class CBFQP:
         Returns
         -------
         FilterResult
+
+        Raises
+        ------
+        InvalidArgumentError
+            Bad shapes (:class:`~pcbf_filter.errors.InvalidShapeError`), NaN
+            or infinity (:class:`~pcbf_filter.errors.NonFiniteError`), or a
+            nominal beyond ``1e20``.
+        InfeasibleSafetyError
+            ``strict`` and the problem is infeasible.
         """
         a = as_finite_array("a_nom", a_nom)
         check_shape("a_nom", a, (self.n,))

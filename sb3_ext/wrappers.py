@@ -160,6 +160,11 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
 
     Notes
     -----
+    A nominal action with NaN or infinity, or beyond ``1e20``, raises
+    :class:`pcbf_filter.InvalidArgumentError` naming ``action`` (``actions``
+    for the VecEnv filter); finite ones of any other size are filtered exactly
+    (one far outside the box lands on its boundary).
+
     ``info["pcbf"]`` carries ``nominal_action``, ``safe_action``, ``intervened``,
     ``status`` (of the QP), ``violation`` (of the rows by the applied action),
     ``fallback`` (``""``, or the backup that certifies an action the look-ahead
