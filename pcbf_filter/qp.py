@@ -44,10 +44,10 @@ Tolerances are relative to the problem's scale: a row holds when
 ``A_n a <= b_n + 1e-9 s`` with the box scale ``s = max(1, |a_min|, |a_max|)``
 (the answer lies in the box). The exact 2-D geometry places each line from
 its point nearest the origin rather than from the nominal action, and ranks
-candidates by ``|a - a_nom|^2 - |a_nom|^2``, so a nominal far outside the box (up to ``1e20``; beyond, and for
-bounds beyond it, :class:`~pcbf_filter.errors.InvalidArgumentError`) is
-filtered as accurately as floats allow (to ``~1e-16 |a_nom|``), by one problem
-and in a batch alike.
+candidates by ``|a - a_nom|^2 - |a_nom|^2``, so a nominal far outside the box
+(up to ``1e20``; beyond, and for bounds beyond it,
+:class:`~pcbf_filter.errors.InvalidArgumentError`) is filtered as accurately
+as floats allow (to ``~1e-16 |a_nom|``), by one problem and in a batch alike.
 """
 
 from __future__ import annotations
