@@ -21,6 +21,7 @@ from pcbf_filter import (
     BatchFilterResult,
     FilterConfig,
     FilterResult,
+    InvalidArgumentError,
     SafetyFilter,
     SafetyState,
 )
@@ -96,9 +97,9 @@ def _noise_handler(noise_model: Any) -> tuple[NoiseModel | None, bool]:
         return noise_model, False
     if noise_model == "online":
         return None, True
-    raise ValueError(
-        "noise_model: expected None (use the env's), a NoiseModel or 'online', "
-        f"got {noise_model!r}"
+    raise InvalidArgumentError(
+        "noise_model",
+        f"expected None (use the env's), a NoiseModel or 'online', got {noise_model!r}",
     )
 
 
@@ -159,6 +160,11 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
 
     Notes
     -----
+    A nominal action with NaN or infinity, or beyond ``1e20``, raises
+    :class:`pcbf_filter.InvalidArgumentError` naming ``action`` (``actions``
+    for the VecEnv filter); finite ones of any other size are filtered exactly
+    (one far outside the box lands on its boundary).
+
     ``info["pcbf"]`` carries ``nominal_action``, ``safe_action``, ``intervened``,
     ``status`` (of the QP), ``violation`` (of the rows by the applied action),
     ``fallback`` (``""``, or the backup that certifies an action the look-ahead
@@ -294,7 +300,12 @@ class PCBFVecEnvFilter(VecEnvWrapper):
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
-        nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        try:
+            nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError(
+                "actions", f"expected {self.num_envs} numeric actions ({exc})"
+            ) from None
         self.last_result = self.safety_filter.filter_batch(self._states(), nominal)
         safe = self.last_result.action.astype(self.action_space.dtype, copy=False)
         self.venv.step_async(safe.reshape(np.shape(actions)))
