@@ -12,6 +12,8 @@ _ENVS = {
     "RampMergeMulti-v0": ("envs.ramp_merge:RampMergeEnv", {"n_hosts": 3}, 300),
     "HighwayRampMerge-v0": ("envs.highway_merge:HighwayRampMergeEnv", {}, None),
     "NGSIMMerge-v0": ("envs.ngsim.env:NGSIMMergeEnv", {}, None),
+    # Needs the extra pcbf-sb3[sumo]; gym.make names it when missing.
+    "SumoRampMerge-v0": ("envs.sumo.env:SumoRampMergeEnv", {}, 300),
 }
 
 for _env_id, (_entry, _kwargs, _steps) in _ENVS.items():

@@ -1,0 +1,59 @@
+"""numpy frames of SumoRampMerge-v0 (RampMerge-v0's rasterizer, SUMO's lanes)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from envs._render import _DEST, _GRASS, _ROAD, Canvas
+
+__all__ = ["SumoCanvas"]
+
+
+class SumoCanvas(Canvas):
+    """Background from SUMO's lane shapes; vehicles drawn by :class:`Canvas`.
+
+    Parameters
+    ----------
+    shapes : dict of str to ndarray, shape (P, 2), [m]
+        Lane centre lines (internal lanes included).
+    widths : dict of str to float, [m]
+    dest : (float, float), [m]
+        Destination, marked across the road.
+    width : int, [px]
+    window : (x_min, x_max, y_min, y_max), [m]
+        The drawn part of the network.
+    """
+
+    def __init__(  # noqa: PLR0913
+        self,
+        shapes: dict[str, np.ndarray],
+        widths: dict[str, float],
+        dest: tuple[float, float],
+        width: int = 640,
+        window: tuple[float, float, float, float] = (-125.0, 160.0, -30.0, 4.0),
+    ) -> None:
+        self.x_min, self.x_max, self.y_min, self.y_max = window
+        self.scale = width / (self.x_max - self.x_min)  # [px/m]
+        self.width = width
+        self.height = max(16, math.ceil((self.y_max - self.y_min) * self.scale))
+        img = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        img[:] = _GRASS
+        # Each lane segment: the pixels within half a lane width of it.
+        xs = self.x_min + (np.arange(self.width) + 0.5) / self.scale
+        ys = self.y_max - (np.arange(self.height) + 0.5) / self.scale
+        px, py = np.meshgrid(xs, ys)
+        road = np.zeros(px.shape, dtype=bool)
+        for lane, pts in shapes.items():
+            half = 0.5 * widths[lane]
+            for a, b in zip(pts[:-1], pts[1:], strict=True):
+                d = b - a
+                t = ((px - a[0]) * d[0] + (py - a[1]) * d[1]) / max(float(d @ d), 1e-12)
+                t = np.clip(t, 0.0, 1.0)
+                road |= np.hypot(px - a[0] - t * d[0], py - a[1] - t * d[1]) <= half
+        img[road] = _ROAD
+        c = self._col(dest[0])
+        r0, r1 = self._row(dest[1] + 1.75), self._row(dest[1] - 1.75)
+        img[r0 : r1 + 1, max(0, c - 1) : c + 1] = _DEST
+        self.background = img
