@@ -7,7 +7,11 @@ Times, side by side in one run:
 (c) 16 RampMerge-v0 in a ``DummyVecEnv``, bare and behind
     ``sb3_ext.PCBFVecEnvFilter`` (steps counted per sub-env step);
 (d) highway-env ``merge-v0`` with its default settings, for reference;
-(e) HighwayRampMerge-v0 bare and wrapped, if it can be made.
+(e) HighwayRampMerge-v0 bare and wrapped, if it can be made;
+(f) SumoRampMerge-v0 (extra ``pcbf-sb3[sumo]``) bare on libsumo and on TraCI,
+    and behind the filter; timed one after the other (libsumo holds one
+    simulation per process), each keeping its fastest chunk. ``--sumo-only``
+    runs just these and writes ``env_speed_sumo.{json,md}``.
 
 Actions are drawn uniformly from [0, 1] (seeded) so the ego makes progress and
 meets the hosts; resets are included in the timings. The configurations are
@@ -21,7 +25,8 @@ the filter (the scenario's conflict shares, quoted in docs/envs.md).
 Usage::
 
     python benchmarks/env_speed.py [--steps 20000] [--highway-steps 300]
-                                   [--conflicts 200]
+                                   [--conflicts 200] [--sumo-steps 3000]
+    python benchmarks/env_speed.py --sumo-only [--sumo-steps 3000]
 
 Writes ``benchmarks/results/env_speed.json`` and ``env_speed.md``.
 """
@@ -193,6 +198,10 @@ def ratios(res: dict[str, Any], n_envs: int = 16) -> dict[str, float]:
             "HighwayRampMerge-v0 PCBFWrapper",
             "HighwayRampMerge-v0 gym.make",
         ),
+        "PCBFWrapper / gym.make (SumoRampMerge-v0)": (
+            "SumoRampMerge-v0 PCBFWrapper (libsumo)",
+            "SumoRampMerge-v0 gym.make (libsumo)",
+        ),
     }
     out = {}
     for name, (wrapped, bare) in pairs.items():
@@ -247,6 +256,43 @@ def conflicts_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_sumo(steps: int, rounds: int = 5) -> dict[str, Any]:
+    """SumoRampMerge-v0 rows, one configuration at a time (see (f))."""
+    from sb3_ext import PCBFWrapper
+
+    makers = {
+        "SumoRampMerge-v0 unwrapped (libsumo)": lambda: (
+            gym.make("SumoRampMerge-v0", backend="libsumo").unwrapped
+        ),
+        "SumoRampMerge-v0 gym.make (libsumo)": lambda: gym.make(
+            "SumoRampMerge-v0", backend="libsumo"
+        ),
+        "SumoRampMerge-v0 gym.make (traci)": lambda: gym.make(
+            "SumoRampMerge-v0", backend="traci"
+        ),
+        "SumoRampMerge-v0 PCBFWrapper (libsumo)": lambda: PCBFWrapper(
+            gym.make("SumoRampMerge-v0", backend="libsumo")
+        ),
+    }
+    res: dict[str, Any] = {}
+    for label, make in makers.items():
+        try:
+            env = make()
+            runner = _EnvRunner(env, steps)
+        except Exception as exc:  # e.g. without the extra: the table says why
+            res[label] = {"unavailable": f"{type(exc).__name__}: {exc}"[:200]}
+            continue
+        per = max(1, steps // rounds)
+        best = min(runner.chunk(per) / per for _ in range(rounds))
+        res[label] = {
+            "steps": per * rounds,
+            "steps_per_s": 1.0 / best,
+            "episodes": runner.episodes,
+        }
+        env.close()
+    return res
+
+
 def markdown(res: dict[str, Any], rat: dict[str, float], meta: dict[str, Any]) -> str:
     lines = [
         "# Environment step throughput",
@@ -286,18 +332,28 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="seeds for the conflict shares (0: skip)",
     )
+    ap.add_argument(
+        "--sumo-steps", type=int, default=3000, help="steps per SumoRampMerge timing"
+    )
+    ap.add_argument(
+        "--sumo-only", action="store_true", help="only the SumoRampMerge-v0 rows"
+    )
     ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
     args = ap.parse_args(argv)
+    if args.sumo_only:
+        return _main_sumo(args)
     if args.steps < 16 or args.highway_steps < 1 or args.conflicts < 0:
         ap.error("--steps must be >= 16, --highway-steps >= 1, --conflicts >= 0")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = run(args.steps, args.highway_steps)
+        res.update(run_sumo(args.sumo_steps))
         rows = conflicts(args.conflicts) if args.conflicts > 0 else []
     rat = ratios(res)
     meta = {
         "command": f"python benchmarks/env_speed.py --steps {args.steps} "
-        f"--highway-steps {args.highway_steps} --conflicts {args.conflicts}",
+        f"--highway-steps {args.highway_steps} --conflicts {args.conflicts} "
+        f"--sumo-steps {args.sumo_steps}",
         "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
         "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -312,6 +368,31 @@ def main(argv: list[str] | None = None) -> int:
         + "\n"
     )
     (args.out / "env_speed.md").write_text(md)
+    return 0
+
+
+def _main_sumo(args: argparse.Namespace) -> int:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_sumo(args.sumo_steps)
+    meta = {
+        "command": f"python benchmarks/env_speed.py --sumo-only "
+        f"--sumo-steps {args.sumo_steps}",
+        "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    rat = ratios(res)
+    md = markdown(res, rat, meta).replace(
+        "Targets: bare RampMerge >= 20k steps/s",
+        "Target: bare SumoRampMerge >= 1k steps/s",
+    )
+    print(md)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "env_speed_sumo.json").write_text(
+        json.dumps({"meta": meta, "results": res, "ratios": rat}, indent=2) + "\n"
+    )
+    (args.out / "env_speed_sumo.md").write_text(md)
     return 0
 
 

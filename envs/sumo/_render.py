@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -26,7 +27,7 @@ class SumoCanvas(Canvas):
         The drawn part of the network.
     """
 
-    def __init__(  # noqa: PLR0913
+    def __init__(
         self,
         shapes: dict[str, np.ndarray],
         widths: dict[str, float],
@@ -47,7 +48,7 @@ class SumoCanvas(Canvas):
         road = np.zeros(px.shape, dtype=bool)
         for lane, pts in shapes.items():
             half = 0.5 * widths[lane]
-            for a, b in zip(pts[:-1], pts[1:], strict=True):
+            for a, b in itertools.pairwise(pts):
                 d = b - a
                 t = ((px - a[0]) * d[0] + (py - a[1]) * d[1]) / max(float(d @ d), 1e-12)
                 t = np.clip(t, 0.0, 1.0)

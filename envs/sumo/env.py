@@ -206,7 +206,8 @@ class SumoRampMergeConfig(ConfigMixin):
             raise InvalidArgumentError("host_sigma", "must be in [0, 1]")
         if self.merge_offset > 70.0:
             raise InvalidArgumentError(
-                "merge_offset", f"must be <= 70 m (the lane is 115 m), got {self.merge_offset}"
+                "merge_offset",
+                f"must be <= 70 m (the lane is 115 m), got {self.merge_offset}",
             )
         if self.dest_after_merge > _X_END - 60.0 - self.merge_offset:
             raise InvalidArgumentError(
@@ -220,14 +221,18 @@ class SumoRampMergeConfig(ConfigMixin):
         ):
             self._put(name, pair(name, getattr(self, name), low))
         try:
-            flows = tuple(positive("host_flow_vph", f, allow_zero=True) for f in self.host_flow_vph)
+            flows = tuple(
+                positive("host_flow_vph", f, allow_zero=True)
+                for f in self.host_flow_vph
+            )
         except TypeError:
             raise TypeError(
-                f"host_flow_vph: expected (right, left) flows, got {self.host_flow_vph!r}"
+                f"host_flow_vph: expected (right, left), got {self.host_flow_vph!r}"
             ) from None
         if len(flows) != 2:
             raise InvalidArgumentError(
-                "host_flow_vph", f"expected (right, left) flows, got {self.host_flow_vph!r}"
+                "host_flow_vph",
+                f"expected (right, left) flows, got {self.host_flow_vph!r}",
             )
         self._put("host_flow_vph", flows)
         if self.ego_start_range[1] > 100.0:
@@ -255,7 +260,8 @@ class SumoRampMergeConfig(ConfigMixin):
             raise InvalidArgumentError("n_obs_hosts", f"must be an int >= 1, got {n!r}")
         self._put("n_obs_hosts", int(n))
         self._put(
-            "host_noise_model", resolve_noise(self.host_noise, NoiseModel.isotropic(0.25))
+            "host_noise_model",
+            resolve_noise(self.host_noise, NoiseModel.isotropic(0.25)),
         )
 
 
@@ -263,7 +269,8 @@ def _routes_xml(c: SumoRampMergeConfig) -> str:
     """The demand: host and ego vehicle types, the two routes, the flows."""
     mean = c.host_speed_kmh * KMH / _LANE_LIMIT
     dev = c.host_speed_dev
-    factor = f"normc({mean:.6g},{dev:.6g},{max(mean - 2 * dev, 0.1):.6g},{mean + 2 * dev:.6g})"
+    lo, hi = max(mean - 2 * dev, 0.1), mean + 2 * dev
+    factor = f"normc({mean:.6g},{dev:.6g},{lo:.6g},{hi:.6g})"
     sigma = f' sigma="{c.host_sigma:.6g}"' if c.car_follow_model == "Krauss" else ""
     size = f'length="{c.vehicle_length:.6g}" width="{c.vehicle_width:.6g}"'
     u_brake = -c.u_min
@@ -292,7 +299,12 @@ def _routes_xml(c: SumoRampMergeConfig) -> str:
 
 
 def _rectangles_overlap(
-    p: np.ndarray, h: np.ndarray, q: np.ndarray, g: np.ndarray, length: float, width: float
+    p: np.ndarray,
+    h: np.ndarray,
+    q: np.ndarray,
+    g: np.ndarray,
+    length: float,
+    width: float,
 ) -> np.ndarray:
     """Separating-axis test of one rectangle against many, all ``length x width``.
 
@@ -356,7 +368,10 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
     env's generator, so one seed gives one episode. ``close()`` ends SUMO.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array"],
+        "render_fps": 10,
+    }
 
     def __init__(
         self,
@@ -501,7 +516,8 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         env's generator, warms up, then the ego enters the ramp."""
         if options:
             raise InvalidArgumentError(
-                "options", f"SumoRampMergeEnv takes no reset options, got {sorted(options)}"
+                "options",
+                f"SumoRampMergeEnv takes no reset options, got {sorted(options)}",
             )
         super().reset(seed=seed)
         import traci.constants as tc
@@ -519,7 +535,9 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
                 fh.write(_routes_xml(c))
             self._sim = Simulation(self._args(sumo_seed, scale), c.backend)
             self._finalizer.detach()
-            self._finalizer = weakref.finalize(self, _cleanup, [self._sim], self._workdir)
+            self._finalizer = weakref.finalize(
+                self, _cleanup, [self._sim], self._workdir
+            )
         else:
             self._sim.load(self._args(sumo_seed, scale))
         api = self._sim.api
@@ -606,7 +624,10 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
             ).any()
         )  # fmt: skip
         self._collided = self._sumo_collision or geometric
-        if self._lc_requested and abs(self._p[1] - self._y_target) < 0.5 * self._lane_width:
+        if (
+            self._lc_requested
+            and abs(self._p[1] - self._y_target) < 0.5 * self._lane_width
+        ):
             self._merged = True
 
     def _brake_limit(self) -> float:
@@ -619,7 +640,9 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
             raise RuntimeError("step() before reset() (or after close())")
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (1,):
-            raise InvalidArgumentError("action", f"expected shape (1,), got {np.shape(action)}")
+            raise InvalidArgumentError(
+                "action", f"expected shape (1,), got {np.shape(action)}"
+            )
         if not math.isfinite(a[0]):
             raise InvalidArgumentError("action", f"must be finite, got {a[0]}")
         c = self.config
@@ -631,7 +654,11 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         api.vehicle.setSpeed(EGO, v_next)
         api.simulationStep()
         self._read()
-        if not self._lc_requested and self._lane == _ACC and self._lane_pos - 0.5 * c.vehicle_length >= c.merge_offset:
+        if (
+            not self._lc_requested
+            and self._lane == _ACC
+            and self._lane_pos - 0.5 * c.vehicle_length >= c.merge_offset
+        ):
             # The lane change starts with the next step, without a gap check.
             api.vehicle.changeLane(EGO, 1, 1.0e6)
             self._lc_requested = True
@@ -644,7 +671,13 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
             reward -= c.collision_penalty
         info = self._info()
         info["is_success"] = bool(reached and not collision)
-        return self._observation(), float(reward), bool(collision or reached), False, info
+        return (
+            self._observation(),
+            float(reward),
+            bool(collision or reached),
+            False,
+            info,
+        )
 
     # -------------------------------------------------------------- outputs
     def _min_distance(self) -> float:
@@ -756,7 +789,9 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
-            gym.logger.warn("render() called without render_mode; pass render_mode='rgb_array'")
+            gym.logger.warn(
+                "render() called without render_mode; pass render_mode='rgb_array'"
+            )
             return None
         if not self._geometry_ready:
             raise RuntimeError("render() before reset()")
@@ -764,10 +799,18 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         if self._canvas is None:
             from ._render import SumoCanvas
 
-            self._canvas = SumoCanvas(self._shapes, self._widths, (self._x_dest, self._y_target))
-        hosts = [(*p, *h) for p, h in zip(self._hp.tolist(), self._hh.tolist(), strict=True)]
+            self._canvas = SumoCanvas(
+                self._shapes, self._widths, (self._x_dest, self._y_target)
+            )
+        hosts = [
+            (*p, *h) for p, h in zip(self._hp.tolist(), self._hh.tolist(), strict=True)
+        ]
         frame: np.ndarray = self._canvas.draw(
-            (*self._p.tolist(), *self._h.tolist()), hosts, c.vehicle_length, c.vehicle_width, c.r_safe
+            (*self._p.tolist(), *self._h.tolist()),
+            hosts,
+            c.vehicle_length,
+            c.vehicle_width,
+            c.r_safe,
         )
         return frame
 

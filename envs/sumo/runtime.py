@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
-import itertools
 import os
 import shutil
 import subprocess
@@ -181,9 +180,50 @@ def libsumo_available() -> bool:
     return True
 
 
+def _start_traci(cmd: list[str], timeout: float = 30.0) -> Any:
+    """A ``sumo`` subprocess and a TraCI connection to it (not in traci's
+    global pool, so it never disturbs a user's ``traci`` calls).
+
+    ``traci.start`` would print while it waits for the server and sleep a whole
+    second between tries; this polls quietly every 10 ms.
+    """
+    import time
+
+    from sumolib.miscutils import getFreeSocketPort
+    from traci.connection import Connection
+
+    for _ in range(3):  # another process may take the free port first
+        port = getFreeSocketPort()
+        # stderr to a file, not a pipe: a pipe nobody reads can fill and block.
+        err_file = tempfile.TemporaryFile()
+        proc = subprocess.Popen(
+            [*cmd, "--remote-port", str(port)],
+            stdout=subprocess.DEVNULL,
+            stderr=err_file,
+        )
+        deadline = time.monotonic() + timeout
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                conn = Connection("localhost", port, proc, None, False, None)
+            except OSError:
+                time.sleep(0.01)
+                continue
+            err_file.close()  # SUMO keeps its own descriptor
+            return conn
+        if proc.poll() is None:
+            proc.kill()
+            err_file.close()
+            raise RuntimeError(f"SUMO did not accept a TraCI connection in {timeout} s")
+        err_file.seek(0)
+        err = err_file.read().decode(errors="replace")
+        err_file.close()
+        if "port" not in err.lower():
+            raise RuntimeError(f"SUMO exited ({proc.returncode}): {err.strip()}")
+    raise RuntimeError("SUMO could not bind a free TraCI port")
+
+
 # libsumo holds one simulation per process: the id of the Simulation using it.
 _libsumo_owner: list[int | None] = [None]
-_labels = itertools.count()
 
 
 class Simulation:
@@ -221,16 +261,7 @@ class Simulation:
             api.start([binary, *args])
             _libsumo_owner[0] = id(self)
         else:
-            import traci
-
-            label = f"pcbf-sb3-{os.getpid()}-{next(_labels)}"
-            traci.start(
-                [binary, *args],
-                label=label,
-                stdout=subprocess.DEVNULL,
-                doSwitch=False,
-            )
-            api = traci.getConnection(label)
+            api = _start_traci([binary, *args])
         self.api: Any = api
         self.backend: Backend = backend  # type: ignore[assignment]
         self._open = True

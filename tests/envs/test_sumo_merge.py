@@ -85,7 +85,9 @@ def test_network_is_built_once_into_a_digest_cache_atomically(sumo, tmp_path) ->
         paths = list(pool.map(lambda _: build_network(tmp_path), range(2)))
     assert paths[0] == paths[1] and paths[0].exists()
     assert paths[0].parent.parent == tmp_path and len(paths[0].parent.name) == 16
-    assert [p.name for p in tmp_path.iterdir()] == [paths[0].parent.name]  # no temp dirs
+    assert [p.name for p in tmp_path.iterdir()] == [
+        paths[0].parent.name
+    ]  # no temp dirs
     mtime = paths[0].stat().st_mtime_ns
     assert build_network(tmp_path) == paths[0] and paths[0].stat().st_mtime_ns == mtime
     text = paths[0].read_text()
@@ -173,11 +175,13 @@ def test_subproc_vec_env_with_the_batched_filter(sumo) -> None:
 
     from sb3_ext import PCBFVecEnvFilter
 
-    venv = PCBFVecEnvFilter(make_vec_env("envs:" + ENV_ID, n_envs=2, seed=0, vec_env_cls=SubprocVecEnv))
+    venv = PCBFVecEnvFilter(
+        make_vec_env("envs:" + ENV_ID, n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    )
     obs = venv.reset()
     assert obs.shape == (2, 32)
     for _ in range(20):
-        obs, rewards, dones, infos = venv.step(np.ones((2, 1), dtype=np.float32))
+        obs, rewards, _, infos = venv.step(np.ones((2, 1), dtype=np.float32))
         assert np.all(np.isfinite(rewards)) and "pcbf" in infos[0]
     venv.close()
 
@@ -274,4 +278,32 @@ def test_render_rgb_array(sumo) -> None:
     img = env.render()
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[1] == 640
     assert len(np.unique(img.reshape(-1, 3), axis=0)) >= 4  # grass, road, ego, hosts
+    env.close()
+
+
+def test_default_host_noise_covers_the_hosts_one_step_prediction_error(sumo) -> None:
+    # p' = v + eps with the reported acceleration held: the residual velocity of
+    # SUMO's Krauss hosts (dawdling, lane changes) stays inside the model's
+    # 99 % band on each axis.
+    env = gym.make(ENV_ID, safety_hosts="all")
+    u = env.unwrapped
+    sigma = math.sqrt(float(u.config.host_noise_model.cov[0, 0]))
+    res = []
+    for seed in range(2):
+        env.reset(seed=seed)
+        for _ in range(100):
+            ids, p, v, a = list(u._hids), u._hp.copy(), u._hv.copy(), u._ha.copy()
+            _, _, term, trunc, _ = env.step(np.array([1 / 3], dtype=np.float32))
+            if term or trunc:
+                break
+            now = {h: j for j, h in enumerate(u._hids)}
+            dt = u.config.dt
+            res += [
+                (u._hp[now[h]] - p[j] - v[j] * dt - 0.5 * a[j] * dt * dt) / dt
+                for j, h in enumerate(ids)
+                if h in now
+            ]
+    res = np.abs(np.array(res))
+    assert len(res) > 500
+    assert np.mean(res > 2.576 * sigma, axis=0).max() <= 0.01
     env.close()

@@ -1,0 +1,165 @@
+"""The filter on SumoRampMerge-v0: scripted egos, unfiltered and behind PCBFWrapper.
+
+For each scripted driver of ``envs.drivers`` it runs the same seeded episodes
+(seeds ``5000 + i``, the driver seeded alike) unfiltered and behind
+``sb3_ext.PCBFWrapper`` with the default filter (order-2 rows, look-ahead
+guard, ``r_safe = 8 m``, ``eta = 0.99``) and reports collisions (the env's:
+SUMO's own or the rectangle test, and SUMO's alone), episodes that came within
+``r_safe``, the violation-step rate (``info["cost"]``), success, the filter's
+intervention and look-ahead fallback rates, and the mean speed.
+
+Usage::
+
+    python benchmarks/sumo_filter.py [--episodes 30]
+        [--drivers full_throttle,uniform_random,throttle_0.6,hold_speed]
+        [--env-kwargs '{"safety_hosts": "all"}'] [--tag all]
+
+Writes ``benchmarks/results/sumo_filter[_<tag>].json`` / ``.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import gymnasium as gym
+import numpy as np
+
+import envs  # noqa: F401  (registers the ids)
+from envs.drivers import make_driver
+
+RESULTS = Path(__file__).resolve().parent / "results"
+SEED_BASE = 5000
+DRIVERS = ("full_throttle", "uniform_random", "throttle_0.6", "hold_speed")
+
+
+def run(driver_name: str, filtered: bool, episodes: int, env_kwargs: dict) -> dict:
+    """One row: ``episodes`` seeded episodes of one driver."""
+    from sb3_ext import PCBFWrapper
+
+    env: gym.Env = gym.make("SumoRampMerge-v0", **env_kwargs)
+    if filtered:
+        env = PCBFWrapper(env)
+    driver = make_driver(driver_name)
+    coll = sumo_coll = near = succ = steps = viol = interv = fallback = 0
+    speeds = []
+    t0 = time.perf_counter()
+    for i in range(episodes):
+        _, info = env.reset(seed=SEED_BASE + i)
+        driver.reset(seed=SEED_BASE + i)
+        min_d, hit, hit_sumo = info["min_distance"], False, False
+        while True:
+            action = driver(env.unwrapped.safety_state())
+            _, _, term, trunc, info = env.step(action)
+            steps += 1
+            viol += info["cost"]
+            min_d = min(min_d, info["min_distance"])
+            hit |= info["collision"]
+            hit_sumo |= info["sumo_collision"]
+            speeds.append(env.unwrapped._v)
+            if filtered:
+                interv += bool(info["pcbf"]["intervened"])
+                fallback += bool(info["pcbf"]["fallback"])
+            if term or trunc:
+                break
+        coll += hit
+        sumo_coll += hit_sumo
+        near += min_d < env.unwrapped.config.r_safe
+        succ += info["is_success"]
+    env.close()
+    return {
+        "driver": driver_name,
+        "filter": "PCBF" if filtered else "none",
+        "episodes": episodes,
+        "steps": steps,
+        "collision_share": coll / episodes,
+        "sumo_collision_share": sumo_coll / episodes,
+        "near_share": near / episodes,
+        "violation_step_rate": viol / steps,
+        "success_share": succ / episodes,
+        "intervention_rate": interv / steps if filtered else None,
+        "fallback_rate": fallback / steps if filtered else None,
+        "mean_speed": float(np.mean(speeds)),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    pct = lambda x: "n/a" if x is None else f"{100 * x:.1f}%"  # noqa: E731
+    lines = [
+        "# The filter on SumoRampMerge-v0",
+        "",
+        f"`{meta['command']}` ({meta['date']}, {meta['machine']}); seeds "
+        f"{SEED_BASE}..{SEED_BASE + rows[0]['episodes'] - 1}; env keywords "
+        f"`{json.dumps(meta['env_kwargs'])}`. Filter: PCBFWrapper defaults "
+        "(order-2 rows, look-ahead guard, r_safe 8 m, eta 0.99).",
+        "",
+        "| driver | filter | collisions | SUMO-reported | within R_safe | "
+        "R_safe steps | success | interventions | look-ahead fallback | "
+        "speed [m/s] |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['driver']} | {r['filter']} | {pct(r['collision_share'])} | "
+            f"{pct(r['sumo_collision_share'])} | {pct(r['near_share'])} | "
+            f"{pct(r['violation_step_rate'])} | {pct(r['success_share'])} | "
+            f"{pct(r['intervention_rate'])} | {pct(r['fallback_rate'])} | "
+            f"{r['mean_speed']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--drivers", default=",".join(DRIVERS))
+    p.add_argument("--env-kwargs", default="{}", help="JSON of gym.make keywords")
+    p.add_argument("--tag", default="", help="suffix of the result files")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be >= 1")
+    env_kwargs = json.loads(args.env_kwargs)
+    if not isinstance(env_kwargs, dict):
+        p.error("--env-kwargs must be a JSON object")
+    drivers = [d.strip() for d in args.drivers.split(",") if d.strip()]
+    rows = [
+        run(d, filtered, args.episodes, env_kwargs)
+        for d in drivers
+        for filtered in (False, True)
+    ]
+    command = f"python benchmarks/sumo_filter.py --episodes {args.episodes} " + (
+        f"--drivers {','.join(drivers)}"
+    )
+    if env_kwargs:
+        command += f" --env-kwargs '{json.dumps(env_kwargs)}'"
+    if args.tag:
+        command += f" --tag {args.tag}"
+    meta = {
+        "command": command,
+        "env_kwargs": env_kwargs,
+        "machine": f"{platform.machine()} {platform.system()}, "
+        f"Python {platform.python_version()}",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
+    md = markdown(rows, meta)
+    print(md)
+    name = "sumo_filter" + (f"_{args.tag}" if args.tag else "")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{name}.json").write_text(
+        json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n"
+    )
+    (args.out / f"{name}.md").write_text(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
