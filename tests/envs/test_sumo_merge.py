@@ -168,6 +168,22 @@ def test_close_ends_sumo_and_frees_libsumo(sumo) -> None:
             e.close()
 
 
+def test_dummy_vec_env_with_the_batched_filter(sumo) -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_ext import PCBFVecEnvFilter
+
+    venv = PCBFVecEnvFilter(DummyVecEnv([lambda: gym.make(ENV_ID)] * 2))
+    venv.seed(0)
+    venv.reset()
+    backends = sorted(venv.get_attr("backend"))
+    assert backends == ["libsumo", "traci"]
+    for _ in range(10):
+        _, rewards, _, infos = venv.step(np.ones((2, 1), dtype=np.float32))
+        assert np.all(np.isfinite(rewards)) and all("pcbf" in i for i in infos)
+    venv.close()
+
+
 @pytest.mark.slow  # starts two Python processes (~7 s)
 def test_subproc_vec_env_with_the_batched_filter(sumo) -> None:
     from stable_baselines3.common.env_util import make_vec_env
