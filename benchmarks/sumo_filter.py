@@ -6,7 +6,9 @@ For each scripted driver of ``envs.drivers`` it runs the same seeded episodes
 guard, ``r_safe = 8 m``, ``eta = 0.99``) and reports collisions (the env's:
 SUMO's own or the rectangle test, and SUMO's alone), episodes that came within
 ``r_safe``, the violation-step rate (``info["cost"]``), success, the filter's
-intervention and look-ahead fallback rates, and the mean speed.
+intervention and look-ahead fallback rates, and the mean speed; and where the
+violation steps happen (the ego's lane; whether the nearest counted host is
+beside it, ``|dy| > 2 m``, and behind it, ``dx < 0``).
 
 Usage::
 
@@ -50,6 +52,8 @@ def run(driver_name: str, filtered: bool, episodes: int, env_kwargs: dict) -> di
     driver = make_driver(driver_name)
     coll = sumo_coll = near = succ = steps = viol = interv = fallback = 0
     speeds = []
+    where: dict[str, int] = {}
+    beside = behind = 0
     t0 = time.perf_counter()
     for i in range(episodes):
         _, info = env.reset(seed=SEED_BASE + i)
@@ -60,6 +64,16 @@ def run(driver_name: str, filtered: bool, episodes: int, env_kwargs: dict) -> di
             _, _, term, trunc, info = env.step(action)
             steps += 1
             viol += info["cost"]
+            if info["cost"]:
+                base = env.unwrapped
+                lane = (
+                    base._lane.rsplit("_", 1)[0] if base._lane[0] == ":" else base._lane
+                )
+                where[lane] = where.get(lane, 0) + 1
+                state = base.safety_state()
+                dp = state.p_others[0] - state.p_ego
+                beside += abs(dp[1]) > 2.0
+                behind += dp[0] < 0.0
             min_d = min(min_d, info["min_distance"])
             hit |= info["collision"]
             hit_sumo |= info["sumo_collision"]
@@ -87,6 +101,9 @@ def run(driver_name: str, filtered: bool, episodes: int, env_kwargs: dict) -> di
         "intervention_rate": interv / steps if filtered else None,
         "fallback_rate": fallback / steps if filtered else None,
         "mean_speed": float(np.mean(speeds)),
+        "violation_lanes": where,
+        "violation_host_beside": beside / max(viol, 1),
+        "violation_host_behind": behind / max(viol, 1),
         "seconds": time.perf_counter() - t0,
     }
 
@@ -113,6 +130,20 @@ def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             f"{pct(r['violation_step_rate'])} | {pct(r['success_share'])} | "
             f"{pct(r['intervention_rate'])} | {pct(r['fallback_rate'])} | "
             f"{r['mean_speed']:.2f} |"
+        )
+    lines += [
+        "",
+        "Where the violation steps are (the ego's lane; the nearest counted host "
+        "beside the ego, |dy| > 2 m, and behind it, dx < 0):",
+        "",
+        "| driver | filter | violation steps by lane | host beside | host behind |",
+        "|---|---|---|---:|---:|",
+    ]
+    for r in rows:
+        lanes = ", ".join(f"{k} {v}" for k, v in r["violation_lanes"].items()) or "-"
+        lines.append(
+            f"| {r['driver']} | {r['filter']} | {lanes} | "
+            f"{pct(r['violation_host_beside'])} | {pct(r['violation_host_behind'])} |"
         )
     return "\n".join(lines) + "\n"
 

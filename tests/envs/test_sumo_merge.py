@@ -323,3 +323,15 @@ def test_default_host_noise_covers_the_hosts_one_step_prediction_error(sumo) -> 
     assert len(res) > 500
     assert np.mean(res > 2.576 * sigma, axis=0).max() <= 0.01
     env.close()
+
+
+def test_idm_hosts_and_flow_settings_reach_sumo(sumo) -> None:
+    krauss = gym.make(ENV_ID)
+    idm = gym.make(ENV_ID, car_follow_model="IDM")
+    empty = gym.make(ENV_ID, host_flow_vph=(0.0, 0.0))
+    half = np.array([0.4], dtype=np.float32)
+    rk, ri, re = (rollout(e, 4, half, 30) for e in (krauss, idm, empty))
+    assert not np.array_equal(rk[-1][0], ri[-1][0])  # other hosts' motion
+    assert rk[0][2]["n_hosts"] > 0 and all(info["n_hosts"] == 0 for *_, info in re)
+    for e in (krauss, idm, empty):
+        e.close()
