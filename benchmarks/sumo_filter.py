@@ -10,8 +10,14 @@ intervention and look-ahead fallback rates, and the mean speed; and where the
 violation steps happen (the ego's lane; whether the nearest counted host is
 beside it, ``|dy| > 2 m``, and behind it, ``dx < 0``).
 
+With ``--residuals N`` it also measures, over seeds ``0..N-1`` (every host
+counted, a constant-speed ego, 120 steps), the hosts' one-step prediction error
+``eps = (p' - p - v dt - a dt^2 / 2) / dt`` that the reported host noise must
+cover, and writes ``sumo_host_residuals.json`` / ``.md``.
+
 Usage::
 
+    python benchmarks/sumo_filter.py --residuals 5 --episodes 0
     python benchmarks/sumo_filter.py [--episodes 30]
         [--drivers full_throttle,uniform_random,throttle_0.6,hold_speed]
         [--env-kwargs '{"safety_hosts": "all"}'] [--tag all]
@@ -108,6 +114,41 @@ def run(driver_name: str, filtered: bool, episodes: int, env_kwargs: dict) -> di
     }
 
 
+def host_residuals(n_seeds: int, steps: int = 120) -> dict[str, Any]:
+    """Statistics of the hosts' one-step velocity residual (see the docstring)."""
+    env = gym.make("SumoRampMerge-v0", safety_hosts="all")
+    u = env.unwrapped
+    dt = u.config.dt
+    res = []
+    hold = np.array([1 / 3], dtype=np.float32)
+    for seed in range(n_seeds):
+        env.reset(seed=seed)
+        for _ in range(steps):
+            ids, p, v, a = list(u._hids), u._hp.copy(), u._hv.copy(), u._ha.copy()
+            _, _, term, trunc, _ = env.step(hold)
+            if term or trunc:
+                break
+            now = {h: j for j, h in enumerate(u._hids)}
+            res += [
+                (u._hp[now[h]] - p[j] - v[j] * dt - 0.5 * a[j] * dt * dt) / dt
+                for j, h in enumerate(ids)
+                if h in now
+            ]
+    env.close()
+    r = np.array(res)
+    sigma = float(np.sqrt(u.config.host_noise_model.cov[0, 0]))
+    return {
+        "seeds": n_seeds,
+        "host_steps": len(r),
+        "std": r.std(axis=0).tolist(),
+        "mean": r.mean(axis=0).tolist(),
+        "q99_abs": np.quantile(np.abs(r), 0.99, axis=0).tolist(),
+        "max_abs": np.abs(r).max(axis=0).tolist(),
+        "default_sigma": sigma,
+        "share_outside_99_band": np.mean(np.abs(r) > 2.576 * sigma, axis=0).tolist(),
+    }
+
+
 def markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     pct = lambda x: "n/a" if x is None else f"{100 * x:.1f}%"  # noqa: E731
     lines = [
@@ -154,10 +195,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drivers", default=",".join(DRIVERS))
     p.add_argument("--env-kwargs", default="{}", help="JSON of gym.make keywords")
     p.add_argument("--tag", default="", help="suffix of the result files")
+    p.add_argument("--residuals", type=int, default=0, help="seeds (0: skip)")
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
-    if args.episodes < 1:
-        p.error("--episodes must be >= 1")
+    if args.episodes < 0 or args.residuals < 0:
+        p.error("--episodes and --residuals must be >= 0")
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.residuals:
+        r = host_residuals(args.residuals)
+        md = (
+            "# Host one-step prediction error on SumoRampMerge-v0\n\n"
+            f"`python benchmarks/sumo_filter.py --residuals {args.residuals} "
+            f"--episodes 0` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})"
+            f": {r['host_steps']} host-steps; (along, across) the road [m/s]\n\n"
+            "| statistic | along | across |\n|---|---:|---:|\n"
+            + "".join(
+                f"| {k} | {r[k][0]:.4f} | {r[k][1]:.4f} |\n"
+                for k in ("mean", "std", "q99_abs", "max_abs", "share_outside_99_band")
+            )
+            + f"\nReported model: isotropic sigma {r['default_sigma']} m/s "
+            f"(99 % band +-{2.576 * r['default_sigma']:.3f} m/s).\n"
+        )
+        print(md)
+        (args.out / "sumo_host_residuals.json").write_text(
+            json.dumps(r, indent=2) + "\n"
+        )
+        (args.out / "sumo_host_residuals.md").write_text(md)
+    if args.episodes == 0:
+        return 0
     env_kwargs = json.loads(args.env_kwargs)
     if not isinstance(env_kwargs, dict):
         p.error("--env-kwargs must be a JSON object")
@@ -184,7 +249,6 @@ def main(argv: list[str] | None = None) -> int:
     md = markdown(rows, meta)
     print(md)
     name = "sumo_filter" + (f"_{args.tag}" if args.tag else "")
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{name}.json").write_text(
         json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n"
     )
