@@ -335,3 +335,26 @@ def test_idm_hosts_and_flow_settings_reach_sumo(sumo) -> None:
     assert rk[0][2]["n_hosts"] > 0 and all(info["n_hosts"] == 0 for *_, info in re)
     for e in (krauss, idm, empty):
         e.close()
+
+
+def test_saporm_learns_on_it_with_varying_host_counts(sumo) -> None:
+    from sb3_ext import SAPORM
+
+    env = gym.make(ENV_ID)
+    model = SAPORM(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=32,
+        n_critic_updates=2,
+        policy_kwargs={"net_arch": {"pi": [16], "vf": [16]}},
+        seed=0,
+        device="cpu",
+    )
+    model.learn(64)
+    # The rollout held states with different numbers of counted hosts (padded).
+    valid = model.rollout_buffer.cbf_valid
+    counts = valid.reshape(valid.shape[0], -1).sum(axis=1)
+    assert len(np.unique(counts)) > 1
+    assert model.num_timesteps == 64
+    env.close()
