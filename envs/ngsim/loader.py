@@ -30,8 +30,9 @@ import hashlib
 import json
 import os
 import re
-import tempfile
-from collections.abc import Iterator
+import secrets
+import zlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,7 @@ __all__ = [
     "FT_TO_M",
     "RAW_COLUMNS",
     "NGSIMFormatError",
+    "atomic_write",
     "default_cache_dir",
     "find_sample",
     "load_raw",
@@ -171,17 +173,59 @@ def default_cache_dir() -> Path:
     return base / "ngsim"
 
 
+def atomic_write(
+    path: str | os.PathLike[str],
+    data: bytes | str | Callable[[Path], object],
+) -> Path:
+    """Write ``path`` all at once: to a temporary sibling, then ``os.replace``.
+
+    The project's one atomic-write helper (datasets, caches, models, results);
+    readers see the old file or the new one, never a partial one, and a failed
+    write (disk full, interrupt) leaves no temporary file behind.
+
+    Parameters
+    ----------
+    path : path-like
+        Destination; its parent directory must exist.
+    data : bytes, str or callable
+        The content, or ``writer(tmp_path)`` that writes the file itself (e.g.
+        ``lambda p: df.to_parquet(p)``).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Notes
+    -----
+    The file is created with mode ``0o666`` less the umask, as ``open`` would
+    (``tempfile.mkstemp`` would make results private, 0600).
+    """
+    out = Path(path)
+    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        if callable(data):
+            os.close(fd)
+            data(tmp)
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        else:
+            blob = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(blob)
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return out
+
+
 def _atomic_write_parquet(df: pd.DataFrame, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        df.to_parquet(tmp, index=False)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets are shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda p: df.to_parquet(p, index=False))
 
 
 def _open_text(path: Path) -> Any:
@@ -270,7 +314,7 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
                     raise NGSIMFormatError(
                         path,
                         col,
-                        f"non-numeric, missing or non-finite value {value!r}"
+                        f"non-numeric, missing or non-finite value '{_clip(str(value))}'"
                         + (
                             " (integer in range expected)" if col in INT_COLUMNS else ""
                         ),
@@ -346,8 +390,8 @@ def _detect(path: Path) -> tuple[str, list[str]]:
         raise NGSIMFormatError(path, None, "is a directory, not an NGSIM file")
     try:
         first = _first_line(path)
-    except (OSError, EOFError) as exc:
-        raise NGSIMFormatError(path, None, f"unreadable: {exc}") from exc
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from exc
     if not first.strip():
         raise NGSIMFormatError(path, "Vehicle_ID", "empty file: no NGSIM rows")
     if "," in first:
@@ -355,11 +399,12 @@ def _detect(path: Path) -> tuple[str, list[str]]:
         lower = {c.lower() for c in header}
         for col in (*RAW_COLUMNS, "Location"):
             if col.lower() not in lower:
+                shown = [_clip(c) for c in header[:6]]
                 raise NGSIMFormatError(
                     path,
                     col,
                     "missing column in the combined-CSV header "
-                    f"(found {header[:6]}{'...' if len(header) > 6 else ''})",
+                    f"(found {shown}{'...' if len(header) > 6 else ''})",
                 )
         return "csv", header
     fields = first.split()
@@ -373,7 +418,8 @@ def _detect(path: Path) -> tuple[str, list[str]]:
                 raise NGSIMFormatError(
                     path,
                     name,
-                    f"not an NGSIM file: first line has non-numeric field {value!r} "
+                    "not an NGSIM file: first line has non-numeric field "
+                    f"'{_clip(value)}' "
                     "and no comma-separated header",
                     line=1,
                 ) from None
@@ -393,14 +439,22 @@ def _parse(path: Path, chunksize: int) -> pd.DataFrame:
     kind, columns = _detect(path)
     parts: list[pd.DataFrame] = []
     n_raw = 0
+    line_offset = 1 if kind == "txt" else 2
     try:
         for chunk in _iter_chunks(path, kind, columns, chunksize):
             n_raw += len(chunk)
-            parts.append(_convert_chunk(chunk))
+            converted = _convert_chunk(chunk)
+            _check_speeds(path, converted, chunk.index.to_numpy() + line_offset)
+            parts.append(converted)
+    except NGSIMFormatError:
+        raise
+    except _READ_ERRORS as exc:
+        raise _unreadable(path, exc) from exc
     except (ValueError, OverflowError) as exc:
-        if isinstance(exc, NGSIMFormatError):
-            raise
-        _diagnose(path, kind, columns, exc)
+        try:
+            _diagnose(path, kind, columns, exc)
+        except _READ_ERRORS as exc2:
+            raise _unreadable(path, exc2) from exc
     if not parts or sum(len(p) for p in parts) == 0:
         if kind == "csv" and n_raw == 0:
             raise NGSIMFormatError(
@@ -409,6 +463,7 @@ def _parse(path: Path, chunksize: int) -> pd.DataFrame:
         raise NGSIMFormatError(path, "Vehicle_ID", "empty file: no NGSIM rows")
     df = pd.concat(parts, ignore_index=True)
     del parts
+    _check_units(path, df)
     n_rows = len(df)
     df = df.drop_duplicates(ignore_index=True)
     n_dup = n_rows - len(df)
@@ -434,6 +489,76 @@ def _parse(path: Path, chunksize: int) -> pd.DataFrame:
         "periods": sorted(str(p) for p in df["period"].cat.categories),
     }
     return df
+
+
+# Compressed-stream failures: gzip.BadGzipFile is an OSError, a truncated
+# stream raises EOFError, a corrupt one zlib.error; none names the file.
+_READ_ERRORS = (OSError, EOFError, zlib.error)
+
+#: Plausible ranges after the ft -> m conversion. NGSIM I-80 covers ~500 m of
+#: road and ~6 lanes; v_Vel is a speed (>= 0), a car ~4-5 m long and ~1.8 m wide.
+MAX_SPEED = 60.0  # [m/s], 216 km/h: nothing on I-80 goes faster
+MAX_LOCAL = 5_000.0  # [m], |Local_X| and |Local_Y| (the study area is ~500 m)
+VEHICLE_LENGTH_RANGE = (2.5, 30.0)  # [m], median v_Length of a file
+VEHICLE_WIDTH_RANGE = (1.0, 4.0)  # [m], median v_Width of a file
+
+
+def _clip(text: str, n: int = 40) -> str:
+    """Bytes of a foreign file, shortened and with non-printables escaped."""
+    text = text[:n] + ("..." if len(text) > n else "")
+    return "".join(
+        c if c.isprintable() and c != "\ufffd" else ascii(c)[1:-1] for c in text
+    )
+
+
+def _unreadable(path: Path, exc: BaseException) -> NGSIMFormatError:
+    what = "corrupt or truncated compressed file" if path.suffix == ".gz" else "unreadable"
+    return NGSIMFormatError(path, None, f"{what} ({type(exc).__name__}: {exc})")
+
+
+def _check_speeds(path: Path, frame: pd.DataFrame, lines: np.ndarray) -> None:
+    """Reject a physically impossible speed, naming its line."""
+    v = frame["v_vel"].to_numpy()
+    bad = (v < 0.0) | (v > MAX_SPEED)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise NGSIMFormatError(
+            path,
+            "v_Vel",
+            f"implausible speed {v[i] / FT_TO_M:.6g} ft/s ({v[i]:.6g} m/s; "
+            f"expected 0..{MAX_SPEED / FT_TO_M:.0f} ft/s)",
+            line=int(lines[i]),
+        )
+
+
+def _check_units(path: Path, df: pd.DataFrame) -> None:
+    """Reject a file whose lengths are not in feet (scaled, or already metric)."""
+    for col, bound in (("local_x", MAX_LOCAL), ("local_y", MAX_LOCAL)):
+        worst = float(np.abs(df[col].to_numpy()).max())
+        if worst > bound:
+            raise NGSIMFormatError(
+                path,
+                RAW_COLUMNS[[c.lower() for c in RAW_COLUMNS].index(col)],
+                f"implausible position {worst:.6g} m after ft -> m (expected "
+                f"|value| <= {bound:g} m); are the values in feet?",
+            )
+    for col, (lo, hi) in (
+        ("v_length", VEHICLE_LENGTH_RANGE),
+        ("v_width", VEHICLE_WIDTH_RANGE),
+    ):
+        med = float(np.median(df[col].to_numpy()))
+        if not lo <= med <= hi:
+            hint = (
+                "the file looks already metric; NGSIM raw files are in feet"
+                if lo * FT_TO_M <= med < lo
+                else "are the values in feet?"
+            )
+            raise NGSIMFormatError(
+                path,
+                "v_Length" if col == "v_length" else "v_Width",
+                f"median vehicle {col[2:]} {med:.4g} m after ft -> m is "
+                f"implausible (expected {lo:g}..{hi:g} m): {hint}",
+            )
 
 
 def _convert_chunk(chunk: pd.DataFrame) -> pd.DataFrame:

@@ -439,6 +439,8 @@ def test_gzip_text_file(tmp_path, txt_files):
 
 
 _finite = st.floats(-5000, 5000, allow_nan=False, allow_subnormal=False)
+# v_Vel is a speed: plausible values only (implausible ones are rejected)
+_speed = st.floats(0, 150, allow_nan=False, allow_subnormal=False)
 
 
 @settings(max_examples=25, deadline=None)
@@ -449,7 +451,7 @@ _finite = st.floats(-5000, 5000, allow_nan=False, allow_subnormal=False)
             st.integers(1, 9000),
             _finite,
             _finite,
-            _finite,
+            _speed,
             st.integers(1, 7),
         ),
         min_size=1,
@@ -499,3 +501,100 @@ def test_txt_round_trip_property(tmp_path_factory, rows):
     np.testing.assert_array_equal(df["v_vel"], ref["v"] * 0.3048)
     np.testing.assert_array_equal(df["lane_id"], ref["lane"])
     assert set(df["period"]) == {"0500-0515"}
+
+
+# ------------------------------------------------------- corrupt files, plausibility
+
+
+def _synthetic_txt(tmp_path: Path) -> Path:
+    df, _, _ = generate_period("0400-0415", np.random.default_rng(2), n_background=3)
+    path = tmp_path / "trajectories-0400-0415.txt"
+    write_txt(df, path)
+    return path
+
+
+@pytest.mark.parametrize("damage", ["truncated", "corrupt", "header"])
+def test_damaged_gzip_names_the_file(tmp_path, damage):
+    import gzip
+
+    blob = bytearray(gzip.compress(_synthetic_txt(tmp_path).read_bytes()))
+    if damage == "truncated":
+        blob = blob[: len(blob) // 2]
+    elif damage == "corrupt":
+        blob[20:60] = bytes(range(40))  # inside the first deflate block
+    else:
+        blob[:2] = b"xx"  # not a gzip magic number
+    gz = tmp_path / "trajectories-0400-0415.txt.gz"
+    gz.write_bytes(bytes(blob))
+    with pytest.raises(NGSIMFormatError) as exc:
+        load_raw(gz, cache=False)
+    assert str(gz) in str(exc.value)
+
+
+def _scaled(tmp_path: Path, cols: dict[str, float]) -> Path:
+    df = pd.read_csv(
+        _synthetic_txt(tmp_path), sep=r"\s+", header=None, names=list(RAW_COLUMNS)
+    )
+    for col, factor in cols.items():
+        df[col] = df[col] * factor
+    out = tmp_path / "trajectories-0500-0515.txt"
+    write_txt(df, out)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("scale", "column", "needle"),
+    [
+        # positions and sizes x1e6 (e.g. a unit mix-up in an export)
+        (dict.fromkeys(("Local_X", "Local_Y", "v_Length", "v_Width"), 1e6),
+         "Local_X", "feet"),
+        # already metric: the lengths are 0.3048 of what feet would give
+        ({c: FT_TO_M for c in loader.FEET_COLUMNS}, "v_Length", "already metric"),
+    ],
+)
+def test_implausible_units_are_rejected(tmp_path, scale, column, needle):
+    path = _scaled(tmp_path, scale)
+    with pytest.raises(NGSIMFormatError, match=needle) as exc:
+        load_raw(path, cache=False)
+    assert exc.value.column == column and str(path) in str(exc.value)
+
+
+def test_implausible_speed_names_the_line(tmp_path):
+    path = _synthetic_txt(tmp_path)
+    lines = path.read_text().splitlines()
+    fields = lines[6].split()
+    fields[RAW_COLUMNS.index("v_Vel")] = "1e30"
+    lines[6] = " ".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(NGSIMFormatError, match="implausible speed") as exc:
+        load_raw(path, cache=False)
+    assert exc.value.column == "v_Vel" and exc.value.line == 7
+
+
+def test_garbage_bytes_are_not_echoed_raw(tmp_path, cache_dir):
+    path = tmp_path / "junk.txt"
+    path.write_bytes(b"\x1b[2J\xff\xfe\x00\x07 abc,def\n1 2\n")
+    with pytest.raises(NGSIMFormatError) as exc:
+        load_raw(path, cache_dir=cache_dir)
+    msg = str(exc.value)
+    assert "\x1b" not in msg and "\ufffd" not in msg and "\x00" not in msg
+    assert msg.isprintable()
+
+
+def test_atomic_write_respects_umask_and_cleans_up(tmp_path):
+    old = os.umask(0o022)
+    try:
+        out = loader.atomic_write(tmp_path / "a.txt", "hello")
+    finally:
+        os.umask(old)
+    assert out.read_text() == "hello"
+    assert out.stat().st_mode & 0o777 == 0o644
+
+    def fail(p: Path) -> None:
+        p.write_text("partial")
+        raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="No space"):
+        loader.atomic_write(tmp_path / "a.txt", fail)
+    assert out.read_text() == "hello"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]
