@@ -25,11 +25,13 @@ Velocities are the derivative of the smoothed path, so ``p' = v`` holds on the g
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import hashlib
 import json
 import os
-import tempfile
+import secrets
+import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +40,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .loader import FRAME_DT
+from .loader import FRAME_DT, atomic_write
 
 __all__ = [
     "SPLITS",
@@ -54,6 +56,8 @@ __all__ = [
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 DATASET_VERSION = 1
+#: The files of a dataset directory; ``manifest.json`` holds the others' sha256.
+DATASET_FILES: tuple[str, ...] = ("episodes.parquet", "steps.parquet", "manifest.json")
 _EXTRACT_FIELDS = (
     "host_distance",
     "before",
@@ -515,16 +519,54 @@ _STEP_COLUMNS = (
 )
 
 
-def _atomic(path: Path, write: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two directories (Linux ``renameat2(RENAME_EXCHANGE)``).
+
+    Returns False where the call is unavailable (other OSes, old kernels or
+    file systems), so the caller falls back to two renames.
+    """
     try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets are shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: not supported here
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _replace_dir(new: Path, out: Path) -> None:
+    """Put the complete directory ``new`` at ``out`` in one step.
+
+    A reader sees the old dataset or the new one, never a mix. Files in ``out``
+    that are not dataset files (notes, plots) are carried over.
+    """
+    if not out.exists():
+        os.rename(new, out)
+        return
+    if not out.is_dir():
+        raise NotADirectoryError(20, "Not a directory", str(out))
+    if not _exchange(new, out):
+        old = out.with_name(f".{out.name}.old-{secrets.token_hex(4)}")
+        os.rename(out, old)
+        os.rename(new, out)
+        new = old
+    # ``new`` now holds the previous contents
+    for entry in new.iterdir():
+        if entry.name not in DATASET_FILES and not (out / entry.name).exists():
+            os.rename(entry, out / entry.name)
+    shutil.rmtree(new, ignore_errors=True)
 
 
 def _steps_frame(episodes: Sequence[MergeEpisode]) -> pd.DataFrame:
@@ -553,19 +595,41 @@ def save_dataset(
     out_dir: str | os.PathLike[str],
     *,
     manifest: dict[str, Any],
+    force: bool = False,
 ) -> Path:
     """Write ``episodes.parquet``, ``steps.parquet`` and ``manifest.json``.
 
-    Each file is written to a temporary name and renamed; the manifest is written
-    last, so a directory with a manifest is complete.
+    The three files are written into a temporary sibling directory which then
+    replaces ``out_dir`` in one rename, so a failure part-way leaves the previous
+    dataset intact; ``manifest.json`` records the sha256 of the two parquet
+    files, which :func:`load_dataset` checks.
+
+    Parameters
+    ----------
+    episodes : sequence of MergeEpisode
+    out_dir : path-like
+    manifest : dict
+        Provenance; ``version``, counts, splits and hashes are added.
+    force : bool, default False
+        Allow replacing an existing dataset with an empty one.
 
     Returns
     -------
     Path
         The manifest path.
+
+    Raises
+    ------
+    ValueError
+        If ``episodes`` is empty, ``out_dir`` already holds a dataset and
+        ``force`` is False.
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if not episodes and not force and (out / "manifest.json").is_file():
+        raise ValueError(
+            f"out_dir: refusing to replace the dataset in {out} with an empty one "
+            "(no episodes); pass force=True (--force) to do it anyway"
+        )
     meta = pd.DataFrame(
         {
             "episode_id": [e.episode_id for e in episodes],
@@ -578,25 +642,38 @@ def save_dataset(
         }
     )
     steps = _steps_frame(episodes)
-    _atomic(out / "episodes.parquet", lambda p: meta.to_parquet(p, index=False))
-    _atomic(
-        out / "steps.parquet",
-        lambda p: steps.to_parquet(p, index=False, compression="zstd"),
-    )
-    man = dict(manifest)
-    man["version"] = DATASET_VERSION
-    man["n_episodes"] = len(episodes)
-    man["splits"] = {s: sum(e.split == s for e in episodes) for s in SPLITS}
-    man["split_egos"] = {
-        s: sorted(e.episode_id for e in episodes if e.split == s) for s in SPLITS
-    }
-    digest = hashlib.sha256(
-        pd.util.hash_pandas_object(steps, index=False).to_numpy().tobytes()
-    )
-    man["steps_sha256"] = digest.hexdigest()
-    text = json.dumps(man, indent=2, sort_keys=True)
-    _atomic(out / "manifest.json", lambda p: Path(p).write_text(text + "\n"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{secrets.token_hex(4)}")
+    tmp.mkdir(mode=0o777)
+    try:
+        meta.to_parquet(tmp / "episodes.parquet", index=False)
+        steps.to_parquet(tmp / "steps.parquet", index=False, compression="zstd")
+        man = dict(manifest)
+        man["version"] = DATASET_VERSION
+        man["n_episodes"] = len(episodes)
+        man["splits"] = {s: sum(e.split == s for e in episodes) for s in SPLITS}
+        man["split_egos"] = {
+            s: sorted(e.episode_id for e in episodes if e.split == s) for s in SPLITS
+        }
+        man["steps_sha256"] = _steps_digest(steps)
+        man["files"] = {
+            name: _file_sha256(tmp / name)
+            for name in ("episodes.parquet", "steps.parquet")
+        }
+        text = json.dumps(man, indent=2, sort_keys=True)
+        atomic_write(tmp / "manifest.json", text + "\n")
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return out / "manifest.json"
+
+
+def _steps_digest(steps: pd.DataFrame) -> str:
+    """Content hash of the step table (independent of the parquet encoding)."""
+    return hashlib.sha256(
+        pd.util.hash_pandas_object(steps, index=False).to_numpy().tobytes()
+    ).hexdigest()
 
 
 def load_dataset(data_dir: str | os.PathLike[str]) -> MergeDataset:
@@ -620,10 +697,25 @@ def load_dataset(data_dir: str | os.PathLike[str]) -> MergeDataset:
             )
     try:
         manifest = json.loads(paths["manifest.json"].read_text())
+        if not isinstance(manifest, dict):
+            raise ValueError("manifest.json is not a JSON object")
+        # Written by save_dataset; datasets from before it have none.
+        for name, digest in dict(manifest.get("files", {})).items():
+            if name in paths and _file_sha256(paths[name]) != digest:
+                raise ValueError(
+                    f"{name} does not match manifest.json (sha256 differs): a mixed "
+                    "or damaged dataset; write it again with `pcbf ngsim extract`"
+                )
         meta = pd.read_parquet(paths["episodes.parquet"])
         steps = pd.read_parquet(paths["steps.parquet"])
     except Exception as exc:
         raise ValueError(f"data_dir: {d}: unreadable dataset ({exc})") from exc
+    if "files" not in manifest and "steps_sha256" in manifest:
+        if _steps_digest(steps) != manifest["steps_sha256"]:
+            raise ValueError(
+                f"data_dir: {d}/steps.parquet does not match manifest.json "
+                "(steps_sha256 differs): a mixed or damaged dataset"
+            )
     need = {
         "episode_id",
         "period",
@@ -681,6 +773,7 @@ def build_dataset(
     cache: bool = True,
     cache_dir: str | os.PathLike[str] | None = None,
     extra_manifest: dict[str, Any] | None = None,
+    force: bool = False,
 ) -> MergeDataset:
     """Load raw files, extract and split the merges, write them to ``out_dir``.
 
@@ -695,11 +788,19 @@ def build_dataset(
         Passed to :func:`envs.ngsim.loader.load_raw`.
     extra_manifest : dict, optional
         Merged into the manifest (e.g. ``{"synthetic": True}``).
+    force : bool, default False
+        Write a dataset even if no episode was found (replacing ``out_dir``).
 
     Returns
     -------
     MergeDataset
         The split episodes and the manifest written.
+
+    Raises
+    ------
+    ValueError
+        If no merge episode was found and ``force`` is False (nothing is
+        written, so an existing dataset is kept).
     """
     from .loader import load_raw_many
 
@@ -709,6 +810,21 @@ def build_dataset(
     paths = [Path(p) for p in raw_paths]
     df = load_raw_many(paths, cache=cache, cache_dir=cache_dir)
     episodes, counts = extract_merges(df, cfg)
+    if not episodes and not force:
+        names = ", ".join(p.name for p in paths)
+        if counts["ramp_starters"] == 0:
+            why = f"no vehicle starts in the ramp lane (Lane_ID {cfg.ramp_lane})"
+        elif counts["candidates"] == 0:
+            why = (
+                f"no ramp vehicle's first lane change is {cfg.ramp_lane} -> "
+                f"{cfg.aux_lane}"
+            )
+        else:
+            why = f"counts {counts}"
+        raise ValueError(
+            f"raw_paths: no merge episodes in {names}: {why}; nothing written "
+            f"to {out_dir} (force=True / --force writes an empty dataset)"
+        )
     episodes = split_episodes(episodes, seed=cfg.seed, fractions=cfg.split_fractions)
     sources = []
     for p, meta in zip(paths, df.attrs["ngsim"]["sources"], strict=True):
@@ -736,5 +852,5 @@ def build_dataset(
     }
     del df
     manifest.update(extra_manifest or {})
-    save_dataset(episodes, out_dir, manifest=manifest)
+    save_dataset(episodes, out_dir, manifest=manifest, force=force)
     return load_dataset(out_dir)

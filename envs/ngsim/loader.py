@@ -314,7 +314,8 @@ def _diagnose(path: Path, kind: str, columns: list[str], original: Exception) ->
                     raise NGSIMFormatError(
                         path,
                         col,
-                        f"non-numeric, missing or non-finite value '{_clip(str(value))}'"
+                        "non-numeric, missing or non-finite value "
+                        f"'{_clip(str(value))}'"
                         + (
                             " (integer in range expected)" if col in INT_COLUMNS else ""
                         ),
@@ -512,7 +513,8 @@ def _clip(text: str, n: int = 40) -> str:
 
 
 def _unreadable(path: Path, exc: BaseException) -> NGSIMFormatError:
-    what = "corrupt or truncated compressed file" if path.suffix == ".gz" else "unreadable"
+    gz = path.suffix == ".gz"
+    what = "corrupt or truncated compressed file" if gz else "unreadable"
     return NGSIMFormatError(path, None, f"{what} ({type(exc).__name__}: {exc})")
 
 

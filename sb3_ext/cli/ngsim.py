@@ -41,6 +41,11 @@ def register(subparsers: Any) -> None:
     ex.add_argument(
         "--cache-dir", type=Path, default=None, help="parquet cache directory"
     )
+    ex.add_argument(
+        "--force",
+        action="store_true",
+        help="write the dataset even if no merge was found (may replace one)",
+    )
     ex.set_defaults(func=_cmd_extract)
 
     sy = sub.add_parser(
@@ -122,18 +127,26 @@ def _summary(ds: Any, out: Path) -> str:
 def _cmd_extract(args: argparse.Namespace) -> int:
     from sb3_ext.cli import CLIError
 
-    missing = [r for r in args.raw if not Path(r).is_file()]
-    if missing:
-        raise CLIError(f"RAW: no such file {missing[0]!r}")
+    for raw in args.raw:
+        if Path(raw).is_dir():
+            raise CLIError(f"RAW: {raw!r} is a directory, not an NGSIM file")
+        if not Path(raw).is_file():
+            raise CLIError(f"RAW: no such file {raw!r}")
+    if args.out.exists() and not args.out.is_dir():
+        raise CLIError(f"--out: {str(args.out)!r} exists and is not a directory")
     from envs.ngsim.extract import build_dataset
 
-    ds = build_dataset(
-        args.raw,
-        args.out,
-        _config(args),
-        cache=not args.no_cache,
-        cache_dir=args.cache_dir,
-    )
+    try:
+        ds = build_dataset(
+            args.raw,
+            args.out,
+            _config(args),
+            cache=not args.no_cache,
+            cache_dir=args.cache_dir,
+            force=args.force,
+        )
+    except ValueError as exc:
+        raise CLIError(str(exc).replace("raw_paths: ", "RAW: ", 1)) from exc
     print(_summary(ds, args.out))
     return 0
 

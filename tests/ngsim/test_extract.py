@@ -278,3 +278,106 @@ def test_kinematics_exact_for_straight_constant_speed(n, w, p0, vel):
     v, psi = _kinematics(p, w)
     np.testing.assert_allclose(v, np.broadcast_to(vel, v.shape), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(psi, np.arctan2(vel[1], vel[0]), atol=1e-6)
+
+
+# ------------------------------------------------- whole-dataset writes and checks
+
+
+def _copy_dataset(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_failed_write_keeps_the_previous_dataset(
+    extracted, dataset_dir, tmp_path, monkeypatch
+):
+    import pandas as pd
+
+    out = _copy_dataset(dataset_dir, tmp_path / "ds")
+    (out / "notes.txt").write_text("mine")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    real = pd.DataFrame.to_parquet
+
+    def fail_on_steps(self, path, *a, **k):
+        if "steps" in str(path):
+            raise OSError(28, "No space left on device")
+        return real(self, path, *a, **k)
+
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", fail_on_steps)
+    eps = split_episodes(extracted[0][:3], seed=0)
+    with pytest.raises(OSError, match="No space"):
+        save_dataset(eps, out, manifest={})
+    monkeypatch.undo()
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]  # no temp dirs
+    # a complete write replaces all three files and keeps the other ones
+    save_dataset(eps, out, manifest={})
+    assert len(load_dataset(out)) == 3
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_mixed_dataset_is_rejected_on_load(extracted, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    eps = split_episodes(extracted[0], seed=0)
+    save_dataset(eps[:4], a, manifest={})
+    save_dataset(eps[4:9], b, manifest={})
+    (b / "episodes.parquet").write_bytes((a / "episodes.parquet").read_bytes())
+    with pytest.raises(ValueError, match=r"episodes\.parquet does not match"):
+        load_dataset(b)
+    (b / "steps.parquet").write_bytes((a / "steps.parquet").read_bytes())
+    with pytest.raises(ValueError, match="manifest"):
+        load_dataset(b)  # both parquet files of a, manifest of b
+    man = json.loads((a / "manifest.json").read_text())
+    assert set(man["files"]) == {"episodes.parquet", "steps.parquet"}
+
+
+def test_legacy_manifest_without_file_hashes_checks_the_steps(extracted, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    eps = split_episodes(extracted[0], seed=0)
+    save_dataset(eps[:4], a, manifest={})
+    save_dataset(eps[:5], b, manifest={})
+    for d in (a, b):
+        man = json.loads((d / "manifest.json").read_text())
+        del man["files"]
+        (d / "manifest.json").write_text(json.dumps(man))
+    assert len(load_dataset(a)) == 4
+    (b / "steps.parquet").write_bytes((a / "steps.parquet").read_bytes())
+    with pytest.raises(ValueError, match="steps"):
+        load_dataset(b)
+
+
+def test_no_ramp_lanes_never_replaces_a_dataset(txt_files, dataset_dir, tmp_path):
+    import pandas as pd
+
+    from envs.ngsim.extract import build_dataset
+    from envs.ngsim.loader import RAW_COLUMNS
+    from envs.ngsim.synthetic import write_txt
+
+    raw = pd.read_csv(txt_files[0], sep=r"\s+", header=None, names=list(RAW_COLUMNS))
+    no_ramp = tmp_path / "trajectories-0400-0415.txt"
+    write_txt(raw[raw["Lane_ID"] != 7], no_ramp)
+    out = _copy_dataset(dataset_dir, tmp_path / "ds")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(ValueError, match=r"ramp lane \(Lane_ID 7\)"):
+        build_dataset([no_ramp], out, cache=False)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    with pytest.raises(ValueError, match="empty"):
+        save_dataset([], out, manifest={})
+    ds = build_dataset([no_ramp], out, cache=False, force=True)
+    assert len(ds) == 0 and ds.manifest["counts"]["ramp_starters"] == 0
+
+
+def test_replace_without_renameat2_falls_back_to_two_renames(
+    extracted, tmp_path, monkeypatch
+):
+    from envs.ngsim import extract
+
+    monkeypatch.setattr(extract, "_exchange", lambda a, b: False)
+    eps = split_episodes(extracted[0], seed=0)
+    save_dataset(eps[:2], tmp_path / "ds", manifest={})
+    save_dataset(eps[:3], tmp_path / "ds", manifest={})
+    assert len(load_dataset(tmp_path / "ds")) == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]

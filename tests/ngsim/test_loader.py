@@ -546,8 +546,11 @@ def _scaled(tmp_path: Path, cols: dict[str, float]) -> Path:
     ("scale", "column", "needle"),
     [
         # positions and sizes x1e6 (e.g. a unit mix-up in an export)
-        (dict.fromkeys(("Local_X", "Local_Y", "v_Length", "v_Width"), 1e6),
-         "Local_X", "feet"),
+        (
+            dict.fromkeys(("Local_X", "Local_Y", "v_Length", "v_Width"), 1e6),
+            "Local_X",
+            "feet",
+        ),
         # already metric: the lengths are 0.3048 of what feet would give
         ({c: FT_TO_M for c in loader.FEET_COLUMNS}, "v_Length", "already metric"),
     ],

@@ -146,3 +146,55 @@ def test_cli_errors(tmp_path, capsys):
         )
         == 2
     )
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in err
+    return err
+
+
+def test_cli_extract_path_errors_are_one_line(txt_files, tmp_path, capsys):
+    import gzip
+
+    out = str(tmp_path / "o")
+    assert main(["ngsim", "extract", str(tmp_path), "--out", out]) == 2
+    assert "is a directory" in _one_line(capsys)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    argv = ["ngsim", "extract", txt_files[0], "--no-cache"]
+    assert main([*argv, "--out", str(blocker / "sub")]) == 2
+    assert str(blocker) in _one_line(capsys)
+    assert main([*argv, "--out", str(blocker)]) == 2
+    assert "--out" in _one_line(capsys)
+    gz = tmp_path / "trajectories-0400-0415.txt.gz"
+    blob = gzip.compress(open(txt_files[0], "rb").read())
+    gz.write_bytes(blob[: len(blob) // 2])
+    assert main(["ngsim", "extract", str(gz), "--out", out, "--no-cache"]) == 2
+    assert str(gz) in _one_line(capsys)
+
+
+def test_cli_no_ramp_lanes_exit_2_and_keep_dataset(
+    txt_files, dataset_dir, tmp_path, capsys
+):
+    import shutil
+
+    import pandas as pd
+
+    from envs.ngsim.loader import RAW_COLUMNS
+    from envs.ngsim.synthetic import write_txt
+
+    raw = pd.read_csv(txt_files[0], sep=r"\s+", header=None, names=list(RAW_COLUMNS))
+    no_ramp = tmp_path / "trajectories-0400-0415.txt"
+    write_txt(raw[raw["Lane_ID"] != 7], no_ramp)
+    out = tmp_path / "ds"
+    shutil.copytree(dataset_dir, out)
+    n = len(load_dataset(out))
+    argv = ["ngsim", "extract", str(no_ramp), "--out", str(out), "--no-cache"]
+    assert main(argv) == 2
+    err = _one_line(capsys)
+    assert "RAW" in err and "--force" in err
+    assert len(load_dataset(out)) == n
+    assert main([*argv, "--force"]) == 0
+    assert len(load_dataset(out)) == 0
