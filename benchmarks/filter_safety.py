@@ -131,7 +131,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     import envs  # noqa: F401
     from envs.drivers import make_driver
     from sb3_ext.experiments.config import EvalConfig, FilterSettings
-    from sb3_ext.experiments.evaluate import evaluate_policy
+    from sb3_ext.experiments.evaluate import evaluate_agent
 
     if job["driver"] == "ppo":
         from stable_baselines3 import PPO
@@ -141,7 +141,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         policy = make_driver(job["driver"])
     form = FORMS[job["form"]]
     t0 = time.perf_counter()
-    res = evaluate_policy(
+    res = evaluate_agent(
         policy,
         job["env_id"],
         filtered=form is not None,

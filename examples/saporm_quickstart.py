@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 
 from sb3_ext.experiments.config import EvalConfig, TrainConfig
-from sb3_ext.experiments.evaluate import evaluate_policy
+from sb3_ext.experiments.evaluate import evaluate_agent
 from sb3_ext.experiments.plots import plot_episode
 from sb3_ext.experiments.train import train
 
@@ -30,7 +30,7 @@ def main() -> None:
     )
     result = train(config, args.out, progress=True)
     for filtered in (False, True):
-        ev = evaluate_policy(
+        ev = evaluate_agent(
             result.model,
             config.env_id,
             filtered=filtered,

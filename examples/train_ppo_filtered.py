@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 from sb3_ext.experiments.config import EvalConfig, TrainConfig
-from sb3_ext.experiments.evaluate import METRICS, evaluate_policy
+from sb3_ext.experiments.evaluate import METRICS, evaluate_agent
 from sb3_ext.experiments.train import train
 
 
@@ -33,7 +33,7 @@ def main() -> None:
     )
     result = train(config, args.out, progress=True, tensorboard_log=f"{args.out}/tb")
     print(f"model: {result.model_path} ({result.wall_time_s:.0f} s of training)")
-    evaluation = evaluate_policy(
+    evaluation = evaluate_agent(
         result.model,
         config.env_id,
         filtered=True,

@@ -7,6 +7,7 @@ Heavy imports (torch, SB3) happen inside the command functions so that
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -33,6 +34,49 @@ def _error(message: str) -> Exception:
     from sb3_ext.cli import CLIError
 
     return CLIError(message)
+
+
+#: Library argument names -> the option that sets them.
+_FLAGS = {
+    "algo": "--algo",
+    "algos": "--algos",
+    "env": "--env",
+    "seed": "--seed",
+    "seeds": "--seeds",
+    "timesteps": "--timesteps",
+    "episodes": "--episodes",
+    "seed_base": "--seed-base",
+    "algo_kwargs": "--algo-kwargs",
+    "env_kwargs": "--env-kwargs",
+    "policy_kwargs": "--net-arch",
+    "checkpoint_every": "--checkpoint-every",
+    "resume": "--resume",
+    "model": "MODEL",
+    "alpha": "--alpha",
+    "alpha1": "--alpha1",
+    "alpha2": "--alpha2",
+    "eta": "--eta",
+    "dt": "--filter-dt",
+    "r_safe": "--r-safe",
+    "order": "--filter-order",
+    "lookahead": "--lookahead",
+}
+
+
+@contextlib.contextmanager
+def _options(**rename: str) -> Any:
+    """Turn a library's InvalidArgumentError into a CLIError naming the option
+    (``rename`` overrides :data:`_FLAGS`, e.g. ``algo="--algos"``)."""
+    from pcbf_filter.errors import InvalidArgumentError
+
+    try:
+        yield
+    except InvalidArgumentError as exc:
+        flag = rename.get(exc.argument) or _FLAGS.get(exc.argument, exc.argument)
+        text = str(exc)
+        prefix = f"{exc.argument}: "
+        text = text[len(prefix) :] if text.startswith(prefix) else text
+        raise _error(f"{flag}: {text}") from exc
 
 
 def _json_option(name: str, text: str | None) -> dict[str, Any]:
@@ -140,6 +184,21 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env-kwargs", help="JSON object of gym.make keywords")
 
 
+def _check_json_path(text: str | None) -> Path | None:
+    """``--json FILE``: create its folder now, so a bad path fails before the
+    evaluation rather than after it."""
+    if text is None:
+        return None
+    path = Path(text)
+    if path.is_dir():
+        raise _error(f"--json: {text!r} is a directory")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _error(f"--json: cannot write to {text!r} ({exc.strerror})") from exc
+    return path
+
+
 def _check_out(path: Path) -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -160,13 +219,11 @@ def _check_env(env_id: str) -> str:
         raise _error(f"--env: {exc}".replace("--env: env: ", "--env: ")) from exc
 
 
-def _check_algo(name: str) -> str:
+def _check_algo(name: str, flag: str = "--algo") -> str:
     from sb3_ext.experiments.config import algo_spec
 
-    try:
+    with _options(algo=flag):
         return algo_spec(name).name
-    except ValueError as exc:
-        raise _error(f"--algo: {exc}".replace("--algo: algo: ", "--algo: ")) from exc
 
 
 # ---------------------------------------------------------------------------
@@ -176,41 +233,51 @@ def _check_algo(name: str) -> str:
 def _cmd_train(args: argparse.Namespace) -> int:
     algo = _check_algo(args.algo)
     env_id = _check_env(args.env)
+    from sb3_ext.experiments.config import TrainConfig
+    from sb3_ext.experiments.train import train
+
+    # Every option is checked before --out is created: a rejected command
+    # leaves nothing behind.
+    with _options():
+        cfg = TrainConfig(
+            algo=algo,
+            env_id=env_id,
+            filter=args.filter,
+            seed=args.seed,
+            timesteps=args.timesteps,
+            env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
+            filter_settings=_filter_settings(args),
+            algo_kwargs=_json_option("--algo-kwargs", args.algo_kwargs),
+            policy_kwargs=_net_arch(args.net_arch),
+        )
+    if args.checkpoint_every is not None and args.checkpoint_every <= 0:
+        raise _error(f"--checkpoint-every: must be >= 1, got {args.checkpoint_every}")
     out = _check_out(
         Path(
             args.out
             or f"runs/{algo}_{'filtered' if args.filter else 'unfiltered'}_s{args.seed}"
         )
     )
-    from sb3_ext.experiments.config import TrainConfig
-    from sb3_ext.experiments.train import train
-
-    cfg = TrainConfig(
-        algo=algo,
-        env_id=env_id,
-        filter=args.filter,
-        seed=args.seed,
-        timesteps=args.timesteps,
-        env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
-        filter_settings=_filter_settings(args),
-        algo_kwargs=_json_option("--algo-kwargs", args.algo_kwargs),
-        policy_kwargs=_net_arch(args.net_arch),
-    )
-    res = train(
-        cfg,
-        out,
-        progress=args.progress,
-        tensorboard_log=None if args.no_tensorboard else out / "tb",
-        verbose=args.verbose,
-    )
+    with _options():
+        res = train(
+            cfg,
+            out,
+            progress=args.progress,
+            tensorboard_log=None if args.no_tensorboard else out / "tb",
+            verbose=args.verbose,
+            checkpoint_every=args.checkpoint_every,
+            resume=args.resume,
+        )
     if args.filter and not cfg.train_filtered:
         print(
             f"note: {algo} builds the CBF rows itself and trains without the wrapper; "
-            "use `pcbf evaluate MODEL --filter` for a filtered deployment"
+            "`pcbf evaluate MODEL` deploys it through the filter (model.json says "
+            "--filter)"
         )
+    resumed = f", resumed at {res.resumed_from}" if res.resumed_from else ""
     print(
         f"trained {algo} on {env_id} ({'PCBF' if cfg.train_filtered else 'no filter'}, "
-        f"seed {cfg.seed}, {cfg.timesteps} steps, {res.wall_time_s:.1f} s, "
+        f"seed {cfg.seed}, {cfg.timesteps} steps{resumed}, {res.wall_time_s:.1f} s, "
         f"{len(res.episodes)} episodes) -> {res.model_path}"
     )
     return 0
@@ -222,33 +289,48 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     model_path = Path(args.model)
+    if model_path.is_dir():
+        raise _error(f"MODEL: {args.model!r} is a directory, not a model.zip")
     if not model_path.is_file() and not model_path.with_suffix(".zip").is_file():
         raise FileNotFoundError(f"MODEL: no such file {args.model!r}")
     if args.algo is not None:
         _check_algo(args.algo)
-    from sb3_ext.experiments.config import EvalConfig
-    from sb3_ext.experiments.evaluate import METRIC_DESCRIPTIONS, evaluate_policy
+    if args.env is not None:
+        _check_env(args.env)
+    env_kwargs_opt = _json_option("--env-kwargs", args.env_kwargs)
+    with _options():
+        from sb3_ext.experiments.config import EvalConfig
+
+        eval_config = EvalConfig(episodes=args.episodes, seed_base=args.seed_base)
+        _filter_settings(args)  # options checked before the model is loaded
+    json_path = _check_json_path(args.json)
+    from sb3_ext.experiments.compare import dumps_json
+    from sb3_ext.experiments.evaluate import METRIC_DESCRIPTIONS, evaluate_agent
     from sb3_ext.experiments.train import load_model
 
-    model, saved = load_model(model_path, args.algo)
+    with _options():
+        model, saved = load_model(model_path, args.algo)
     env_id = args.env or (saved.env_id if saved is not None else "RampMerge-v0")
     _check_env(env_id)
-    env_kwargs = _json_option("--env-kwargs", args.env_kwargs)
+    env_kwargs = env_kwargs_opt
     if args.env_kwargs is None and saved is not None and env_id == saved.env_id:
         env_kwargs = dict(saved.env_kwargs)
-    settings = _filter_settings(
-        args, saved.filter_settings if saved is not None else None
-    )
+    with _options():
+        settings = _filter_settings(
+            args, saved.filter_settings if saved is not None else None
+        )
+    # Deploy as trained (model.json's --filter) unless --filter/--no-filter.
+    filtered = args.filter if args.filter is not None else bool(saved and saved.filter)
     with _single_thread():
-        ev = evaluate_policy(
+        ev = evaluate_agent(
             model,
             env_id,
-            filtered=args.filter,
+            filtered=filtered,
             filter_settings=settings,
             env_kwargs=env_kwargs,
-            eval_config=EvalConfig(episodes=args.episodes, seed_base=args.seed_base),
+            eval_config=eval_config,
         )
-    deployment = describe_filter(settings) if args.filter else "no filter"
+    deployment = describe_filter(settings) if filtered else "no filter"
     lines = [
         f"{model_path} on {env_id}, {deployment}, "
         f"{args.episodes} episodes (env seeds {args.seed_base}..."
@@ -261,8 +343,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         v = ev.metrics[key]
         lines.append(f"| {key} | {'n/a' if v != v else f'{v:.4g}'} | {meaning} |")
     print("\n".join(lines))
-    if args.json:
-        Path(args.json).write_text(json.dumps(ev.metrics, indent=2))
+    if json_path is not None:
+        from envs.ngsim.loader import atomic_write
+
+        record = {**ev.metrics, "filtered": filtered, "env_id": env_id}
+        atomic_write(json_path, dumps_json(record, indent=2) + "\n")
     return 0
 
 
@@ -276,29 +361,105 @@ def _single_thread() -> Any:
 # compare / demo
 
 
-def _run_compare(
+class _Progress:
+    """Per-job progress of a running comparison, on stderr.
+
+    On a terminal: a rich progress display (one bar per running job and one
+    for the whole comparison). Otherwise one line per job start and finish and
+    at most one line every ``every`` seconds per running job.
+    """
+
+    def __init__(self, total: int, quiet: bool, every: float = 30.0) -> None:
+        self.total = total
+        self.quiet = quiet
+        self.every = every
+        self.count = 0
+        self.t0 = time.perf_counter()
+        self._printed: dict[str, float] = {}
+        self._live: Any = None
+        self._tasks: dict[str, Any] = {}
+        if not quiet and sys.stderr.isatty():
+            try:
+                from rich.console import Console
+                from rich.progress import (
+                    BarColumn,
+                    MofNCompleteColumn,
+                    Progress,
+                    TextColumn,
+                    TimeElapsedColumn,
+                )
+            except ImportError:  # pragma: no cover - rich comes with SB3[extra]
+                return
+            self._live = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                console=Console(file=sys.stderr),
+                transient=True,
+            )
+            self._overall = self._live.add_task("jobs", total=total)
+
+    def __enter__(self) -> _Progress:
+        if self._live is not None:
+            self._live.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._live is not None:
+            self._live.stop()
+
+    def _line(self, text: str) -> None:
+        if self._live is not None:
+            self._live.console.print(text, highlight=False)
+        elif not self.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    def step(self, name: str, steps: int, total: int) -> None:
+        if self.quiet:
+            return
+        if self._live is not None:
+            if name not in self._tasks:
+                self._tasks[name] = self._live.add_task(name, total=total)
+            self._live.update(self._tasks[name], completed=steps)
+            return
+        now = time.perf_counter()
+        last = self._printed.get(name)
+        if last is None or (now - last >= self.every and steps < total):
+            self._printed[name] = now
+            verb = "training" if last is None else "at"
+            self._line(f"{name}: {verb} {steps}/{total} steps")
+
+    def done(self, name: str, resumed: bool) -> None:
+        self.count += 1
+        if self._live is not None:
+            task = self._tasks.pop(name, None)
+            if task is not None:
+                self._live.remove_task(task)
+            self._live.update(self._overall, completed=self.count)
+        what = (
+            "resumed" if resumed else f"done at {time.perf_counter() - self.t0:.0f} s"
+        )
+        self._line(f"[{self.count}/{self.total}] {name} {what}")
+
+
+def _compare_config(
     *,
     env_id: str,
     algos: tuple[str, ...],
     seeds: tuple[int, ...],
     timesteps: int,
     episodes: int,
-    out: Path,
-    jobs: int,
-    backend: str,
-    ray_address: str | None,
-    plots: bool,
-    quiet: bool,
     filter_settings: Any,
     env_kwargs: dict[str, Any],
     algo_kwargs: dict[str, Any],
     policy_kwargs: dict[str, Any],
 ) -> Any:
-    from sb3_ext.experiments.compare import CompareConfig, build_jobs, run_compare
+    from sb3_ext.experiments.compare import CompareConfig
     from sb3_ext.experiments.config import EvalConfig
 
-    try:
-        config = CompareConfig(
+    with _options(algo="--algos"):
+        return CompareConfig(
             env_id=env_id,
             algos=algos,
             seeds=seeds,
@@ -309,57 +470,65 @@ def _run_compare(
             algo_kwargs=algo_kwargs,
             policy_kwargs=policy_kwargs,
         )
-    except ValueError as exc:
-        raise _error(str(exc)) from exc
-    total = len(build_jobs(config))
-    count = [0]
-    t0 = time.perf_counter()
 
-    def _progress(name: str, resumed: bool) -> None:
-        count[0] += 1
-        if not quiet:
-            what = "resumed" if resumed else f"done at {time.perf_counter() - t0:.0f} s"
-            print(f"[{count[0]}/{total}] {name} {what}", file=sys.stderr, flush=True)
 
-    return run_compare(
-        config,
-        out,
-        jobs=jobs,
-        backend=backend,
-        ray_address=ray_address,
-        plots=plots,
-        on_job_done=_progress,
-    )
+def _run_compare(
+    config: Any,
+    *,
+    out: Path,
+    jobs: int,
+    backend: str,
+    ray_address: str | None,
+    plots: bool,
+    quiet: bool,
+) -> Any:
+    from sb3_ext.experiments.compare import build_jobs, run_compare
+
+    with _Progress(len(build_jobs(config)), quiet) as progress, _options():
+        return run_compare(
+            config,
+            out,
+            jobs=jobs,
+            backend=backend,
+            ray_address=ray_address,
+            plots=plots,
+            on_job_done=progress.done,
+            on_progress=progress.step,
+        )
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     env_id = _check_env(args.env)
-    algos = tuple(_check_algo(a) for a in args.algos.split(",") if a.strip())
+    algos = tuple(_check_algo(a, "--algos") for a in args.algos.split(",") if a.strip())
     if not algos:
         raise _error("--algos: name at least one algorithm")
     if args.ray_address and args.backend != "ray":
         raise _error("--ray-address: only valid with --backend ray")
     if args.jobs is not None and args.jobs < 1:
         raise _error(f"--jobs: must be >= 1, got {args.jobs}")
-    out = _check_out(Path(args.out))
-    algo_kwargs = _json_option("--algo-kwargs", args.algo_kwargs)
-    t0 = time.perf_counter()
-    res = _run_compare(
+    with _options():
+        filter_settings = _filter_settings(args)
+    config = _compare_config(
         env_id=env_id,
         algos=algos,
         seeds=_seeds(args.seeds),
         timesteps=args.timesteps,
         episodes=args.episodes,
+        filter_settings=filter_settings,
+        env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
+        algo_kwargs=_json_option("--algo-kwargs", args.algo_kwargs),
+        policy_kwargs=_net_arch(args.net_arch),
+    )
+    out = _check_out(Path(args.out))  # only once every option is valid
+    t0 = time.perf_counter()
+    res = _run_compare(
+        config,
         out=out,
         jobs=args.jobs or (os.cpu_count() or 1),
         backend=args.backend,
         ray_address=args.ray_address,
         plots=not args.no_plots,
         quiet=args.quiet,
-        filter_settings=_filter_settings(args),
-        env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
-        algo_kwargs=algo_kwargs,
-        policy_kwargs=_net_arch(args.net_arch),
     )
     print(res.table)
     if not args.quiet:
@@ -375,24 +544,29 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from sb3_ext.experiments.config import FilterSettings
 
-    out = _check_out(Path(args.out))
-    t0 = time.perf_counter()
-    res = _run_compare(
+    if args.jobs is not None and args.jobs < 1:
+        raise _error(f"--jobs: must be >= 1, got {args.jobs}")
+    config = _compare_config(
         env_id=DEMO["env_id"],
         algos=DEMO["algos"],
         seeds=DEMO["seeds"],
         timesteps=DEMO["timesteps"],
         episodes=DEMO["episodes"],
+        filter_settings=FilterSettings(),
+        env_kwargs={},
+        algo_kwargs={},
+        policy_kwargs={"net_arch": list(DEMO["net_arch"])},
+    )
+    out = _check_out(Path(args.out))
+    t0 = time.perf_counter()
+    res = _run_compare(
+        config,
         out=out,
         jobs=args.jobs or DEMO["jobs"],
         backend="local",
         ray_address=None,
         plots=True,
         quiet=args.quiet,
-        filter_settings=FilterSettings(),
-        env_kwargs={},
-        algo_kwargs={},
-        policy_kwargs={"net_arch": list(DEMO["net_arch"])},
     )
     wall = time.perf_counter() - t0
     print(
@@ -422,6 +596,17 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--algo-kwargs", help="JSON object of constructor overrides")
     p.add_argument("--verbose", type=int, default=0, help="SB3 verbosity")
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        metavar="N",
+        help="save a resumable checkpoint to OUT/checkpoints every N steps",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the last checkpoint in OUT (same options)",
+    )
     _add_model_args(p)
     _add_filter_args(p)
     p.set_defaults(func=_cmd_train)
@@ -430,7 +615,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("model", metavar="MODEL", help="model.zip written by pcbf train")
     p.add_argument("--env", help="env id (default: the one it was trained on)")
     p.add_argument("--algo", help="algorithm (default: read from model.json)")
-    p.add_argument("--filter", action="store_true", help="deploy through PCBFWrapper")
+    p.add_argument(
+        "--filter",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="deploy through PCBFWrapper, or not (default: as trained, model.json)",
+    )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed-base", type=int, default=10_000, help="episode i: seed+i")
     p.add_argument("--env-kwargs", help="JSON object of gym.make keywords")

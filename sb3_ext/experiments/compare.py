@@ -199,8 +199,30 @@ def build_jobs(config: CompareConfig) -> list[Job]:
     return jobs
 
 
+ProgressSink = Callable[[int, int], None] | str | None
+
+
+def _progress_reporter(sink: ProgressSink) -> Callable[[int, int], None] | None:
+    """A training progress callback: the sink itself, or one that writes
+    ``{"steps": n, "total": t}`` to the file ``sink`` (read by the parent
+    process while a worker trains)."""
+    if sink is None or callable(sink):
+        return sink
+    path = Path(sink)
+
+    def _write(steps: int, total: int) -> None:
+        try:
+            _atomic_write(path, json.dumps({"steps": steps, "total": total}))
+        except OSError:
+            pass  # progress is cosmetic; never fail a job over it
+
+    return _write
+
+
 def run_job(
-    job_dict: Mapping[str, Any], tensorboard_dir: str | None = None
+    job_dict: Mapping[str, Any],
+    tensorboard_dir: str | None = None,
+    progress: ProgressSink = None,
 ) -> dict[str, Any]:
     """Train and evaluate one job; picklable entry point of every backend.
 
@@ -210,6 +232,9 @@ def run_job(
         :meth:`Job.to_dict` (plain data, so it crosses process / Ray borders).
     tensorboard_dir : str, optional
         Where the worker writes its tensorboard log.
+    progress : callable(steps, total) or str, optional
+        Training progress: called in this process, or (a path) written to that
+        file for a parent process to read.
 
     Returns
     -------
@@ -218,20 +243,24 @@ def run_job(
         ``episodes`` (training log), ``model_zip_b64`` (the saved model) and the
         job's ``digest``.
     """
-    from .evaluate import evaluate_policy
-    from .train import single_thread, train
+    from .evaluate import evaluate_agent
+    from .train import _zip_bytes, single_thread, train
 
     job = Job.from_dict(job_dict)
     cfg = job.train
-    with single_thread(), tempfile.TemporaryDirectory() as tmp:
-        res = train(cfg, None, tensorboard_log=tensorboard_dir, run_name=job.name)
-        model_file = Path(tmp) / "model.zip"
-        res.model.save(model_file)
-        model_b64 = base64.b64encode(model_file.read_bytes()).decode("ascii")
+    with single_thread():
+        res = train(
+            cfg,
+            None,
+            tensorboard_log=tensorboard_dir,
+            run_name=job.name,
+            on_progress=_progress_reporter(progress),
+        )
+        model_b64 = base64.b64encode(_zip_bytes(res.model)).decode("ascii")
         rows: list[dict[str, Any]] = []
         traces: dict[str, list[dict[str, Any]]] = {}
         for filtered in job.eval_filters:
-            ev = evaluate_policy(
+            ev = evaluate_agent(
                 res.model,
                 cfg.env_id,
                 filtered=filtered,
@@ -305,15 +334,52 @@ def _check_writable(out: Path) -> None:
         ) from exc
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def _atomic_write(path: Path, data: Any) -> None:
+    from envs.ngsim.loader import atomic_write
+
+    atomic_write(path, data)
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON ``null``):
+    ``json.dumps`` would write ``NaN``, which is not JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:
+        return json_safe(value.item())  # numpy scalars
+    return value
+
+
+def _nan_for_null(value: Any) -> Any:
+    """Inverse of :func:`json_safe` for stored rows and traces: null -> NaN in
+    numeric lists and metric fields (bools, ints and strings are kept)."""
+    if value is None:
+        return math.nan
+    if isinstance(value, list):
+        return [_nan_for_null(v) for v in value]
+    return value
+
+
+def _restore_result(stored: dict[str, Any]) -> dict[str, Any]:
+    stored["rows"] = [
+        {k: (math.nan if v is None else v) for k, v in row.items()}
+        for row in stored.get("rows", [])
+    ]
+    for traces in stored.get("traces", {}).values():
+        for tr in traces:
+            for key, val in tr.items():
+                if isinstance(val, list):
+                    tr[key] = _nan_for_null(val)
+    return stored
+
+
+def dumps_json(value: Any, **kwargs: Any) -> str:
+    """Strict JSON text of ``value`` (non-finite floats as null)."""
+    return json.dumps(json_safe(value), allow_nan=False, **kwargs)
 
 
 def _save_result(out: Path, result: dict[str, Any]) -> None:
@@ -322,19 +388,16 @@ def _save_result(out: Path, result: dict[str, Any]) -> None:
 
     run_dir = out / "runs" / result["name"]
     run_dir.mkdir(parents=True, exist_ok=True)
+    blob = base64.b64decode(result["model_zip_b64"])
     model = run_dir / "model.zip"
-    tmp = run_dir / ".model.zip.tmp"
-    tmp.write_bytes(base64.b64decode(result["model_zip_b64"]))
-    os.replace(tmp, model)
+    _atomic_write(model, blob)
     job = Job.from_dict(result["job"])
-    _atomic_write(
-        run_dir / "model.json",
-        json.dumps(job.train.to_dict(), indent=2, sort_keys=True),
-    )
+    card = {**job.train.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
+    _atomic_write(run_dir / "model.json", json.dumps(card, indent=2, sort_keys=True))
     write_episodes_csv(run_dir / "episodes.csv", result["episodes"])
     stored = {k: v for k, v in result.items() if k != "model_zip_b64"}
     stored["model"] = str(model.relative_to(out))
-    _atomic_write(out / "runs" / f"{result['name']}.json", json.dumps(stored))
+    _atomic_write(out / "runs" / f"{result['name']}.json", dumps_json(stored))
 
 
 def load_finished(out: Path, job: Job) -> dict[str, Any] | None:
@@ -344,9 +407,23 @@ def load_finished(out: Path, job: Job) -> dict[str, Any] | None:
         return None
     try:
         stored = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):
         return None
-    return stored if stored.get("digest") == job.digest() else None
+    if not isinstance(stored, dict) or stored.get("digest") != job.digest():
+        return None
+    return _restore_result(stored)
+
+
+def _progress_file(out: Path, name: str) -> Path:
+    return out / "runs" / f".{name}.progress"
+
+
+def _ignore_sigint() -> None:
+    """Pool worker initializer: Ctrl-C goes to the parent, which stops the
+    workers itself (otherwise every worker prints its own traceback)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _run_local(
@@ -354,10 +431,19 @@ def _run_local(
     n_jobs: int,
     tb: str | None,
     on_done: Callable[[dict[str, Any]], None],
+    out: Path | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
 ) -> None:
     if n_jobs <= 1 or len(pending) <= 1:
         for job in pending:
-            on_done(run_job(job.to_dict(), tb))
+            hook = None
+            if on_progress is not None:
+                name = job.name
+
+                def hook(steps: int, total: int, name: str = name) -> None:
+                    on_progress(name, steps, total)
+
+            on_done(run_job(job.to_dict(), tb, hook))
         return
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -367,21 +453,62 @@ def _run_local(
     # starts give each job a clean interpreter.
     ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
     workers = min(n_jobs, len(pending), os.cpu_count() or 1)
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    track = on_progress is not None and out is not None
+    files = (
+        {job.name: _progress_file(out, job.name) for job in pending}
+        if track and out is not None
+        else {}
+    )
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_ignore_sigint
+    )
+    seen: dict[str, tuple[int, int]] = {}
     try:
-        futures = {pool.submit(run_job, job.to_dict(), tb) for job in pending}
+        futures = {
+            pool.submit(
+                run_job, job.to_dict(), tb, str(files[job.name]) if track else None
+            )
+            for job in pending
+        }
         while futures:
-            done, futures = wait(futures, return_when=FIRST_COMPLETED)
+            done, futures = wait(
+                futures, timeout=0.5 if track else None, return_when=FIRST_COMPLETED
+            )
             for fut in done:
                 on_done(fut.result())
+            if track and on_progress is not None:
+                _poll_progress(files, seen, on_progress)
     except BaseException:
         # Interrupted (or a job failed): drop queued jobs and stop the running
-        # ones now; finished jobs are already stored, a rerun resumes.
+        # ones now; finished jobs are already stored, a rerun resumes. The
+        # process table must be read before shutdown(), which clears it.
+        procs = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
-        for proc in list(getattr(pool, "_processes", {}).values()):
+        for proc in procs:
             proc.terminate()
+        for proc in procs:
+            proc.join(timeout=5)
         raise
+    finally:
+        for f in files.values():
+            f.unlink(missing_ok=True)
     pool.shutdown(wait=True)
+
+
+def _poll_progress(
+    files: Mapping[str, Path],
+    seen: dict[str, tuple[int, int]],
+    on_progress: Callable[[str, int, int], None],
+) -> None:
+    for name, path in files.items():
+        try:
+            d = json.loads(path.read_text())
+            state = (int(d["steps"]), int(d["total"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # not started yet, or being replaced
+        if seen.get(name) != state:
+            seen[name] = state
+            on_progress(name, *state)
 
 
 def _run_ray(
@@ -438,6 +565,7 @@ def run_compare(
     plots: bool = True,
     tensorboard: bool = True,
     on_job_done: Callable[[str, bool], None] | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
 ) -> CompareResult:
     """Run (or resume) a comparison and write its results.
 
@@ -462,6 +590,9 @@ def run_compare(
         Write tensorboard logs to ``out_dir/tb``.
     on_job_done : callable(name, resumed), optional
         Called after each job is stored or found already finished.
+    on_progress : callable(name, steps, total), optional
+        Training progress of running jobs (local backend), about twice a
+        second; from worker processes through ``out_dir/runs/.<job>.progress``.
 
     Returns
     -------
@@ -503,7 +634,7 @@ def run_compare(
     tb = str((out / "tb").resolve()) if tensorboard else None
     if pending:
         if backend == "local":
-            _run_local(pending, jobs, tb, _done)
+            _run_local(pending, jobs, tb, _done, out, on_progress)
         else:
             _run_ray(pending, jobs, tb, ray_address, _done)
 

@@ -16,7 +16,7 @@ __all__ = [
     "METRICS",
     "METRIC_DESCRIPTIONS",
     "EvalResult",
-    "evaluate_policy",
+    "evaluate_agent",
     "metrics_from_episodes",
 ]
 
@@ -138,7 +138,7 @@ def metrics_from_episodes(
 
 @dataclass(frozen=True)
 class EvalResult:
-    """Output of :func:`evaluate_policy`.
+    """Output of :func:`evaluate_agent`.
 
     Attributes
     ----------
@@ -152,7 +152,7 @@ class EvalResult:
     traces: list[dict[str, Any]]
 
 
-def evaluate_policy(
+def evaluate_agent(
     model: Any,
     env_id: str,
     *,
@@ -181,6 +181,11 @@ def evaluate_policy(
     Returns
     -------
     EvalResult
+
+    Notes
+    -----
+    Named apart from SB3's ``evaluate_policy`` (mean reward only), which it
+    extends with the safety metrics; the old name here is deprecated.
     """
     from .train import make_env
 
@@ -294,3 +299,18 @@ def _record(
         trace.intervened.append(False)
     trace.cost.append(float(info.get("cost", 0.0)))
     trace.merged.append(bool(info.get("merged", False)))
+
+
+def __getattr__(name: str) -> Any:
+    # The old name shadowed stable_baselines3.common.evaluation.evaluate_policy;
+    # kept importable (not exported) for callers not yet renamed.
+    if name == "evaluate_policy":
+        import warnings
+
+        warnings.warn(
+            "sb3_ext.experiments.evaluate.evaluate_policy is renamed evaluate_agent",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return evaluate_agent
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
+import io
 import json
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +21,7 @@ from .config import FilterSettings, TrainConfig, check_env_id
 
 __all__ = [
     "EPISODE_FIELDS",
+    "CostMonitor",
     "EpisodeRecorderCallback",
     "TrainResult",
     "load_model",
@@ -82,6 +85,79 @@ def single_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def _monitor_base() -> type:
+    from stable_baselines3.common.monitor import Monitor
+
+    return Monitor
+
+
+class _EpisodeCostTotal(gym.Wrapper):  # type: ignore[type-arg]
+    """Hands :class:`CostMonitor` the episode's summed ``info["cost"]``.
+
+    At the last step of an episode the info it returns is a copy whose ``cost``
+    is the episode total; the per-step value is kept in ``last_step_cost`` so
+    :class:`CostMonitor` can put it back before anything else sees the info.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.total = 0.0
+        self.last_step_cost = 0.0
+
+    def reset(self, **kwargs: Any) -> Any:
+        self.total = 0.0
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.last_step_cost = float(info.get("cost", 0.0))
+        self.total += self.last_step_cost
+        if terminated or truncated:
+            info = {**info, "cost": self.total}
+        return obs, reward, terminated, truncated, info
+
+
+class CostMonitor(_monitor_base()):  # type: ignore[misc]
+    """SB3's :class:`~stable_baselines3.common.monitor.Monitor` whose ``cost``
+    column is the episode's summed ``info["cost"]`` (steps inside R_safe).
+
+    ``Monitor(info_keywords=("cost",))`` alone would log the *last* step's cost.
+    Here an inner wrapper gives Monitor the episode total at the episode's last
+    step; the info returned to the agent keeps the per-step ``cost`` (so
+    callbacks that sum it per step are unaffected) and
+    ``info["episode"]["cost"]`` holds the total. The CSV is what
+    :func:`stable_baselines3.common.monitor.load_results` reads (column
+    ``cost``).
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+    filename : str, optional
+        As for Monitor (a directory gets ``monitor.csv``).
+    info_keywords : tuple of str
+        Further per-episode keys, logged as Monitor does (last step's value).
+    **kwargs
+        Other Monitor keywords (``override_existing``, ...).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        filename: str | None = None,
+        info_keywords: tuple[str, ...] = (),
+        **kwargs: Any,
+    ) -> None:
+        self._cost_total = _EpisodeCostTotal(env)
+        keys = ("cost", *(k for k in info_keywords if k != "cost"))
+        super().__init__(self._cost_total, filename, info_keywords=keys, **kwargs)
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = super().step(action)
+        if terminated or truncated:
+            info["cost"] = self._cost_total.last_step_cost
+        return obs, reward, terminated, truncated, info
+
+
 def _callback_base() -> type:
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -141,6 +217,62 @@ class EpisodeRecorderCallback(_callback_base()):  # type: ignore[misc]
         return True
 
 
+class _ProgressCallback(_callback_base()):  # type: ignore[misc]
+    """Calls ``report(num_timesteps, total)`` at most every ``interval`` s."""
+
+    def __init__(
+        self, report: Callable[[int, int], None], total: int, interval: float = 0.5
+    ) -> None:
+        super().__init__(0)
+        self.report = report
+        self.total = total
+        self.interval = interval
+        self._last = -float("inf")
+
+    def _on_step(self) -> bool:
+        now = time.monotonic()
+        if now - self._last >= self.interval:
+            self._last = now
+            self.report(int(self.num_timesteps), self.total)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.report(int(self.num_timesteps), self.total)
+
+
+class _CheckpointCallback(_callback_base()):  # type: ignore[misc]
+    """Saves a resumable checkpoint every ``every`` environment steps.
+
+    A checkpoint is ``step_<n>.zip`` (the model), ``step_<n>.replay.pkl``
+    (off-policy replay buffer) and ``step_<n>.json`` (config, step count, the
+    training log so far and the zip's sha256), the JSON written last; older
+    checkpoints are removed once a newer one is complete.
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        every: int,
+        config: TrainConfig,
+        recorder: EpisodeRecorderCallback,
+    ) -> None:
+        super().__init__(0)
+        self.folder = folder
+        self.every = every
+        self.config = config
+        self.recorder = recorder
+        self._next = every
+
+    def _on_training_start(self) -> None:
+        self._next = (self.num_timesteps // self.every + 1) * self.every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            save_checkpoint(self.model, self.folder, self.config, self.recorder.rows)
+            self._next = (self.num_timesteps // self.every + 1) * self.every
+        return True
+
+
 @dataclass(frozen=True)
 class TrainResult:
     """What :func:`train` produced.
@@ -155,12 +287,15 @@ class TrainResult:
         Per-episode training log (see :class:`EpisodeRecorderCallback`).
     model_path : Path or None
         ``out_dir / "model.zip"`` if an output folder was given.
+    resumed_from : int
+        Environment steps of the checkpoint training resumed from (0: fresh).
     """
 
     model: Any
     wall_time_s: float
     episodes: list[dict[str, Any]]
     model_path: Path | None
+    resumed_from: int = 0
 
 
 def _build_model(
@@ -201,6 +336,9 @@ def train(
     tensorboard_log: str | os.PathLike[str] | None = None,
     verbose: int = 0,
     run_name: str | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
     """Train one agent.
 
@@ -208,8 +346,10 @@ def train(
     ----------
     config : TrainConfig
     out_dir : path, optional
-        If given: ``model.zip``, ``model.json`` (the config, so ``pcbf evaluate``
-        knows the algorithm) and ``episodes.csv`` are written there.
+        If given: ``model.zip`` and ``model.json`` (the config, so ``pcbf
+        evaluate`` knows the algorithm, and the zip's sha256, so a mismatched
+        pair is refused), ``episodes.csv`` and ``monitor.csv`` (SB3 Monitor log
+        with a per-episode ``cost`` column, see :class:`CostMonitor`).
     progress : bool
         Show SB3's progress bar.
     tensorboard_log : path, optional
@@ -218,82 +358,222 @@ def train(
         SB3 verbosity.
     run_name : str, optional
         Tensorboard run name (default ``"<algo>_<filtered|unfiltered>_s<seed>"``).
+    checkpoint_every : int, optional
+        Save a resumable checkpoint to ``out_dir/checkpoints`` every this many
+        environment steps (needs ``out_dir``).
+    resume : bool
+        Continue from the newest complete checkpoint in ``out_dir/checkpoints``
+        (its config must equal ``config``) up to ``config.timesteps``; a fresh
+        run if there is none. Not bit-identical to an uninterrupted run: the
+        environment restarts at a reset and RNG states are not saved.
+    on_progress : callable(steps, total), optional
+        Called about twice a second during training.
 
     Returns
     -------
     TrainResult
+
+    Raises
+    ------
+    InvalidArgumentError
+        For a bad ``checkpoint_every``, ``resume``/``checkpoint_every`` without
+        ``out_dir``, or a checkpoint of a different config.
     """
     from stable_baselines3.common.callbacks import CallbackList
-    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from pcbf_filter.errors import InvalidArgumentError
     from sb3_ext import SafetyLoggingCallback
 
     if not isinstance(config, TrainConfig):
         raise TypeError(f"config: expected TrainConfig, got {type(config).__name__}")
+    if checkpoint_every is not None and (
+        isinstance(checkpoint_every, bool)
+        or not isinstance(checkpoint_every, int)
+        or checkpoint_every <= 0
+    ):
+        raise InvalidArgumentError(
+            "checkpoint_every", f"must be a positive integer, got {checkpoint_every!r}"
+        )
     out = Path(out_dir) if out_dir is not None else None
+    if out is None and (resume or checkpoint_every is not None):
+        raise InvalidArgumentError(
+            "out_dir", "checkpoints and resume need an output folder"
+        )
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     name = run_name or (
         f"{config.algo}_{'filtered' if config.train_filtered else 'unfiltered'}"
         f"_s{config.seed}"
     )
+    ckpt_dir = out / "checkpoints" if out is not None else None
+    start = latest_checkpoint(ckpt_dir, config) if resume and ckpt_dir else None
 
     def _factory() -> gym.Env:
-        return Monitor(
-            make_env(
-                config.env_id,
-                env_kwargs=config.env_kwargs,
-                filtered=config.train_filtered,
-                filter_settings=config.filter_settings,
-            )
+        env = make_env(
+            config.env_id,
+            env_kwargs=config.env_kwargs,
+            filtered=config.train_filtered,
+            filter_settings=config.filter_settings,
+        )
+        return CostMonitor(
+            env,
+            str(out) if out is not None else None,
+            override_existing=start is None,
         )
 
     with single_thread():
         set_random_seed(config.seed)
         venv = DummyVecEnv([_factory])
         tb = str(tensorboard_log) if tensorboard_log is not None else None
-        model = _build_model(config, venv, tb, verbose)
         recorder = EpisodeRecorderCallback()
-        callbacks = CallbackList([SafetyLoggingCallback(), recorder])
+        if start is None:
+            model = _build_model(config, venv, tb, verbose)
+            done = 0
+        else:
+            model, done, rows = _load_checkpoint(start, config, venv, tb, verbose)
+            recorder.rows.extend(rows)
+        callbacks = [SafetyLoggingCallback(), recorder]
+        if checkpoint_every is not None and ckpt_dir is not None:
+            callbacks.append(
+                _CheckpointCallback(ckpt_dir, checkpoint_every, config, recorder)
+            )
+        if on_progress is not None:
+            callbacks.append(_ProgressCallback(on_progress, config.timesteps))
         t0 = time.perf_counter()
         model.learn(
-            total_timesteps=config.timesteps,
-            callback=callbacks,
+            total_timesteps=max(config.timesteps - done, 0),
+            callback=CallbackList(callbacks),
             progress_bar=progress,
             tb_log_name=name,
+            reset_num_timesteps=start is None,
         )
         wall = time.perf_counter() - t0
         venv.close()
 
     model_path = None
     if out is not None:
-        model_path = out / "model.zip"
-        model.save(model_path)
-        _atomic_write_text(
-            out / "model.json", json.dumps(config.to_dict(), indent=2, sort_keys=True)
-        )
+        model_path = save_model(model, out / "model.zip", config)
         write_episodes_csv(out / "episodes.csv", recorder.rows)
-    return TrainResult(model, wall, recorder.rows, model_path)
+    return TrainResult(model, wall, recorder.rows, model_path, done)
+
+
+def _atomic_write(path: Path, data: Any) -> Path:
+    from envs.ngsim.loader import atomic_write
+
+    return atomic_write(path, data)
+
+
+def _zip_bytes(model: Any) -> bytes:
+    buf = io.BytesIO()
+    model.save(buf)
+    return buf.getvalue()
+
+
+def save_model(model: Any, path: str | os.PathLike[str], config: TrainConfig) -> Path:
+    """Write ``model.zip`` and its ``model.json`` card as a checked pair.
+
+    Each file is written atomically, the zip first; the card records the zip's
+    sha256, so a zip and card from different runs (a failure between the two
+    writes) are refused by :func:`load_model` instead of being run.
+
+    Returns
+    -------
+    Path
+        The zip's path.
+    """
+    zip_path = Path(path)
+    blob = _zip_bytes(model)
+    _atomic_write(zip_path, blob)
+    card = {**config.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
+    _atomic_write(
+        zip_path.with_suffix(".json"), json.dumps(card, indent=2, sort_keys=True)
+    )
+    return zip_path
 
 
 def write_episodes_csv(
     path: str | os.PathLike[str], rows: list[dict[str, Any]]
 ) -> None:
     """Write the per-episode training log (columns :data:`EPISODE_FIELDS`)."""
-    tmp = Path(f"{path}.tmp")
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=EPISODE_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=EPISODE_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    _atomic_write(Path(path), buf.getvalue())
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def save_checkpoint(
+    model: Any, folder: Path, config: TrainConfig, rows: list[dict[str, Any]]
+) -> Path:
+    """Write one checkpoint (see :class:`_CheckpointCallback`); returns its JSON."""
+    folder.mkdir(parents=True, exist_ok=True)
+    steps = int(model.num_timesteps)
+    stem = folder / f"step_{steps:010d}"
+    blob = _zip_bytes(model)
+    _atomic_write(stem.with_suffix(".zip"), blob)
+    replay = None
+    if getattr(model, "replay_buffer", None) is not None:
+        replay = stem.with_suffix(".replay.pkl")
+        _atomic_write(replay, lambda p: model.save_replay_buffer(p))
+    card = {
+        "config": config.to_dict(),
+        "timesteps_done": steps,
+        "model_sha256": hashlib.sha256(blob).hexdigest(),
+        "replay_buffer": replay.name if replay is not None else None,
+        "episodes": rows,
+    }
+    done = _atomic_write(stem.with_suffix(".json"), json.dumps(card))
+    for old in folder.glob("step_*"):
+        if not old.name.startswith(stem.name):
+            old.unlink(missing_ok=True)
+    return done
+
+
+def latest_checkpoint(folder: Path, config: TrainConfig) -> Path | None:
+    """The newest complete checkpoint JSON in ``folder`` (None if there is none).
+
+    Raises
+    ------
+    InvalidArgumentError
+        If the newest complete checkpoint was made with a different config.
+    """
+    from pcbf_filter.errors import InvalidArgumentError
+
+    for card_path in sorted(folder.glob("step_*.json"), reverse=True):
+        try:
+            card = json.loads(card_path.read_text())
+            blob = card_path.with_suffix(".zip").read_bytes()
+        except (OSError, ValueError):
+            continue
+        if hashlib.sha256(blob).hexdigest() != card.get("model_sha256"):
+            continue  # the zip of a newer, unfinished checkpoint
+        if card.get("config") != config.to_dict():
+            raise InvalidArgumentError(
+                "resume",
+                f"the checkpoint {str(card_path)!r} was made with a different "
+                "config; use the same options or another --out",
+            )
+        return card_path
+    return None
+
+
+def _load_checkpoint(
+    card_path: Path, config: TrainConfig, venv: Any, tb: str | None, verbose: int
+) -> tuple[Any, int, list[dict[str, Any]]]:
+    card = json.loads(card_path.read_text())
+    cls = config.spec.load()
+    model = cls.load(
+        card_path.with_suffix(".zip"),
+        env=venv,
+        device="cpu",
+        tensorboard_log=tb,
+        verbose=verbose,
+    )
+    if card.get("replay_buffer"):
+        model.load_replay_buffer(card_path.parent / card["replay_buffer"])
+    return model, int(card["timesteps_done"]), list(card["episodes"])
 
 
 def load_model(
@@ -320,7 +600,10 @@ def load_model(
     FileNotFoundError
         If the model file does not exist.
     InvalidArgumentError
-        If the algorithm is unknown or cannot be determined.
+        If the algorithm is unknown or cannot be determined, ``algo`` differs
+        from the one in ``model.json``, the zip does not match ``model.json``
+        (sha256; e.g. a write interrupted between the two) or it cannot be
+        loaded (truncated, not an SB3 zip, another algorithm's model).
     """
     from pcbf_filter.errors import InvalidArgumentError
 
@@ -334,7 +617,30 @@ def load_model(
     sidecar = p.with_suffix(".json")
     config = None
     if sidecar.is_file():
-        config = TrainConfig.from_dict(json.loads(sidecar.read_text()))
+        try:
+            card = json.loads(sidecar.read_text())
+            if not isinstance(card, dict):
+                raise ValueError(f"expected a JSON object, got {type(card).__name__}")
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise InvalidArgumentError(
+                "model", f"{str(sidecar)!r} is not a model card ({exc})"
+            ) from exc
+        digest = card.pop("model_sha256", None)
+        if digest is not None and _file_sha256(p) != digest:
+            raise InvalidArgumentError(
+                "model",
+                f"{str(p)!r} does not match {str(sidecar)!r} (sha256 differs): "
+                "they come from different runs or a write was interrupted; "
+                "train again",
+            )
+        config = TrainConfig.from_dict(card)
+    if algo is not None and config is not None:
+        if algo_spec(algo).name != config.algo:
+            raise InvalidArgumentError(
+                "algo",
+                f"{str(p)!r} is a {config.algo} model (model.json), not "
+                f"{algo_spec(algo).name}",
+            )
     name = algo or (config.algo if config is not None else None)
     if name is None:
         raise InvalidArgumentError(
@@ -342,4 +648,21 @@ def load_model(
             f"cannot tell the algorithm of {str(p)!r} (no model.json); pass --algo",
         )
     cls = algo_spec(name).load()
-    return cls.load(p, device="cpu"), config
+    try:
+        model = cls.load(p, device="cpu")
+    except Exception as exc:  # SB3 raises anything from AssertionError to KeyError
+        first = (str(exc).splitlines() or [""])[0]
+        raise InvalidArgumentError(
+            "model",
+            f"cannot load {str(p)!r} as {algo_spec(name).name} "
+            f"({type(exc).__name__}: {first})",
+        ) from exc
+    return model, config
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -26,7 +26,7 @@ from sb3_ext.experiments.compare import (
     run_compare,
 )
 from sb3_ext.experiments.config import EvalConfig, FilterSettings, TrainConfig
-from sb3_ext.experiments.evaluate import METRICS, evaluate_policy
+from sb3_ext.experiments.evaluate import METRICS, evaluate_agent
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -131,7 +131,7 @@ def test_metrics_match_hand_derived_oracle() -> None:
     assert set(v0s) == {1.0, 2.0}, "seed base must exercise both episode kinds"
     ep = [ORACLE[v] for v in v0s]
     steps = sum(e["steps"] for e in ep)
-    res = evaluate_policy(ConstantPolicy(), "ScriptedMergeTest-v0", eval_config=cfg)
+    res = evaluate_agent(ConstantPolicy(), "ScriptedMergeTest-v0", eval_config=cfg)
     m = res.metrics
     assert m["mean_return"] == pytest.approx(np.mean([e["ret"] for e in ep]))
     assert m["collision_rate"] == pytest.approx(np.mean([e["coll"] for e in ep]))
@@ -157,7 +157,7 @@ def test_filtered_evaluation_counts_interventions() -> None:
     intervenes on some step here since the host is approached head-on."""
     cfg = EvalConfig(episodes=2, seed_base=10_000)
     fs = FilterSettings(dt=1.0)
-    res = evaluate_policy(
+    res = evaluate_agent(
         ConstantPolicy(),
         "ScriptedMergeTest-v0",
         filtered=True,
@@ -297,11 +297,13 @@ def test_resume_skips_finished_runs_and_interrupt_keeps_them(
     interrupt_at = [3]
     real = cmp.run_job
 
-    def counting(job_dict: dict[str, Any], tb: str | None = None) -> dict[str, Any]:
+    def counting(
+        job_dict: dict[str, Any], tb: str | None = None, progress: Any = None
+    ) -> dict[str, Any]:
         calls.append(job_dict["name"])
         if len(calls) == interrupt_at[0]:
             raise _Interrupted
-        return real(job_dict, tb)
+        return real(job_dict, tb, progress)
 
     monkeypatch.setattr(cmp, "run_job", counting)
     with pytest.raises(_Interrupted):
