@@ -133,3 +133,206 @@ def test_unwritable_out_dir_exit_2(
     assert main(argv) == 2
     err = _one_error_line(capsys)
     assert "--out" in err and "cannot write" in err
+
+
+# ---------------------------------------------------------------- hardening
+
+PPO_ARGS = ["--algo", "ppo", "--timesteps", "128", "--algo-kwargs", PPO_TINY,
+            "--no-tensorboard", *TINY_NET]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def filtered_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny PPO trained through the filter (model.json: filter = true)."""
+    out = tmp_path_factory.mktemp("ppo_filtered")
+    assert main(["train", *PPO_ARGS, "--filter", "--out", str(out)]) == 0
+    return out
+
+
+def _strict_json(path: Path) -> Any:
+    def reject(token: str) -> None:
+        raise ValueError(f"not JSON: {token}")
+
+    return json.loads(path.read_text(), parse_constant=reject)
+
+
+def test_evaluate_deploys_the_filter_it_was_trained_with(
+    filtered_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    capsys.readouterr()
+    as_trained = tmp_path / "missing" / "folder" / "m.json"  # folder created
+    argv = ["evaluate", str(filtered_model / "model.zip"), "--episodes", "1"]
+    assert main([*argv, "--json", str(as_trained)]) == 0
+    assert "PCBF" in capsys.readouterr().out
+    m = _strict_json(as_trained)
+    assert m["filtered"] is True and 0.0 <= m["intervention_rate"] <= 1.0
+    off = tmp_path / "off.json"
+    assert main([*argv, "--no-filter", "--json", str(off)]) == 0
+    assert ", no filter," in capsys.readouterr().out
+    m = _strict_json(off)  # NaN rates are written as null
+    assert m["filtered"] is False and m["intervention_rate"] is None
+    assert off.stat().st_mode & 0o777 == 0o666 & ~_umask()
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def test_mismatched_or_truncated_model_is_refused(
+    filtered_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from stable_baselines3 import A2C
+
+    from sb3_ext.experiments.train import make_env
+
+    d = tmp_path / "m"
+    shutil.copytree(filtered_model, d)
+    # a write that stopped after model.zip: an A2C zip beside the PPO card
+    A2C("MlpPolicy", make_env("RampMerge-v0"), device="cpu").save(d / "model.zip")
+    capsys.readouterr()
+    assert main(["evaluate", str(d / "model.zip"), "--episodes", "1"]) == 2
+    err = _one_error_line(capsys)
+    assert "does not match" in err and "model.json" in err
+    # truncated zip without a card: one line instead of an AssertionError
+    blob = (filtered_model / "model.zip").read_bytes()
+    (d / "model.json").unlink()
+    (d / "model.zip").write_bytes(blob[: len(blob) // 2])
+    assert main(["evaluate", str(d / "model.zip"), "--algo", "ppo"]) == 2
+    err = _one_error_line(capsys)
+    assert str(d / "model.zip") in err and "error: Error" not in err
+
+
+def test_wrong_algo_for_a_model_is_one_line(
+    filtered_model: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    capsys.readouterr()
+    assert main(["evaluate", str(filtered_model / "model.zip"), "--algo", "sac"]) == 2
+    err = _one_error_line(capsys)
+    assert "--algo" in err and "ppo" in err
+
+
+def test_sb3_error_prefix_is_not_doubled(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"\x1b[31m\x00not a zip\xff")
+    assert main(["evaluate", str(junk), "--algo", "ppo"]) == 2
+    err = _one_error_line(capsys)
+    assert "error: Error" not in err and str(junk) in err and err.isprintable()
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["train", "--algo", "ppo", "--timesteps", "-5"], "--timesteps"),
+        (["train", "--algo", "ppo", "--eta", "1.5"], "--eta"),
+        (["train", "--algo", "ppo", "--checkpoint-every", "0"], "--checkpoint-every"),
+        (["compare", "--seeds", "0"], "--seeds"),
+        (["compare", "--algos", "ppo", "--timesteps", "0"], "--timesteps"),
+        (["compare", "--algos", "ppo", "--episodes", "-1"], "--episodes"),
+        (["compare", "--algos", "ppo", "--eta", "2"], "--eta"),
+        (["compare", "--algos", "ppo,nope"], "--algos"),
+        (["demo", "--jobs", "0"], "--jobs"),
+    ],
+)
+def test_rejected_arguments_leave_no_output_folder(
+    argv: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "o"
+    assert main([*argv, "--out", str(out)]) == 2
+    err = _one_error_line(capsys)
+    assert f"error: {needle}:" in err, err
+    assert not out.exists()
+
+
+def test_ngsim_garbage_is_escaped_in_the_cli(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    junk = tmp_path / "junk.txt"
+    junk.write_bytes(b"\x1b[2J\xff\xfe\x07 a,b,c\n")
+    argv = ["ngsim", "extract", str(junk), "--out", str(tmp_path / "d"), "--no-cache"]
+    assert main(argv) == 2
+    err = _one_error_line(capsys)
+    assert err.isprintable() and "\x1b" not in err and "\ufffd" not in err
+
+
+class _Interrupted(Exception):
+    """Stands in for Ctrl-C (pytest reserves KeyboardInterrupt for itself)."""
+
+
+def test_train_checkpoints_and_resumes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sb3_ext.experiments import train as train_mod
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "ppo", "--timesteps", "192", "--algo-kwargs",
+            PPO_TINY, "--no-tensorboard", *TINY_NET, "--out", str(out),
+            "--checkpoint-every", "64"]  # fmt: skip
+    real = train_mod.EpisodeRecorderCallback._on_step
+
+    def crash_at_150(self: Any) -> bool:
+        if self.num_timesteps >= 150:
+            raise _Interrupted
+        return real(self)
+
+    monkeypatch.setattr(train_mod.EpisodeRecorderCallback, "_on_step", crash_at_150)
+    with pytest.raises(_Interrupted):
+        main(argv)
+    monkeypatch.undo()
+    assert not (out / "model.zip").exists()
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "step_0000000128.json", "step_0000000128.zip"
+    ]  # fmt: skip
+    before = json.loads((out / "checkpoints" / "step_0000000128.json").read_text())
+    capsys.readouterr()
+    # another config cannot resume from it
+    changed = [*argv[:4], "193", *argv[5:], "--resume"]
+    assert main(changed) == 2
+    assert "--resume" in _one_error_line(capsys)
+    assert main([*argv, "--resume"]) == 0
+    assert "resumed at 128" in capsys.readouterr().out
+    from stable_baselines3 import PPO
+
+    assert PPO.load(out / "model.zip").num_timesteps == 192
+    log = pd.read_csv(out / "episodes.csv")
+    n = len(before["episodes"])
+    assert log["timesteps"].tolist()[:n] == [r["timesteps"] for r in before["episodes"]]
+    assert log["timesteps"].is_monotonic_increasing
+
+
+@pytest.mark.slow
+def test_parallel_compare_ctrl_c_prints_one_line_exit_130(tmp_path: Path) -> None:
+    """A real Ctrl-C (SIGINT to the process group) during a --jobs 2 compare."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "sb3_ext.cli", "compare", "--algos", "ppo",
+           "--seeds", "1", "--timesteps", "200000", "--episodes", "1",
+           "--jobs", "2", "--out", str(tmp_path / "cmp"), *TINY_NET]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
+    )
+    assert proc.stderr is not None
+    lines = []
+    deadline = time.monotonic() + 120
+    for line in proc.stderr:  # progress shows while the jobs train
+        lines.append(line)
+        if "training" in line or time.monotonic() > deadline:
+            break
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    rest = proc.stderr.read()
+    rc = proc.wait(timeout=60)
+    err = "".join(lines) + rest
+    assert rc == 130, err
+    assert "Traceback" not in err and "AttributeError" not in err
+    assert err.strip().splitlines()[-1] == "pcbf compare: interrupted"
+    assert any("training" in ln for ln in lines)

@@ -333,11 +333,43 @@ def test_resume_skips_finished_runs_and_interrupt_keeps_them(
     assert len(calls) == 4
 
 
+def _strict_json(path: Any) -> Any:
+    def reject(token: str) -> None:
+        raise ValueError(f"{path}: not JSON ({token})")
+
+    return json.loads(path.read_text(), parse_constant=reject)
+
+
 def test_process_pool_matches_in_process(tmp_path: Any) -> None:
     cfg = _tiny_compare(seeds=(0,))
     one = run_compare(cfg, tmp_path / "a", jobs=1, plots=False, tensorboard=False)
-    two = run_compare(cfg, tmp_path / "b", jobs=2, plots=False, tensorboard=False)
+    seen: dict[str, str] = {}
+    two = run_compare(
+        cfg,
+        tmp_path / "b",
+        jobs=2,
+        plots=False,
+        tensorboard=False,
+        on_progress=lambda name, steps, total: seen.update({name: f"{steps}/{total}"}),
+    )
     pd.testing.assert_frame_equal(_without_wall(one.rows), _without_wall(two.rows))
+    # workers report their training progress through files, removed at the end
+    assert seen == {j.name: "128/128" for j in build_jobs(cfg)}
+    assert not list((tmp_path / "b" / "runs").glob(".*"))
+    # results: normal file modes (umask), strict JSON (NaN as null)
+    mask = os.umask(0)
+    os.umask(mask)
+    b = tmp_path / "b"
+    for path in [b / "results.csv", b / "results.md", *(b / "runs").rglob("*.*")]:
+        assert path.stat().st_mode & 0o777 == 0o666 & ~mask, path
+        if path.suffix == ".json":
+            _strict_json(path)
+    stored = _strict_json(b / "runs" / "ppo_unfiltered_s0.json")
+    assert stored["rows"][0]["intervention_rate"] is None
+    # and a resumed comparison reads the nulls back as NaN
+    again = run_compare(cfg, b, plots=False, tensorboard=False)
+    assert again.computed == ()
+    pd.testing.assert_frame_equal(_without_wall(again.rows), _without_wall(two.rows))
 
 
 def test_ray_backend_matches_local(tmp_path: Any) -> None:
@@ -393,3 +425,102 @@ def test_ngsim_plots_write_dataset_and_policy_figures(tmp_path: Any) -> None:
     assert set(written) == {"ngsim_dataset.png", "ngsim_policy_0.png"}
     for path in written.values():
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ---------------------------------------------------------------- hardening
+
+
+def test_interrupted_process_pool_reraises_the_interrupt(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Ctrl-C while waiting on a pool: the interrupt itself comes out (not an
+    AttributeError from the cleanup) and the workers are stopped."""
+    import concurrent.futures
+
+    pools: list[Any] = []
+    procs: list[Any] = []
+
+    class RecordingPool(concurrent.futures.ProcessPoolExecutor):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            pools.append(self)
+
+    def interrupted_wait(*args: Any, **kwargs: Any) -> Any:
+        procs.extend(pools[0]._processes.values())
+        raise _Interrupted
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", RecordingPool)
+    monkeypatch.setattr(concurrent.futures, "wait", interrupted_wait)
+    jobs = build_jobs(_tiny_compare(seeds=(0, 1)))
+    with pytest.raises(_Interrupted):
+        cmp._run_local(jobs, 2, None, lambda r: None)
+    assert procs and all(not p.is_alive() for p in procs)
+
+
+def test_progress_is_reported_while_a_job_trains(tmp_path: Any) -> None:
+    events: list[tuple[str, ...]] = []
+    run_compare(
+        _tiny_compare(),
+        tmp_path,
+        plots=False,
+        tensorboard=False,
+        on_progress=lambda name, steps, total: events.append(
+            ("step", name, f"{steps}/{total}")
+        ),
+        on_job_done=lambda name, resumed: events.append(("done", name)),
+    )
+    first_done = events.index(next(e for e in events if e[0] == "done"))
+    before = events[:first_done]
+    assert any(e[0] == "step" and e[2] != "128/128" for e in before), events
+    assert ("step", events[first_done][1], "128/128") in before
+
+
+def test_cost_monitor_logs_the_episode_cost_sum(tmp_path: Any) -> None:
+    from stable_baselines3.common.monitor import load_results
+
+    from sb3_ext.experiments.train import CostMonitor
+
+    env = CostMonitor(ScriptedMergeEnv(), str(tmp_path))
+    for seed in range(10_000, 10_004):
+        env.reset(seed=seed)
+        v0, step_costs, done = env.unwrapped.v0, [], False
+        while not done:
+            _, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+            step_costs.append(info["cost"])
+            done = term or trunc
+        assert info["episode"]["cost"] == ORACLE[v0]["cost"] == sum(step_costs)
+        assert info["cost"] in (0.0, 1.0)  # the last step's own cost is kept
+    env.close()
+    df = load_results(str(tmp_path))
+    assert "cost" in df.columns and len(df) == 4
+    assert set(df["cost"]) <= {0.0, 4.0}
+
+
+def test_train_writes_a_monitor_log_with_episode_costs(tmp_path: Any) -> None:
+    from stable_baselines3.common.monitor import load_results
+
+    from sb3_ext.experiments.train import train
+
+    cfg = TrainConfig(
+        algo="ppo",
+        env_id="ScriptedMergeTest-v0",
+        timesteps=64,
+        algo_kwargs=TINY,
+        policy_kwargs={"net_arch": [8]},
+    )
+    res = train(cfg, tmp_path)
+    mon = load_results(str(tmp_path))
+    log = pd.read_csv(tmp_path / "episodes.csv")
+    assert len(mon) == len(log) == len(res.episodes) > 0
+    np.testing.assert_array_equal(mon["cost"].to_numpy(), log["cost"].to_numpy())
+    assert log["cost"].max() == 4.0
+
+
+def test_evaluate_agent_no_longer_shadows_sb3() -> None:
+    from sb3_ext.experiments import evaluate as ev_mod
+
+    assert "evaluate_agent" in ev_mod.__all__
+    assert "evaluate_policy" not in ev_mod.__all__
+    with pytest.warns(DeprecationWarning, match="evaluate_agent"):
+        old = ev_mod.evaluate_policy
+    assert old is evaluate_agent
