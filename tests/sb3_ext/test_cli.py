@@ -308,9 +308,11 @@ def test_train_checkpoints_and_resumes(
 @pytest.mark.slow
 def test_parallel_compare_ctrl_c_prints_one_line_exit_130(tmp_path: Path) -> None:
     """A real Ctrl-C (SIGINT to the process group) during a --jobs 2 compare."""
+    import queue
     import signal
     import subprocess
     import sys
+    import threading
     import time
 
     cmd = [sys.executable, "-m", "sb3_ext.cli", "compare", "--algos", "ppo",
@@ -320,19 +322,35 @@ def test_parallel_compare_ctrl_c_prints_one_line_exit_130(tmp_path: Path) -> Non
     proc = subprocess.Popen(
         cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
     )
-    assert proc.stderr is not None
-    lines = []
-    deadline = time.monotonic() + 120
-    for line in proc.stderr:  # progress shows while the jobs train
-        lines.append(line)
-        if "training" in line or time.monotonic() > deadline:
-            break
-    time.sleep(1.0)
-    os.killpg(proc.pid, signal.SIGINT)
-    rest = proc.stderr.read()
-    rc = proc.wait(timeout=60)
-    err = "".join(lines) + rest
+    lines: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.put(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    seen: list[str] = []
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not any("training" in x for x in seen):
+            try:
+                seen.append(lines.get(timeout=1.0))
+            except queue.Empty:
+                pass
+        time.sleep(1.0)  # the jobs are now inside model.learn
+        os.killpg(proc.pid, signal.SIGINT)
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    reader.join(timeout=10)
+    while not lines.empty():
+        seen.append(lines.get())
+    err = "".join(seen)
+    assert any("training" in x for x in seen), err  # progress while jobs run
     assert rc == 130, err
     assert "Traceback" not in err and "AttributeError" not in err
     assert err.strip().splitlines()[-1] == "pcbf compare: interrupted"
-    assert any("training" in ln for ln in lines)
