@@ -376,6 +376,7 @@ class _Progress:
         self.count = 0
         self.t0 = time.perf_counter()
         self._printed: dict[str, float] = {}
+        self._finished: set[str] = set()
         self._live: Any = None
         self._tasks: dict[str, Any] = {}
         if not quiet and sys.stderr.isatty():
@@ -416,7 +417,8 @@ class _Progress:
             print(text, file=sys.stderr, flush=True)
 
     def step(self, name: str, steps: int, total: int) -> None:
-        if self.quiet:
+        # a worker's last report can be read after its job was stored
+        if self.quiet or name in self._finished:
             return
         if self._live is not None:
             if name not in self._tasks:
@@ -432,6 +434,7 @@ class _Progress:
 
     def done(self, name: str, resumed: bool) -> None:
         self.count += 1
+        self._finished.add(name)
         if self._live is not None:
             task = self._tasks.pop(name, None)
             if task is not None:

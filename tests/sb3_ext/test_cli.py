@@ -354,3 +354,35 @@ def test_parallel_compare_ctrl_c_prints_one_line_exit_130(tmp_path: Path) -> Non
     assert rc == 130, err
     assert "Traceback" not in err and "AttributeError" not in err
     assert err.strip().splitlines()[-1] == "pcbf compare: interrupted"
+
+
+def test_compare_progress_lines(capsys: pytest.CaptureFixture[str]) -> None:
+    from sb3_ext.cli.experiments import _Progress
+
+    with _Progress(total=2, quiet=False, every=0.0) as p:
+        p.step("a", 1, 100)
+        p.step("a", 50, 100)
+        p.done("a", False)
+        p.step("a", 100, 100)  # a late report of a finished job is ignored
+        p.done("b", True)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "a: training 1/100 steps" and err[1] == "a: at 50/100 steps"
+    assert err[2].startswith("[1/2] a done at") and err[3] == "[2/2] b resumed"
+    assert len(err) == 4
+
+
+def test_model_card_without_hash_still_loads(
+    filtered_model: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    from sb3_ext.experiments.train import load_model
+
+    d = tmp_path / "old"
+    shutil.copytree(filtered_model, d)
+    card = json.loads((d / "model.json").read_text())
+    assert len(card.pop("model_sha256")) == 64  # written by pcbf train
+    (d / "model.json").write_text(json.dumps(card))  # a card from before hashes
+    model, cfg = load_model(d / "model.zip")
+    assert cfg is not None and cfg.algo == "ppo" and cfg.filter is True
+    assert model.num_timesteps == 128
