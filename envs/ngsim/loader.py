@@ -217,6 +217,12 @@ def atomic_write(
                 fh.flush()
                 os.fsync(fh.fileno())
         os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename is None and exc.errno is not None:
+            # os.write / fsync errors (disk full) carry no path: name the file
+            raise type(exc)(exc.errno, exc.strerror, str(out)) from exc
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

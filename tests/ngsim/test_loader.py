@@ -597,7 +597,8 @@ def test_atomic_write_respects_umask_and_cleans_up(tmp_path):
         p.write_text("partial")
         raise OSError(28, "No space left on device")
 
-    with pytest.raises(OSError, match="No space"):
+    with pytest.raises(OSError, match="No space") as exc:
         loader.atomic_write(tmp_path / "a.txt", fail)
+    assert exc.value.filename == str(out)  # a full disk names the file
     assert out.read_text() == "hello"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt"]

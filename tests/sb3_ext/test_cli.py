@@ -386,3 +386,20 @@ def test_model_card_without_hash_still_loads(
     model, cfg = load_model(d / "model.zip")
     assert cfg is not None and cfg.algo == "ppo" and cfg.filter is True
     assert model.num_timesteps == 128
+
+
+def test_disk_full_while_saving_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    real = os.fsync
+
+    def full(fd: int) -> None:
+        real(fd)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    out = tmp_path / "run"
+    assert main(["train", *PPO_ARGS, "--out", str(out)]) == 2
+    err = _one_error_line(capsys)
+    assert "No space left on device" in err and str(out / "model.zip") in err
+    assert not (out / "model.zip").exists()
