@@ -230,6 +230,42 @@ def _check_algo(name: str, flag: str = "--algo") -> str:
 # train
 
 
+def _preset_config(
+    args: argparse.Namespace,
+    algo: str,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    algo_kwargs: dict[str, Any],
+) -> Any:
+    """``--preset NAME``: the preset's run, explicit options on top."""
+    import dataclasses
+
+    from sb3_ext.presets import preset
+
+    with _options(preset="--preset", algo="--algo", host_speed_kmh="--env-kwargs"):
+        p = preset(
+            args.preset,
+            env_id,
+            host_speed_kmh=float(env_kwargs.get("host_speed_kmh", 40.0)),
+        )
+        base = p.train_config(
+            algo, seed=args.seed, timesteps=args.timesteps, filter=args.filter
+        )
+    if args.timesteps % p.rollout_steps:
+        raise _error(
+            f"--timesteps: the {args.preset!r} preset updates every "
+            f"{p.rollout_steps} steps; give a multiple of it, got {args.timesteps}"
+        )
+    return dataclasses.replace(
+        base,
+        env_kwargs={**base.env_kwargs, **env_kwargs},
+        algo_kwargs={**base.algo_kwargs, **algo_kwargs},
+        policy_kwargs=_net_arch(args.net_arch) or base.policy_kwargs,
+        filter_settings=_filter_settings(args, base.filter_settings),
+        preset=p.name,
+    )
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     algo = _check_algo(args.algo)
     env_id = _check_env(args.env)
@@ -239,17 +275,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
     # Every option is checked before --out is created: a rejected command
     # leaves nothing behind.
     with _options():
-        cfg = TrainConfig(
-            algo=algo,
-            env_id=env_id,
-            filter=args.filter,
-            seed=args.seed,
-            timesteps=args.timesteps,
-            env_kwargs=_json_option("--env-kwargs", args.env_kwargs),
-            filter_settings=_filter_settings(args),
-            algo_kwargs=_json_option("--algo-kwargs", args.algo_kwargs),
-            policy_kwargs=_net_arch(args.net_arch),
-        )
+        env_kwargs = _json_option("--env-kwargs", args.env_kwargs)
+        algo_kwargs = _json_option("--algo-kwargs", args.algo_kwargs)
+        if args.preset is None:
+            cfg = TrainConfig(
+                algo=algo,
+                env_id=env_id,
+                filter=args.filter,
+                seed=args.seed,
+                timesteps=args.timesteps,
+                env_kwargs=env_kwargs,
+                filter_settings=_filter_settings(args),
+                algo_kwargs=algo_kwargs,
+                policy_kwargs=_net_arch(args.net_arch),
+            )
+        else:
+            cfg = _preset_config(args, algo, env_id, env_kwargs, algo_kwargs)
     if args.checkpoint_every is not None and args.checkpoint_every <= 0:
         raise _error(f"--checkpoint-every: must be >= 1, got {args.checkpoint_every}")
     out = _check_out(
@@ -598,6 +639,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--algo-kwargs", help="JSON object of constructor overrides")
+    p.add_argument(
+        "--preset",
+        help="training protocol: 'paper' = app. C (100 x 20-step rollouts from "
+        "saved-state starts, 256-256/256 nets, alpha 0.75, eta 0.99, dt 0.01, "
+        "R_safe 8 m, 35 km/h; host speed from --env-kwargs host_speed_kmh, "
+        "default 40); explicit options override it (docs/saporm.md)",
+    )
     p.add_argument("--verbose", type=int, default=0, help="SB3 verbosity")
     p.add_argument(
         "--checkpoint-every",

@@ -26,6 +26,7 @@ from pcbf_filter.errors import InvalidArgumentError
 
 from .config import EvalConfig, FilterSettings, TrainConfig, algo_spec, check_env_id
 from .evaluate import METRICS
+from .stats import mean_ci
 
 __all__ = [
     "ROW_FIELDS",
@@ -80,7 +81,7 @@ class CompareConfig:
     """
 
     env_id: str = "RampMerge-v0"
-    algos: Sequence[str] = ("ppo", "sac", "trpo", "saporm")
+    algos: Sequence[str] = ("ppo", "sac", "trpo", "ppo-lag", "saporm")
     seeds: Sequence[int] = (0, 1, 2)
     timesteps: int = 10_000
     eval_config: EvalConfig = field(default_factory=EvalConfig)
@@ -655,7 +656,9 @@ def run_compare(
 
 
 def aggregate(rows: Any) -> Any:
-    """Mean and sample std (ddof=1; 0 for a single seed) over seeds.
+    """Mean, sample std (ddof=1; 0 for a single seed) and 95 % confidence
+    half-width (Student t, :func:`~sb3_ext.experiments.stats.mean_ci`; NaN for a
+    single seed) over seeds.
 
     NaN entries (``time_to_merge_s`` of a seed that never merged, filter rates
     of unfiltered runs) are skipped; ``<metric>_n`` counts the seeds used.
@@ -664,7 +667,8 @@ def aggregate(rows: Any) -> Any:
     -------
     pandas.DataFrame
         Index (algo, filter); columns ``<metric>_mean``, ``<metric>_std``,
-        ``<metric>_n`` for each metric and wall-time column, and ``seeds``.
+        ``<metric>_ci95``, ``<metric>_n`` for each metric and wall-time
+        column, and ``seeds``.
     """
     import pandas as pd
 
@@ -681,6 +685,7 @@ def aggregate(rows: Any) -> Any:
                 if len(vals) > 1
                 else (0.0 if len(vals) else math.nan)
             )
+            rec[f"{c}_ci95"] = mean_ci(vals)[1]
         out.append(rec)
     return pd.DataFrame(out).set_index(["algo", "filter"])
 
@@ -700,8 +705,9 @@ _TABLE_COLUMNS = (
 
 
 def format_table(summary: Any, config: CompareConfig | None = None) -> str:
-    """Markdown table of :func:`aggregate`'s output: ``mean ± std`` per cell,
-    ``(n=k)`` when only k seeds have a value, ``n/a`` when none has."""
+    """Markdown table of :func:`aggregate`'s output: ``mean ± h`` per cell with
+    ``h`` the 95 % confidence half-width over seeds (Student t), ``(n=k)`` when
+    only k seeds have a value, ``n/a`` when none has."""
     header = ["algo", "filter", "seeds", *[c[1] for c in _TABLE_COLUMNS]]
     lines = [
         "| " + " | ".join(header) + " |",
@@ -711,7 +717,7 @@ def format_table(summary: Any, config: CompareConfig | None = None) -> str:
         cells = [str(algo), "PCBF" if filt else "none", str(int(rec["seeds"]))]
         seeds = int(rec["seeds"])
         for key, _, digits in _TABLE_COLUMNS:
-            m, s, n = rec[f"{key}_mean"], rec[f"{key}_std"], int(rec[f"{key}_n"])
+            m, s, n = rec[f"{key}_mean"], rec[f"{key}_ci95"], int(rec[f"{key}_n"])
             if math.isnan(m):
                 cells.append("n/a")
                 continue
@@ -736,9 +742,10 @@ def _results_markdown(table: str, config: CompareConfig) -> str:
         f"- filter: PCBFWrapper {json.dumps(config.filter_settings.as_kwargs())}; "
         "'PCBF' rows of baselines were also trained through it, SAPORM is trained "
         "once per seed and deployed with and without it",
-        "- cells: mean ± sample std over seeds; (n=k): only k seeds have a value "
-        "(e.g. time to merge when some seeds never merged); n/a: no value (no "
-        "merge, or no filter to intervene)",
+        "- cells: mean ± 95 % confidence half-width over seeds (Student t: "
+        "t_{0.975, n-1} s / sqrt(n), about 2.5 std with 3 seeds); (n=k): only "
+        "k seeds have a value (e.g. time to merge when some seeds never "
+        "merged); n/a: no value (no merge, or no filter to intervene)",
         "",
         table,
         "",

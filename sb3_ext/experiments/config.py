@@ -235,6 +235,12 @@ class TrainConfig:
         registry defaults).
     policy_kwargs : dict
         ``policy_kwargs`` of the algorithm (e.g. ``{"net_arch": [16]}``).
+    preset : str, optional
+        A training protocol of :mod:`sb3_ext.presets` (``"paper"``): training
+        episodes are the preset's (``trajectory_length`` steps from saved-state
+        starts) on ``env_kwargs``; evaluation keeps ``env_kwargs`` with the
+        env's ordinary reset and limit. The algorithm and network keywords are
+        in ``algo_kwargs``/``policy_kwargs`` (see ``Preset.train_config``).
     """
 
     algo: str
@@ -246,6 +252,7 @@ class TrainConfig:
     filter_settings: FilterSettings = field(default_factory=FilterSettings)
     algo_kwargs: Mapping[str, Any] = field(default_factory=dict)
     policy_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    preset: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "algo", algo_spec(self.algo).name)
@@ -267,6 +274,14 @@ class TrainConfig:
             )
         for name in ("env_kwargs", "algo_kwargs", "policy_kwargs"):
             object.__setattr__(self, name, _json_mapping(name, getattr(self, name)))
+        if self.preset is not None:
+            from sb3_ext.presets import PRESETS
+
+            if self.preset not in PRESETS:
+                raise InvalidArgumentError(
+                    "preset",
+                    f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}",
+                )
 
     @property
     def spec(self) -> AlgoSpec:

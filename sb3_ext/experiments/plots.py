@@ -208,9 +208,9 @@ def _one_trace(
     env_kwargs: Mapping[str, Any],
     seed: int,
 ) -> dict[str, Any]:
-    from .evaluate import evaluate_policy
+    from .evaluate import evaluate_agent
 
-    ev = evaluate_policy(
+    ev = evaluate_agent(
         model,
         env_id,
         filtered=filtered,

@@ -410,13 +410,44 @@ def train(
     ckpt_dir = out / "checkpoints" if out is not None else None
     start = latest_checkpoint(ckpt_dir, config) if resume and ckpt_dir else None
 
-    def _factory() -> gym.Env:
-        env = make_env(
+    sampler = None
+    if config.preset is not None:
+        from sb3_ext.presets import preset
+
+        protocol = preset(
+            config.preset,
             config.env_id,
-            env_kwargs=config.env_kwargs,
-            filtered=config.train_filtered,
-            filter_settings=config.filter_settings,
+            host_speed_kmh=float(config.env_kwargs.get("host_speed_kmh", 40.0)),
         )
+        sampler = protocol.make_sampler()
+
+    def _factory() -> gym.Env:
+        if sampler is None:
+            env = make_env(
+                config.env_id,
+                env_kwargs=config.env_kwargs,
+                filtered=config.train_filtered,
+                filter_settings=config.filter_settings,
+            )
+        else:
+            from sb3_ext.start_states import SavedStateStarts
+
+            # The preset's training episodes: short, from saved-state starts
+            # (seeded by the first reset, i.e. the algorithm's seed).
+            env = SavedStateStarts(
+                make_env(
+                    config.env_id,
+                    env_kwargs={
+                        **config.env_kwargs,
+                        "max_episode_steps": protocol.trajectory_length,
+                    },
+                ),
+                sampler,
+            )
+            if config.train_filtered:
+                from sb3_ext import PCBFWrapper
+
+                env = PCBFWrapper(env, **config.filter_settings.as_kwargs())
         return CostMonitor(
             env,
             str(out) if out is not None else None,

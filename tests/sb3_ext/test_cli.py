@@ -403,3 +403,53 @@ def test_disk_full_while_saving_is_one_line(
     err = _one_error_line(capsys)
     assert "No space left on device" in err and str(out / "model.zip") in err
     assert not (out / "model.zip").exists()
+
+
+def test_train_with_the_paper_preset(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--preset paper: 20-step training episodes from saved-state starts, the
+    paper's rollout size and filter; explicit options override it."""
+    out = tmp_path / "paper"
+    rc = main(
+        ["train", "--algo", "ppo", "--preset", "paper", "--filter", "--timesteps",
+         "2000", "--out", str(out), "--no-tensorboard", "--net-arch", "16",
+         "--algo-kwargs", '{"n_epochs": 1}', "--env-kwargs", '{"host_speed_kmh": 30}']
+    )  # fmt: skip
+    assert rc == 0
+    card = json.loads((out / "model.json").read_text())
+    cfg = card.get("config", card)
+    assert cfg["preset"] == "paper"
+    assert cfg["algo_kwargs"]["n_steps"] == 2000 and cfg["algo_kwargs"]["n_epochs"] == 1
+    assert cfg["algo_kwargs"]["batch_size"] == 100
+    assert cfg["policy_kwargs"] == {"net_arch": [16]}
+    assert cfg["env_kwargs"] == {"desired_speed_kmh": 35.0, "host_speed_kmh": 30}
+    fs = cfg["filter_settings"]
+    paper = (1, 0.75, 0.01, "off")
+    assert (fs["order"], fs["alpha"], fs["dt"], fs["lookahead"]) == paper
+    episodes = pd.read_csv(out / "episodes.csv")
+    # Training episodes are the preset's: at most 20 steps each (the ordinary
+    # reset's episodes last hundreds).
+    assert len(episodes) >= 2000 // 20 - 1
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--preset", "nope"], "--preset: unknown preset"),
+        (["--preset", "paper", "--timesteps", "1000"], "--timesteps: the 'paper'"),
+        (["--preset", "paper", "--algo", "sac"], "--algo: the 'paper' preset covers"),
+    ],
+)
+def test_train_preset_rejects_bad_options(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    out = str(tmp_path / "x")
+    args = ["train", "--algo", "ppo", "--timesteps", "2000", "--out", out]
+    if "--algo" in extra:
+        args[2] = extra[-1]
+        extra = extra[:-2]
+    assert main([*args, *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

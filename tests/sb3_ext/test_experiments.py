@@ -172,7 +172,7 @@ def test_filtered_evaluation_counts_interventions() -> None:
     assert sum(changed) == sum(tr["intervened"])
 
 
-def test_aggregate_mean_std_skips_nan() -> None:
+def test_aggregate_mean_std_ci_skips_nan() -> None:
     rows = pd.DataFrame(
         [
             {"algo": "ppo", "filter": False, "seed": s, **dict.fromkeys(METRICS, v)}
@@ -196,8 +196,11 @@ def test_aggregate_mean_std_skips_nan() -> None:
     assert s.loc[("ppo", True), "seeds"] == 2
     assert s.loc[("ppo", True), "mean_return_n"] == 1
     assert s.loc[("ppo", True), "mean_return_mean"] == pytest.approx(2.0)
+    # 95 % half-width over 3 seeds: t_{0.975, 2} * 2 / sqrt(3) = 4.303 * 1.155.
+    assert s.loc[("ppo", False), "mean_return_ci95"] == pytest.approx(4.968, abs=1e-3)
+    assert math.isnan(s.loc[("ppo", True), "mean_return_ci95"])
     table = format_table(s)
-    assert "3.00 ± 2.00" in table
+    assert "3.00 ± 4.97" in table
     assert "2.00 (n=1)" in table  # one of the two filtered seeds has values
     assert table.count("\n") == 3  # header, rule, two rows
 

@@ -120,7 +120,7 @@ def test_demo_shaped_run_matches_the_stored_reference() -> None:
         REFERENCE.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
     reference = json.loads(REFERENCE.read_text())
     assert len(rows) == len(reference)
-    for got, want in zip(rows, reference):
+    for got, want in zip(rows, reference, strict=True):
         assert got.keys() == want.keys()
         diff = {k: (got[k], want[k]) for k in want if not _same(got[k], want[k])}
         assert not diff, f"{want.get('algo')}/{want.get('filter')}: {diff}"
