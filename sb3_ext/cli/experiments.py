@@ -22,7 +22,7 @@ __all__ = ["DEMO", "register"]
 DEMO: dict[str, Any] = {
     "env_id": "RampMerge-v0",
     "algos": ("ppo", "saporm"),
-    "seeds": (0, 1),
+    "seeds": (0, 1, 2),
     "timesteps": 60_000,
     "episodes": 10,
     "net_arch": (64, 64),
