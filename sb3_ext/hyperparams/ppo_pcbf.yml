@@ -27,3 +27,8 @@ HighwayRampMerge-v0:
 NGSIMMerge-v0:
   <<: *ramp
   n_timesteps: 50000
+
+# Needs the sumo extra (pip install "pcbf-sb3[sumo]"; docs/sumo.md).
+SumoRampMerge-v0:
+  <<: *ramp
+  n_timesteps: 30000
