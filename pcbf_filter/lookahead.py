@@ -84,6 +84,7 @@ velocity. Long enough to see a host that will pass a stopped ego; finite,
 because with constant velocities any two vehicles on one lane at different
 speeds collide *eventually*, which says nothing about the next seconds."""
 
+_HOLD = 1  # column of the "hold" backup
 _STOP_SPEED = 0.1  # [m/s] below this the ego's velocity gives no heading
 _GRID = 21  # candidates of the scan along the tangential acceleration
 _REFINE = 8  # extra candidates between the nearest safe grid point and ``first``
@@ -217,40 +218,31 @@ class _Ego:
         return np.where(ok, ut_lo, ut.min(axis=0)), np.where(ok, ut_hi, ut.max(axis=0))
 
     def _set_path(self, path: FloatArray) -> None:
-        seg = np.diff(path, axis=0)
-        length = np.hypot(seg[:, 0], seg[:, 1])
-        if not np.all(length > 1e-9):  # repeated points carry no direction
-            keep = length > 1e-9
-            path = np.concatenate([path[:-1][keep], path[-1:]])
-            seg, length = seg[keep], length[keep]
-        start = path[:-1]
+        geo = _path_geometry(path)
+        start, seg, length, cum = geo.start, geo.seg, geo.length, geo.cum
         rel = self.pe - start
-        tau = np.clip(np.einsum("ij,ij->i", rel, seg) / length**2, 0.0, 1.0)
+        tau = np.clip(np.einsum("ij,ij->i", rel, seg) / geo.length2, 0.0, 1.0)
         foot = start + tau[:, None] * seg
         gap = self.pe - foot
         i = int(np.argmin(np.einsum("ij,ij->i", gap, gap)))
-        cum = np.concatenate([[0.0], np.cumsum(length)])
         self.s0 = float(cum[i] + tau[i] * length[i])
-        self.t0 = seg[i] / length[i]
+        self.t0 = geo.unit[i]
         # Directions of the path ahead (for a 2-D action's range).
         near = np.flatnonzero((cum[1:] > self.s0) & (cum[:-1] < self.s0 + _AHEAD))
-        self.ahead: FloatArray = seg[near] / length[near, None]
+        self.ahead: FloatArray = geo.unit[near]
         self.offset = gap[i]
-        # Extend both end segments far enough that np.interp never clamps.
-        back = path[0] - _FAR * seg[0] / length[0]
-        far = path[-1] + _FAR * seg[-1] / length[-1]
-        self.px = np.concatenate([[back[0]], path[:, 0], [far[0]]])
-        self.py = np.concatenate([[back[1]], path[:, 1], [far[1]]])
-        self.ps = np.concatenate([[-_FAR], cum, [cum[-1] + _FAR]])
-        self.kappa = 0.0
-        if i + 1 < len(seg):
-            (ax, ay), (bx, by) = self.t0.tolist(), (seg[i + 1] / length[i + 1]).tolist()
-            turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
-            self.kappa = turn / (0.5 * float(length[i] + length[i + 1]))
+        self.px, self.py, self.ps = geo.px, geo.py, geo.ps
+        self.kappa = geo.kappa[i]
         self.curve_s: FloatArray | None = None
         self.curve_v: FloatArray | None = None
         if self.M.shape[1] > 1 and len(seg) > 1:
-            self._set_curve_limits(seg / length[:, None], length, cum)
+            key = (self.M.tobytes(), self.lo.tobytes(), self.hi.tobytes())
+            limits = geo.curve_limits.get(key)
+            if limits is None:
+                self._set_curve_limits(geo.unit, length, cum)
+                geo.curve_limits[key] = (self.curve_s, self.curve_v)
+            else:
+                self.curve_s, self.curve_v = limits
 
     def _set_curve_limits(
         self, unit: FloatArray, length: FloatArray, cum: FloatArray
@@ -305,6 +297,65 @@ class _Ego:
         return min(max((goal - self.v_t) / self.dt, self.ut_lo), self.ut_hi)
 
 
+class _PathGeometry:
+    """What the look-ahead uses of a path that does not depend on the ego:
+    segments, arc lengths, the far-extended polyline for ``np.interp``, the
+    curvature at each segment's end knot and (per action box) the bends'
+    speed limits."""
+
+    def __init__(self, path: FloatArray) -> None:
+        seg = np.diff(path, axis=0)
+        length = np.hypot(seg[:, 0], seg[:, 1])
+        if not np.all(length > 1e-9):  # repeated points carry no direction
+            keep = length > 1e-9
+            path = np.concatenate([path[:-1][keep], path[-1:]])
+            seg, length = seg[keep], length[keep]
+        self.start = path[:-1]
+        self.seg, self.length = seg, length
+        self.length2 = length**2
+        self.cum = cum = np.concatenate([[0.0], np.cumsum(length)])
+        self.unit = unit = seg / length[:, None]
+        # Extend both end segments far enough that np.interp never clamps.
+        back = path[0] - _FAR * seg[0] / length[0]
+        far = path[-1] + _FAR * seg[-1] / length[-1]
+        self.px = np.concatenate([[back[0]], path[:, 0], [far[0]]])
+        self.py = np.concatenate([[back[1]], path[:, 1], [far[1]]])
+        self.ps = np.concatenate([[-_FAR], cum, [cum[-1] + _FAR]])
+        # Signed curvature at the end knot of each segment (0 after the last).
+        rows = unit.tolist()
+        self.kappa = [0.0] * len(seg)
+        for i in range(len(seg) - 1):
+            (ax, ay), (bx, by) = rows[i], rows[i + 1]
+            turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
+            self.kappa[i] = turn / (0.5 * float(length[i] + length[i + 1]))
+        self.curve_limits: dict[
+            tuple[bytes, bytes, bytes], tuple[FloatArray | None, FloatArray | None]
+        ] = {}
+
+
+_PATH_CACHE: dict[tuple[int, tuple[int, ...], tuple[int, ...]], Any] = {}
+_PATH_CACHE_SIZE = 64
+
+
+def _path_geometry(path: FloatArray) -> _PathGeometry:
+    """The geometry of ``path``, shared between states that hold the same
+    read-only memory (an env hands out views of one frozen polyline, so most
+    steps reuse it). The cache keeps each array it keys on alive, so its
+    address cannot be reused by another array while the entry exists;
+    writeable arrays are never cached."""
+    if path.flags.writeable:
+        return _PathGeometry(path)
+    key = (path.__array_interface__["data"][0], path.shape, path.strides)
+    hit = _PATH_CACHE.get(key)
+    if hit is not None:
+        return cast(_PathGeometry, hit[1])
+    geo = _PathGeometry(path)
+    if len(_PATH_CACHE) >= _PATH_CACHE_SIZE:
+        del _PATH_CACHE[next(iter(_PATH_CACHE))]
+    _PATH_CACHE[key] = (path, geo)
+    return geo
+
+
 def tangential_range(state: SafetyState) -> tuple[float, float]:
     """Smallest and largest acceleration [m/s^2] along the ego's path (or
     heading) that the state's action box allows."""
@@ -320,13 +371,18 @@ def tangential_action(state: SafetyState, ut: float) -> FloatArray:
 
 
 @functools.lru_cache(maxsize=32)
-def _grid(horizon: float, step: float, dt: float) -> tuple[FloatArray, FloatArray]:
+def _grid(
+    horizon: float, step: float, dt: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Sample times after the first control step ``t``, the same from now
+    ``t_abs`` (J,) [s], and the lateral offset's decay at ``t_abs``."""
     n = max(math.ceil(horizon / step - 1e-9), 1)
     t = np.linspace(0.0, n * step, n + 1)
-    t.flags.writeable = False
     t_abs = t + dt
-    t_abs.flags.writeable = False
-    return t, t_abs
+    decay = np.exp(-t_abs / LATERAL_TAU)
+    for arr in (t, t_abs, decay):
+        arr.flags.writeable = False
+    return t, t_abs, decay
 
 
 class _Prediction:
@@ -345,7 +401,7 @@ class _Prediction:
         self.k = k = state.n_others
         self.names = backup_names(k)
         self.threshold = r_safe + margin
-        self.t, self.t_abs = _grid(horizon, step, ego.dt)
+        self.t, self.t_abs, decay = _grid(horizon, step, ego.dt)
         t_abs = self.t_abs
         po, vo, ao = state.p_others, state.v_others, state.accel_others
         if ao is None:
@@ -367,21 +423,21 @@ class _Prediction:
         v_end = vo + ao * t_acc[:, None]
         self.xo, self.yo = self.p_o[..., 0], self.p_o[..., 1]  # (k, J)
         self.vxo, self.vyo = v_end[:, 0], v_end[:, 1]
-        # Heading of each other vehicle at the horizon (for yielding ones).
-        end_speed = np.maximum(np.hypot(self.vxo, self.vyo), 1e-12)
-        self.hxo, self.hyo = self.vxo / end_speed, self.vyo / end_speed
         yields = state.others_yield
         self.yields = (
             np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
         )
+        self.any_yield = bool(self.yields.any())
+        end_speeds = np.hypot(self.vxo, self.vyo)
+        if self.any_yield:
+            # Heading of each other vehicle at the horizon (for yielding ones).
+            end_speed = np.maximum(end_speeds, 1e-12)
+            self.hxo, self.hyo = self.vxo / end_speed, self.vyo / end_speed
         # Goal speeds: stop, (hold: NaN = the speed after the first step), cap,
         # the others' predicted speeds.
-        end_speeds = np.hypot(v_end[:, 0], v_end[:, 1])
         self.goals = np.concatenate(
             [[0.0, np.nan, ego.v_max], np.minimum(end_speeds, ego.v_max)]
         )
-        self.hold = np.isnan(self.goals)
-        decay = np.exp(-t_abs / LATERAL_TAU)
         self.off_x, self.off_y = decay * ego.offset[0], decay * ego.offset[1]
         if k == 0:
             return
@@ -402,17 +458,21 @@ class _Prediction:
     def margins(self, actions: FloatArray) -> FloatArray:
         """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B)."""
         ego, t = self.ego, self.t
-        acts = np.clip(actions, ego.lo, ego.hi)
-        C = acts.shape[0]
+        C = actions.shape[0]
         if self.k == 0:
             return np.full((C, self.goals.shape[0]), np.inf)
+        # np.minimum / np.maximum / ufunc.reduce rather than np.clip and the
+        # array methods: their dispatch costs more than the arithmetic on
+        # these small arrays (same values).
+        acts = np.minimum(np.maximum(actions, ego.lo), ego.hi)
         # First control step: plain kinematics (the state's action bounds, to
         # which the candidate is clipped, carry the env's no-reverse limit).
         u_t = acts @ ego.gain_t + ego.u0_t  # (C,)
         v1 = np.minimum(ego.v_t + u_t * ego.dt, ego.v_max)
         s1 = 0.5 * (ego.v_t + v1) * ego.dt
         # Then each backup: full acceleration or braking to its goal speed.
-        goal = np.where(self.hold, v1[:, None], self.goals)  # (C, B)
+        goal = np.repeat(self.goals[None], C, axis=0)  # (C, B)
+        goal[:, _HOLD] = v1
         dv = goal - v1[:, None]
         ut = np.where(dv > 0.0, ego.fut_hi, ego.fut_lo)
         t_end = np.where(ut * dv > 0.0, dv / np.where(ut == 0.0, 1.0, ut), 0.0)
@@ -420,19 +480,22 @@ class _Prediction:
         ut3, v13 = ut[..., None], v1[:, None, None]
         s = (ego.s0 + s1)[:, None, None] + v13 * tt + 0.5 * ut3 * tt * tt
         s += (v13 + ut3 * tt) * (t - tt)
-        x = np.interp(s, ego.ps, ego.px)
-        y = np.interp(s, ego.ps, ego.py)
+        # The samples and, last, half a metre past the horizon's end (for the
+        # path's direction there): one interpolation per coordinate.
+        s_ext = np.concatenate([s, s[..., -1:] + 0.5], axis=-1)
+        x_ext = np.interp(s_ext, ego.ps, ego.px)
+        y_ext = np.interp(s_ext, ego.ps, ego.py)
+        x, y = x_ext[..., :-1], y_ext[..., :-1]
         over = 0.0
         if ego.curve_s is not None and ego.curve_v is not None:
             # A backup that reaches a bend faster than the ego can turn there
             # leaves its path: not a way out (by how much, in m/s).
             v = v13 + ut3 * tt
             limit = ego.curve_v[np.searchsorted(ego.curve_s, s)]
-            over = np.maximum(v - limit, 0.0).max(axis=-1)  # (C, B)
+            over = np.maximum.reduce(np.maximum(v - limit, 0.0), axis=-1)  # (C, B)
         # End-of-horizon velocity along the path's direction there.
-        s_end = s[..., -1]
-        hx = np.interp(s_end + 0.5, ego.ps, ego.px) - x[..., -1]
-        hy = np.interp(s_end + 0.5, ego.ps, ego.py) - y[..., -1]
+        hx = x_ext[..., -1] - x[..., -1]
+        hy = y_ext[..., -1] - y[..., -1]
         v_end = np.where(t_end < t[-1], goal, v1[:, None] + ut * t[-1])
         scale = v_end / np.maximum(np.hypot(hx, hy), 1e-12)
         x += self.off_x  # the lateral offset, decaying
@@ -442,28 +505,31 @@ class _Prediction:
         ry = y[:, :, None, :] - self.yo
         r0x, r0y = rx[..., :-1], ry[..., :-1]
         drx, dry = rx[..., 1:] - r0x, ry[..., 1:] - r0y
-        tau = np.clip(
-            -(r0x * drx + r0y * dry) / np.maximum(drx * drx + dry * dry, 1e-18),
-            0.0,
+        tau = np.minimum(
+            np.maximum(
+                -(r0x * drx + r0y * dry) / np.maximum(drx * drx + dry * dry, 1e-18),
+                0.0,
+            ),
             1.0,
         )
         cx, cy = r0x + tau * drx, r0y + tau * dry
-        d_seg = (np.sqrt(cx * cx + cy * cy) - self.noise).min(axis=-1)
+        d_seg = np.minimum.reduce(np.sqrt(cx * cx + cy * cy) - self.noise, axis=-1)
         # Tail: constant velocities for TAIL seconds after the horizon, except
         # for a yielding vehicle that is then behind the ego (it brakes).
         ex, ey = rx[..., -1], ry[..., -1]  # (C, B, k)
         wx = (hx * scale)[..., None] - self.vxo
         wy = (hy * scale)[..., None] - self.vyo
         span: Any = TAIL
-        if self.yields.any():
+        if self.any_yield:
             behind = self.yields & (ex * self.hxo + ey * self.hyo > 0.0)
             span = np.where(behind, 0.0, TAIL)
-        tau = np.clip(
-            -(ex * wx + ey * wy) / np.maximum(wx * wx + wy * wy, 1e-18), 0.0, span
-        )
+        w2 = np.maximum(wx * wx + wy * wy, 1e-18)
+        tau = np.minimum(np.maximum(-(ex * wx + ey * wy) / w2, 0.0), span)
         cx, cy = ex + tau * wx, ey + tau * wy
         d_tail = np.sqrt(cx * cx + cy * cy) - self.noise_tail
-        margin = np.minimum(d_seg, d_tail).min(axis=-1) - self.threshold
+        margin = np.minimum.reduce(np.minimum(d_seg, d_tail), axis=-1) - self.threshold
+        if isinstance(over, float):  # no bends to check
+            return np.asarray(margin)
         return np.asarray(np.where(over > 0.0, np.minimum(margin, -over), margin))
 
 

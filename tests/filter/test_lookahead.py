@@ -99,6 +99,31 @@ def test_path_is_followed():
     assert lookahead_margins(on, [[1.0]], **KW)[0, THROTTLE] == pytest.approx(-8.0)
 
 
+def test_shared_read_only_paths_give_the_margins_of_fresh_copies():
+    """The path geometry is cached per read-only array: views of one frozen
+    polyline (as envs hand out), with a 1-D and a 2-D action box (bend
+    limits), must give the margins of a fresh writeable copy (never cached)."""
+    base = np.array([[-5.0, 0.0], [20.0, 0.0], [40.0, 10.0], [40.0, 200.0]])
+    base.setflags(write=False)
+    for n_a in (1, 2, 1, 2):
+        M = [[4.5], [0.0]] if n_a == 1 else [[4.5, 0.0], [0.0, 4.5]]
+        state = SafetyState(
+            p_ego=[0.0, 0.0], v_ego=[10.0, 0.0], p_others=[[30.0, 2.0]],
+            v_others=[[0.0, 0.0]], action_matrix=M, action_offset=[-1.5, 0.0],
+            action_low=[-1.0] * n_a, action_high=[1.0] * n_a, dt=0.1,
+        )  # fmt: skip
+        fields = {f: getattr(state, f) for f in state.__dataclass_fields__}
+        acts = np.linspace(-1.0, 1.0, 5)[:, None] * np.ones(n_a)
+        for i0 in (0, 1):
+            shared = SafetyState.unchecked(**{**fields, "path": base[i0:]})
+            fresh = SafetyState.unchecked(**{**fields, "path": np.array(base[i0:])})
+            assert fresh.path.flags.writeable
+            np.testing.assert_array_equal(
+                lookahead_margins(shared, acts, **KW),
+                lookahead_margins(fresh, acts, **KW),
+            )
+
+
 def test_backup_names_and_ranges():
     assert backup_names(2) == ("brake", "hold", "throttle", "match_0", "match_1")
     lo, hi = tangential_range(straight([[50.0, 0.0]], [[0.0, 0.0]]))

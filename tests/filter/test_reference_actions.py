@@ -38,6 +38,10 @@ CASES = [
         ("stop_and_go", 2),
     )
 ]
+# The default suite replays one driver per env (and all of RampMerge-v0); the
+# rest are marked slow (``-m slow``), to keep the default suite fast.
+FAST = {c for c in CASES if c[0] == "RampMerge-v0" or c[1] == "uniform_random"}
+PARAMS = [c if c in FAST else pytest.param(*c, marks=pytest.mark.slow) for c in CASES]
 
 
 def _key(env_id: str, driver: str, seed: int) -> str:
@@ -87,7 +91,7 @@ def reference() -> dict[str, np.ndarray]:
         return dict(data)
 
 
-@pytest.mark.parametrize(("env_id", "driver", "seed"), CASES)
+@pytest.mark.parametrize(("env_id", "driver", "seed"), PARAMS)
 def test_filtered_actions_match_the_recorded_ones(reference, env_id, driver, seed):
     got = run_episode(env_id, driver, seed)
     key = _key(env_id, driver, seed)
