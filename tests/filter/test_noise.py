@@ -409,6 +409,25 @@ def test_online_estimator_constant_acceleration_predictor():
     np.testing.assert_allclose(est.means()[0], MU, atol=1e-9)
 
 
+@pytest.mark.parametrize("predictor", ["constant_velocity", "constant_acceleration"])
+def test_online_estimator_sees_the_batch_residuals(predictor):
+    """The online estimator and noise_residuals share one predictor: over a
+    window covering the whole run, its mean and covariance are the batch
+    residuals' (random velocities, so the two predictors differ)."""
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(30, 2))
+    p = np.cumsum(rng.normal(size=(30, 2)), axis=0)
+    res = noise_residuals(p, v, DT, predictor=predictor)
+    est = OnlineNoiseEstimator(
+        NoiseModel.isotropic(1.0), 1, window=40, min_samples=2, predictor=predictor
+    )
+    for t in range(p.shape[0]):
+        est.update(p[t : t + 1], v[t : t + 1], DT)
+    assert est.n_samples()[0] == len(res)
+    np.testing.assert_allclose(est.means()[0], res.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(est.covs()[0], np.cov(res, rowvar=False), rtol=1e-12)
+
+
 def test_online_estimator_rejects_bad_arguments():
     prior = NoiseModel.isotropic(0.1)
     with pytest.raises(InvalidArgumentError, match="window"):
