@@ -221,15 +221,19 @@ class _Ego:
         geo = _path_geometry(path)
         start, seg, length, cum = geo.start, geo.seg, geo.length, geo.cum
         rel = self.pe - start
-        tau = np.clip(np.einsum("ij,ij->i", rel, seg) / geo.length2, 0.0, 1.0)
+        # (np.minimum / np.maximum: np.clip's dispatch costs more here.)
+        tau = np.minimum(
+            np.maximum(np.einsum("ij,ij->i", rel, seg) / geo.length2, 0.0), 1.0
+        )
         foot = start + tau[:, None] * seg
         gap = self.pe - foot
         i = int(np.argmin(np.einsum("ij,ij->i", gap, gap)))
         self.s0 = float(cum[i] + tau[i] * length[i])
         self.t0 = geo.unit[i]
-        # Directions of the path ahead (for a 2-D action's range).
-        near = np.flatnonzero((cum[1:] > self.s0) & (cum[:-1] < self.s0 + _AHEAD))
-        self.ahead: FloatArray = geo.unit[near]
+        if self.M.shape[1] > 1:
+            # Directions of the path ahead (for a 2-D action's range).
+            near = np.flatnonzero((cum[1:] > self.s0) & (cum[:-1] < self.s0 + _AHEAD))
+            self.ahead: FloatArray = geo.unit[near]
         self.offset = gap[i]
         self.px, self.py, self.ps = geo.px, geo.py, geo.ps
         self.kappa = geo.kappa[i]
@@ -328,32 +332,57 @@ class _PathGeometry:
             (ax, ay), (bx, by) = rows[i], rows[i + 1]
             turn = math.atan2(ax * by - ay * bx, ax * bx + ay * by)
             self.kappa[i] = turn / (0.5 * float(length[i] + length[i + 1]))
+        for arr in (self.start, seg, length, self.length2, cum, unit):
+            arr.flags.writeable = False
+        for arr in (self.px, self.py, self.ps):
+            arr.flags.writeable = False
         self.curve_limits: dict[
             tuple[bytes, bytes, bytes], tuple[FloatArray | None, FloatArray | None]
         ] = {}
 
 
-_PATH_CACHE: dict[tuple[int, tuple[int, ...], tuple[int, ...]], Any] = {}
-_PATH_CACHE_SIZE = 64
+_MEMO: dict[tuple[Any, ...], Any] = {}
+_MEMO_SIZE = 128
+
+
+def _memo(
+    kind: str, arrays: tuple[FloatArray, ...], extra: tuple[Any, ...], build: Any
+) -> Any:
+    """``build()``, shared between calls with equal ``arrays`` (by value:
+    shape and bytes) and ``extra``. An env hands out the same polyline and
+    noise every step; keying on the values of these few dozen floats costs
+    far less than recomputing, and cannot go stale when memory is reused or
+    written."""
+    key = (kind, *((a.shape, a.tobytes()) for a in arrays), *extra)
+    hit = _MEMO.get(key)
+    if hit is not None:
+        return hit
+    value = build()
+    if len(_MEMO) >= _MEMO_SIZE:
+        del _MEMO[next(iter(_MEMO))]
+    _MEMO[key] = value
+    return value
 
 
 def _path_geometry(path: FloatArray) -> _PathGeometry:
-    """The geometry of ``path``, shared between states that hold the same
-    read-only memory (an env hands out views of one frozen polyline, so most
-    steps reuse it). The cache keeps each array it keys on alive, so its
-    address cannot be reused by another array while the entry exists;
-    writeable arrays are never cached."""
-    if path.flags.writeable:
-        return _PathGeometry(path)
-    key = (path.__array_interface__["data"][0], path.shape, path.strides)
-    hit = _PATH_CACHE.get(key)
-    if hit is not None:
-        return cast(_PathGeometry, hit[1])
-    geo = _PathGeometry(path)
-    if len(_PATH_CACHE) >= _PATH_CACHE_SIZE:
-        del _PATH_CACHE[next(iter(_PATH_CACHE))]
-    _PATH_CACHE[key] = (path, geo)
-    return geo
+    """The (cached) geometry of ``path``."""
+    return cast(_PathGeometry, _memo("path", (path,), (), lambda: _PathGeometry(path)))
+
+
+def _noise_margins(
+    cov_others: FloatArray, cov_ego: FloatArray, z: float, dt: float, t_abs: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The noise margin of each other vehicle at each segment's later end,
+    (1, 1, k, J - 1), and at the end of the tail, (k,) [m]."""
+    cov = cov_others + cov_ego
+    a, d = cov[:, 0, 0], cov[:, 1, 1]
+    b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
+    lam = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
+    noise = z * np.sqrt(lam[:, None] * dt * t_abs[None, 1:])
+    noise_tail = z * np.sqrt(lam * dt * (t_abs[-1] + TAIL))
+    noise, noise_tail = noise[None, None], noise_tail  # broadcast over (C, B)
+    noise.flags.writeable = noise_tail.flags.writeable = False
+    return noise, noise_tail
 
 
 def tangential_range(state: SafetyState) -> tuple[float, float]:
@@ -441,14 +470,13 @@ class _Prediction:
         self.off_x, self.off_y = decay * ego.offset[0], decay * ego.offset[1]
         if k == 0:
             return
-        cov = cast(FloatArray, state.cov_others) + state.cov_ego
-        a, d = cov[:, 0, 0], cov[:, 1, 1]
-        b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
-        lam = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
-        # Noise margin at each segment's later end, (k, J - 1).
-        self.noise = z * np.sqrt(lam[:, None] * ego.dt * t_abs[None, 1:])
-        self.noise_tail = z * np.sqrt(lam * ego.dt * (t_abs[-1] + TAIL))
-        self.noise = self.noise[None, None]  # broadcast over (C, B)
+        cov_o, cov_e = cast(FloatArray, state.cov_others), state.cov_ego
+        self.noise, self.noise_tail = _memo(
+            "noise",
+            (cov_o, cov_e),
+            (float(z), ego.dt, horizon, step),
+            lambda: _noise_margins(cov_o, cov_e, z, ego.dt, t_abs),
+        )
 
     def backup_actions(self) -> FloatArray:
         ego = self.ego

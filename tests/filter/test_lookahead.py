@@ -99,10 +99,10 @@ def test_path_is_followed():
     assert lookahead_margins(on, [[1.0]], **KW)[0, THROTTLE] == pytest.approx(-8.0)
 
 
-def test_shared_read_only_paths_give_the_margins_of_fresh_copies():
-    """The path geometry is cached per read-only array: views of one frozen
-    polyline (as envs hand out), with a 1-D and a 2-D action box (bend
-    limits), must give the margins of a fresh writeable copy (never cached)."""
+def test_shared_paths_give_the_margins_of_fresh_copies():
+    """The path geometry is cached by value: views of one frozen polyline (as
+    envs hand out), with a 1-D and a 2-D action box (bend limits, cached per
+    box), give the margins of fresh copies, every time."""
     base = np.array([[-5.0, 0.0], [20.0, 0.0], [40.0, 10.0], [40.0, 200.0]])
     base.setflags(write=False)
     for n_a in (1, 2, 1, 2):
@@ -122,6 +122,30 @@ def test_shared_read_only_paths_give_the_margins_of_fresh_copies():
                 lookahead_margins(shared, acts, **KW),
                 lookahead_margins(fresh, acts, **KW),
             )
+
+
+def test_cached_geometry_and_noise_follow_changed_values():
+    """A read-only view does not freeze the memory it shows: after its base
+    changes in place, the margins follow the new path and noise (the caches
+    key on values, not on memory)."""
+    base = np.array([[-5.0, 0.0], [20.0, 0.0], [20.0, 200.0]])
+    cov = np.zeros((1, 2, 2))
+    view, cov_view = base[:], cov[:]
+    view.setflags(write=False)
+    cov_view.setflags(write=False)
+    state = straight([[50.0, 0.0]], [[0.0, 0.0]])
+    fields = {f: getattr(state, f) for f in state.__dataclass_fields__}
+    shared = SafetyState.unchecked(**{**fields, "path": view, "cov_others": cov_view})
+    kw = {**KW, "z": 2.0}
+    before = lookahead_margins(shared, [[1.0]], **kw)
+    base[2] = [60.0, 0.0]  # straight on: the host 50 m ahead is now in the way
+    cov[0] = np.eye(2)
+    after = lookahead_margins(shared, [[1.0]], **kw)
+    fresh = SafetyState.unchecked(
+        **{**fields, "path": base.copy(), "cov_others": cov.copy()}
+    )
+    np.testing.assert_array_equal(after, lookahead_margins(fresh, [[1.0]], **kw))
+    assert after[0, THROTTLE] < before[0, THROTTLE]
 
 
 def test_backup_names_and_ranges():
