@@ -371,18 +371,19 @@ def _path_geometry(path: FloatArray) -> _PathGeometry:
 
 def _noise_margins(
     cov_others: FloatArray, cov_ego: FloatArray, z: float, dt: float, t_abs: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """The noise margin of each other vehicle at each segment's later end,
-    (1, 1, k, J - 1), and at the end of the tail, (k,) [m]."""
+) -> FloatArray:
+    """The noise margin of each other vehicle at each segment's later end
+    and, last, at the end of the tail, (1, 1, k, J) [m]."""
     cov = cov_others + cov_ego
     a, d = cov[:, 0, 0], cov[:, 1, 1]
     b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
     lam = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
     noise = z * np.sqrt(lam[:, None] * dt * t_abs[None, 1:])
     noise_tail = z * np.sqrt(lam * dt * (t_abs[-1] + TAIL))
-    noise, noise_tail = noise[None, None], noise_tail  # broadcast over (C, B)
-    noise.flags.writeable = noise_tail.flags.writeable = False
-    return noise, noise_tail
+    # The segments' later ends, then the tail's; broadcast over (C, B).
+    out = np.concatenate([noise, noise_tail[:, None]], axis=1)[None, None]
+    out.flags.writeable = False
+    return out
 
 
 def tangential_range(state: SafetyState) -> tuple[float, float]:
@@ -471,7 +472,7 @@ class _Prediction:
         if k == 0:
             return
         cov_o, cov_e = cast(FloatArray, state.cov_others), state.cov_ego
-        self.noise, self.noise_tail = _memo(
+        self.noise = _memo(
             "noise",
             (cov_o, cov_e),
             (float(z), ego.dt, horizon, step),
@@ -528,22 +529,14 @@ class _Prediction:
         scale = v_end / np.maximum(np.hypot(hx, hy), 1e-12)
         x += self.off_x  # the lateral offset, decaying
         y += self.off_y
-        # Closest approach on each segment between samples, (C, B, k, J - 1).
+        # Relative positions at the samples, (C, B, k, J).
         rx = x[:, :, None, :] - self.xo
         ry = y[:, :, None, :] - self.yo
-        r0x, r0y = rx[..., :-1], ry[..., :-1]
-        drx, dry = rx[..., 1:] - r0x, ry[..., 1:] - r0y
-        tau = np.minimum(
-            np.maximum(
-                -(r0x * drx + r0y * dry) / np.maximum(drx * drx + dry * dry, 1e-18),
-                0.0,
-            ),
-            1.0,
-        )
-        cx, cy = r0x + tau * drx, r0y + tau * dry
-        d_seg = np.minimum.reduce(np.sqrt(cx * cx + cy * cy) - self.noise, axis=-1)
         # Tail: constant velocities for TAIL seconds after the horizon, except
-        # for a yielding vehicle that is then behind the ego (it brakes).
+        # for a yielding vehicle that is then behind the ego (it brakes). It
+        # is one more segment, from the last sample by ``span`` times the
+        # relative velocity ``w`` (TAIL is a power of two: the scaling is
+        # exact, so this is the closest approach over ``[0, TAIL]`` seconds).
         ex, ey = rx[..., -1], ry[..., -1]  # (C, B, k)
         wx = (hx * scale)[..., None] - self.vxo
         wy = (hy * scale)[..., None] - self.vyo
@@ -551,11 +544,20 @@ class _Prediction:
         if self.any_yield:
             behind = self.yields & (ex * self.hxo + ey * self.hyo > 0.0)
             span = np.where(behind, 0.0, TAIL)
-        w2 = np.maximum(wx * wx + wy * wy, 1e-18)
-        tau = np.minimum(np.maximum(-(ex * wx + ey * wy) / w2, 0.0), span)
-        cx, cy = ex + tau * wx, ey + tau * wy
-        d_tail = np.sqrt(cx * cx + cy * cy) - self.noise_tail
-        margin = np.minimum.reduce(np.minimum(d_seg, d_tail), axis=-1) - self.threshold
+        drx = np.concatenate([rx[..., 1:] - rx[..., :-1], (span * wx)[..., None]], -1)
+        dry = np.concatenate([ry[..., 1:] - ry[..., :-1], (span * wy)[..., None]], -1)
+        # Closest approach on each segment, (C, B, k, J): J - 1 between the
+        # samples, then the tail.
+        tau = np.minimum(
+            np.maximum(
+                -(rx * drx + ry * dry) / np.maximum(drx * drx + dry * dry, 1e-18),
+                0.0,
+            ),
+            1.0,
+        )
+        cx, cy = rx + tau * drx, ry + tau * dry
+        d = np.sqrt(cx * cx + cy * cy) - self.noise
+        margin = np.minimum.reduce(d, axis=(-2, -1)) - self.threshold
         if isinstance(over, float):  # no bends to check
             return np.asarray(margin)
         return np.asarray(np.where(over > 0.0, np.minimum(margin, -over), margin))

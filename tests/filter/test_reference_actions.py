@@ -5,7 +5,7 @@ Speed work on the QP and the look-ahead must not change what the filter does:
 fallbacks and margins) the default filter gave on a few hundred steps of each
 ramp env under a few scripted drivers, recorded before the speed-ups. Each
 episode is replayed here (the env stepped with the filtered action, as
-``PCBFWrapper`` does) and must reproduce them to 1e-12.
+``PCBFWrapper`` does) and must reproduce them to 1e-12 (they are bit-identical today).
 
 Re-record (only when a change is *meant* to change actions)::
 
@@ -99,7 +99,7 @@ def test_filtered_actions_match_the_recorded_ones(reference, env_id, driver, see
     np.testing.assert_allclose(got["action"], want_action, rtol=0.0, atol=1e-12)
     np.testing.assert_array_equal(got["fallback"], reference[key + "|fallback"])
     np.testing.assert_allclose(
-        got["margin"], reference[key + "|margin"], rtol=0.0, atol=1e-9
+        got["margin"], reference[key + "|margin"], rtol=0.0, atol=1e-12
     )
 
 
