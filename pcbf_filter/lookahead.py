@@ -95,6 +95,7 @@ _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
 
 
+@functools.lru_cache(maxsize=64)
 def backup_names(n_others: int) -> tuple[str, ...]:
     """Names of the backups of a state with ``n_others`` other vehicles, in the
     column order of :func:`lookahead_margins`."""
@@ -227,7 +228,7 @@ class _Ego:
         )
         foot = start + tau[:, None] * seg
         gap = self.pe - foot
-        i = int(np.argmin(np.einsum("ij,ij->i", gap, gap)))
+        i = int(np.einsum("ij,ij->i", gap, gap).argmin())
         self.s0 = float(cum[i] + tau[i] * length[i])
         self.t0 = geo.unit[i]
         if self.M.shape[1] > 1:
@@ -645,7 +646,7 @@ def choose_action(
     first = np.asarray(first, dtype=np.float64).reshape(-1)
     if not safest:
         m0 = pred.margins(first[None])[0]
-        best0 = int(np.argmax(m0))
+        best0 = int(m0.argmax())
         if m0[best0] >= 0.0:
             return LookaheadChoice(first, pred.names[best0], float(m0[best0]), False)
     ego = pred.ego
