@@ -1,12 +1,14 @@
 """Training overhead of the safety filter: PPO wall time bare vs through PCBFWrapper.
 
 PPO (SB3 defaults, ``MlpPolicy``, CPU, one thread, one env) trains for
-``--steps`` environment steps on RampMerge-v0 three ways: bare, through
+``--steps`` environment steps on RampMerge-v0 four ways: bare, through
 :class:`sb3_ext.PCBFWrapper` with the default :class:`pcbf_filter.FilterConfig`
-(order-2 rows, look-ahead guard), and through it with ``lookahead="off"``. The
-variants run in interleaved rounds (bare, guard, off, bare, ...) and each keeps
-its fastest round, so a slow spell of a shared machine hits all of them alike.
-The same seeds in every round: each variant trains the same run every time.
+(order-2 rows, look-ahead guard), and through it with ``lookahead="off"`` and
+``lookahead="fallback"`` (the look-ahead only where the QP is infeasible).
+The variants run in interleaved rounds (bare, guard, off, fallback, bare, ...)
+and each keeps its fastest round, so a slow spell of a shared machine hits
+all of them alike. The same seeds in every round: each variant trains the
+same run every time.
 
 With ``--profile`` each variant is also run once under cProfile and the
 functions with the largest own time are written next to the results.
@@ -44,6 +46,7 @@ VARIANTS = {
     "bare": None,
     "pcbf_guard": FilterConfig(),
     "pcbf_off": FilterConfig(lookahead="off"),
+    "pcbf_fallback": FilterConfig(lookahead="fallback"),
 }
 
 

@@ -43,7 +43,7 @@ class CBFQP:
     a_min, a_max : float or array_like, shape (n,)
         Action bounds (the env's action space, e.g. -1 and 1).
     backend : {"auto", "osqp", "exact"}, default "auto"
-        Solver; see the module docstring.
+        Solver; see :mod:`pcbf_filter.qp`.
     strict : bool, default False
         Raise :class:`~pcbf_filter.errors.InfeasibleSafetyError` on infeasible
         problems instead of returning the least-violating action.
@@ -347,7 +347,8 @@ class CBFQP:
         N, m = b.shape
         n = self.n
         backend = self.backend_for(m)
-        # Planes (see ``_plane_dot``): rows Ap (n, m, N), bp (m, N), actions (n, N).
+        # Planes (see ``exact_batch.plane_dot``): rows Ap (n, m, N), bp (m, N),
+        # actions (n, N).
         Ap = np.ascontiguousarray(A.transpose(2, 1, 0))
         bp = np.ascontiguousarray(b.T)
         ap = np.ascontiguousarray(a_nom.T)

@@ -171,7 +171,9 @@ class OSQPWorkspace:
         # straight into the buffers handed to the solver.
         np.multiply(A.T, inv, out=self._hard_AT_rows)
         np.multiply(b, inv, out=self._hard_u_rows)
-        np.clip(self._hard_u_rows, -_RHS_MAX, _RHS_MAX, out=self._hard_u_rows)
+        # (np.minimum / np.maximum: np.clip's dispatch costs a few microseconds.)
+        u_rows = self._hard_u_rows
+        np.maximum(np.minimum(u_rows, _RHS_MAX, out=u_rows), -_RHS_MAX, out=u_rows)
         np.multiply(a_nom, -2.0, out=self._hard_q)
         An, bn = self._hard_AT_rows.T, self._hard_u_rows  # views of this call's rows
         status, x, y, cert = _update_and_solve(
