@@ -3,7 +3,10 @@
 from .buffers import SAPORMRolloutBuffer, SAPORMRolloutBufferSamples
 from .dual import (
     FeasibilityDual,
+    OptimCase,
+    SubspaceStep,
     TrustRegionDual,
+    select_step,
     solve_feasibility_dual,
     solve_trust_region_dual,
 )
@@ -12,7 +15,7 @@ from .saporm import (
     PAPER_N_TRAJECTORIES,
     PAPER_TRAJECTORY_LENGTH,
     SAPORM,
-    OptimCase,
+    LineSearchResult,
     StepProposal,
 )
 
@@ -22,11 +25,14 @@ __all__ = [
     "PAPER_TRAJECTORY_LENGTH",
     "SAPORM",
     "FeasibilityDual",
+    "LineSearchResult",
     "OptimCase",
     "SAPORMRolloutBuffer",
     "SAPORMRolloutBufferSamples",
     "StepProposal",
+    "SubspaceStep",
     "TrustRegionDual",
+    "select_step",
     "solve_feasibility_dual",
     "solve_trust_region_dual",
 ]

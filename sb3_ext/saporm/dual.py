@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 
@@ -38,7 +39,10 @@ from pcbf_filter.errors import InvalidArgumentError, InvalidShapeError, NonFinit
 
 __all__ = [
     "FeasibilityDual",
+    "OptimCase",
+    "SubspaceStep",
     "TrustRegionDual",
+    "select_step",
     "solve_feasibility_dual",
     "solve_trust_region_dual",
 ]
@@ -292,4 +296,162 @@ def solve_trust_region_dual(
     # touches the feasible set in one point, reached by the recovery direction.
     raise InvalidArgumentError(
         "delta", "the feasible set only touches the trust region; use the recovery step"
+    )
+
+
+class OptimCase(IntEnum):
+    """Codes logged as ``train/optim_case``."""
+
+    #: No constraint has a usable gradient: plain TRPO step.
+    UNCONSTRAINED = 0
+    #: Feasible, all multipliers zero (TRPO step satisfies the linearization).
+    FEASIBLE_INACTIVE = 1
+    #: Feasible with at least one active constraint (``nu* > 0``).
+    FEASIBLE_ACTIVE = 2
+    #: Infeasible: recovery step on the constraints only.
+    RECOVERY = 3
+
+
+@dataclass(frozen=True)
+class SubspaceStep:
+    """The full step of :func:`select_step`, in the searched subspace's coordinates.
+
+    Attributes
+    ----------
+    basis : ndarray, shape (p, p')
+        ``T`` such that ``X T`` is H-orthonormal (``X`` the caller's basis).
+    w : ndarray, shape (p',)
+        Step coordinates: the parameter step is ``X T w``.
+    case : OptimCase
+    lam : float
+        Trust-region multiplier ``lam*`` (0 in recovery).
+    nu : ndarray, shape (m_all,)
+        Multipliers of every constraint (0 for those excluded from the dual).
+    used : ndarray of bool, shape (m_all,)
+        Constraints that entered the dual.
+    delta_min : float
+        Optimal value of the feasibility problem.
+    expected_improvement : float
+        ``g^T D`` (linearized surrogate gain).
+    linearized : ndarray, shape (m_all,)
+        ``z + C^T D`` for the used constraints (nan for the others).
+    """
+
+    basis: np.ndarray
+    w: np.ndarray
+    case: OptimCase
+    lam: float
+    nu: np.ndarray
+    used: np.ndarray
+    delta_min: float
+    expected_improvement: float
+    linearized: np.ndarray
+
+
+def select_step(
+    gram: np.ndarray,
+    g_hat: np.ndarray,
+    C_hat: np.ndarray,
+    z_all: np.ndarray,
+    used: np.ndarray,
+    delta: float,
+) -> SubspaceStep:
+    """Subspace, feasibility check and case of SAPO-RM's step (paper app. B).
+
+    The step is searched in the span of a basis ``X`` (the CG solutions
+    ``[H^-1 g, H^-1 c_k ...]``), given here only through its products, so the
+    returned step meets the quadratic KL model and the linearized constraints
+    exactly even when CG was inexact.
+
+    Parameters
+    ----------
+    gram : ndarray, shape (p, p)
+        ``X^T H X``.
+    g_hat : ndarray, shape (p,)
+        ``X^T g``.
+    C_hat : ndarray, shape (p, m)
+        ``X^T C`` for the ``m = used.sum()`` used constraints.
+    z_all : ndarray, shape (m_all,)
+        ``J - d`` of every constraint.
+    used : ndarray of bool, shape (m_all,)
+        Constraints with a usable gradient; not modified.
+    delta : float
+        Trust-region radius (target KL), ``> 0``.
+
+    Returns
+    -------
+    SubspaceStep
+    """
+    used = np.array(used, dtype=bool)
+    m_all = used.shape[0]
+    idx = [k for k in range(m_all) if used[k]]
+    gram = 0.5 * (gram + gram.T)
+    # H-orthonormal basis of span(X): drop directions CG made (nearly)
+    # collinear; the cut-off sits above float32 round-off of the products.
+    evals, evecs = np.linalg.eigh(gram)
+    keep = evals > 1e-6 * max(float(evals.max()), 1e-30)
+    T = evecs[:, keep] / np.sqrt(evals[keep])  # X T is H-orthonormal
+    g_t = T.T @ g_hat  # coordinates: <g, .> in the orthonormal basis
+    C_t = T.T @ C_hat  # (p', m)
+    q = float(g_t @ g_t)
+    r = C_t.T @ g_t
+    S = C_t.T @ C_t
+    z = z_all[idx]
+    # A constraint whose gradient vanishes in the searched subspace cannot be
+    # moved by the step either.
+    diag_ok = np.diag(S) > 1e-12 * max(1.0, q)
+    if not np.all(diag_ok):
+        for j, k in enumerate(list(idx)):
+            if not diag_ok[j]:
+                used[k] = False
+        sel = np.flatnonzero(diag_ok)
+        idx = [idx[j] for j in sel]
+        C_t, r, S, z = C_t[:, sel], r[sel], S[np.ix_(sel, sel)], z[sel]
+
+    nu_full = np.zeros(m_all)
+    lin_full = np.full(m_all, np.nan)
+    feas = solve_feasibility_dual(S, z)
+    sol = None
+    if idx and feas.feasible(delta):
+        try:
+            sol = solve_trust_region_dual(q, r, S, z, delta)
+        except InvalidArgumentError:
+            # delta_min == delta to round-off: only the recovery point is feasible.
+            sol = None
+    if not idx:
+        case = OptimCase.UNCONSTRAINED
+        lam = float(np.sqrt(max(q, 1e-30) / (2.0 * delta)))
+        w = g_t / lam
+    elif sol is not None:
+        lam = sol.lam
+        w = (g_t - C_t @ sol.nu) / lam
+        nu_full[idx] = sol.nu
+        case = (
+            OptimCase.FEASIBLE_ACTIVE
+            if np.any(sol.nu > 0.0)
+            else OptimCase.FEASIBLE_INACTIVE
+        )
+    else:
+        case = OptimCase.RECOVERY
+        lam = 0.0
+        if feas.bounded and np.any(feas.nu > 0.0):
+            v = -C_t @ feas.nu
+        else:
+            # Contradicting constraints: descend on the total violation.
+            v = -C_t @ (z > 0).astype(np.float64)
+        norm2 = float(v @ v)
+        w = v * np.sqrt(2.0 * delta / max(norm2, 1e-30))
+        nu_full[idx] = feas.nu
+    if idx:
+        lin_full[idx] = z + C_t.T @ w
+    return SubspaceStep(
+        basis=T,
+        w=w,
+        case=case,
+        lam=float(lam),
+        nu=nu_full,
+        used=used,
+        delta_min=float(feas.delta_min),
+        expected_improvement=float(g_t @ w),
+        linearized=lin_full,
     )

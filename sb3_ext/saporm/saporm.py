@@ -9,7 +9,14 @@ Shaped like sb3-contrib's TRPO. Each iteration (paper Algorithm 1, app. B):
 4. feasible: ``D = H^-1 (g - C nu*) / lam*``; infeasible: the recovery step
    ``-sqrt(2 delta / nu^T S nu) H^-1 C nu`` (``-sqrt(2 delta / c^T H^-1 c) H^-1 c``
    with one constraint);
-5. backtracking line search.
+5. backtracking line search (:meth:`SAPORM._line_search`).
+
+The layout follows sb3-contrib's ``trpo.py``: ``train`` runs the steps,
+``hessian_vector_product`` is TRPO's, the log keys TRPO also writes keep its
+names (``train/kl_divergence_loss``, ``train/is_line_search_success``, ...);
+the numpy part of steps 3-4 (subspace, feasibility, case) is
+:func:`.dual.select_step`. ``rollout/ep_cost_mean`` is
+:class:`sb3_ext.SafetyLoggingCallback`'s.
 
 Sign conventions, the dual and the settings are derived in docs/saporm.md.
 """
@@ -17,7 +24,6 @@ Sign conventions, the dual and the settings are derived in docs/saporm.md.
 from __future__ import annotations
 
 import copy
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
@@ -33,7 +39,7 @@ from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import explained_variance, obs_as_tensor, safe_mean
+from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
@@ -42,9 +48,16 @@ from pcbf_filter.errors import InvalidArgumentError
 
 from ..start_states import StartStateSampler, with_start_states
 from .buffers import N_AXES, SAPORMRolloutBuffer, SAPORMRolloutBufferSamples
-from .dual import solve_feasibility_dual, solve_trust_region_dual
+from .dual import OptimCase, select_step
 
-__all__ = ["PAPER_DEFAULTS", "SAPORM", "OptimCase", "PolicyTerms", "StepProposal"]
+__all__ = [
+    "PAPER_DEFAULTS",
+    "SAPORM",
+    "LineSearchResult",
+    "OptimCase",
+    "PolicyTerms",
+    "StepProposal",
+]
 
 SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
 
@@ -66,19 +79,6 @@ PAPER_DEFAULTS: dict[str, Any] = {
 }
 PAPER_TRAJECTORY_LENGTH = 20
 PAPER_N_TRAJECTORIES = 100
-
-
-class OptimCase:
-    """Codes logged as ``train/optim_case``."""
-
-    #: No constraint has a usable gradient: plain TRPO step.
-    UNCONSTRAINED = 0
-    #: Feasible, all multipliers zero (TRPO step satisfies the linearization).
-    FEASIBLE_INACTIVE = 1
-    #: Feasible with at least one active constraint (``nu* > 0``).
-    FEASIBLE_ACTIVE = 2
-    #: Infeasible: recovery step on the constraints only.
-    RECOVERY = 3
 
 
 @dataclass(frozen=True)
@@ -113,6 +113,34 @@ class StepProposal:
     delta_min: float
     expected_improvement: float
     linearized: np.ndarray
+
+
+@dataclass(frozen=True)
+class LineSearchResult:
+    """Outcome of :meth:`SAPORM._line_search`.
+
+    Attributes
+    ----------
+    is_line_search_success : bool
+        Whether a step was accepted (TRPO's name).
+    steps : int
+        Tries used.
+    coefficient : float
+        Fraction of the full step taken (0 if rejected).
+    kl_divergence : float
+        Mean KL of the accepted step (0 if rejected).
+    policy_objective : float
+        Surrogate after the update (the old one if rejected).
+    J : ndarray, shape (2,)
+        ``(J_x, J_y)`` after the update (the old ones if rejected).
+    """
+
+    is_line_search_success: bool
+    steps: int
+    coefficient: float
+    kl_divergence: float
+    policy_objective: float
+    J: np.ndarray
 
 
 @dataclass
@@ -437,8 +465,6 @@ class SAPORM(OnPolicyAlgorithm):
                 f"got {self.rollout_buffer_class!r}"
             )
         super()._setup_model()
-        self._ep_cost_running = np.zeros(self.n_envs)
-        self.ep_cost_buffer: deque[float] = deque(maxlen=self._stats_window_size)
 
     # ---------------------------------------------------------------- rollouts
     def _cbf_rows(self, env: VecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -504,7 +530,7 @@ class SAPORM(OnPolicyAlgorithm):
         rollout_buffer: RolloutBuffer,
         n_rollout_steps: int,
     ) -> bool:
-        """SB3's rollout loop, also storing the CBF rows and per-episode costs.
+        """SB3's rollout loop, also storing the CBF rows.
 
         The rows are built from ``safety_state()`` *before* ``env.step`` so they
         belong to the state ``self._last_obs`` was observed in (after an
@@ -554,7 +580,6 @@ class SAPORM(OnPolicyAlgorithm):
                 return False
 
             self._update_info_buffer(infos, dones)
-            self._update_cost_buffer(infos, dones)
             n_steps += 1
 
             # Bootstrap truncated episodes with the value function (SB3 #633).
@@ -593,23 +618,6 @@ class SAPORM(OnPolicyAlgorithm):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
-
-    def _update_cost_buffer(
-        self, infos: list[dict[str, Any]], dones: np.ndarray
-    ) -> None:
-        """Sum ``info["cost"]`` per episode; finished episodes go to the buffer."""
-        for idx, info in enumerate(infos):
-            self._ep_cost_running[idx] += float(info.get("cost", 0.0))
-            if dones[idx]:
-                self.ep_cost_buffer.append(float(self._ep_cost_running[idx]))
-                self._ep_cost_running[idx] = 0.0
-
-    def dump_logs(self, iteration: int = 0) -> None:
-        if len(self.ep_cost_buffer) > 0:
-            self.logger.record(
-                "rollout/ep_cost_mean", safe_mean(list(self.ep_cost_buffer))
-            )
-        super().dump_logs(iteration)
 
     # ------------------------------------------------------------- constraints
     def _action_mean(self, distribution: Any) -> th.Tensor:
@@ -746,7 +754,6 @@ class SAPORM(OnPolicyAlgorithm):
         hvp : callable
             ``v -> H v`` (damped Fisher).
         """
-        delta = self.target_kl
         z_all = np.asarray(constraint_values, dtype=np.float64) - np.asarray(
             self.constraint_limit
         )
@@ -765,82 +772,24 @@ class SAPORM(OnPolicyAlgorithm):
         X = th.stack(basis, dim=1)  # (n, p)
         HX = th.stack([hvp(X[:, j]) for j in range(X.shape[1])], dim=1)
         Xd = X.double()
-        gram = (Xd.T @ HX.double()).cpu().numpy()
-        gram = 0.5 * (gram + gram.T)
-        g_hat = (Xd.T @ g.double()).cpu().numpy()
-        C_hat = (Xd.T @ constraint_grads[idx].double().T).cpu().numpy()  # (p, m)
-        # H-orthonormal basis of span(X): drop directions CG made (nearly)
-        # collinear; the cut-off sits above float32 round-off of the products.
-        evals, evecs = np.linalg.eigh(gram)
-        keep = evals > 1e-6 * max(float(evals.max()), 1e-30)
-        T = evecs[:, keep] / np.sqrt(evals[keep])  # X T is H-orthonormal
-        g_t = T.T @ g_hat  # coordinates: <g, .> in the orthonormal basis
-        C_t = T.T @ C_hat  # (p', m)
-        q = float(g_t @ g_t)
-        r = C_t.T @ g_t
-        S = C_t.T @ C_t
-        z = z_all[idx]
-        # A constraint whose gradient vanishes in the searched subspace cannot be
-        # moved by the step either.
-        diag_ok = np.diag(S) > 1e-12 * max(1.0, q)
-        if not np.all(diag_ok):
-            for j, k in enumerate(list(idx)):
-                if not diag_ok[j]:
-                    used[k] = False
-            sel = np.flatnonzero(diag_ok)
-            idx = [idx[j] for j in sel]
-            C_t, r, S, z = C_t[:, sel], r[sel], S[np.ix_(sel, sel)], z[sel]
-
-        XT = X @ th.as_tensor(T, dtype=X.dtype, device=X.device)  # (n, p')
-        nu_full = np.zeros(N_AXES)
-        lin_full = np.full(N_AXES, np.nan)
-
-        def to_params(w: np.ndarray) -> th.Tensor:
-            return XT @ th.as_tensor(w, dtype=X.dtype, device=X.device)
-
-        feas = solve_feasibility_dual(S, z)
-        sol = None
-        if idx and feas.feasible(delta):
-            try:
-                sol = solve_trust_region_dual(q, r, S, z, delta)
-            except InvalidArgumentError:
-                # delta_min == delta to round-off: only the recovery point is feasible.
-                sol = None
-        if not idx:
-            case = OptimCase.UNCONSTRAINED
-            lam = float(np.sqrt(max(q, 1e-30) / (2.0 * delta)))
-            w = g_t / lam
-        elif sol is not None:
-            lam = sol.lam
-            w = (g_t - C_t @ sol.nu) / lam
-            nu_full[idx] = sol.nu
-            case = (
-                OptimCase.FEASIBLE_ACTIVE
-                if np.any(sol.nu > 0.0)
-                else OptimCase.FEASIBLE_INACTIVE
-            )
-        else:
-            case = OptimCase.RECOVERY
-            lam = 0.0
-            if feas.bounded and np.any(feas.nu > 0.0):
-                v = -C_t @ feas.nu
-            else:
-                # Contradicting constraints: descend on the total violation.
-                v = -C_t @ (z > 0).astype(np.float64)
-            norm2 = float(v @ v)
-            w = v * np.sqrt(2.0 * delta / max(norm2, 1e-30))
-            nu_full[idx] = feas.nu
-        if idx:
-            lin_full[idx] = z + C_t.T @ w
-        return StepProposal(
-            direction=to_params(w),
-            case=case,
-            lam=float(lam),
-            nu=nu_full,
+        step = select_step(
+            gram=(Xd.T @ HX.double()).cpu().numpy(),
+            g_hat=(Xd.T @ g.double()).cpu().numpy(),
+            C_hat=(Xd.T @ constraint_grads[idx].double().T).cpu().numpy(),  # (p, m)
+            z_all=z_all,
             used=used,
-            delta_min=float(feas.delta_min),
-            expected_improvement=float(g_t @ w),
-            linearized=lin_full,
+            delta=self.target_kl,
+        )
+        XT = X @ th.as_tensor(step.basis, dtype=X.dtype, device=X.device)  # (n, p')
+        return StepProposal(
+            direction=XT @ th.as_tensor(step.w, dtype=X.dtype, device=X.device),
+            case=step.case,
+            lam=step.lam,
+            nu=step.nu,
+            used=step.used,
+            delta_min=step.delta_min,
+            expected_improvement=step.expected_improvement,
+            linearized=step.linearized,
         )
 
     def policy_terms(
@@ -931,31 +880,68 @@ class SAPORM(OnPolicyAlgorithm):
 
         # 2. Surrogate, KL, constraints and their gradients on the whole batch.
         terms = self.policy_terms(data, actor_params)
-        policy_objective, advantages = terms.objective, terms.advantages
-        old_distribution, J_old, actions = terms.old_distribution, terms.J, data.actions
+        J_old = terms.J
 
         # 3-4. Feasibility check, dual, step or recovery.
         proposal = self.propose_step(terms.g, terms.C, J_old, terms.hvp)
 
         # 5. Backtracking line search.
+        search = self._line_search(data, actor_params, terms, proposal)
+
+        self._n_updates += 1
+        explained_var = explained_variance(
+            self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten()
+        )
+
+        log = self.logger.record
+        log("train/optim_case", int(proposal.case))
+        log("train/lambda", proposal.lam)
+        log("train/delta_min", proposal.delta_min)
+        log("train/kl_divergence_loss", search.kl_divergence)
+        log("train/value_loss", float(np.mean(value_losses)))
+        log("train/policy_objective", search.policy_objective)
+        log("train/line_search_steps", search.steps)
+        log("train/is_line_search_success", float(search.is_line_search_success))
+        log("train/explained_variance", explained_var)
+        for k, axis in enumerate(AXIS_NAMES):
+            log(f"train/nu_{axis}", float(proposal.nu[k]))
+            log(f"train/constraint_{axis}", float(J_old[k]))
+            log(f"train/constraint_{axis}_new", float(search.J[k]))
+            log(f"train/constraint_{axis}_dropped", float(not proposal.used[k]))
+        if hasattr(self.policy, "log_std"):
+            log("train/std", th.exp(self.policy.log_std).mean().item())
+        log("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def _line_search(
+        self,
+        data: SAPORMRolloutBufferSamples,
+        actor_params: list[nn.Parameter],
+        terms: PolicyTerms,
+        proposal: StepProposal,
+    ) -> LineSearchResult:
+        """Backtrack ``proposal.direction`` until the step is accepted (TRPO's loop).
+
+        A step is accepted when its mean KL is within ``target_kl (1 +
+        kl_tolerance)``, no constraint gets worse than ``max(J_old, d)`` and it
+        makes progress: a higher surrogate, or (in recovery, or when the
+        linearized gain is not positive) a lower total violation of the used
+        constraints. The actor keeps the accepted step, or its old parameters.
+        """
+        J_old = terms.J
         original = [p.detach().clone() for p in actor_params]
         limits = np.asarray(self.constraint_limit)
         tol = 1e-6 * np.maximum(1.0, np.abs(J_old))
         old_violation = float(np.sum(np.maximum(J_old - limits, 0.0)[proposal.used]))
         coef = 1.0
-        accepted = False
         steps = 0
-        new_kl = 0.0
-        new_objective = float(policy_objective.item())
-        J_new = J_old
         with th.no_grad():
             for _ in range(self.line_search_max_iter):
                 steps += 1
                 self._set_params(actor_params, original, coef * proposal.direction)
                 dist_new = self.policy.get_distribution(data.observations)
-                ratio = th.exp(dist_new.log_prob(actions) - data.old_log_prob)
-                new_obj_t = (advantages * ratio).mean()
-                kl_t = kl_divergence(dist_new, old_distribution).mean()
+                ratio = th.exp(dist_new.log_prob(data.actions) - data.old_log_prob)
+                new_obj_t = (terms.advantages * ratio).mean()
+                kl_t = kl_divergence(dist_new, terms.old_distribution).mean()
                 J_t = self.constraint_values(
                     self._action_mean(dist_new), data.cbf_A, data.cbf_b, data.cbf_valid
                 )
@@ -971,42 +957,26 @@ class SAPORM(OnPolicyAlgorithm):
                 ):
                     progress = violation < old_violation
                 else:
-                    progress = float(new_obj_t) > float(policy_objective)
+                    progress = float(new_obj_t) > float(terms.objective)
                 if kl_ok and not_worse and progress:
-                    accepted = True
-                    new_kl = float(kl_t)
-                    new_objective = float(new_obj_t)
-                    J_new = J_try
-                    break
+                    return LineSearchResult(
+                        is_line_search_success=True,
+                        steps=steps,
+                        coefficient=coef,
+                        kl_divergence=float(kl_t),
+                        policy_objective=float(new_obj_t),
+                        J=J_try,
+                    )
                 coef *= self.line_search_shrinking_factor
-            if not accepted:
-                self._set_params(actor_params, original, None)
-
-        self._n_updates += 1
-        explained_var = explained_variance(
-            self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten()
+            self._set_params(actor_params, original, None)
+        return LineSearchResult(
+            is_line_search_success=False,
+            steps=steps,
+            coefficient=0.0,
+            kl_divergence=0.0,
+            policy_objective=float(terms.objective.item()),
+            J=J_old,
         )
-        self._last_proposal = proposal
-        self._last_line_search = (accepted, steps, coef if accepted else 0.0)
-
-        log = self.logger.record
-        log("train/optim_case", proposal.case)
-        log("train/lambda", proposal.lam)
-        log("train/delta_min", proposal.delta_min)
-        log("train/kl", new_kl)
-        log("train/value_loss", float(np.mean(value_losses)))
-        log("train/policy_objective", new_objective)
-        log("train/line_search_steps", steps)
-        log("train/line_search_success", float(accepted))
-        log("train/explained_variance", explained_var)
-        for k, axis in enumerate(AXIS_NAMES):
-            log(f"train/nu_{axis}", float(proposal.nu[k]))
-            log(f"train/constraint_{axis}", float(J_old[k]))
-            log(f"train/constraint_{axis}_new", float(J_new[k]))
-            log(f"train/constraint_{axis}_dropped", float(not proposal.used[k]))
-        if hasattr(self.policy, "log_std"):
-            log("train/std", th.exp(self.policy.log_std).mean().item())
-        log("train/n_updates", self._n_updates, exclude="tensorboard")
 
     @staticmethod
     def _set_params(
@@ -1022,14 +992,8 @@ class SAPORM(OnPolicyAlgorithm):
             start += n
 
     def _excluded_save_params(self) -> list[str]:
-        # The last proposal holds tensors of this run; it is diagnostics only.
         # The start-state pool belongs to the training run, like the env.
-        return [
-            *super()._excluded_save_params(),
-            "_last_proposal",
-            "_last_line_search",
-            "start_states",
-        ]
+        return [*super()._excluded_save_params(), "start_states"]
 
     def learn(
         self: SelfSAPORM,

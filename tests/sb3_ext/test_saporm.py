@@ -222,8 +222,8 @@ def test_violated_feasible_step_meets_linearized_constraints_and_kl():
     J_before = terms.J.copy()
     model.train()
     logged = model.logger.name_to_value
-    assert logged["train/line_search_success"] == 1.0
-    assert 0 < logged["train/kl"] <= model.target_kl
+    assert logged["train/is_line_search_success"] == 1.0
+    assert 0 < logged["train/kl_divergence_loss"] <= model.target_kl
     assert logged["train/constraint_x_new"] < J_before[0]
     assert logged["train/optim_case"] == OptimCase.FEASIBLE_ACTIVE
 
@@ -251,7 +251,7 @@ def test_infeasible_recovery_lowers_J():
     assert logged["train/optim_case"] == OptimCase.RECOVERY
     assert logged["train/constraint_x_new"] < terms.J[0]
     assert logged["train/constraint_y_dropped"] == 1.0
-    assert logged["train/kl"] <= model.target_kl
+    assert logged["train/kl_divergence_loss"] <= model.target_kl
 
 
 def test_mean_aggregation_is_the_papers_literal_form():
@@ -281,11 +281,14 @@ def test_rows_align_with_observations_including_resets():
 def test_ep_cost_mean_is_logged_from_info_cost(tmp_path):
     import csv
 
+    from sb3_ext import SafetyLoggingCallback
+
     model = _model(n_steps=120)
     model.set_logger(configure(str(tmp_path), ["csv"]))
-    model.learn(240)
+    cb = SafetyLoggingCallback()
+    model.learn(240, callback=cb)
     env = LeaderFollowEnv()
-    costs = list(model.ep_cost_buffer)
+    costs = list(cb.ep_costs)
     assert len(costs) >= 3
     assert all(0 <= c <= env.max_steps and c == int(c) for c in costs)
     assert any(c > 0 for c in costs)  # the random policy does get close
@@ -317,6 +320,52 @@ def test_env_without_safety_state_raises_type_error():
 def test_bad_settings_name_the_argument(kw, arg):
     with pytest.raises((ValueError, TypeError), match=arg):
         SAPORM("MlpPolicy", LeaderFollowEnv(), **kw)
+
+
+@pytest.mark.parametrize(
+    ("kw", "cases", "param_sum"),
+    [
+        ({}, [3, 0, 3, 3], 9.729339444165817),
+        (
+            {"sub_sampling_factor": 2, "constraint_aggregation": "mean"},
+            [1, 1, 1, 3],
+            9.511814545374364,
+        ),
+    ],
+)
+def test_seeded_update_matches_the_recorded_parameters(kw, cases, param_sum):
+    # Recorded before the line search and the case selection moved out of
+    # train() / propose_step (the refactor kept the update bit-identical).
+    model = _model(n_steps=64, **kw)
+    logged = []
+    record = model.logger.record
+
+    def spy(key, value, exclude=None):
+        if key == "train/optim_case":
+            logged.append(value)
+        record(key, value, exclude)
+
+    model.logger.record = spy
+    model.learn(256)
+    params = th.cat([p.detach().reshape(-1) for p in model.policy.parameters()])
+    assert logged == cases
+    assert float(params.double().sum()) == pytest.approx(param_sum, rel=1e-9)
+
+
+def test_saporm_alone_leaves_ep_cost_mean_to_the_callback():
+    model = _model(n_steps=64)
+    keys = []
+    record = model.logger.record
+
+    def spy(key, value, exclude=None):
+        keys.append(key)
+        record(key, value, exclude)
+
+    model.logger.record = spy
+    model.learn(192)
+    assert "train/optim_case" in keys and "rollout/ep_rew_mean" in keys
+    assert "rollout/ep_cost_mean" not in keys
+    assert not hasattr(model, "ep_cost_buffer")
 
 
 def test_seeded_runs_identical_and_save_load(tmp_path):
@@ -389,7 +438,7 @@ def test_learn_on_ramp_merge_and_save_load(tmp_path):
         "train/nu_y",
         "train/constraint_x",
         "train/constraint_y",
-        "train/kl",
+        "train/kl_divergence_loss",
         "train/value_loss",
         "train/line_search_steps",
     ):

@@ -204,3 +204,79 @@ def test_bad_input_names_argument(S, z, error, arg):
 def test_bad_delta_raises():
     with pytest.raises(InvalidArgumentError, match="delta"):
         solve_trust_region_dual(1.0, np.zeros(1), np.eye(1), np.zeros(1), 0.0)
+
+
+# ----------------------------------------------------------------- select_step
+def test_select_step_without_constraints_is_the_trpo_step():
+    from sb3_ext.saporm.dual import OptimCase, select_step
+
+    g = np.array([3.0, -1.0, 0.5])
+    step = select_step(
+        np.eye(3), g, np.zeros((3, 0)), np.zeros(2), np.zeros(2, bool), 0.01
+    )
+    assert step.case is OptimCase.UNCONSTRAINED
+    # TRPO: sqrt(2 delta / g^T H^-1 g) H^-1 g, so 1/2 w^T w = delta.
+    np.testing.assert_allclose(step.basis @ step.w, np.sqrt(0.02 / (g @ g)) * g)
+    assert np.isnan(step.linearized).all() and not step.used.any()
+
+
+def test_select_step_feasible_active_meets_the_linearized_constraint():
+    from sb3_ext.saporm.dual import OptimCase, select_step
+
+    # Metric H = I; the constraint's gradient points along the objective's.
+    g, c = np.array([1.0, 0.0]), np.array([1.0, 0.2])
+    used = np.array([True, False])
+    step = select_step(np.eye(2), g, c[:, None], np.array([0.0, 5.0]), used, 0.5)
+    D = step.basis @ step.w
+    assert step.case is OptimCase.FEASIBLE_ACTIVE and step.nu[0] > 0
+    assert step.nu[1] == 0.0 and np.isnan(step.linearized[1])
+    assert c @ D == pytest.approx(0.0, abs=1e-9) == step.linearized[0]
+    assert 0.5 * D @ D == pytest.approx(0.5)
+    assert step.expected_improvement == pytest.approx(g @ D)
+    assert used.tolist() == [True, False]  # the caller's array is not modified
+
+
+def test_select_step_infeasible_is_the_recovery_step():
+    from sb3_ext.saporm.dual import OptimCase, select_step
+
+    c = np.array([0.0, 1.0])
+    step = select_step(
+        np.eye(2),
+        np.array([1.0, 0.0]),
+        c[:, None],
+        np.array([10.0, 0.0]),
+        np.array([True, False]),
+        0.5,
+    )
+    D = step.basis @ step.w
+    assert step.case is OptimCase.RECOVERY and step.lam == 0.0
+    # Minimum-norm descent on the constraint, on the trust region's boundary.
+    np.testing.assert_allclose(D, [0.0, -1.0])
+    assert step.delta_min == pytest.approx(50.0)
+
+
+def test_select_step_drops_collinear_directions_and_flat_constraints():
+    from sb3_ext.saporm.dual import OptimCase, select_step
+
+    # Basis X = [e1, e1] (CG returned the same direction twice): rank 1.
+    gram = np.ones((2, 2))
+    step = select_step(
+        gram,
+        np.array([1.0, 1.0]),
+        np.zeros((2, 1)),
+        np.array([1.0, 0.0]),
+        np.array([True, False]),
+        0.01,
+    )
+    assert step.basis.shape == (2, 1)
+    # The constraint has no gradient in the subspace: dropped, TRPO step.
+    assert step.case is OptimCase.UNCONSTRAINED and not step.used.any()
+
+
+def test_optim_case_is_an_int_enum():
+    from enum import IntEnum
+
+    from sb3_ext.saporm.dual import OptimCase
+
+    assert issubclass(OptimCase, IntEnum)
+    assert [int(c) for c in OptimCase] == [0, 1, 2, 3]
