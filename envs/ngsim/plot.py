@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from .._io import atomic_write
 from .extract import MergeEpisode
 
 __all__ = ["plot_dataset", "plot_policy", "rollout_policy"]
@@ -38,13 +39,9 @@ def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
     if out.suffix.lower() != ".png":
         raise ValueError(f"path: must end in .png, got {str(out)!r}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    try:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return out
+    return atomic_write(
+        out, lambda p: fig.savefig(p, format="png", bbox_inches="tight")
+    )
 
 
 def _save_road_plot(

@@ -27,13 +27,14 @@ duplicate rows, and Vehicle_IDs that restart at 1 in every period.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from .._io import atomic_write
 from .loader import (
     COMBINED_EXTRA,
     FEET_COLUMNS,
@@ -314,15 +315,9 @@ def _with_duplicates(
     )
 
 
-def _atomic_text(path: Path, text_writer) -> None:  # type: ignore[no-untyped-def]
+def _atomic_text(path: Path, text_writer: Callable[[Path], object]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        text_writer(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, text_writer)
 
 
 def write_txt(df: pd.DataFrame, path: str | os.PathLike[str]) -> None:

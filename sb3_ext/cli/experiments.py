@@ -385,7 +385,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         lines.append(f"| {key} | {'n/a' if v != v else f'{v:.4g}'} | {meaning} |")
     print("\n".join(lines))
     if json_path is not None:
-        from envs.ngsim.loader import atomic_write
+        from envs._io import atomic_write
 
         record = {**ev.metrics, "filtered": filtered, "env_id": env_id}
         atomic_write(json_path, dumps_json(record, indent=2) + "\n")

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from envs._io import atomic_write
 from pcbf_filter.errors import InvalidArgumentError
 
 from .config import EvalConfig, FilterSettings, TrainConfig, algo_spec, check_env_id
@@ -213,7 +214,7 @@ def _progress_reporter(sink: ProgressSink) -> Callable[[int, int], None] | None:
 
     def _write(steps: int, total: int) -> None:
         try:
-            _atomic_write(path, json.dumps({"steps": steps, "total": total}))
+            atomic_write(path, json.dumps({"steps": steps, "total": total}))
         except OSError:
             pass  # progress is cosmetic; never fail a job over it
 
@@ -335,12 +336,6 @@ def _check_writable(out: Path) -> None:
         ) from exc
 
 
-def _atomic_write(path: Path, data: Any) -> None:
-    from envs.ngsim.loader import atomic_write
-
-    atomic_write(path, data)
-
-
 def json_safe(value: Any) -> Any:
     """``value`` with every non-finite float replaced by None (JSON ``null``):
     ``json.dumps`` would write ``NaN``, which is not JSON."""
@@ -391,14 +386,14 @@ def _save_result(out: Path, result: dict[str, Any]) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     blob = base64.b64decode(result["model_zip_b64"])
     model = run_dir / "model.zip"
-    _atomic_write(model, blob)
+    atomic_write(model, blob)
     job = Job.from_dict(result["job"])
     card = {**job.train.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
-    _atomic_write(run_dir / "model.json", json.dumps(card, indent=2, sort_keys=True))
+    atomic_write(run_dir / "model.json", json.dumps(card, indent=2, sort_keys=True))
     write_episodes_csv(run_dir / "episodes.csv", result["episodes"])
     stored = {k: v for k, v in result.items() if k != "model_zip_b64"}
     stored["model"] = str(model.relative_to(out))
-    _atomic_write(out / "runs" / f"{result['name']}.json", dumps_json(stored))
+    atomic_write(out / "runs" / f"{result['name']}.json", dumps_json(stored))
 
 
 def load_finished(out: Path, job: Job) -> dict[str, Any] | None:
@@ -646,8 +641,8 @@ def run_compare(
     summary = aggregate(df)
     table = format_table(summary, config)
     paths = {"results.csv": out / "results.csv", "results.md": out / "results.md"}
-    _atomic_write(paths["results.csv"], df.to_csv(index=False))
-    _atomic_write(paths["results.md"], _results_markdown(table, config))
+    atomic_write(paths["results.csv"], df.to_csv(index=False))
+    atomic_write(paths["results.md"], _results_markdown(table, config))
     if plots:
         from .plots import compare_plots
 

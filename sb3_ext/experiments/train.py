@@ -17,6 +17,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from envs._io import atomic_write
+
 from .config import FilterSettings, TrainConfig, check_env_id
 
 __all__ = [
@@ -490,12 +492,6 @@ def train(
     return TrainResult(model, wall, recorder.rows, model_path, done)
 
 
-def _atomic_write(path: Path, data: Any) -> Path:
-    from envs.ngsim.loader import atomic_write
-
-    return atomic_write(path, data)
-
-
 def _zip_bytes(model: Any) -> bytes:
     buf = io.BytesIO()
     model.save(buf)
@@ -516,9 +512,9 @@ def save_model(model: Any, path: str | os.PathLike[str], config: TrainConfig) ->
     """
     zip_path = Path(path)
     blob = _zip_bytes(model)
-    _atomic_write(zip_path, blob)
+    atomic_write(zip_path, blob)
     card = {**config.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
-    _atomic_write(
+    atomic_write(
         zip_path.with_suffix(".json"), json.dumps(card, indent=2, sort_keys=True)
     )
     return zip_path
@@ -532,7 +528,7 @@ def write_episodes_csv(
     writer = csv.DictWriter(buf, fieldnames=EPISODE_FIELDS)
     writer.writeheader()
     writer.writerows(rows)
-    _atomic_write(Path(path), buf.getvalue())
+    atomic_write(Path(path), buf.getvalue())
 
 
 def save_checkpoint(
@@ -543,11 +539,11 @@ def save_checkpoint(
     steps = int(model.num_timesteps)
     stem = folder / f"step_{steps:010d}"
     blob = _zip_bytes(model)
-    _atomic_write(stem.with_suffix(".zip"), blob)
+    atomic_write(stem.with_suffix(".zip"), blob)
     replay = None
     if getattr(model, "replay_buffer", None) is not None:
         replay = stem.with_suffix(".replay.pkl")
-        _atomic_write(replay, lambda p: model.save_replay_buffer(p))
+        atomic_write(replay, lambda p: model.save_replay_buffer(p))
     card = {
         "config": config.to_dict(),
         "timesteps_done": steps,
@@ -555,7 +551,7 @@ def save_checkpoint(
         "replay_buffer": replay.name if replay is not None else None,
         "episodes": rows,
     }
-    done = _atomic_write(stem.with_suffix(".json"), json.dumps(card))
+    done = atomic_write(stem.with_suffix(".json"), json.dumps(card))
     for old in folder.glob("step_*"):
         if not old.name.startswith(stem.name):
             old.unlink(missing_ok=True)

@@ -28,6 +28,7 @@ def test_plot_dataset_and_policy(dataset_dir, tmp_path):
     out = plot_policy(env.episodes[0], traj, tmp_path / "sub" / "fig8.png", start=5)
     assert out.read_bytes()[:8] == PNG_MAGIC
     assert not list(tmp_path.rglob("*.tmp.png"))
+    assert not list(tmp_path.rglob("*.tmp"))
 
 
 def test_plot_errors(dataset_dir, tmp_path):
