@@ -17,21 +17,11 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+from envs.toy import LeaderFollowEnv, NoSafetyEnv
 from sb3_ext.saporm import SAPORM, OptimCase
 from sb3_ext.saporm.buffers import SAPORMRolloutBuffer
 
 th.set_num_threads(1)
-
-# Set from the conftest fixtures (conftest modules are not importable by name).
-LeaderFollowEnv: type[gym.Env]
-NoSafetyEnv: type[gym.Env]
-
-
-@pytest.fixture(autouse=True)
-def _test_envs(leader_env_cls, no_safety_env_cls):
-    global LeaderFollowEnv, NoSafetyEnv
-    LeaderFollowEnv, NoSafetyEnv = leader_env_cls, no_safety_env_cls
-
 
 NET = {"net_arch": {"pi": [16, 16], "vf": [16]}}
 N = 96  # steps in the hand-made batch
