@@ -83,17 +83,12 @@ def check_keys(config_cls: type, changes: dict[str, Any]) -> None:
 
 
 class ConfigMixin:
-    """``field_names``, a validated ``replace`` and ``_put`` (for normalising
-    fields in ``__post_init__``) for the envs' frozen configs."""
+    """A validated ``replace`` and ``_put`` (for normalising fields in
+    ``__post_init__``) for the envs' frozen configs."""
 
     def _put(self, name: str, value: Any) -> None:
         """Set a field of the frozen instance (only from ``__post_init__``)."""
         object.__setattr__(self, name, value)
-
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        """Names accepted as constructor arguments / env keywords."""
-        return tuple(f.name for f in dataclasses.fields(cls) if f.init)  # type: ignore[arg-type]
 
     def replace(self: C, **changes: Any) -> C:
         """A validated copy with ``changes``; an unknown key raises ``TypeError``."""

@@ -26,6 +26,7 @@ from ``self.np_random``, so ``reset(seed=s)`` reproduces an episode exactly.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -320,6 +321,12 @@ class HighwayRampMergeConfig(ConfigMixin):
         return max(1, round(self.duration * self.policy_frequency))
 
 
+#: Config fields accepted as constructor arguments / env keywords.
+_FIELD_NAMES = tuple(
+    f.name for f in dataclasses.fields(HighwayRampMergeConfig) if f.init
+)
+
+
 def _highway_keys(cfg: HighwayRampMergeConfig) -> dict[str, Any]:
     """highway-env's keys for the values of ``cfg``."""
     return {
@@ -352,7 +359,7 @@ def _translate(
     """
     if not isinstance(config, dict):
         raise TypeError(f"config: expected a dict, got {type(config).__name__}")
-    names = HighwayRampMergeConfig.field_names()
+    names = _FIELD_NAMES
     fields: dict[str, Any] = {}
     render: dict[str, Any] = {}
     aliased: dict[str, str] = {}
@@ -566,7 +573,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         render: dict[str, Any] = {}
         aliased: dict[str, str] = {}
         if isinstance(config, HighwayRampMergeConfig):
-            raw = {name: getattr(config, name) for name in config.field_names()}
+            raw = {name: getattr(config, name) for name in _FIELD_NAMES}
         elif config is None:
             raw = {}
         elif isinstance(config, dict):

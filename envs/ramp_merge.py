@@ -50,9 +50,6 @@ ActionMode = Literal["longitudinal", "2d"]
 KMH = 1.0 / 3.6  # [m/s per km/h]
 
 
-# Observation layout: ego block then one block per host (see docs/envs.md).
-EGO_OBS = 7
-HOST_OBS = 5
 _NOISE_BUFFER = 512  # steps of noise drawn per Generator call
 
 
@@ -233,11 +230,10 @@ class RampMergeConfig(ConfigMixin):
         self._put("ego_speed_range", pair("ego_speed_range", self.ego_speed_range, 0.1))
         self._put("ego_start_range", pair("ego_start_range", self.ego_start_range))
         self._put("host_gap_range", pair("host_gap_range", self.host_gap_range))
-        if self.ego_start_range[
-            1
-        ] >= self.ramp_entry_length + self.ramp_radius * math.radians(
+        merge_s = self.ramp_entry_length + self.ramp_radius * math.radians(
             self.ramp_angle_deg
-        ):
+        )
+        if self.ego_start_range[1] >= merge_s:
             raise InvalidArgumentError(
                 "ego_start_range", "the ego must start before the merge point"
             )

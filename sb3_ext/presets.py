@@ -239,7 +239,8 @@ def paper_preset(env_id: str = "RampMerge-v0", host_speed_kmh: float = 40.0) -> 
 #: The paper's protocol on RampMerge-v0 with hosts at 40 km/h.
 PAPER_PRESET = paper_preset()
 
-#: Preset factories by name (``pcbf train --preset NAME``).
+#: Preset factories by name (``pcbf train --preset NAME``); their names are
+#: :data:`sb3_ext.experiments.config.PRESET_NAMES`.
 PRESETS = {"paper": paper_preset}
 
 

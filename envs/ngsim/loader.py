@@ -132,8 +132,6 @@ _PERIOD_MS = 15 * 60 * 1000
 _RUN_GAP_MS = 1000  # a vehicle's frames more than 1 s apart belong to different runs
 _PERIOD_IN_NAME = re.compile(r"(\d{4})-(\d{4})")
 
-OUTPUT_COLUMNS: tuple[str, ...] = ("period", *(c.lower() for c in RAW_COLUMNS))
-
 
 class NGSIMFormatError(ValueError):
     """A file is not a readable NGSIM trajectory file.

@@ -20,6 +20,7 @@ from pcbf_filter.state import FilterConfig
 __all__ = [
     "ALGOS",
     "EVAL_SEED_BASE",
+    "PRESET_NAMES",
     "AlgoSpec",
     "EvalConfig",
     "FilterSettings",
@@ -31,6 +32,10 @@ __all__ = [
 #: Evaluation episodes use env seeds ``EVAL_SEED_BASE + i``, shared by every run,
 #: so filtered and unfiltered agents face the same initial states.
 EVAL_SEED_BASE = 10_000
+
+#: Names of the training protocols in :data:`sb3_ext.presets.PRESETS` (kept
+#: here so this module need not import the presets, which import it).
+PRESET_NAMES: tuple[str, ...] = ("paper",)
 
 
 @dataclass(frozen=True)
@@ -274,14 +279,12 @@ class TrainConfig:
             )
         for name in ("env_kwargs", "algo_kwargs", "policy_kwargs"):
             object.__setattr__(self, name, _json_mapping(name, getattr(self, name)))
-        if self.preset is not None:
-            from sb3_ext.presets import PRESETS
-
-            if self.preset not in PRESETS:
-                raise InvalidArgumentError(
-                    "preset",
-                    f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}",
-                )
+        if self.preset is not None and self.preset not in PRESET_NAMES:
+            raise InvalidArgumentError(
+                "preset",
+                f"unknown preset {self.preset!r}; "
+                f"choose from {', '.join(PRESET_NAMES)}",
+            )
 
     @property
     def spec(self) -> AlgoSpec:
