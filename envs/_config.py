@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Any, TypeVar
 
+from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 
@@ -72,14 +73,9 @@ def pair(name: str, value: Any, low: float | None = 0.0) -> tuple[float, float]:
 
 
 def check_keys(config_cls: type, changes: dict[str, Any]) -> None:
-    """Raise ``TypeError`` naming the first key that is not a ``config_cls`` field."""
-    valid = tuple(f.name for f in dataclasses.fields(config_cls) if f.init)
-    for key in changes:
-        if key not in valid:
-            raise TypeError(
-                f"{key}: unknown {config_cls.__name__} key; "
-                f"valid keys: {', '.join(valid)}"
-            )
+    """Raise :class:`pcbf_filter.UnknownKeyError` (a ``TypeError``) naming the
+    first key that is not a ``config_cls`` field."""
+    check_config_keys(config_cls, changes)
 
 
 class ConfigMixin:

@@ -56,6 +56,7 @@ from envs._config import (
 )
 from envs.noise_presets import resolve_noise
 from pcbf_filter import SafetyState
+from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 
@@ -387,10 +388,10 @@ def _translate(
         elif key in names:
             name = key
         else:
-            valid = (*names, *_ALIAS_KEYS, *_RENDER_KEYS, *_FIXED_KEYS)
-            raise TypeError(
-                f"{key}: unknown HighwayRampMerge-v0 config key; valid keys: "
-                + ", ".join(valid)
+            check_config_keys(
+                HighwayRampMergeConfig,
+                [key],
+                extra=(*_ALIAS_KEYS, *_RENDER_KEYS, *_FIXED_KEYS),
             )
         if name in fields and fields[name] != value:
             raise InvalidArgumentError(

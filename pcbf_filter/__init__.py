@@ -21,6 +21,7 @@ from .errors import (
     InvalidShapeError,
     NonFiniteError,
     PCBFError,
+    UnknownKeyError,
 )
 from .filter import SafetyFilter
 from .lookahead import LookaheadChoice, backup_names, lookahead_margins
@@ -59,6 +60,7 @@ __all__ = [
     "PCBFError",
     "SafetyFilter",
     "SafetyState",
+    "UnknownKeyError",
     "backup_names",
     "calibrate_noise_model",
     "constraints_from_state",

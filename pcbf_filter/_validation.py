@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
+from .errors import (
+    InvalidArgumentError,
+    InvalidShapeError,
+    NonFiniteError,
+    UnknownKeyError,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -128,3 +135,21 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
         det = a * d - o * t
     if ((a < -atol) | (d < -atol) | (det < -atol)).any():
         raise InvalidArgumentError(name, "covariance must be positive semidefinite")
+
+
+def check_config_keys(
+    config_cls: type, keys: Iterable[str], *, extra: Iterable[str] = ()
+) -> None:
+    """Raise :class:`UnknownKeyError` naming the first (sorted) unknown key.
+
+    The project's one key check for config dataclasses: ``keys`` must be
+    ``__init__`` fields of ``config_cls`` (a dataclass) or in ``extra``.
+    """
+    valid = [f.name for f in dataclasses.fields(config_cls) if f.init]
+    valid.extend(k for k in extra if k not in valid)
+    unknown = sorted(set(keys) - set(valid))
+    if unknown:
+        raise UnknownKeyError(
+            unknown[0],
+            f"unknown {config_cls.__name__} key; valid keys: {', '.join(valid)}",
+        )

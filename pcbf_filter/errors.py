@@ -12,6 +12,7 @@ __all__ = [
     "InvalidShapeError",
     "NonFiniteError",
     "PCBFError",
+    "UnknownKeyError",
 ]
 
 
@@ -33,6 +34,26 @@ class InvalidArgumentError(PCBFError, ValueError):
     def __init__(self, argument: str, message: str) -> None:
         self.argument = argument
         super().__init__(f"{argument}: {message}")
+
+
+class UnknownKeyError(InvalidArgumentError, TypeError):
+    """A keyword or mapping key names no field of a config dataclass.
+
+    The one error of every config's key check in the project
+    (:func:`pcbf_filter._validation.check_config_keys`). ``argument`` is the
+    misspelt key. It is a ``TypeError`` as Python raises for an unexpected
+    keyword, and an :class:`InvalidArgumentError` (``ValueError``) as the
+    other bad-value errors.
+
+    ``UnknownKeyError("key: message")`` (one argument) is accepted too:
+    gymnasium's ``make`` re-raises an env's ``TypeError`` as
+    ``type(e)(f"{e} ...")``, and unpickling calls the class with ``str(e)``.
+    """
+
+    def __init__(self, argument: str, message: str | None = None) -> None:
+        if message is None:
+            argument, _, message = argument.partition(": ")
+        super().__init__(argument, message)
 
 
 class InvalidShapeError(InvalidArgumentError):

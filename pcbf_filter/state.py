@@ -20,6 +20,7 @@ from scipy.special import ndtri
 from ._validation import (
     FloatArray,
     as_finite_array,
+    check_config_keys,
     check_covariance,
     check_eta,
     check_shape,
@@ -429,16 +430,9 @@ class FilterConfig:
         return dataclasses.replace(self, **changes)
 
 
-_CONFIG_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(FilterConfig))
-
-
 def _check_config_keys(keys: Any) -> None:
     """Raise naming the first key that is not a :class:`FilterConfig` field."""
-    unknown = sorted(set(keys) - set(_CONFIG_FIELDS))
-    if unknown:
-        raise InvalidArgumentError(
-            unknown[0], f"unknown FilterConfig key; valid keys: {list(_CONFIG_FIELDS)}"
-        )
+    check_config_keys(FilterConfig, keys)
 
 
 def _stack(arrays: list[Any]) -> FloatArray:

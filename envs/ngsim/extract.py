@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from pcbf_filter._validation import check_config_keys
+
 from .loader import FRAME_DT, atomic_write
 
 __all__ = [
@@ -58,18 +60,6 @@ SPLITS: tuple[str, ...] = ("train", "val", "test")
 DATASET_VERSION = 1
 #: The files of a dataset directory; ``manifest.json`` holds the others' sha256.
 DATASET_FILES: tuple[str, ...] = ("episodes.parquet", "steps.parquet", "manifest.json")
-_EXTRACT_FIELDS = (
-    "host_distance",
-    "before",
-    "after",
-    "seed",
-    "ramp_lane",
-    "aux_lane",
-    "distance_metric",
-    "smooth_window",
-    "min_duration",
-    "split_fractions",
-)
 
 
 @dataclass(frozen=True)
@@ -146,13 +136,9 @@ class ExtractConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ExtractConfig:
-        """Build from a mapping; unknown (misspelt) keys raise ValueError."""
-        unknown = sorted(set(values) - set(_EXTRACT_FIELDS))
-        if unknown:
-            raise ValueError(
-                f"{unknown[0]}: unknown ExtractConfig key; "
-                f"valid: {list(_EXTRACT_FIELDS)}"
-            )
+        """Build from a mapping; unknown (misspelt) keys raise
+        :class:`pcbf_filter.UnknownKeyError` (a ``ValueError``)."""
+        check_config_keys(cls, values)
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.state import FilterConfig
 
@@ -180,17 +181,13 @@ class FilterSettings(FilterConfig):
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FilterSettings:
-        """Build from a mapping; misspelt keys raise :class:`InvalidArgumentError`."""
-        return cls(**_checked_keys(cls, d, "filter"))
+        """Build from a mapping; misspelt keys raise
+        :class:`~pcbf_filter.UnknownKeyError`."""
+        return cls(**_checked_keys(cls, d))
 
 
-def _checked_keys(cls: type, d: Mapping[str, Any], argument: str) -> dict[str, Any]:
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise InvalidArgumentError(
-            argument, f"unknown key(s) {unknown}; expected a subset of {sorted(names)}"
-        )
+def _checked_keys(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
+    check_config_keys(cls, d)
     return dict(d)
 
 
@@ -305,7 +302,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`; misspelt keys raise."""
-        kw = _checked_keys(cls, d, "train config")
+        kw = _checked_keys(cls, d)
         if "filter_settings" in kw and not isinstance(
             kw["filter_settings"], FilterSettings
         ):
@@ -352,4 +349,4 @@ class EvalConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EvalConfig:
-        return cls(**_checked_keys(cls, d, "eval config"))
+        return cls(**_checked_keys(cls, d))

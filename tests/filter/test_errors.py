@@ -131,3 +131,33 @@ def test_rows_that_overflow_name_the_input(k, field, changes):
             dt=0.01,
         )
     assert info.value.argument == field
+
+
+def test_unknown_config_keys_raise_one_type_that_is_type_and_value_error():
+    from pcbf_filter import FilterConfig, UnknownKeyError
+    from pcbf_filter._validation import check_config_keys
+
+    assert issubclass(UnknownKeyError, TypeError)
+    assert issubclass(UnknownKeyError, InvalidArgumentError)
+    assert issubclass(UnknownKeyError, ValueError)
+    for call in (
+        lambda: FilterConfig.from_dict({"alpah": 1.0}),
+        lambda: FilterConfig().replace(alpah=1.0),
+        lambda: check_config_keys(FilterConfig, ["eta", "alpah"]),
+    ):
+        with pytest.raises(UnknownKeyError, match="alpah: unknown FilterConfig key"):
+            call()
+    check_config_keys(FilterConfig, ["eta", "extra"], extra=["extra"])
+
+
+def test_unknown_key_error_survives_one_message_reraise_and_pickle():
+    import pickle
+
+    from pcbf_filter import UnknownKeyError
+
+    err = UnknownKeyError("alpah", "unknown FilterConfig key")
+    again = type(err)(f"{err} (raised from the env creator)")
+    assert again.argument == "alpah" and str(again).startswith(str(err))
+    back = pickle.loads(pickle.dumps(err))
+    assert type(back) is UnknownKeyError and str(back) == str(err)
+    assert back.argument == "alpah"

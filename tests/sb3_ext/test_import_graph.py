@@ -91,3 +91,25 @@ def test_dead_names_are_gone(module, name):
     for owner in owners:
         obj = getattr(obj, owner)
     assert not hasattr(obj, last)
+
+
+def test_every_config_key_check_raises_unknown_key_error():
+    import gymnasium as gym
+
+    from envs.ngsim.extract import ExtractConfig
+    from envs.ramp_merge import RampMergeConfig
+    from pcbf_filter import UnknownKeyError
+    from sb3_ext.experiments.config import EvalConfig, FilterSettings, TrainConfig
+
+    calls = [
+        lambda: FilterSettings.from_dict({"alpah": 1.0}),
+        lambda: TrainConfig.from_dict({"algo": "ppo", "alpah": 1}),
+        lambda: EvalConfig.from_dict({"alpah": 1}),
+        lambda: ExtractConfig.from_dict({"alpah": 1}),
+        lambda: RampMergeConfig().replace(alpah=1),
+        lambda: gym.make("HighwayRampMerge-v0", config={"alpah": 1}),
+    ]
+    for call in calls:
+        with pytest.raises(UnknownKeyError) as err:
+            call()
+        assert err.value.argument == "alpah"
