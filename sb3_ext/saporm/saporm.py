@@ -78,6 +78,14 @@ PAPER_DEFAULTS: dict[str, Any] = {
     "r_safe": 8.0,
 }
 PAPER_TRAJECTORY_LENGTH = 20
+#: SAPORM's keyword shorthands -> the FilterConfig field each one sets.
+_SHORTHANDS = {
+    "r_safe": "r_safe",
+    "alpha": "alpha",
+    "eta": "eta",
+    "cbf_dt": "dt",
+    "noise_form": "noise_form",
+}
 PAPER_N_TRAJECTORIES = 100
 
 
@@ -233,8 +241,17 @@ class SAPORM(OnPolicyAlgorithm):
         Raise each row's ``b`` to ``min_{a in box} A a`` when no action of the
         state's action box (``SafetyState.action_low/high``) meets it, so ``J``
         measures only the violation the policy can avoid (see docs/saporm.md).
-    r_safe, alpha, eta, cbf_dt, noise_form
-        :class:`pcbf_filter.FilterConfig` fields (``cbf_dt`` is its ``dt``).
+    filter_kwargs : dict, optional
+        :class:`pcbf_filter.FilterConfig` fields of the CBF rows, over SAPORM's
+        defaults ``order=1`` (the paper's one-step rows, whose ``J_x, J_y`` are
+        Eq. 4) and ``mode="decoupled"`` (the only mode SAPORM takes); the other
+        fields default as in ``FilterConfig`` (``r_safe=8``, ``alpha=0.75``,
+        ``eta=0.99``, ``dt=0.01``, ``noise_form="exact"``). Stored once, as
+        :attr:`filter_config`. A misspelt key raises
+        :class:`pcbf_filter.UnknownKeyError`.
+    r_safe, alpha, eta, cbf_dt, noise_form : optional
+        Shorthands for those ``filter_kwargs`` (``cbf_dt`` is ``dt``): each one
+        given overrides the config's field; giving a field both ways raises.
     start_states : StartStateSampler or None, default None
         Training episodes start from this sampler's saved states and merge-region
         distribution (the paper's MBPO-style rollouts): ``env`` is wrapped in
@@ -277,11 +294,12 @@ class SAPORM(OnPolicyAlgorithm):
         constraint_grad_tol: float = 1e-8,
         axis_selection: str = "union",
         relax_unattainable: bool = True,
-        r_safe: float = 8.0,
-        alpha: float = 0.75,
-        eta: float = 0.99,
-        cbf_dt: float = 0.01,
-        noise_form: str = "exact",
+        filter_kwargs: dict[str, Any] | None = None,
+        r_safe: float | None = None,
+        alpha: float | None = None,
+        eta: float | None = None,
+        cbf_dt: float | None = None,
+        noise_form: str | None = None,
         start_states: StartStateSampler | None = None,
         use_sde: bool = False,
         sde_sample_freq: int = -1,
@@ -295,16 +313,11 @@ class SAPORM(OnPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        # Validate our own settings before SB3 builds anything. The paper's
-        # one-step rows (order 1) are J_x, J_y of Eq. 4.
-        self.filter_config = FilterConfig(
-            r_safe=r_safe,
-            alpha=alpha,
-            eta=eta,
-            dt=cbf_dt,
-            order=1,
-            mode="decoupled",
-            noise_form=noise_form,  # type: ignore[arg-type]
+        # Validate our own settings before SB3 builds anything.
+        shorthands = (r_safe, alpha, eta, cbf_dt, noise_form)
+        self.filter_config = self._make_filter_config(
+            filter_kwargs,
+            dict(zip(_SHORTHANDS, shorthands, strict=True)),
         )
         if constraint_aggregation not in AGGREGATIONS:
             raise ValueError(
@@ -387,11 +400,6 @@ class SAPORM(OnPolicyAlgorithm):
         if self.env is not None:
             self._check_env(self.env)
 
-        self.r_safe = float(r_safe)
-        self.alpha = float(alpha)
-        self.eta = float(eta)
-        self.cbf_dt = float(cbf_dt)
-        self.noise_form = noise_form
         self.normalize_advantage = normalize_advantage
         self.batch_size = int(batch_size)
         self.cg_max_steps = int(cg_max_steps)
@@ -424,11 +432,48 @@ class SAPORM(OnPolicyAlgorithm):
         :data:`PAPER_TRAJECTORY_LENGTH` steps to reproduce its trajectories.
         """
         kwargs = copy.deepcopy(PAPER_DEFAULTS)
+        # A field set in filter_kwargs replaces the paper's shorthand for it.
+        given = overrides.get("filter_kwargs") or {}
+        for short, name in _SHORTHANDS.items():
+            if name in given:
+                kwargs.pop(short, None)
         model = cls(policy, env, _init_setup_model=False, **{**kwargs, **overrides})
         if "n_steps" not in overrides and model.n_envs > 1:
             model.n_steps = max(1, PAPER_DEFAULTS["n_steps"] // model.n_envs)
         model._setup_model()
         return model
+
+    @staticmethod
+    def _make_filter_config(
+        filter_kwargs: dict[str, Any] | None, shorthands: dict[str, Any]
+    ) -> FilterConfig:
+        """``filter_config`` from ``filter_kwargs`` and the keyword shorthands
+        (``{shorthand: value or None}``)."""
+        if filter_kwargs is None:
+            filter_kwargs = {}
+        elif not isinstance(filter_kwargs, dict):
+            raise TypeError(
+                "filter_kwargs: expected a dict of FilterConfig fields or None, "
+                f"got {type(filter_kwargs).__name__}"
+            )
+        kw: dict[str, Any] = {"order": 1, "mode": "decoupled", **filter_kwargs}
+        for short, value in shorthands.items():
+            name = _SHORTHANDS[short]
+            if value is None:
+                continue
+            if name in filter_kwargs:
+                raise InvalidArgumentError(
+                    short, f"given both as a keyword and in filter_kwargs[{name!r}]"
+                )
+            kw[name] = value
+        config = FilterConfig.from_dict(kw)
+        if config.mode != "decoupled":
+            raise InvalidArgumentError(
+                "filter_kwargs",
+                "SAPORM's constraints J_x, J_y need mode='decoupled', "
+                f"got {config.mode!r}",
+            )
+        return config
 
     @staticmethod
     def _check_env(env: VecEnv) -> None:
@@ -487,7 +532,7 @@ class SAPORM(OnPolicyAlgorithm):
             dp = np.zeros((n, k, 2))
             for i, st in enumerate(states):
                 dp[i, : st.n_others] = st.p_ego[None, :] - st.p_others
-            valid = valid & self.axis_mask(dp, self.r_safe)
+            valid = valid & self.axis_mask(dp, self.filter_config.r_safe)
         if self.relax_unattainable and rows > 0:
             low = np.stack([s.action_low for s in states])[:, None, :]
             high = np.stack([s.action_high for s in states])[:, None, :]

@@ -694,3 +694,47 @@ def test_sub_sampling_factor_trains_finite_and_1_is_the_default_update():
 def test_sub_sampling_factor_is_validated(value, error):
     with pytest.raises(error, match="sub_sampling_factor"):
         SAPORM("MlpPolicy", LeaderFollowEnv(), sub_sampling_factor=value)
+
+
+def test_filter_kwargs_and_shorthands_build_the_one_filter_config():
+    from pcbf_filter import FilterConfig, UnknownKeyError
+
+    model = _model(filter_kwargs={"r_safe": 5.0, "eta": 0.9})
+    assert model.filter_config == FilterConfig(
+        r_safe=5.0, eta=0.9, dt=0.2, order=1, mode="decoupled"
+    )
+    # The shorthands and filter_kwargs build the same config; nothing else
+    # stores the filter's parameters.
+    twin = _model(cbf_dt=None, filter_kwargs={"dt": 0.2}, r_safe=5.0, eta=0.9)
+    assert twin.filter_config == model.filter_config
+    for name in ("r_safe", "alpha", "eta", "cbf_dt", "noise_form"):
+        assert name not in vars(model)
+    assert _model().filter_config.order == 1  # the paper's one-step rows
+    with pytest.raises(ValueError, match="r_safe"):
+        _model(r_safe=4.0, filter_kwargs={"r_safe": 5.0})
+    with pytest.raises(UnknownKeyError, match="rsafe"):
+        _model(filter_kwargs={"rsafe": 5.0})
+    with pytest.raises(ValueError, match="decoupled"):
+        _model(filter_kwargs={"mode": "coupled"})
+    with pytest.raises(TypeError, match="filter_kwargs"):
+        _model(filter_kwargs=[("r_safe", 5.0)])
+
+
+def test_paper_defaults_yield_to_filter_kwargs():
+    model = SAPORM.with_paper_defaults(
+        "MlpPolicy", LeaderFollowEnv(), filter_kwargs={"dt": 0.2}, device="cpu"
+    )
+    assert model.filter_config.dt == 0.2 and model.filter_config.r_safe == 8.0
+
+
+def test_model_saved_with_the_old_duplicate_attributes_still_loads(tmp_path):
+    model = _model(n_steps=64)
+    # Models saved before filter_config was the one store also carried these.
+    model.r_safe, model.alpha, model.cbf_dt = 8.0, 0.75, 0.2
+    model.eta, model.noise_form = 0.99, "exact"
+    model.save(tmp_path / "old.zip")
+    loaded = SAPORM.load(tmp_path / "old.zip", env=LeaderFollowEnv(), device="cpu")
+    assert loaded.filter_config == model.filter_config
+    loaded.set_logger(configure(None, []))
+    loaded.learn(64)
+    assert loaded.num_timesteps >= 64
