@@ -5,6 +5,8 @@ Submodules
 loader
     Raw NGSIM readers (per-period text files and the US DOT combined CSV) and the
     tidy real sample reader.
+car_following
+    The tidy car-following sample as 2-D trajectory pieces (noise fit / coverage).
 extract
     Paper app. D merge extraction, deterministic splits, dataset I/O.
 synthetic

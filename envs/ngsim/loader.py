@@ -666,15 +666,23 @@ SAMPLE_COLUMNS: tuple[str, ...] = (
 def find_sample() -> Path | None:
     """Locate the tidy real sample.
 
-    Looks at ``$PCBF_NGSIM_SAMPLE`` first, then ``../shared/data/ngsim/`` next to
-    the repository (and ``/work/shared/data/ngsim/``). Returns ``None`` if absent.
+    Looks at ``$PCBF_NGSIM_SAMPLE`` first (the file, or a directory holding
+    :data:`SAMPLE_NAME`), then ``../shared/data/ngsim/`` next to the repository
+    and next to the working directory (and ``/work/shared/data/ngsim/``).
+    Returns ``None`` if absent. The project's one lookup of the sample.
     """
     env = os.environ.get("PCBF_NGSIM_SAMPLE")
     if env:
         p = Path(env)
+        if p.is_dir():
+            p = p / SAMPLE_NAME
         return p if p.is_file() else None
     repo = Path(__file__).resolve().parents[2]
-    for base in (repo.parent / "shared", Path("/work/shared")):
+    for base in (
+        repo.parent / "shared",
+        Path.cwd().parent / "shared",
+        Path("/work/shared"),
+    ):
         p = base / "data" / "ngsim" / SAMPLE_NAME
         if p.is_file():
             return p

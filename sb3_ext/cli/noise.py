@@ -19,7 +19,8 @@ longitudinal). Their velocity vector is
     the centred difference itself, ``(p[t+w] - p[t-w]) / (2 w dt)``.
 
 Leaders have only ``preceding_local_y`` and ``preceding_vel``; they are used in
-the coverage check along the longitudinal axis only (see ``_leader_segments``).
+the coverage check along the longitudinal axis only (reading and splitting the
+sample: :mod:`envs.ngsim.car_following`).
 
 Coverage directions
 -------------------
@@ -34,43 +35,20 @@ directions 45 degrees apart, coverage averaged), as a merge would use.
 from __future__ import annotations
 
 import argparse
-import hashlib
-import itertools
 import json
-import os
 import shlex
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
-    import pandas as pd
-
+    from envs.ngsim.car_following import CarFollowingData
     from pcbf_filter.noise import CoverageReport, NoiseModel
 
-__all__ = [
-    "SAMPLE_NAME",
-    "CarFollowingData",
-    "find_ngsim_sample",
-    "load_car_following",
-    "register",
-]
+__all__ = ["register"]
 
-SAMPLE_NAME = "i80_0400_0415_emd_carfollowing_lanes1-3_dev.csv.gz"
-ENV_VAR = "PCBF_NGSIM_SAMPLE"
-DT = 0.1  # NGSIM frame interval [s]
-REQUIRED_COLUMNS = (
-    "pair_id",
-    "vehicle_id",
-    "frame_id",
-    "local_x",
-    "local_y",
-    "v_vel",
-    "preceding_local_y",
-    "preceding_vel",
-)
+DT = 0.1  # NGSIM frame interval [s], envs.ngsim.loader.FRAME_DT
 _PREDICTORS = {"cv": "constant_velocity", "ca": "constant_acceleration"}
 _DEFAULT_ETAS = (0.9, 0.95, 0.99)
 _PLOT_ETAS = np.round(
@@ -82,198 +60,6 @@ def _cli_error(message: str) -> Exception:
     from sb3_ext.cli import CLIError
 
     return CLIError(message)
-
-
-def find_ngsim_sample() -> Path | None:
-    """Locate the I-80 sample: ``$PCBF_NGSIM_SAMPLE``, else ``../shared/data/ngsim``.
-
-    The relative location is tried from the repository root (two levels above
-    this package) and from the working directory. Returns ``None`` if absent.
-    """
-    env = os.environ.get(ENV_VAR)
-    if env:
-        path = Path(env)
-        if path.is_dir():
-            path = path / SAMPLE_NAME
-        return path if path.is_file() else None
-    repo = Path(__file__).resolve().parents[2]
-    for base in (repo, Path.cwd()):
-        path = base.parent / "shared" / "data" / "ngsim" / SAMPLE_NAME
-        if path.is_file():
-            return path.resolve()
-    return None
-
-
-@dataclass(frozen=True)
-class CarFollowingData:
-    """Trajectory pieces of one time part of the sample.
-
-    Attributes
-    ----------
-    positions, velocities : list of ndarray, shape (T_i, 2), [m], [m/s]
-        Follower segments (lateral, longitudinal).
-    directions : list of ndarray, shape (T_i, 2)
-        Follower-to-leader direction ``(0, 1)`` per sample.
-    leader_positions, leader_velocities, leader_directions : list of ndarray
-        Leader segments, longitudinal only (lateral column 0; direction
-        ``(0, -1)``, so the lateral column never enters the check).
-    frames : tuple of int
-        First and last frame of this part.
-    n_rows : int
-        Rows of the CSV in this part.
-    """
-
-    positions: list[np.ndarray]
-    velocities: list[np.ndarray]
-    directions: list[np.ndarray]
-    leader_positions: list[np.ndarray]
-    leader_velocities: list[np.ndarray]
-    leader_directions: list[np.ndarray]
-    frames: tuple[int, int]
-    n_rows: int
-
-
-def _segments(frames: np.ndarray) -> list[slice]:
-    """Runs of consecutive frames (NGSIM pairs can have gaps)."""
-    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
-    edges = [0, *breaks.tolist(), len(frames)]
-    return [slice(a, b) for a, b in itertools.pairwise(edges) if b > a]
-
-
-def _centred_difference(p: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """``p[t+w] - p[t-w]`` with indices clipped to the segment, and the frame span."""
-    t = np.arange(p.shape[0])
-    hi = np.minimum(t + w, p.shape[0] - 1)
-    lo = np.maximum(t - w, 0)
-    return p[hi] - p[lo], (hi - lo).astype(float)
-
-
-def _follower_velocity(
-    p: np.ndarray, speed: np.ndarray, mode: str, w: int, dt: float
-) -> np.ndarray:
-    diff, span = _centred_difference(p, w)
-    if mode == "smoothed":
-        out = np.zeros_like(p)
-        ok = span > 0
-        out[ok] = diff[ok] / (span[ok, None] * dt)
-        return out
-    norm = np.linalg.norm(diff, axis=1)
-    heading = np.tile([0.0, 1.0], (p.shape[0], 1))  # standing still: straight ahead
-    moving = norm > 1e-6
-    heading[moving] = diff[moving] / norm[moving, None]
-    return heading * speed[:, None]
-
-
-def _leader_segments(
-    y: np.ndarray, speed: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Longitudinal-only 2-D arrays for a leader piece.
-
-    The tidy sample has no lateral position of the leader. Its lateral column is
-    set to 0 in position and velocity and its check direction is ``(0, -1)``, so
-    ``c^T eps`` and ``c^T Sigma c`` involve only the longitudinal component: the
-    check is exact although the lateral motion is unobserved. Its heading is
-    taken as the lane direction (+y); on this straight section the lateral
-    heading component is below 1 %, a < 0.01 % speed error.
-    """
-    n = y.shape[0]
-    pos = np.column_stack([np.zeros(n), y])
-    vel = np.column_stack([np.zeros(n), speed])
-    dirs = np.tile([0.0, -1.0], (n, 1))
-    return pos, vel, dirs
-
-
-def load_car_following(
-    path: Path | str,
-    *,
-    fit_fraction: float = 0.7,
-    velocity: str = "speed",
-    smooth_window: int = 5,
-    dt: float = DT,
-) -> tuple[CarFollowingData, CarFollowingData, dict[str, Any]]:
-    """Read the tidy CSV and split it in time into a fit part and a test part.
-
-    Parameters
-    ----------
-    path : path-like
-        Tidy car-following CSV (``.csv`` or ``.csv.gz``).
-    fit_fraction : float
-        Share of the rows, ordered by frame, in the fit part (0 < f < 1). The cut
-        is one frame for all vehicles, so the test part lies later in time.
-    velocity : {"speed", "smoothed"}
-        How the 2-D follower velocity is built (module docstring).
-    smooth_window : int
-        Half-width ``w`` [frames] of the centred difference.
-    dt : float
-        Frame interval [s].
-
-    Returns
-    -------
-    fit, test : CarFollowingData
-    info : dict
-        Provenance: file name, sha256, rows, vehicles, cut frame.
-    """
-    import pandas as pd
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"data file not found: {path}")
-    if not 0.0 < fit_fraction < 1.0:
-        raise _cli_error(f"--fit-fraction must lie in (0, 1), got {fit_fraction}")
-    if velocity not in ("speed", "smoothed"):
-        raise _cli_error(f"--velocity must be 'speed' or 'smoothed', got {velocity!r}")
-    if smooth_window < 1:
-        raise _cli_error(f"--smooth-window must be >= 1, got {smooth_window}")
-    try:
-        df = pd.read_csv(path)
-    except (OSError, ValueError, pd.errors.ParserError) as exc:
-        raise _cli_error(f"cannot read {path}: {exc}") from None
-    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
-    if missing:
-        raise _cli_error(f"{path.name}: missing columns {missing}")
-    df = df.dropna(subset=list(REQUIRED_COLUMNS))
-    if df.empty:
-        raise _cli_error(f"{path.name}: no complete rows")
-    df = df.sort_values(["pair_id", "frame_id"], kind="stable")
-    cut = int(np.quantile(df["frame_id"].to_numpy(), fit_fraction))
-    parts = (df[df["frame_id"] < cut], df[df["frame_id"] >= cut])
-    out = [_part(part, velocity, smooth_window, dt) for part in parts]
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    info = {
-        "file": path.name,
-        "sha256": digest,
-        "rows": len(df),
-        "pairs": int(df["pair_id"].nunique()),
-        "followers": int(df["vehicle_id"].nunique()),
-        "cut_frame": cut,
-        "fit_frames": list(out[0].frames),
-        "test_frames": list(out[1].frames),
-        "fit_rows": out[0].n_rows,
-        "test_rows": out[1].n_rows,
-    }
-    return out[0], out[1], info
-
-
-def _part(df: pd.DataFrame, velocity: str, w: int, dt: float) -> CarFollowingData:
-    fp, fv, fd, lp, lv, ld = [], [], [], [], [], []
-    for _, g in df.groupby("pair_id", sort=True):
-        frames = g["frame_id"].to_numpy(dtype=np.int64)
-        p_all = g[["local_x", "local_y"]].to_numpy(dtype=float)
-        s_all = g["v_vel"].to_numpy(dtype=float)
-        ly_all = g["preceding_local_y"].to_numpy(dtype=float)
-        ls_all = g["preceding_vel"].to_numpy(dtype=float)
-        for sl in _segments(frames):
-            p = p_all[sl]
-            fp.append(p)
-            fv.append(_follower_velocity(p, s_all[sl], velocity, w, dt))
-            fd.append(np.tile([0.0, 1.0], (p.shape[0], 1)))
-            pos, vel, dirs = _leader_segments(ly_all[sl], ls_all[sl])
-            lp.append(pos)
-            lv.append(vel)
-            ld.append(dirs)
-    frames_all = df["frame_id"].to_numpy()
-    span = (int(frames_all.min()), int(frames_all.max())) if len(df) else (0, -1)
-    return CarFollowingData(fp, fv, fd, lp, lv, ld, span, len(df))
 
 
 # --------------------------------------------------------------------------- reports
@@ -391,13 +177,37 @@ def _plot(
 def _data_path(arg: str | None) -> Path:
     if arg:
         return Path(arg)
-    found = find_ngsim_sample()
+    from envs.ngsim.loader import find_sample
+
+    found = find_sample()
     if found is None:
         raise _cli_error(
-            f"no --data given and the NGSIM sample was not found (set {ENV_VAR} or "
-            "place it in ../shared/data/ngsim/)"
+            "no --data given and the NGSIM sample was not found (set "
+            "PCBF_NGSIM_SAMPLE or place it in ../shared/data/ngsim/)"
         )
     return found
+
+
+def _load_parts(
+    path: Path, *, fit_fraction: float, velocity: str, smooth_window: int
+) -> tuple[CarFollowingData, CarFollowingData, dict[str, Any]]:
+    """:func:`envs.ngsim.car_following.load_car_following`, the flags checked
+    first so errors name them."""
+    from envs.ngsim.car_following import load_car_following as load
+
+    if not 0.0 < fit_fraction < 1.0:
+        raise _cli_error(f"--fit-fraction must lie in (0, 1), got {fit_fraction}")
+    if velocity not in ("speed", "smoothed"):
+        raise _cli_error(f"--velocity must be 'speed' or 'smoothed', got {velocity!r}")
+    if smooth_window < 1:
+        raise _cli_error(f"--smooth-window must be >= 1, got {smooth_window}")
+    return load(
+        path,
+        fit_fraction=fit_fraction,
+        velocity=velocity,
+        smooth_window=smooth_window,
+        dt=DT,
+    )
 
 
 def _etas(values: list[float] | None) -> tuple[float, ...]:
@@ -415,7 +225,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     etas = _etas(args.eta)
     cal_etas = tuple(args.calibrate_eta) if args.calibrate_eta else etas
     path = _data_path(args.data)
-    fit, test, info = load_car_following(
+    fit, test, info = _load_parts(
         path,
         fit_fraction=args.fit_fraction,
         velocity=args.velocity,
@@ -590,13 +400,15 @@ def _cmd_coverage(args: argparse.Namespace) -> int:
     velocity = args.velocity or meta.get("velocity", "speed")
     window = args.smooth_window or int(meta.get("smooth_window", 5))
     etas = _etas(args.eta)
-    fit, test, info = load_car_following(
+    fit, test, info = _load_parts(
         _data_path(args.data),
         fit_fraction=args.fit_fraction,
         velocity=velocity,
         smooth_window=window,
     )
     if args.part == "all":
+        from envs.ngsim.car_following import CarFollowingData
+
         part = CarFollowingData(
             fit.positions + test.positions,
             fit.velocities + test.velocities,
@@ -657,7 +469,8 @@ def _cmd_coverage(args: argparse.Namespace) -> int:
 def _add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--data",
-        help=f"tidy car-following CSV (default: ${ENV_VAR} or ../shared/data/ngsim/)",
+        help="tidy car-following CSV (default: $PCBF_NGSIM_SAMPLE or "
+        "../shared/data/ngsim/)",
     )
     p.add_argument(
         "--fit-fraction",

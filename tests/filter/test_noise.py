@@ -596,9 +596,9 @@ def test_cli_reports_missing_columns(tmp_path, capsys):
 
 
 def _sample():
-    from sb3_ext.cli.noise import find_ngsim_sample
+    from envs.ngsim.loader import find_sample
 
-    return find_ngsim_sample()
+    return find_sample()
 
 
 SHIPPED = Path(__file__).resolve().parents[2] / "envs" / "data" / "noise_ngsim_i80.json"
