@@ -97,8 +97,7 @@ class StepProposal:
     ----------
     direction : Tensor, shape (n_params,)
         Step in flattened actor-parameter space.
-    case : int
-        One of :class:`OptimCase`.
+    case : OptimCase
     lam : float
         Trust-region multiplier ``lam*`` (0 in recovery).
     nu : ndarray, shape (2,)
@@ -114,7 +113,7 @@ class StepProposal:
     """
 
     direction: th.Tensor
-    case: int
+    case: OptimCase
     lam: float
     nu: np.ndarray
     used: np.ndarray
