@@ -26,6 +26,7 @@ from ``self.np_random``, so ``reset(seed=s)`` reproduces an episode exactly.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -55,6 +56,7 @@ from envs._config import (
 )
 from envs.noise_presets import resolve_noise
 from pcbf_filter import SafetyState
+from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
 
@@ -320,6 +322,12 @@ class HighwayRampMergeConfig(ConfigMixin):
         return max(1, round(self.duration * self.policy_frequency))
 
 
+#: Config fields accepted as constructor arguments / env keywords.
+_FIELD_NAMES = tuple(
+    f.name for f in dataclasses.fields(HighwayRampMergeConfig) if f.init
+)
+
+
 def _highway_keys(cfg: HighwayRampMergeConfig) -> dict[str, Any]:
     """highway-env's keys for the values of ``cfg``."""
     return {
@@ -352,7 +360,7 @@ def _translate(
     """
     if not isinstance(config, dict):
         raise TypeError(f"config: expected a dict, got {type(config).__name__}")
-    names = HighwayRampMergeConfig.field_names()
+    names = _FIELD_NAMES
     fields: dict[str, Any] = {}
     render: dict[str, Any] = {}
     aliased: dict[str, str] = {}
@@ -380,10 +388,10 @@ def _translate(
         elif key in names:
             name = key
         else:
-            valid = (*names, *_ALIAS_KEYS, *_RENDER_KEYS, *_FIXED_KEYS)
-            raise TypeError(
-                f"{key}: unknown HighwayRampMerge-v0 config key; valid keys: "
-                + ", ".join(valid)
+            check_config_keys(
+                HighwayRampMergeConfig,
+                [key],
+                extra=(*_ALIAS_KEYS, *_RENDER_KEYS, *_FIXED_KEYS),
             )
         if name in fields and fields[name] != value:
             raise InvalidArgumentError(
@@ -566,7 +574,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         render: dict[str, Any] = {}
         aliased: dict[str, str] = {}
         if isinstance(config, HighwayRampMergeConfig):
-            raw = {name: getattr(config, name) for name in config.field_names()}
+            raw = {name: getattr(config, name) for name in _FIELD_NAMES}
         elif config is None:
             raw = {}
         elif isinstance(config, dict):

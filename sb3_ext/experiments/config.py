@@ -14,12 +14,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.state import FilterConfig
 
 __all__ = [
     "ALGOS",
     "EVAL_SEED_BASE",
+    "PRESET_NAMES",
     "AlgoSpec",
     "EvalConfig",
     "FilterSettings",
@@ -31,6 +33,10 @@ __all__ = [
 #: Evaluation episodes use env seeds ``EVAL_SEED_BASE + i``, shared by every run,
 #: so filtered and unfiltered agents face the same initial states.
 EVAL_SEED_BASE = 10_000
+
+#: Names of the training protocols in :data:`sb3_ext.presets.PRESETS` (kept
+#: here so this module need not import the presets, which import it).
+PRESET_NAMES: tuple[str, ...] = ("paper",)
 
 
 @dataclass(frozen=True)
@@ -175,17 +181,13 @@ class FilterSettings(FilterConfig):
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> FilterSettings:
-        """Build from a mapping; misspelt keys raise :class:`InvalidArgumentError`."""
-        return cls(**_checked_keys(cls, d, "filter"))
+        """Build from a mapping; misspelt keys raise
+        :class:`~pcbf_filter.UnknownKeyError`."""
+        return cls(**_checked_keys(cls, d))
 
 
-def _checked_keys(cls: type, d: Mapping[str, Any], argument: str) -> dict[str, Any]:
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise InvalidArgumentError(
-            argument, f"unknown key(s) {unknown}; expected a subset of {sorted(names)}"
-        )
+def _checked_keys(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
+    check_config_keys(cls, d)
     return dict(d)
 
 
@@ -274,14 +276,12 @@ class TrainConfig:
             )
         for name in ("env_kwargs", "algo_kwargs", "policy_kwargs"):
             object.__setattr__(self, name, _json_mapping(name, getattr(self, name)))
-        if self.preset is not None:
-            from sb3_ext.presets import PRESETS
-
-            if self.preset not in PRESETS:
-                raise InvalidArgumentError(
-                    "preset",
-                    f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}",
-                )
+        if self.preset is not None and self.preset not in PRESET_NAMES:
+            raise InvalidArgumentError(
+                "preset",
+                f"unknown preset {self.preset!r}; "
+                f"choose from {', '.join(PRESET_NAMES)}",
+            )
 
     @property
     def spec(self) -> AlgoSpec:
@@ -302,7 +302,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`; misspelt keys raise."""
-        kw = _checked_keys(cls, d, "train config")
+        kw = _checked_keys(cls, d)
         if "filter_settings" in kw and not isinstance(
             kw["filter_settings"], FilterSettings
         ):
@@ -349,4 +349,4 @@ class EvalConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EvalConfig:
-        return cls(**_checked_keys(cls, d, "eval config"))
+        return cls(**_checked_keys(cls, d))
