@@ -211,12 +211,18 @@ def _progress_reporter(sink: ProgressSink) -> Callable[[int, int], None] | None:
     if sink is None or callable(sink):
         return sink
     path = Path(sink)
+    broken: list[OSError] = []
 
     def _write(steps: int, total: int) -> None:
+        # Progress is cosmetic: a job never fails over it. After the first
+        # failed write the reporter goes quiet instead of retrying every call
+        # (the parent then shows no progress for this job).
+        if broken:
+            return
         try:
             atomic_write(path, json.dumps({"steps": steps, "total": total}))
-        except OSError:
-            pass  # progress is cosmetic; never fail a job over it
+        except OSError as exc:
+            broken.append(exc)
 
     return _write
 

@@ -527,3 +527,23 @@ def test_evaluate_agent_no_longer_shadows_sb3() -> None:
     with pytest.warns(DeprecationWarning, match="evaluate_agent"):
         old = ev_mod.evaluate_policy
     assert old is evaluate_agent
+
+
+def test_progress_reporter_survives_and_stops_after_a_failed_write(
+    tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "job.progress"
+    report = cmp._progress_reporter(str(path))
+    report(1, 10)
+    assert json.loads(path.read_text()) == {"steps": 1, "total": 10}
+    calls = []
+
+    def failing(*args: Any, **kwargs: Any) -> None:
+        calls.append(args)
+        raise OSError("disk full")
+
+    monkeypatch.setattr(cmp, "atomic_write", failing)
+    report(2, 10)  # no exception: progress never fails a job
+    report(3, 10)
+    assert len(calls) == 1  # quiet after the first failure, no retry per call
+    assert json.loads(path.read_text()) == {"steps": 1, "total": 10}
