@@ -29,14 +29,13 @@ import hashlib
 import itertools
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pcbf_filter.errors import InvalidArgumentError
 
-from .loader import FRAME_DT, SAMPLE_NAME, NGSIMFormatError, find_sample
+from .loader import FRAME_DT, NGSIMFormatError, find_sample, sample_path  # noqa: F401  (find_sample: the one lookup, re-exported)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -177,17 +176,7 @@ def load_car_following(
     """
     import pandas as pd
 
-    if path is None:
-        found = find_sample()
-        if found is None:
-            raise FileNotFoundError(
-                f"{SAMPLE_NAME}: not found (set PCBF_NGSIM_SAMPLE or place it in "
-                "../shared/data/ngsim/)"
-            )
-        path = found
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"data file not found: {path}")
+    path = sample_path(path)
     if not 0.0 < fit_fraction < 1.0:
         raise InvalidArgumentError(
             "fit_fraction", f"must lie in (0, 1), got {fit_fraction}"

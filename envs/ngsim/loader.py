@@ -663,6 +663,23 @@ SAMPLE_COLUMNS: tuple[str, ...] = (
 )
 
 
+def sample_path(path: str | os.PathLike[str] | None) -> Path:
+    """``path``, or the located sample if None; a missing file raises
+    ``FileNotFoundError`` naming it."""
+    if path is None:
+        found = find_sample()
+        if found is None:
+            raise FileNotFoundError(
+                f"{SAMPLE_NAME}: not found (set PCBF_NGSIM_SAMPLE or place it in "
+                "../shared/data/ngsim/)"
+            )
+        path = found
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such file")
+    return p
+
+
 def find_sample() -> Path | None:
     """Locate the tidy real sample.
 
@@ -710,17 +727,7 @@ def load_sample(path: str | os.PathLike[str] | None = None) -> pd.DataFrame:
     NGSIMFormatError
         If a documented column is missing or non-numeric.
     """
-    if path is None:
-        found = find_sample()
-        if found is None:
-            raise FileNotFoundError(
-                f"{SAMPLE_NAME}: not found (set PCBF_NGSIM_SAMPLE or place it in "
-                "../shared/data/ngsim/)"
-            )
-        path = found
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file")
+    p = sample_path(path)
     try:
         df = pd.read_csv(p)
     except pd.errors.EmptyDataError as exc:
