@@ -42,6 +42,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from envs._io import atomic_write
+
 if TYPE_CHECKING:
     from envs.ngsim.car_following import CarFollowingData
     from pcbf_filter.noise import CoverageReport, NoiseModel
@@ -167,7 +169,8 @@ def _plot(
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fmt = path.suffix.lstrip(".") or "png"  # the temporary name has no suffix
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format=fmt))
     plt.close(fig)
 
 
@@ -268,7 +271,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     }
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    atomic_write(out_path, json.dumps(out, indent=2) + "\n")
     if args.plot:
         _fit_plot(Path(args.plot), models, test, predictor, info)
     if not args.quiet:
@@ -438,9 +441,7 @@ def _cmd_coverage(args: argparse.Namespace) -> int:
     result["car_following"] = {n: r.to_dict() for n, r in cf.items()}
     result["all_directions"] = {n: r.to_dict() for n, r in alld.items()}
     if args.json:
-        Path(args.json).write_text(
-            json.dumps(result, indent=2) + "\n", encoding="utf-8"
-        )
+        atomic_write(Path(args.json), json.dumps(result, indent=2) + "\n")
     if args.plot:
         from pcbf_filter.noise import noise_residuals
 

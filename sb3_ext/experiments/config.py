@@ -175,8 +175,25 @@ class FilterSettings(FilterConfig):
                 "backend", f"must be 'auto', 'osqp' or 'exact', got {self.backend!r}"
             )
 
+    @property
+    def filter_config(self) -> FilterConfig:
+        """The plain :class:`pcbf_filter.FilterConfig` (every field but ``backend``)."""
+        return FilterConfig(
+            **{
+                f.name: getattr(self, f.name)
+                for f in dataclasses.fields(FilterConfig)
+                if f.init
+            }
+        )
+
+    def wrap(self, env: Any) -> Any:
+        """``env`` behind :class:`sb3_ext.PCBFWrapper` with these settings."""
+        from ..wrappers import PCBFWrapper
+
+        return PCBFWrapper(env, self.filter_config, backend=self.backend)
+
     def as_kwargs(self) -> dict[str, Any]:
-        """Keywords for ``PCBFWrapper(env, **kwargs)``."""
+        """Every setting as a JSON-ready mapping (run records)."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     @classmethod

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from envs._io import atomic_write
+
 from .config import EvalConfig, FilterSettings
 
 __all__ = [
@@ -62,7 +64,8 @@ def _save(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
     # Keep the axes above a caption (see _caption).
     fig.tight_layout(rect=(0.0, 0.09 if captioned else 0.0, 1.0, 1.0))
     out = Path(path)
-    fig.savefig(out, dpi=dpi)
+    fmt = out.suffix.lstrip(".") or "png"  # the temporary name has no suffix
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
     _pyplot().close(fig)
     return out
 

@@ -61,15 +61,14 @@ def make_env(
         Keywords for :func:`gymnasium.make`.
     filtered : bool
     filter_settings : FilterSettings, optional
-        Wrapper keywords; defaults to the paper's (alpha 0.75, eta 0.99, dt 0.01).
+        The deployed filter; defaults to ``FilterSettings()`` (the project's
+        default filter: order-2 rows and the look-ahead guard).
     """
     check_env_id(env_id)
     env = gym.make(env_id, **dict(env_kwargs or {}))
     if filtered:
-        from sb3_ext import PCBFWrapper
-
         settings = filter_settings or FilterSettings()
-        env = PCBFWrapper(env, **settings.as_kwargs())
+        env = settings.wrap(env)
     return env
 
 
@@ -447,9 +446,7 @@ def train(
                 sampler,
             )
             if config.train_filtered:
-                from sb3_ext import PCBFWrapper
-
-                env = PCBFWrapper(env, **config.filter_settings.as_kwargs())
+                env = config.filter_settings.wrap(env)
         return CostMonitor(
             env,
             str(out) if out is not None else None,

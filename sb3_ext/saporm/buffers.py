@@ -13,8 +13,9 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
+
+from ..ppo_lagrangian import CostRolloutBuffer
 
 __all__ = ["N_AXES", "SAPORMRolloutBuffer", "SAPORMRolloutBufferSamples"]
 
@@ -38,9 +39,11 @@ class SAPORMRolloutBufferSamples(NamedTuple):
     cbf_A: th.Tensor
     cbf_b: th.Tensor
     cbf_valid: th.Tensor
+    cost_advantages: th.Tensor
+    cost_returns: th.Tensor
 
 
-class SAPORMRolloutBuffer(RolloutBuffer):
+class SAPORMRolloutBuffer(CostRolloutBuffer):
     """``RolloutBuffer`` storing, per step and env, the decoupled CBF rows.
 
     Rows are ``A a <= b`` in the env's action space for the state the action was
@@ -48,6 +51,10 @@ class SAPORMRolloutBuffer(RolloutBuffer):
     ``cbf_A[t, e, 1, m]`` its y row. The number of other vehicles ``k`` may vary
     between states; the arrays grow to the largest ``k`` seen and pad with
     inactive rows (``valid = 0``).
+
+    It also keeps ``info["cost"]``, the cost critic's values and their GAE
+    (:class:`sb3_ext.ppo_lagrangian.CostRolloutBuffer`) for SAPORM's optional
+    cost constraint; without one they are zeros.
 
     Parameters
     ----------
@@ -68,6 +75,7 @@ class SAPORMRolloutBuffer(RolloutBuffer):
         "cbf_A",
         "cbf_b",
         "cbf_valid",
+        *CostRolloutBuffer.COST_FIELDS,
     )
 
     cbf_A: np.ndarray
@@ -138,7 +146,14 @@ class SAPORMRolloutBuffer(RolloutBuffer):
             Per-axis CBF rows of the states the actions were taken in.
         cbf_b : ndarray, shape (n_envs, 2, k)
         cbf_valid : ndarray of bool, shape (n_envs, 2, k)
+        cost : ndarray, shape (n_envs,), optional
+            ``info["cost"]`` of the step (bootstrapped on truncation); zeros
+            if omitted (no cost constraint).
+        cost_value : Tensor, shape (n_envs, 1), optional
+            The cost critic's ``V_c`` of the stored state; zeros if omitted.
         """
+        kwargs.setdefault("cost", np.zeros(self.n_envs))
+        kwargs.setdefault("cost_value", th.zeros(self.n_envs, 1))
         if cbf_A is None or cbf_b is None or cbf_valid is None:
             raise TypeError("add: cbf_A, cbf_b and cbf_valid are required keywords")
         A = np.asarray(cbf_A)
@@ -169,6 +184,18 @@ class SAPORMRolloutBuffer(RolloutBuffer):
         self.cbf_b[self.pos, :, :, :k] = b
         self.cbf_valid[self.pos, :, :, :k] = valid
         super().add(*args, **kwargs)
+
+    def compute_returns_and_advantage(
+        self,
+        last_values: th.Tensor,
+        dones: np.ndarray,
+        last_cost_values: th.Tensor | None = None,
+    ) -> None:
+        """Reward GAE as SB3 computes it, and the cost GAE (``last_cost_values``
+        zeros if omitted)."""
+        if last_cost_values is None:
+            last_cost_values = th.zeros(self.n_envs, 1)
+        super().compute_returns_and_advantage(last_values, dones, last_cost_values)
 
     def get(  # type: ignore[override]
         self, batch_size: int | None = None
@@ -202,5 +229,7 @@ class SAPORMRolloutBuffer(RolloutBuffer):
             self.cbf_A[batch_inds],
             self.cbf_b[batch_inds],
             self.cbf_valid[batch_inds],
+            self.cost_advantages[batch_inds].flatten(),
+            self.cost_returns[batch_inds].flatten(),
         )
         return SAPORMRolloutBufferSamples(*map(self.to_torch, data))

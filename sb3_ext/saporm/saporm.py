@@ -24,6 +24,7 @@ Sign conventions, the dual and the settings are derived in docs/saporm.md.
 from __future__ import annotations
 
 import copy
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
@@ -46,6 +47,7 @@ from torch import nn
 from pcbf_filter import FilterConfig, constraints_from_states
 from pcbf_filter.errors import InvalidArgumentError
 
+from ..ppo_lagrangian import CostActorCriticPolicy
 from ..start_states import StartStateSampler, with_start_states
 from .buffers import N_AXES, SAPORMRolloutBuffer, SAPORMRolloutBufferSamples
 from .dual import OptimCase, select_step
@@ -62,6 +64,8 @@ __all__ = [
 SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
 
 AXIS_NAMES = ("x", "y")
+#: Log-key suffixes of the constraints: the two CBF groups, then the cost.
+CONSTRAINT_NAMES = (*AXIS_NAMES, "c")
 AGGREGATIONS = ("positive_max", "mean")
 AXIS_SELECTIONS = ("union", "all")
 
@@ -154,9 +158,11 @@ class LineSearchResult:
 class PolicyTerms:
     """Quantities of one update evaluated at the pre-update policy.
 
-    ``g`` and ``C`` (shape (2, n)) are flattened over the actor parameters; ``hvp``
-    is ``v -> H v`` for the damped Fisher ``H`` estimated on ``fvp_samples``
-    samples; ``J`` is ``(J_x, J_y)``.
+    ``g`` and ``C`` (shape (m, n)) are flattened over the actor parameters;
+    ``hvp`` is ``v -> H v`` for the damped Fisher ``H`` estimated on
+    ``fvp_samples`` samples; ``J`` is ``(J_x, J_y)``, then ``J_c`` with a cost
+    limit (whose centred cost advantages and measured episode cost are kept
+    for the line search).
     """
 
     objective: th.Tensor
@@ -167,6 +173,8 @@ class PolicyTerms:
     C: th.Tensor
     hvp: Callable[[th.Tensor], th.Tensor]
     fvp_samples: int
+    cost_advantages: th.Tensor | None = None
+    episode_cost: float | None = None
 
 
 class SAPORM(OnPolicyAlgorithm):
@@ -240,6 +248,18 @@ class SAPORM(OnPolicyAlgorithm):
         Raise each row's ``b`` to ``min_{a in box} A a`` when no action of the
         state's action box (``SafetyState.action_low/high``) meets it, so ``J``
         measures only the violation the policy can avoid (see docs/saporm.md).
+    cost_limit : float or None, default None
+        Beyond the paper: a third constraint, CPO's (Achiam et al. 2017) on the
+        expected episode cost ``J_c = E[sum_t info["cost"]]`` (steps with a
+        vehicle inside ``r_safe`` on the RampMerge envs), ``J_c <= cost_limit``.
+        ``J_c`` of the rollout's finished episodes (the recent-episode window
+        if none finished) plus the surrogate ``mean(ratio A_c) / (1 - gamma)``
+        of the cost advantages of a cost critic (``V_c``, trained with the value
+        critic on TD(lambda) cost returns; ``"MlpPolicy"`` becomes
+        :class:`sb3_ext.ppo_lagrangian.CostActorCriticPolicy`). The CBF rows
+        constrain the action of each visited state; the cost-to-go also steers
+        away from states where no action meets them. ``None``: the paper's two
+        constraints only.
     filter_kwargs : dict, optional
         :class:`pcbf_filter.FilterConfig` fields of the CBF rows, over SAPORM's
         defaults ``order=1`` (the paper's one-step rows, whose ``J_x, J_y`` are
@@ -293,6 +313,7 @@ class SAPORM(OnPolicyAlgorithm):
         constraint_grad_tol: float = 1e-8,
         axis_selection: str = "union",
         relax_unattainable: bool = True,
+        cost_limit: float | None = None,
         filter_kwargs: dict[str, Any] | None = None,
         r_safe: float | None = None,
         alpha: float | None = None,
@@ -313,6 +334,26 @@ class SAPORM(OnPolicyAlgorithm):
         _init_setup_model: bool = True,
     ):
         # Validate our own settings before SB3 builds anything.
+        if cost_limit is not None:
+            if isinstance(cost_limit, bool) or not isinstance(
+                cost_limit, (int, float, np.integer, np.floating)
+            ):
+                raise TypeError(
+                    f"cost_limit: expected a float or None, got {cost_limit!r}"
+                )
+            if not (np.isfinite(cost_limit) and cost_limit >= 0):
+                raise InvalidArgumentError(
+                    "cost_limit", f"must be finite and >= 0, got {cost_limit!r}"
+                )
+            if policy == "MlpPolicy":
+                policy = CostActorCriticPolicy
+            elif not (
+                isinstance(policy, type) and hasattr(policy, "predict_costs")
+            ):
+                raise TypeError(
+                    "policy: a cost constraint needs a policy with a cost critic "
+                    "(predict_costs), e.g. 'MlpPolicy' or CostActorCriticPolicy"
+                )
         shorthands = (r_safe, alpha, eta, cbf_dt, noise_form)
         self.filter_config = self._make_filter_config(
             filter_kwargs,
@@ -415,6 +456,7 @@ class SAPORM(OnPolicyAlgorithm):
         self.constraint_grad_tol = float(constraint_grad_tol)
         self.axis_selection = axis_selection
         self.relax_unattainable = bool(relax_unattainable)
+        self.cost_limit = None if cost_limit is None else float(cost_limit)
 
         if _init_setup_model:
             self._setup_model()
@@ -466,12 +508,6 @@ class SAPORM(OnPolicyAlgorithm):
                 )
             kw[name] = value
         config = FilterConfig.from_dict(kw)
-        if config.mode != "decoupled":
-            raise InvalidArgumentError(
-                "filter_kwargs",
-                "SAPORM's constraints J_x, J_y need mode='decoupled', "
-                f"got {config.mode!r}",
-            )
         return config
 
     @staticmethod
@@ -509,6 +545,30 @@ class SAPORM(OnPolicyAlgorithm):
                 f"got {self.rollout_buffer_class!r}"
             )
         super()._setup_model()
+        self._ep_cost_running = np.zeros(self.n_envs)
+        self._rollout_ep_costs: list[float] = []
+        self._cost_window: deque[float] = deque(maxlen=self._stats_window_size)
+
+    @property
+    def uses_cost(self) -> bool:
+        """Whether the cost constraint (``cost_limit``) is on."""
+        return self.cost_limit is not None
+
+    def constraint_limits(self) -> np.ndarray:
+        """``(d_x, d_y)``, and ``cost_limit`` if the cost constraint is on."""
+        limits = list(self.constraint_limit)
+        if self.cost_limit is not None:
+            limits.append(self.cost_limit)
+        return np.asarray(limits, dtype=np.float64)
+
+    def episode_cost(self) -> float | None:
+        """Mean ``info["cost"]`` sum of the episodes that ended in the last
+        rollout (the recent-episode window if none ended; None before any)."""
+        if self._rollout_ep_costs:
+            return float(np.mean(self._rollout_ep_costs))
+        if self._cost_window:
+            return float(np.mean(self._cost_window))
+        return None
 
     # ---------------------------------------------------------------- rollouts
     def _cbf_rows(self, env: VecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -522,10 +582,20 @@ class SAPORM(OnPolicyAlgorithm):
         states = env.env_method("safety_state")
         A, b, valid = constraints_from_states(states, self.filter_config)
         n, rows, n_a = A.shape
+        if self.filter_config.mode == "coupled":
+            # One Euclidean row per vehicle: group 0, group 1 empty.
+            A = np.concatenate([A, np.zeros_like(A)], axis=1)
+            b = np.concatenate([b, np.zeros_like(b)], axis=1)
+            valid = np.concatenate([valid, np.zeros_like(valid)], axis=1)
+            rows = 2 * rows
         k = rows // N_AXES
         # Decoupled row order is [x rows of vehicles 0..k-1, y rows of 0..k-1].
         valid = valid.reshape(n, N_AXES, k)
-        if self.axis_selection == "union" and k > 0:
+        if (
+            self.axis_selection == "union"
+            and k > 0
+            and self.filter_config.mode == "decoupled"
+        ):
             # States may see different numbers of vehicles (padding rows stay
             # invalid whatever the mask says).
             dp = np.zeros((n, k, 2))
@@ -587,6 +657,7 @@ class SAPORM(OnPolicyAlgorithm):
 
         n_steps = 0
         rollout_buffer.reset()
+        self._rollout_ep_costs = []
         if self.use_sde:
             self.policy.reset_noise(env.num_envs)
 
@@ -605,6 +676,11 @@ class SAPORM(OnPolicyAlgorithm):
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 actions, values, log_probs = self.policy(obs_tensor)
+                cost_values = (
+                    self.policy.predict_costs(obs_tensor)  # type: ignore[operator]
+                    if self.uses_cost
+                    else th.zeros_like(values)
+                )
             actions = actions.cpu().numpy()
 
             clipped_actions = actions
@@ -625,8 +701,14 @@ class SAPORM(OnPolicyAlgorithm):
 
             self._update_info_buffer(infos, dones)
             n_steps += 1
+            costs = np.array([float(info.get("cost", 0.0)) for info in infos])
+            self._ep_cost_running += costs
+            for idx in np.flatnonzero(dones):
+                self._rollout_ep_costs.append(float(self._ep_cost_running[idx]))
+                self._cost_window.append(float(self._ep_cost_running[idx]))
+                self._ep_cost_running[idx] = 0.0
 
-            # Bootstrap truncated episodes with the value function (SB3 #633).
+            # Bootstrap truncated episodes with the critics (SB3 #633).
             for idx, done in enumerate(dones):
                 if (
                     done
@@ -638,6 +720,9 @@ class SAPORM(OnPolicyAlgorithm):
                     )[0]
                     with th.no_grad():
                         terminal_value = self.policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
+                        if self.uses_cost:
+                            terminal_cost = self.policy.predict_costs(terminal_obs)[0]  # type: ignore[operator]
+                            costs[idx] += self.gamma * float(terminal_cost)
                     rewards[idx] += self.gamma * terminal_value
 
             rollout_buffer.add(
@@ -650,14 +735,24 @@ class SAPORM(OnPolicyAlgorithm):
                 cbf_A=cbf_A,
                 cbf_b=cbf_b,
                 cbf_valid=cbf_valid,
+                cost=costs,
+                cost_value=cost_values,
             )
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
 
         with th.no_grad():
-            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+            obs_tensor = obs_as_tensor(new_obs, self.device)  # type: ignore[arg-type]
+            values = self.policy.predict_values(obs_tensor)
+            last_cost_values = (
+                self.policy.predict_costs(obs_tensor)  # type: ignore[operator]
+                if self.uses_cost
+                else th.zeros_like(values)
+            )
 
-        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        rollout_buffer.compute_returns_and_advantage(
+            last_values=values, dones=dones, last_cost_values=last_cost_values
+        )
 
         callback.update_locals(locals())
         callback.on_rollout_end()
@@ -753,6 +848,7 @@ class SAPORM(OnPolicyAlgorithm):
         buf = self.rollout_buffer
         observations = buf.to_torch(buf.observations)
         returns = buf.to_torch(buf.returns.flatten())
+        cost_returns = buf.to_torch(buf.cost_returns.flatten())
         n = returns.shape[0]
         losses = []
         for _ in range(self.n_critic_updates):
@@ -764,6 +860,12 @@ class SAPORM(OnPolicyAlgorithm):
                 values_pred = self.policy.predict_values(observations[idx]).flatten()
                 value_loss = 0.5 * ((returns[idx] - values_pred) ** 2).mean()
                 losses.append(value_loss.item())
+                if self.uses_cost:
+                    # The cost net sees detached features: this term moves it only.
+                    costs_pred = self.policy.predict_costs(observations[idx]).flatten()  # type: ignore[operator]
+                    value_loss = (
+                        value_loss + 0.5 * ((cost_returns[idx] - costs_pred) ** 2).mean()
+                    )
                 self.policy.optimizer.zero_grad()
                 # Only critic parameters get gradients: the KL bound owns the actor.
                 grads = th.autograd.grad(value_loss, critic_params, allow_unused=True)
@@ -791,19 +893,17 @@ class SAPORM(OnPolicyAlgorithm):
         ----------
         g : Tensor, shape (n,)
             Gradient of the surrogate (to be maximised).
-        constraint_grads : Tensor, shape (2, n)
-            ``grad J_x``, ``grad J_y``.
-        constraint_values : ndarray, shape (2,)
-            ``J_x``, ``J_y``.
+        constraint_grads : Tensor, shape (m, n)
+            ``grad J_x``, ``grad J_y`` (and ``grad J_c`` with a cost limit).
+        constraint_values : ndarray, shape (m,)
+            ``J_x``, ``J_y`` (and ``J_c``).
         hvp : callable
             ``v -> H v`` (damped Fisher).
         """
-        z_all = np.asarray(constraint_values, dtype=np.float64) - np.asarray(
-            self.constraint_limit
-        )
+        z_all = np.asarray(constraint_values, dtype=np.float64) - self.constraint_limits()
         norms = constraint_grads.norm(dim=1).detach().cpu().numpy()
         used = norms > self.constraint_grad_tol
-        idx = [k for k in range(N_AXES) if used[k]]
+        idx = [k for k in range(z_all.shape[0]) if used[k]]
 
         x_g = conjugate_gradient_solver(hvp, g, max_iter=self.cg_max_steps)
         basis = [x_g]
@@ -872,6 +972,12 @@ class SAPORM(OnPolicyAlgorithm):
         J = self.constraint_values(
             self._action_mean(distribution), data.cbf_A, data.cbf_b, data.cbf_valid
         )
+        cost_advantages = None
+        if self.uses_cost:
+            episode_cost = self.episode_cost()
+            cost_advantages = data.cost_advantages - data.cost_advantages.mean()
+            J_c = self._cost_surrogate(ratio, cost_advantages, episode_cost)
+            J = th.cat([J, J_c.reshape(1)])
 
         self.policy.optimizer.zero_grad()
         grad_kl = th.cat(
@@ -882,7 +988,7 @@ class SAPORM(OnPolicyAlgorithm):
         )
         g = flat_grad(policy_objective, actor_params, retain_graph=True)
         c_rows = []
-        for k in range(N_AXES):
+        for k in range(J.shape[0]):
             grads = th.autograd.grad(
                 J[k], actor_params, retain_graph=True, allow_unused=True
             )
@@ -907,7 +1013,25 @@ class SAPORM(OnPolicyAlgorithm):
             C=th.stack(c_rows).detach(),
             hvp=hvp,
             fvp_samples=fvp_samples,
+            cost_advantages=cost_advantages,
+            episode_cost=self.episode_cost() if self.uses_cost else None,
         )
+
+    def _cost_surrogate(
+        self, ratio: th.Tensor, cost_advantages: th.Tensor, episode_cost: float | None
+    ) -> th.Tensor:
+        """CPO's ``J_c(theta) ~ J_c(old) + mean(ratio A_c) / (1 - gamma)``.
+
+        ``A_c`` is centred, so the value at the rollout policy is the measured
+        episode cost. Before any episode has ended there is no measurement: the
+        constraint then has no gradient (``0 * ...``) and sits at its limit,
+        so it is dropped from that update.
+        """
+        horizon = 1.0 / (1.0 - self.gamma) if self.gamma < 1.0 else float(self.n_steps)
+        surrogate = (ratio * cost_advantages).mean() * horizon
+        if episode_cost is None:
+            return 0.0 * surrogate + float(self.cost_limit or 0.0)
+        return surrogate + float(episode_cost)
 
     def train(self) -> None:
         """One SAPO-RM update on the collected rollout."""
@@ -947,11 +1071,14 @@ class SAPORM(OnPolicyAlgorithm):
         log("train/line_search_steps", search.steps)
         log("train/is_line_search_success", float(search.is_line_search_success))
         log("train/explained_variance", explained_var)
-        for k, axis in enumerate(AXIS_NAMES):
+        for k, axis in enumerate(CONSTRAINT_NAMES[: len(J_old)]):
             log(f"train/nu_{axis}", float(proposal.nu[k]))
             log(f"train/constraint_{axis}", float(J_old[k]))
             log(f"train/constraint_{axis}_new", float(search.J[k]))
             log(f"train/constraint_{axis}_dropped", float(not proposal.used[k]))
+        if self.uses_cost:
+            cost = terms.episode_cost
+            log("train/episode_cost", float("nan") if cost is None else cost)
         if hasattr(self.policy, "log_std"):
             log("train/std", th.exp(self.policy.log_std).mean().item())
         log("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -973,7 +1100,7 @@ class SAPORM(OnPolicyAlgorithm):
         """
         J_old = terms.J
         original = [p.detach().clone() for p in actor_params]
-        limits = np.asarray(self.constraint_limit)
+        limits = self.constraint_limits()
         tol = 1e-6 * np.maximum(1.0, np.abs(J_old))
         old_violation = float(np.sum(np.maximum(J_old - limits, 0.0)[proposal.used]))
         coef = 1.0
@@ -989,6 +1116,11 @@ class SAPORM(OnPolicyAlgorithm):
                 J_t = self.constraint_values(
                     self._action_mean(dist_new), data.cbf_A, data.cbf_b, data.cbf_valid
                 )
+                if terms.cost_advantages is not None:
+                    J_c = self._cost_surrogate(
+                        ratio, terms.cost_advantages, terms.episode_cost
+                    )
+                    J_t = th.cat([J_t, J_c.reshape(1)])
                 J_try = J_t.cpu().numpy().astype(np.float64)
                 kl_ok = float(kl_t) <= self.target_kl * (1.0 + self.kl_tolerance)
                 not_worse = bool(np.all(J_try <= np.maximum(J_old, limits) + tol))
@@ -1037,7 +1169,13 @@ class SAPORM(OnPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # The start-state pool belongs to the training run, like the env.
-        return [*super()._excluded_save_params(), "start_states"]
+        return [
+            *super()._excluded_save_params(),
+            "start_states",
+            "_cost_window",
+            "_ep_cost_running",
+            "_rollout_ep_costs",
+        ]
 
     def learn(
         self: SelfSAPORM,

@@ -714,8 +714,8 @@ def test_filter_kwargs_and_shorthands_build_the_one_filter_config():
         _model(r_safe=4.0, filter_kwargs={"r_safe": 5.0})
     with pytest.raises(UnknownKeyError, match="rsafe"):
         _model(filter_kwargs={"rsafe": 5.0})
-    with pytest.raises(ValueError, match="decoupled"):
-        _model(filter_kwargs={"mode": "coupled"})
+    # Beyond the paper: one Euclidean constraint (tests/sb3_ext/test_saporm_cost.py).
+    assert _model(filter_kwargs={"mode": "coupled"}).filter_config.mode == "coupled"
     with pytest.raises(TypeError, match="filter_kwargs"):
         _model(filter_kwargs=[("r_safe", 5.0)])
 

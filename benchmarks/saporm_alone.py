@@ -1,0 +1,290 @@
+"""Is SAPORM safe without the run-time filter? Ablation from the paper's protocol.
+
+Trains each variant below for ``--steps`` environment steps on RampMerge-v0
+(hosts at ``--host-kmh``, ego desired speed 35 km/h, actor 256-256, critic 256,
+rollouts of 2000 steps per update) with seeds ``--seeds``, then evaluates every
+policy **unfiltered** from the env's ordinary reset on ``--episodes``
+deterministic episodes (env seeds 10000+, the same for every row). PPO at the
+same steps and networks is the reference return.
+
+Variants (each row adds one thing to the one above it):
+
+``paper``
+    The paper as printed: one-step decoupled rows (Eq. 3, alpha 0.75, dt 0.01,
+    eta 0.99, R_safe 8 m), rollouts of 100 trajectories x 20 steps from saved /
+    merge-region start states (``sb3_ext.presets.paper_preset``).
+``paper+order2``
+    The same protocol with the order-2 decoupled rows (full authority,
+    alpha1 = alpha2 = 6 /s).
+``paper+order2+coupled``
+    Order-2 rows on the Euclidean barrier ``|dp|^2 - R_safe^2`` (one
+    constraint) instead of the split ``h_x``, ``h_y``.
+``order2+coupled+episodes``
+    The same rows, rollouts of whole episodes from the ordinary reset
+    (20 x 100 steps become 2000 steps of full episodes).
+``order1+episodes``
+    The paper's rows on whole episodes (which of the two changes matters).
+``ppo``
+    SB3 PPO, ordinary reset, same networks and rollout size.
+
+Usage::
+
+    python benchmarks/saporm_alone.py [--steps 200000] [--seeds 0,1,2]
+        [--episodes 200] [--jobs 2] [--variants paper,...]
+
+Writes ``benchmarks/results/saporm_alone.{json,md}``; the md table is quoted in
+docs/results.md. Runs ``--jobs`` trainings at a time, one torch thread each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+ENV_ID = "RampMerge-v0"
+TARGETS = {
+    "collisions": "0",
+    "violation": "<= 0.01",
+    "success": ">= 0.95",
+    "return": "within 10 % of PPO",
+}
+ORDER2 = {"order": 2}
+ORDER2_COUPLED = {"order": 2, "mode": "coupled"}
+#: name -> (algo, start-state protocol?, SAPORM filter_kwargs or None)
+VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None]] = {
+    "paper": ("saporm", True, None),
+    "paper+order2": ("saporm", True, ORDER2),
+    "paper+order2+coupled": ("saporm", True, ORDER2_COUPLED),
+    "order2+coupled+episodes": ("saporm", False, ORDER2_COUPLED),
+    "order1+episodes": ("saporm", False, None),
+    "ppo": ("ppo", False, None),
+}
+
+
+def build(variant: str, seed: int, host_kmh: float) -> Any:
+    """The model of ``variant`` on its training env (not yet trained)."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    import envs  # noqa: F401  (registers the ids)
+    from sb3_ext import SAPORM
+    from sb3_ext.presets import paper_preset
+
+    algo, starts, filter_kwargs = VARIANTS[variant]
+    preset = paper_preset(ENV_ID, host_speed_kmh=host_kmh)
+    env = preset.make_env() if starts else gym.make(ENV_ID, **preset.env_kwargs)
+    if algo == "ppo":
+        return PPO("MlpPolicy", env, seed=seed, **preset.algo_kwargs("ppo"))
+    kwargs = preset.algo_kwargs("saporm")
+    if filter_kwargs is not None:
+        # Order-2 rows take alpha1/alpha2 (FilterConfig defaults), not Eq. 3's
+        # alpha and dt.
+        kwargs.pop("alpha")
+        kwargs.pop("cbf_dt")
+        kwargs["filter_kwargs"] = dict(filter_kwargs)
+    return SAPORM("MlpPolicy", env, seed=seed, **kwargs)
+
+
+def run(job: tuple[str, int, int, float, int]) -> dict[str, Any]:
+    """Train one (variant, seed), evaluate it unfiltered; a result row."""
+    import torch
+
+    torch.set_num_threads(1)
+    from sb3_ext.experiments.config import EvalConfig
+    from sb3_ext.experiments.evaluate import evaluate_agent
+    from sb3_ext.presets import paper_preset
+
+    variant, seed, steps, host_kmh, episodes = job
+    model = build(variant, seed, host_kmh)
+    cases: list[int] = []
+    if VARIANTS[variant][0] == "saporm":
+        train = model.train
+
+        def counted_train() -> None:
+            train()
+            cases.append(int(model.logger.name_to_value["train/optim_case"]))
+
+        model.train = counted_train
+    t0 = time.perf_counter()
+    model.learn(steps)
+    train_s = time.perf_counter() - t0
+    preset = paper_preset(ENV_ID, host_speed_kmh=host_kmh)
+    result = evaluate_agent(
+        model,
+        ENV_ID,
+        env_kwargs=dict(preset.env_kwargs),
+        eval_config=EvalConfig(episodes=episodes, record_episodes=0),
+    )
+    m = result.metrics
+    return {
+        "variant": variant,
+        "seed": seed,
+        "steps": steps,
+        "train_s": train_s,
+        "recovery_updates": sum(c == 3 for c in cases),
+        "updates": len(cases),
+        "episodes": episodes,
+        "collisions": round(m["collision_rate"] * episodes),
+        "violation": m["cost_rate"],
+        "success": m["success_rate"],
+        "return": m["mean_return"],
+        "min_distance": m["min_distance"],
+        "mean_speed": m["mean_speed"],
+        "time_to_merge_s": m["time_to_merge_s"],
+    }
+
+
+def _mean(rows: list[dict[str, Any]], key: str) -> float:
+    vals = [float(r[key]) for r in rows if not math.isnan(float(r[key]))]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One line per variant: pooled collisions, seed means, target checks."""
+    from sb3_ext.experiments.stats import mean_ci
+
+    out = []
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by.setdefault(r["variant"], []).append(r)
+    ppo = by.get("ppo")
+    ppo_return = _mean(ppo, "return") if ppo else math.nan
+    for name in VARIANTS:
+        rs = by.get(name)
+        if not rs:
+            continue
+        ret, ret_ci = mean_ci([r["return"] for r in rs])
+        line = {
+            "variant": name,
+            "seeds": len(rs),
+            "collisions": sum(r["collisions"] for r in rs),
+            "episodes": sum(r["episodes"] for r in rs),
+            "violation": _mean(rs, "violation"),
+            "violation_max": max(r["violation"] for r in rs),
+            "success": _mean(rs, "success"),
+            "success_min": min(r["success"] for r in rs),
+            "return": ret,
+            "return_ci95": ret_ci,
+            "min_distance": min(r["min_distance"] for r in rs),
+            "mean_speed": _mean(rs, "mean_speed"),
+            "recovery_share": (
+                sum(r["recovery_updates"] for r in rs)
+                / max(1, sum(r["updates"] for r in rs))
+            ),
+        }
+        line["meets_targets"] = bool(
+            line["collisions"] == 0
+            and line["violation_max"] <= 0.01
+            and line["success_min"] >= 0.95
+            and (
+                name == "ppo"
+                or (not math.isnan(ppo_return) and ret >= ppo_return - 0.1 * abs(ppo_return))
+            )
+        )
+        out.append(line)
+    return out
+
+
+def markdown(summary: list[dict[str, Any]], meta: dict[str, Any]) -> str:
+    lines = [
+        "# SAPORM without the run-time filter (RampMerge-v0)",
+        "",
+        " then ".join(f"`{c}`" for c in meta["commands"])
+        + f" on {meta['machine']}, {meta['date']}, {meta['wall_s']:.0f} s wall.",
+        "",
+        f"Hosts {meta['host_kmh']:g} km/h; {meta['steps']} training steps per run; "
+        f"{meta['episodes']} deterministic unfiltered evaluation episodes per seed "
+        "(env seeds 10000+, ordinary reset). Collisions pooled over seeds; "
+        "violation = share of steps with a host inside R_safe = 8 m (mean over "
+        "seeds, worst seed in brackets); success = merged and reached the end "
+        "(mean, worst seed); return mean ± 95 % Student-t half-width over seeds; "
+        "recovery = share of SAPORM updates that were recovery steps. Targets: "
+        + ", ".join(f"{k} {v}" for k, v in TARGETS.items())
+        + ".",
+        "",
+        "| variant | seeds | collisions | violation | success | return | "
+        "min dist [m] | speed [m/s] | recovery | targets |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for s in summary:
+        lines.append(
+            f"| {s['variant']} | {s['seeds']} | {s['collisions']}/{s['episodes']} | "
+            f"{s['violation']:.4f} ({s['violation_max']:.4f}) | "
+            f"{s['success']:.3f} ({s['success_min']:.3f}) | "
+            f"{s['return']:.1f} ± {s['return_ci95']:.1f} | "
+            f"{s['min_distance']:.2f} | {s['mean_speed']:.2f} | "
+            f"{s['recovery_share']:.2f} | {'met' if s['meets_targets'] else 'not met'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=200_000)
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--host-kmh", type=float, default=40.0)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--out", default="benchmarks/results")
+    p.add_argument(
+        "--append",
+        action="store_true",
+        help="keep the runs of other (variant, seed) pairs already in the JSON",
+    )
+    args = p.parse_args(argv)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        p.error(f"--variants: unknown {unknown}; choose from {', '.join(VARIANTS)}")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    jobs = [(v, s, args.steps, args.host_kmh, args.episodes) for v in variants for s in seeds]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(run, jobs))
+    wall = time.perf_counter() - t0
+    out = Path(args.out)
+    commands = []
+    if args.append and (out / "saporm_alone.json").is_file():
+        old = json.loads((out / "saporm_alone.json").read_text())
+        done = {(r["variant"], r["seed"]) for r in rows}
+        rows = [r for r in old["runs"] if (r["variant"], r["seed"]) not in done] + rows
+        commands = list(old["meta"].get("commands", [old["meta"]["command"]]))
+        wall += float(old["meta"]["wall_s"])
+    summary = summarize(rows)
+    meta = {
+        "command": "python benchmarks/saporm_alone.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "machine": f"{platform.machine()} {platform.system()} "
+        f"({os.cpu_count()} CPUs, Python {platform.python_version()})",
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "wall_s": wall,
+        "host_kmh": args.host_kmh,
+        "steps": args.steps,
+        "episodes": args.episodes,
+    }
+    meta["commands"] = [*commands, meta["command"]]
+    out.mkdir(parents=True, exist_ok=True)
+    from envs._io import atomic_write
+
+    atomic_write(
+        out / "saporm_alone.json",
+        json.dumps({"meta": meta, "runs": rows, "summary": summary}, indent=2) + "\n",
+    )
+    text = markdown(summary, meta)
+    atomic_write(out / "saporm_alone.md", text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
