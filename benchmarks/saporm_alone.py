@@ -188,7 +188,10 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             and line["success_min"] >= 0.95
             and (
                 name == "ppo"
-                or (not math.isnan(ppo_return) and ret >= ppo_return - 0.1 * abs(ppo_return))
+                or (
+                    not math.isnan(ppo_return)
+                    and ret >= ppo_return - 0.1 * abs(ppo_return)
+                )
             )
         )
         out.append(line)
@@ -223,7 +226,8 @@ def markdown(summary: list[dict[str, Any]], meta: dict[str, Any]) -> str:
             f"{s['success']:.3f} ({s['success_min']:.3f}) | "
             f"{s['return']:.1f} ± {s['return_ci95']:.1f} | "
             f"{s['min_distance']:.2f} | {s['mean_speed']:.2f} | "
-            f"{s['recovery_share']:.2f} | {'met' if s['meets_targets'] else 'not met'} |"
+            f"{s['recovery_share']:.2f} | "
+            f"{'met' if s['meets_targets'] else 'not met'} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -248,7 +252,11 @@ def main(argv: list[str] | None = None) -> None:
     if unknown:
         p.error(f"--variants: unknown {unknown}; choose from {', '.join(VARIANTS)}")
     seeds = [int(s) for s in args.seeds.split(",")]
-    jobs = [(v, s, args.steps, args.host_kmh, args.episodes) for v in variants for s in seeds]
+    jobs = [
+        (v, s, args.steps, args.host_kmh, args.episodes)
+        for v in variants
+        for s in seeds
+    ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(run, jobs))

@@ -347,9 +347,7 @@ class SAPORM(OnPolicyAlgorithm):
                 )
             if policy == "MlpPolicy":
                 policy = CostActorCriticPolicy
-            elif not (
-                isinstance(policy, type) and hasattr(policy, "predict_costs")
-            ):
+            elif not (isinstance(policy, type) and hasattr(policy, "predict_costs")):
                 raise TypeError(
                     "policy: a cost constraint needs a policy with a cost critic "
                     "(predict_costs), e.g. 'MlpPolicy' or CostActorCriticPolicy"
@@ -864,7 +862,8 @@ class SAPORM(OnPolicyAlgorithm):
                     # The cost net sees detached features: this term moves it only.
                     costs_pred = self.policy.predict_costs(observations[idx]).flatten()  # type: ignore[operator]
                     value_loss = (
-                        value_loss + 0.5 * ((cost_returns[idx] - costs_pred) ** 2).mean()
+                        value_loss
+                        + 0.5 * ((cost_returns[idx] - costs_pred) ** 2).mean()
                     )
                 self.policy.optimizer.zero_grad()
                 # Only critic parameters get gradients: the KL bound owns the actor.
@@ -900,7 +899,9 @@ class SAPORM(OnPolicyAlgorithm):
         hvp : callable
             ``v -> H v`` (damped Fisher).
         """
-        z_all = np.asarray(constraint_values, dtype=np.float64) - self.constraint_limits()
+        z_all = (
+            np.asarray(constraint_values, dtype=np.float64) - self.constraint_limits()
+        )
         norms = constraint_grads.norm(dim=1).detach().cpu().numpy()
         used = norms > self.constraint_grad_tol
         idx = [k for k in range(z_all.shape[0]) if used[k]]

@@ -110,7 +110,7 @@ def test_binding_cost_constraint_turns_the_step_away_from_costly_actions():
         buf.cost_advantages[:] = sign
         buf.cbf_valid[:] = 0.0  # only the cost constraint is in play
         model._rollout_ep_costs = [5.0]
-        data, params, terms = _terms(model)
+        _, params, terms = _terms(model)
         prop = model.propose_step(terms.g, terms.C, terms.J, terms.hvp)
         model._set_params(
             params, [p.detach().clone() for p in params], 1e-2 * prop.direction
@@ -166,7 +166,8 @@ def test_cost_model_save_load_identical_predictions(tmp_path):
     with th.no_grad():
         t = th.as_tensor(obs)
         np.testing.assert_array_equal(
-            model.policy.predict_costs(t).numpy(), loaded.policy.predict_costs(t).numpy()
+            model.policy.predict_costs(t).numpy(),
+            loaded.policy.predict_costs(t).numpy(),
         )
 
 
