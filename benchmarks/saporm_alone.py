@@ -24,6 +24,10 @@ Variants (each row adds one thing to the one above it):
     (20 x 100 steps become 2000 steps of full episodes).
 ``order1+episodes``
     The paper's rows on whole episodes (which of the two changes matters).
+``order2+coupled+episodes+cost0.2``, ``...+cost1``
+    ``order2+coupled+episodes`` plus CPO's constraint on the expected episode
+    cost ``E[sum info["cost"]] <= 0.2`` (or 1), with a cost critic
+    (``SAPORM(cost_limit=...)``): a cost-to-go for what the rows cannot see.
 ``ppo``
     SB3 PPO, ordinary reset, same networks and rollout size.
 
@@ -60,14 +64,26 @@ TARGETS = {
 }
 ORDER2 = {"order": 2}
 ORDER2_COUPLED = {"order": 2, "mode": "coupled"}
-#: name -> (algo, start-state protocol?, SAPORM filter_kwargs or None)
-VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None]] = {
-    "paper": ("saporm", True, None),
-    "paper+order2": ("saporm", True, ORDER2),
-    "paper+order2+coupled": ("saporm", True, ORDER2_COUPLED),
-    "order2+coupled+episodes": ("saporm", False, ORDER2_COUPLED),
-    "order1+episodes": ("saporm", False, None),
-    "ppo": ("ppo", False, None),
+#: name -> (algo, start-state protocol?, SAPORM filter_kwargs or None, extra kwargs)
+VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
+    "paper": ("saporm", True, None, {}),
+    "paper+order2": ("saporm", True, ORDER2, {}),
+    "paper+order2+coupled": ("saporm", True, ORDER2_COUPLED, {}),
+    "order2+coupled+episodes": ("saporm", False, ORDER2_COUPLED, {}),
+    "order1+episodes": ("saporm", False, None, {}),
+    "order2+coupled+episodes+cost0.2": (
+        "saporm",
+        False,
+        ORDER2_COUPLED,
+        {"cost_limit": 0.2},
+    ),
+    "order2+coupled+episodes+cost1": (
+        "saporm",
+        False,
+        ORDER2_COUPLED,
+        {"cost_limit": 1.0},
+    ),
+    "ppo": ("ppo", False, None, {}),
 }
 
 
@@ -80,7 +96,7 @@ def build(variant: str, seed: int, host_kmh: float) -> Any:
     from sb3_ext import SAPORM
     from sb3_ext.presets import paper_preset
 
-    algo, starts, filter_kwargs = VARIANTS[variant]
+    algo, starts, filter_kwargs, extra = VARIANTS[variant]
     preset = paper_preset(ENV_ID, host_speed_kmh=host_kmh)
     env = preset.make_env() if starts else gym.make(ENV_ID, **preset.env_kwargs)
     if algo == "ppo":
@@ -92,7 +108,7 @@ def build(variant: str, seed: int, host_kmh: float) -> Any:
         kwargs.pop("alpha")
         kwargs.pop("cbf_dt")
         kwargs["filter_kwargs"] = dict(filter_kwargs)
-    return SAPORM("MlpPolicy", env, seed=seed, **kwargs)
+    return SAPORM("MlpPolicy", env, seed=seed, **kwargs, **extra)
 
 
 def run(job: tuple[str, int, int, float, int]) -> dict[str, Any]:
@@ -163,7 +179,7 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         rs = by.get(name)
         if not rs:
             continue
-        ret, ret_ci = mean_ci([r["return"] for r in rs])
+        ret, ret_ci, _ = mean_ci([r["return"] for r in rs])
         line = {
             "variant": name,
             "seeds": len(rs),
@@ -257,11 +273,18 @@ def main(argv: list[str] | None = None) -> None:
         for v in variants
         for s in seeds
     ]
-    t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        rows = list(pool.map(run, jobs))
-    wall = time.perf_counter() - t0
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # Each finished run is appended at once: a failure later keeps the trainings.
+    log = out / "saporm_alone_runs.jsonl"
+    t0 = time.perf_counter()
+    rows = []
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        for row in pool.map(run, jobs):
+            rows.append(row)
+            with log.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps(row) + "\n")
+    wall = time.perf_counter() - t0
     commands = []
     if args.append and (out / "saporm_alone.json").is_file():
         old = json.loads((out / "saporm_alone.json").read_text())

@@ -37,8 +37,10 @@ from .config import EvalConfig, FilterSettings
 __all__ = [
     "compare_plots",
     "host_respawns",
+    "merge_order",
     "ngsim_plots",
     "plot_alpha_study",
+    "plot_case_panels",
     "plot_episode",
     "plot_host_speed_panels",
     "plot_learning_curves",
@@ -254,16 +256,44 @@ def plot_host_speed_panels(
         )
         for v in speeds_kmh
     ]
+    labels = [
+        f"host {v * KMH:.1f} m/s (host_speed_kmh={v:g}), "
+        f"{'PCBF' if filtered else 'no filter'}"
+        for v in speeds_kmh
+    ]
+    return plot_case_panels(
+        dict(zip(labels, traces, strict=True)), path, r_safe=fs.r_safe
+    )
+
+
+def plot_case_panels(
+    traces: Mapping[str, Mapping[str, Any]],
+    path: str | os.PathLike[str],
+    *,
+    r_safe: float = 8.0,
+) -> Path:
+    """One row of Fig. 3 panels (distance, speeds, control) per case.
+
+    Parameters
+    ----------
+    traces : dict of str -> trace
+        Row title -> :class:`~sb3_ext.experiments.evaluate.EpisodeTrace` dict
+        (e.g. one policy per host speed, each trained for it: Figs. 5-6).
+    path : path
+        PNG to write.
+    r_safe : float, [m]
+
+    Returns
+    -------
+    Path
+    """
     plt = _pyplot()
     fig, axes = plt.subplots(
         len(traces), 3, figsize=(13, 3.2 * len(traces)), squeeze=False
     )
-    for row, (v, tr) in zip(axes, zip(speeds_kmh, traces, strict=True), strict=True):
-        _episode_axes(row, tr, fs.r_safe)
-        row[0].set_title(
-            f"host {v * KMH:.1f} m/s (host_speed_kmh={v:g}), "
-            f"{'PCBF' if filtered else 'no filter'}"
-        )
+    for row, (label, tr) in zip(axes, traces.items(), strict=True):
+        _episode_axes(row, tr, r_safe)
+        row[0].set_title(label, fontsize=9, loc="left")
     _caption(fig, _EPISODE_CAPTION)
     return _save(fig, path, dpi=100)
 

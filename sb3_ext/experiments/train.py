@@ -649,6 +649,9 @@ def load_model(
             raise InvalidArgumentError(
                 "model", f"{str(sidecar)!r} is not a model card ({exc})"
             ) from exc
+        # A shipped model's card also says how it was made and what it scored
+        # (models/*.json); only the training config is read back.
+        card.pop("card", None)
         digest = card.pop("model_sha256", None)
         if digest is not None and _file_sha256(p) != digest:
             raise InvalidArgumentError(

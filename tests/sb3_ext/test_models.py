@@ -1,0 +1,66 @@
+"""The shipped models in ``models/``: they load, act on raw observations, and
+``pcbf evaluate`` reproduces the figures on their cards."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs  # noqa: F401  (registers the ids)
+
+MODELS = Path(__file__).resolve().parents[2] / "models"
+NAMES = (
+    "saporm_rampmerge_20kmh",
+    "saporm_rampmerge_30kmh",
+    "saporm_rampmerge_40kmh",
+    "ppo_rampmerge_40kmh",
+)
+
+
+def _card(name: str) -> dict:
+    return json.loads((MODELS / f"{name}.json").read_text())
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_model_loads_with_its_class_and_acts_on_raw_observations(name):
+    from stable_baselines3 import PPO
+
+    from sb3_ext import SAPORM
+
+    card = _card(name)
+    cls = {"saporm": SAPORM, "ppo": PPO}[card["algo"]]
+    model = cls.load(MODELS / f"{name}.zip", device="cpu")
+    env = gym.make("RampMerge-v0", **card["env_kwargs"])
+    assert card["env_kwargs"]["host_speed_kmh"] == float(name.split("_")[-1][:-3])
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    assert action.shape == env.action_space.shape
+    assert np.all(np.isfinite(action))
+    for key in ("command", "commit", "evaluate_command", "evaluation"):
+        assert key in card["card"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_pcbf_evaluate_reproduces_the_card(name, tmp_path, capsys):
+    from sb3_ext.cli import main
+
+    card = _card(name)
+    ev = card["card"]["evaluation"]
+    out = tmp_path / "ev.json"
+    args = card["card"]["evaluate_command"].split()[2:]  # after "pcbf evaluate"
+    args[0] = str(MODELS / Path(args[0]).name)
+    assert main(["evaluate", *args, "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["filtered"] is False
+    assert got["episodes"] == ev["episodes"]
+    for key, value in ev.items():
+        if key in ("filtered", "episodes", "seed_base"):
+            continue
+        if value is None:  # NaN (e.g. no merge) is written as null
+            assert got[key] is None, key
+        else:
+            assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
