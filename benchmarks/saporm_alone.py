@@ -28,6 +28,10 @@ Variants (each row adds one thing to the one above it):
     ``order2+coupled+episodes`` plus CPO's constraint on the expected episode
     cost ``E[sum info["cost"]] <= 0.2`` (or 1), with a cost critic
     (``SAPORM(cost_limit=...)``): a cost-to-go for what the rows cannot see.
+``recipe``
+    ``...+cost0.2`` with the rows' gains ``alpha1 = alpha2 = 2 /s`` instead of
+    the filter's 6 /s: the barrier binds earlier, the policy keeps more room
+    (the recipe of ``scripts/train_models.py``).
 ``ppo``
     SB3 PPO, ordinary reset, same networks and rollout size.
 
@@ -82,6 +86,12 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
         False,
         ORDER2_COUPLED,
         {"cost_limit": 1.0},
+    ),
+    "recipe": (
+        "saporm",
+        False,
+        {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
+        {"cost_limit": 0.2},
     ),
     "ppo": ("ppo", False, None, {}),
 }
@@ -258,6 +268,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument(
+        "--summarize-only",
+        action="store_true",
+        help="no training: rebuild the JSON and table from saporm_alone_runs.jsonl",
+    )
+    p.add_argument(
         "--append",
         action="store_true",
         help="keep the runs of other (variant, seed) pairs already in the JSON",
@@ -279,6 +294,10 @@ def main(argv: list[str] | None = None) -> None:
     log = out / "saporm_alone_runs.jsonl"
     t0 = time.perf_counter()
     rows = []
+    if args.summarize_only:
+        jobs = []
+        logged = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+        rows = list({(r["variant"], r["seed"]): r for r in logged}.values())
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for row in pool.map(run, jobs):
             rows.append(row)

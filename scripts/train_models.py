@@ -33,11 +33,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 ENV_ID = "RampMerge-v0"
 NET = {"net_arch": {"pi": [256, 256], "vf": [256]}}
-#: SAPORM's recipe of docs/results.md ("SAPORM alone"): order-2 rows on the
-#: Euclidean barrier, the CPO cost constraint, whole episodes, 2000-step rollouts.
+#: SAPORM's recipe of docs/results.md ("SAPO-RM without the filter", variant
+#: ``recipe`` of benchmarks/saporm_alone.py): order-2 rows on the Euclidean
+#: barrier with gains 2 /s, the CPO cost constraint, whole episodes, 2000-step
+#: rollouts.
 SAPORM_RECIPE: dict[str, Any] = {
     "n_steps": 2000,
-    "filter_kwargs": {"order": 2, "mode": "coupled"},
+    "filter_kwargs": {"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0},
     "cost_limit": 0.2,
 }
 PPO_RECIPE: dict[str, Any] = {"n_steps": 2000, "batch_size": 100}
