@@ -127,7 +127,9 @@ def alpha(timesteps: int, episodes: int) -> dict[str, Any]:
         )
         model.learn(timesteps)
         tr = _trace(model, ENV_ID, kw, EVAL_SEED)
-        traces[f"{gain} = {a:g} in training: merges {merge_order(tr)}"] = tr
+        order = merge_order(tr)
+        outcome = order if order == "no merge" else f"merges {order} the host"
+        traces[f"{gain} = {a:g} in training: {outcome}"] = tr
         row = _metrics(model, kw, episodes)
         row["train_s"] = time.perf_counter() - t0
         row["merge_order_seed_10000"] = merge_order(tr)

@@ -18,6 +18,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -78,7 +79,12 @@ def _commit() -> str:
 
 
 def train_one(
-    name: str, timesteps: int, episodes: int, out: Path, seed: int = 0
+    name: str,
+    timesteps: int,
+    episodes: int,
+    out: Path,
+    seed: int = 0,
+    reuse: bool = False,
 ) -> dict[str, Any]:
     """Train, evaluate and ship model ``name``; returns its card."""
     import torch
@@ -101,13 +107,18 @@ def train_one(
         algo_kwargs=json.loads(json.dumps(algo_kwargs)),
         policy_kwargs=NET,
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        res = train(cfg, Path(tmp) / "run")
-        wall = time.perf_counter() - t0
-        zip_path = out / f"{name}.zip"
-        shutil.copyfile(res.model_path, zip_path)
-        model_json = json.loads(Path(res.model_path).with_suffix(".json").read_text())
+    zip_path = out / f"{name}.zip"
+    wall: float | None = None
+    if not (reuse and zip_path.is_file()):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            res = train(cfg, Path(tmp) / "run")
+            wall = time.perf_counter() - t0
+            shutil.copyfile(res.model_path, zip_path)
+    # pcbf train's model.json: the config and the zip's hash (what load_model checks).
+    blob = zip_path.read_bytes()
+    model_json = {**cfg.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
+    atomic_write(out / f"{name}.json", dumps_json(model_json, indent=2, sort_keys=True))
     model, _ = load_model(zip_path)  # the shipped file, checked against its hash
     ev = evaluate_agent(
         model,
@@ -124,7 +135,8 @@ def train_one(
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "machine": f"{platform.machine()} {platform.system()}, "
             f"Python {platform.python_version()}, torch {torch.__version__}",
-            "train_wall_s": round(wall, 1),
+            # None: the zip came from an earlier run of the same command (--reuse).
+            "train_wall_s": None if wall is None else round(wall, 1),
             "evaluate_command": f"pcbf evaluate {out.name}/{name}.zip "
             f"--episodes {episodes}",
             "evaluation": {
@@ -145,6 +157,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--timesteps", type=int, default=200_000)
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--out", default="models")
+    p.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep a models/<name>.zip already there (re-evaluate, rewrite the card)",
+    )
     args = p.parse_args(argv)
     names = list(MODELS) if not args.only else args.only.split(",")
     unknown = [n for n in names if n not in MODELS]
@@ -153,12 +170,13 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name in names:
-        card = train_one(name, args.timesteps, args.episodes, out)
+        card = train_one(name, args.timesteps, args.episodes, out, reuse=args.reuse)
         ev = card["card"]["evaluation"]
         print(
             f"{name}: return {ev['mean_return']:.1f}, collisions "
             f"{ev['collision_rate']:.3f}, violation {ev['cost_rate']:.4f}, "
-            f"success {ev['success_rate']:.3f} ({card['card']['train_wall_s']} s)",
+            f"success {ev['success_rate']:.3f}, "
+            f"train {card['card']['train_wall_s']} s",
             file=sys.stdout,
         )
 
