@@ -228,8 +228,14 @@ def markdown(summary: list[dict[str, Any]], meta: dict[str, Any]) -> str:
     lines = [
         "# SAPORM without the run-time filter (RampMerge-v0)",
         "",
-        " then ".join(f"`{c}`" for c in meta["commands"])
-        + f" on {meta['machine']}, {meta['date']}, {meta['wall_s']:.0f} s wall.",
+        "Runs from "
+        + "; ".join(f"`{c}`" for c in meta["commands"])
+        + f" on {meta['machine']}, {meta['date']}, {meta['wall_s']:.0f} s "
+        + (
+            "of training (sum over runs)."
+            if "summarize" in meta["command"]
+            else "wall."
+        ),
         "",
         f"Hosts {meta['host_kmh']:g} km/h; {meta['steps']} training steps per run; "
         f"{meta['episodes']} deterministic unfiltered evaluation episodes per seed "
@@ -298,8 +304,12 @@ def main(argv: list[str] | None = None) -> None:
         jobs = []
         logged = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
         rows = list({(r["variant"], r["seed"]): r for r in logged}.values())
+    command = "python benchmarks/saporm_alone.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for row in pool.map(run, jobs):
+            row["command"] = command
             rows.append(row)
             with log.open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps(row) + "\n")
@@ -324,6 +334,12 @@ def main(argv: list[str] | None = None) -> None:
         "episodes": args.episodes,
     }
     meta["commands"] = [*commands, meta["command"]]
+    if args.summarize_only:
+        # The figures come from the logged runs: say which commands made them.
+        meta["commands"] = sorted({r.get("command", "") for r in rows} - {""}) or [
+            meta["command"]
+        ]
+        meta["wall_s"] = sum(float(r["train_s"]) for r in rows)
     out.mkdir(parents=True, exist_ok=True)
     from envs._io import atomic_write
 
