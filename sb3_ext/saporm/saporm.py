@@ -184,7 +184,8 @@ class SAPORM(OnPolicyAlgorithm):
     linearized problem ``max g^T D`` s.t. the two CBF constraints
     ``J_x, J_y <= d`` and the KL trust region (app. B), with the CBF rows of every
     visited state taken from the env's ``safety_state()`` through
-    :func:`pcbf_filter.constraints_from_states` in ``mode="decoupled"``.
+    :func:`pcbf_filter.constraints_from_states` in ``mode="decoupled"`` (and,
+    beyond the paper, optionally CPO's expected-cost constraint, ``cost_limit``).
 
     Parameters
     ----------
@@ -263,7 +264,10 @@ class SAPORM(OnPolicyAlgorithm):
     filter_kwargs : dict, optional
         :class:`pcbf_filter.FilterConfig` fields of the CBF rows, over SAPORM's
         defaults ``order=1`` (the paper's one-step rows, whose ``J_x, J_y`` are
-        Eq. 4) and ``mode="decoupled"`` (the only mode SAPORM takes); the other
+        Eq. 4) and ``mode="decoupled"``; ``mode="coupled"`` (beyond the paper)
+        puts one Euclidean row per vehicle in the first group (one constraint,
+        logged as ``x``; ``axis_selection`` does not apply, the second group is
+        empty and logged as dropped); the other
         fields default as in ``FilterConfig`` (``r_safe=8``, ``alpha=0.75``,
         ``eta=0.99``, ``dt=0.01``, ``noise_form="exact"``). Stored once, as
         :attr:`filter_config`. A misspelt key raises
