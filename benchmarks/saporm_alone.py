@@ -32,6 +32,8 @@ Variants (each row adds one thing to the one above it):
     ``...+cost0.2`` with the rows' gains ``alpha1 = alpha2 = 2 /s`` instead of
     the filter's 6 /s: the barrier binds earlier, the policy keeps more room
     (the recipe of ``scripts/train_models.py``).
+``recipe+cost0.05``
+    The recipe with a four times smaller cost limit.
 ``ppo``
     SB3 PPO, ordinary reset, same networks and rollout size.
 
@@ -92,6 +94,12 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
         False,
         {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
         {"cost_limit": 0.2},
+    ),
+    "recipe+cost0.05": (
+        "saporm",
+        False,
+        {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
+        {"cost_limit": 0.05},
     ),
     "ppo": ("ppo", False, None, {}),
 }
