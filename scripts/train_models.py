@@ -18,7 +18,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -94,7 +93,7 @@ def train_one(
     from sb3_ext.experiments.compare import dumps_json
     from sb3_ext.experiments.config import EvalConfig, TrainConfig
     from sb3_ext.experiments.evaluate import evaluate_agent
-    from sb3_ext.experiments.train import load_model, train
+    from sb3_ext.experiments.train import load_model, model_card, train
 
     algo, host_kmh, algo_kwargs = MODELS[name]
     cfg = TrainConfig(
@@ -116,8 +115,7 @@ def train_one(
             wall = time.perf_counter() - t0
             shutil.copyfile(res.model_path, zip_path)
     # pcbf train's model.json: the config and the zip's hash (what load_model checks).
-    blob = zip_path.read_bytes()
-    model_json = {**cfg.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
+    model_json = model_card(cfg, zip_path.read_bytes())
     atomic_write(out / f"{name}.json", dumps_json(model_json, indent=2, sort_keys=True))
     model, _ = load_model(zip_path)  # the shipped file, checked against its hash
     ev = evaluate_agent(

@@ -386,7 +386,7 @@ def dumps_json(value: Any, **kwargs: Any) -> str:
 
 def _save_result(out: Path, result: dict[str, Any]) -> None:
     """Model and training log first, the JSON last: its presence marks the job done."""
-    from .train import write_episodes_csv
+    from .train import model_card, write_episodes_csv
 
     run_dir = out / "runs" / result["name"]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -394,7 +394,7 @@ def _save_result(out: Path, result: dict[str, Any]) -> None:
     model = run_dir / "model.zip"
     atomic_write(model, blob)
     job = Job.from_dict(result["job"])
-    card = {**job.train.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
+    card = model_card(job.train, blob)
     atomic_write(run_dir / "model.json", json.dumps(card, indent=2, sort_keys=True))
     write_episodes_csv(run_dir / "episodes.csv", result["episodes"])
     stored = {k: v for k, v in result.items() if k != "model_zip_b64"}

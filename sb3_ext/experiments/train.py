@@ -510,11 +510,17 @@ def save_model(model: Any, path: str | os.PathLike[str], config: TrainConfig) ->
     zip_path = Path(path)
     blob = _zip_bytes(model)
     atomic_write(zip_path, blob)
-    card = {**config.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
     atomic_write(
-        zip_path.with_suffix(".json"), json.dumps(card, indent=2, sort_keys=True)
+        zip_path.with_suffix(".json"),
+        json.dumps(model_card(config, blob), indent=2, sort_keys=True),
     )
     return zip_path
+
+
+def model_card(config: TrainConfig, blob: bytes) -> dict[str, Any]:
+    """``model.json``: the training config and the sha256 of the zip ``blob``
+    (what :func:`load_model` checks the pair by)."""
+    return {**config.to_dict(), "model_sha256": hashlib.sha256(blob).hexdigest()}
 
 
 def write_episodes_csv(

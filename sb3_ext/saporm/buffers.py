@@ -13,6 +13,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
 from ..ppo_lagrangian import CostRolloutBuffer
@@ -152,8 +153,10 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
         cost_value : Tensor, shape (n_envs, 1), optional
             The cost critic's ``V_c`` of the stored state; zeros if omitted.
         """
-        kwargs.setdefault("cost", np.zeros(self.n_envs))
-        kwargs.setdefault("cost_value", th.zeros(self.n_envs, 1))
+        if kwargs.get("cost") is None:
+            kwargs["cost"] = np.zeros(self.n_envs)
+        if kwargs.get("cost_value") is None:
+            kwargs["cost_value"] = th.zeros(self.n_envs, 1)
         if cbf_A is None or cbf_b is None or cbf_valid is None:
             raise TypeError("add: cbf_A, cbf_b and cbf_valid are required keywords")
         A = np.asarray(cbf_A)
@@ -191,11 +194,13 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
         dones: np.ndarray,
         last_cost_values: th.Tensor | None = None,
     ) -> None:
-        """Reward GAE as SB3 computes it, and the cost GAE (``last_cost_values``
-        zeros if omitted)."""
+        """Reward GAE as SB3 computes it, and the cost GAE when
+        ``last_cost_values`` is given (without a cost constraint the cost arrays
+        stay zero and the second GAE pass is skipped)."""
         if last_cost_values is None:
-            last_cost_values = th.zeros(self.n_envs, 1)
-        super().compute_returns_and_advantage(last_values, dones, last_cost_values)
+            RolloutBuffer.compute_returns_and_advantage(self, last_values, dones)
+        else:
+            super().compute_returns_and_advantage(last_values, dones, last_cost_values)
 
     def get(  # type: ignore[override]
         self, batch_size: int | None = None

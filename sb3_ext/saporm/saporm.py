@@ -681,7 +681,7 @@ class SAPORM(OnPolicyAlgorithm):
                 cost_values = (
                     self.policy.predict_costs(obs_tensor)  # type: ignore[operator]
                     if self.uses_cost
-                    else th.zeros_like(values)
+                    else None
                 )
             actions = actions.cpu().numpy()
 
@@ -749,7 +749,7 @@ class SAPORM(OnPolicyAlgorithm):
             last_cost_values = (
                 self.policy.predict_costs(obs_tensor)  # type: ignore[operator]
                 if self.uses_cost
-                else th.zeros_like(values)
+                else None
             )
 
         rollout_buffer.compute_returns_and_advantage(
