@@ -264,6 +264,11 @@ def markdown(
         f"`{meta['command']}` ({meta['episodes']} episodes per row, seeds "
         f"{SEED_BASE}+, {meta['date']}, {meta['wall_min']:.1f} min on "
         f"{meta['machine']}).",
+        *(
+            f"Rows it did not rerun: `{h['command']}` ({h['date']}, "
+            f"{h['wall_min']:.1f} min)."
+            for h in meta.get("history", [])
+        ),
         "",
         "Per form: collisions / episodes, R_safe violation-step rate (in brackets, "
         "without the first steps of episodes that start inside R_safe, which no "
@@ -387,6 +392,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--from-json", type=Path, help="re-render the tables and plot of a run"
     )
+    p.add_argument(
+        "--update",
+        type=Path,
+        help="an earlier run's JSON: this run's rows replace its rows of the same "
+        "env, setting, driver and form (e.g. rerun one form after a change)",
+    )
     args = p.parse_args(argv)
     if args.from_json is not None:
         run = json.loads(args.from_json.read_text())
@@ -434,13 +445,26 @@ def main(argv: list[str] | None = None) -> int:
             rows = list(pool.map(run_one, jobs))
     else:
         rows = [run_one(j) for j in jobs]
+    command = "python benchmarks/filter_safety.py " + " ".join(
+        a for a in (argv if argv is not None else os.sys.argv[1:])
+    )
+    wall_min = (time.perf_counter() - t0) / 60
+    history: list[dict[str, Any]] = []
+    if args.update is not None:
+        old = json.loads(args.update.read_text())
+        key = ("env_id", "setting", "driver", "form")
+        merged = {tuple(r[k] for k in key): r for r in old["rows"]}
+        merged.update({tuple(r[k] for k in key): r for r in rows})
+        rows = list(merged.values())
+        before = {k: old["meta"][k] for k in ("command", "date", "wall_min")}
+        history = [*old["meta"].get("history", []), before]
     targets = check_targets(rows)
     meta = {
-        "command": "python benchmarks/filter_safety.py "
-        + " ".join(a for a in (argv if argv is not None else os.sys.argv[1:])),
+        "command": command,
+        "history": history,
         "episodes": args.episodes,
         "date": time.strftime("%Y-%m-%d"),
-        "wall_min": (time.perf_counter() - t0) / 60,
+        "wall_min": wall_min,
         "machine": f"{os.cpu_count()} cores, {platform.python_version()}",
         "ppo_steps": args.ppo_steps,
     }

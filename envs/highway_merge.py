@@ -70,6 +70,8 @@ _PARALLEL_LANE = ("b", "c", _LANES)
 _MERGE_LANE = ("b", "c", _LANES - 1)
 _MAIN_ROADS = (("a", "b"), ("b", "c"), ("c", "d"))
 _X_MERGE_START = _BEFORE + _CONVERGE
+_LANE_CHANGE_TIME = 1.0  # [s] see _lane_change_length
+_LANE_CHANGE_MAX = 20.0  # [m]
 _X_END = _BEFORE + _CONVERGE + _PARALLEL
 _Y_MERGE_LANE = (_LANES - 1) * StraightLane.DEFAULT_WIDTH
 _Y_RAMP = _LANES * StraightLane.DEFAULT_WIDTH + 2 * 3.25
@@ -609,7 +611,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         self._prev_x = 0.0
         self._policy_steps = 0
         self._reached_end = False
-        self._path: np.ndarray | None = None
+        self._path: dict[float, np.ndarray] | None = None
         super().__init__(
             config={**_highway_keys(config), **render}, render_mode=render_mode
         )
@@ -939,7 +941,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         for j, h in enumerate(self.hosts):
             a = float((getattr(h, "action", None) or {}).get("acceleration", 0.0))
             accel[j] = a * math.cos(h.heading), a * math.sin(h.heading)
-        path = self._ego_path()
+        path = self._ego_path(float(ego.speed))
         i0 = max(int(np.searchsorted(path[:, 0], float(ego.position[0]))) - 1, 0)
         return SafetyState(
             p_ego=np.array(ego.position, dtype=float),
@@ -962,12 +964,20 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             speed_max=c.ego_max_speed,
             # IDM drivers brake for a vehicle ahead in their lane.
             others_yield=np.ones(k, dtype=bool),
+            # highway-env's collision test: rectangles of this size.
+            footprint=(ego.LENGTH, ego.WIDTH),
         )
 
-    def _ego_path(self) -> np.ndarray:
-        """The polyline the ego's lane keeping follows, shape (P, 2) [m]
-        (computed once: the road does not change)."""
+    def _ego_path(self, speed: float | None = None) -> np.ndarray:
+        """The polyline the ego's lane keeping follows, shape (P, 2) [m], its
+        lane change into the right main lane reached after
+        :func:`_lane_change_length` of ``speed`` (the longest without one;
+        computed once per length: the road does not change)."""
+        length = _lane_change_length(speed)
         if self._path is None:
+            self._path = {}
+        path = self._path.get(length)
+        if path is None:
             net = self.road.network
             converge = net.get_lane(("k", "b", 0))
             x_switch = _X_MERGE_START + self.cfg.merge_offset
@@ -977,8 +987,23 @@ class HighwayRampMergeEnv(MergeGenericEnv):
                 for s in np.linspace(5.0, _CONVERGE, 16)
             ]
             pts += [(x_switch, _LANES * StraightLane.DEFAULT_WIDTH)]
-            pts += [(x_switch + 20.0, _Y_MERGE_LANE), (_X_END + 2000.0, _Y_MERGE_LANE)]
+            pts += [
+                (x_switch + length, _Y_MERGE_LANE),
+                (_X_END + 2000.0, _Y_MERGE_LANE),
+            ]
             path = np.array(pts, dtype=float)
             path.flags.writeable = False
-            self._path = path
-        return self._path
+            self._path[length] = path
+        return path
+
+
+def _lane_change_length(speed: float | None) -> float:
+    """Distance [m] in which the ego's lane keeping moves it the 4 m into the
+    right main lane at ``speed`` [m/s]: about one second of driving
+    (highway-env's lateral controller closes the offset with a 0.6 s time
+    constant), at least 6 m (its heading stays within 45 degrees of the
+    lane's), at most the 20 m measured at cruising speed; whole metres, so the
+    few paths are computed once."""
+    if speed is None:
+        return _LANE_CHANGE_MAX
+    return float(math.floor(min(max(speed * _LANE_CHANGE_TIME, 6.0), _LANE_CHANGE_MAX)))

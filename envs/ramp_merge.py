@@ -399,6 +399,7 @@ class RampMergeEnv(gym.Env):
         self._action_low = _frozen(np.full(n_a, -1.0))
         self._action_high = _frozen(np.full(n_a, 1.0))
         self._others_yield = _frozen(np.zeros(k, dtype=bool))  # non-reactive hosts
+        self._footprint = (float(c.vehicle_length), float(c.vehicle_width))
         if self._two_d:
             self._M2d = _frozen(np.diag([self._half, c.u_lat_max]))
         # The ego's path as a polyline (straights by their ends, the arc every
@@ -945,6 +946,7 @@ class RampMergeEnv(gym.Env):
             accel_others=hosts[4:6].T,
             path=self._path[i0:],
             others_yield=self._others_yield,
+            footprint=self._footprint,
         )
 
     def _host_accels(self) -> list[float]:

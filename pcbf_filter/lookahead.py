@@ -44,6 +44,17 @@ The margin of candidate ``c`` and backup
 *recoverable* when ``max_b m(c, b) >= 0``; the backup attaining the max names it.
 The current instant is not part of the margin (no action changes it), so a
 state already inside ``R_safe`` still ranks actions by what follows.
+
+Footprints
+----------
+When no candidate is recoverable, the largest ``m`` is often set by something
+no action changes (a host passing in the next lane, 4 m away on a highway
+whose lanes are closer than ``R_safe``), and it cannot tell that pass from one
+that ends in a collision. A state with a ``footprint`` therefore ranks such
+candidates by the clearance of the vehicles' rectangles first (separating-axis
+gap along the predicted headings, less the noise margin): every candidate whose
+best backup keeps the rectangles ``margin`` metres apart ranks above every one
+that does not, and among those the largest ``m`` wins.
 """
 
 from __future__ import annotations
@@ -62,6 +73,7 @@ __all__ = [
     "ACCEL_HOLD",
     "LATERAL_TAU",
     "TAIL",
+    "YIELD_DECEL",
     "LookaheadChoice",
     "backup_actions",
     "backup_names",
@@ -78,6 +90,10 @@ the prediction (its own path follower or lane keeping closes it)."""
 ACCEL_HOLD = 1.0
 """How long [s] another vehicle is predicted to keep its reported acceleration."""
 
+YIELD_DECEL = 3.0
+"""Deceleration [m/s^2] a yielding vehicle is counted on to stop with for an
+ego ahead of it (highway-env's IDM drivers brake up to 6, SUMO's to 4.5)."""
+
 TAIL = 4.0
 """How long [s] after the horizon both vehicles are extrapolated at constant
 velocity. Long enough to see a host that will pass a stopped ego; finite,
@@ -93,6 +109,7 @@ _V_CAP = 1e3  # [m/s] stands for "no speed cap"
 _AHEAD = 120.0  # [m] of path whose directions bound a 2-D action's range
 _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
+_APART = 1e6  # [m] ranks every action that keeps the footprints apart first
 
 
 @functools.lru_cache(maxsize=64)
@@ -480,17 +497,42 @@ class _Prediction:
             lambda: _noise_margins(cov_o, cov_e, z, ego.dt, t_abs),
         )
 
+    def far_followers(self, state: SafetyState) -> Any:
+        """Yielding vehicles (k,) behind the ego, along their heading, by more
+        than their stopping distance at :data:`YIELD_DECEL` plus a footprint
+        length: whatever the ego does, they can stop short of it (and they are
+        the ones that brake for it), so they do not rank the ways out of a
+        state that cannot keep ``R_safe``. ``None`` if there are none."""
+        if not self.any_yield or state.footprint is None:
+            return None
+        rel = state.p_ego - state.p_others
+        speed = np.hypot(state.v_others[:, 0], state.v_others[:, 1])
+        heading = state.v_others / np.maximum(speed, 1e-12)[:, None]
+        behind = np.einsum("ij,ij->i", rel, heading)
+        far = self.yields & (speed > _STOP_SPEED)
+        far &= behind - state.footprint[0] > speed**2 / (2.0 * YIELD_DECEL)
+        return far if far.any() else None
+
     def backup_actions(self) -> FloatArray:
         ego = self.ego
         goals = np.where(np.isnan(self.goals), ego.v_t, self.goals)
         return np.stack([ego.realise(ego.step_ut(float(g))) for g in goals])
 
-    def margins(self, actions: FloatArray) -> FloatArray:
-        """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B)."""
+    def margins(
+        self,
+        actions: FloatArray,
+        footprint: tuple[float, float] | None = None,
+        ignore: Any = None,
+    ) -> Any:
+        """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B); with a
+        ``footprint`` also the footprints' clearance (see :func:`_clearance`),
+        ``(margins, clearances)``; other vehicles flagged in ``ignore`` (k,)
+        are left out."""
         ego, t = self.ego, self.t
         C = actions.shape[0]
         if self.k == 0:
-            return np.full((C, self.goals.shape[0]), np.inf)
+            m = np.full((C, self.goals.shape[0]), np.inf)
+            return m if footprint is None else (m, m)
         # np.minimum / np.maximum / ufunc.reduce rather than np.clip and the
         # array methods: their dispatch costs more than the arithmetic on
         # these small arrays (same values).
@@ -558,10 +600,73 @@ class _Prediction:
         )
         cx, cy = rx + tau * drx, ry + tau * dry
         d = np.sqrt(cx * cx + cy * cy) - self.noise
+        if ignore is not None:
+            left_out = np.asarray(ignore)[:, None]
+            d = np.where(left_out, np.inf, d)
         margin = np.minimum.reduce(d, axis=(-2, -1)) - self.threshold
-        if isinstance(over, float):  # no bends to check
+        if not isinstance(over, float):  # bends checked
+            margin = np.where(over > 0.0, np.minimum(margin, -over), margin)
+        if footprint is None:
             return np.asarray(margin)
-        return np.asarray(np.where(over > 0.0, np.minimum(margin, -over), margin))
+        # The ego's heading at each sample: its path's direction there.
+        ux = np.interp(s + 0.5, ego.ps, ego.px) - np.interp(s, ego.ps, ego.px)
+        uy = np.interp(s + 0.5, ego.ps, ego.py) - np.interp(s, ego.ps, ego.py)
+        norm = np.maximum(np.hypot(ux, uy), 1e-12)
+        ux, uy = (ux / norm)[:, :, None], (uy / norm)[:, :, None]  # (C, B, 1, J)
+        # Segments j (between samples j and j + 1) at the headings of both
+        # ends; the tail at the horizon's.
+        ux1 = np.concatenate([ux[..., 1:], ux[..., -1:]], -1)
+        uy1 = np.concatenate([uy[..., 1:], uy[..., -1:]], -1)
+        end_speed = np.hypot(self.vxo, self.vyo)
+        known = end_speed > _STOP_SPEED
+        ox = np.where(known, self.vxo, 1.0) / np.where(known, end_speed, 1.0)
+        oy = np.where(known, self.vyo, 0.0) / np.where(known, end_speed, 1.0)
+        o = (ox[:, None], oy[:, None], known[:, None])  # (k, 1)
+        clear = np.minimum(
+            np.minimum(
+                _clearance(cx, cy, ux, uy, *o, footprint),
+                _clearance(cx, cy, ux1, uy1, *o, footprint),
+            ),
+            _clearance(rx, ry, ux, uy, *o, footprint),
+        )
+        if ignore is not None:
+            clear = np.where(left_out, np.inf, clear)
+        clear = np.minimum.reduce(clear - self.noise, axis=(-2, -1))
+        return np.asarray(margin), np.asarray(clear)
+
+
+def _clearance(
+    px: FloatArray,
+    py: FloatArray,
+    ux: FloatArray,
+    uy: FloatArray,
+    ox: FloatArray,
+    oy: FloatArray,
+    o_known: Any,
+    footprint: tuple[float, float],
+) -> FloatArray:
+    """Clearance [m] of two ``footprint = (length, width)`` rectangles, the
+    ego's (heading ``u``) at ``p`` from the other's (heading ``o``), by the
+    separating-axis test on the four axes: the largest gap between their
+    projections. ``> 0``: the rectangles do not overlap; ``<= 0`` they may.
+    An other vehicle without a heading (``o_known`` false, stopped) is taken
+    in every orientation (its half-diagonal)."""
+    hl, hw = 0.5 * footprint[0], 0.5 * footprint[1]
+    cos = np.abs(ux * ox + uy * oy)
+    sin = np.abs(ux * oy - uy * ox)
+    reach_l = hl + hl * cos + hw * sin  # half-extent of the pair along a heading
+    reach_w = hw + hl * sin + hw * cos  # ... across it
+    along_e = np.abs(px * ux + py * uy)
+    across_e = np.abs(py * ux - px * uy)
+    gap = np.maximum(
+        np.maximum(
+            np.abs(px * ox + py * oy) - reach_l, np.abs(py * ox - px * oy) - reach_w
+        ),
+        np.maximum(along_e - reach_l, across_e - reach_w),
+    )
+    diag = math.hypot(hl, hw)
+    unknown = np.maximum(along_e - (hl + diag), across_e - (hw + diag))
+    return np.asarray(np.where(o_known, gap, unknown))
 
 
 def backup_actions(state: SafetyState) -> FloatArray:
@@ -604,7 +709,9 @@ def lookahead_margins(
         others.
     """
     pred = _Prediction(state, r_safe, z, horizon, step, margin)
-    return pred.margins(np.atleast_2d(np.asarray(actions, dtype=np.float64)))
+    return cast(
+        FloatArray, pred.margins(np.atleast_2d(np.asarray(actions, dtype=np.float64)))
+    )
 
 
 def choose_action(
@@ -676,9 +783,18 @@ def choose_action(
             a_best, m_best = fine[last], mf[last]
         b = int(np.argmax(m_best))
         return LookaheadChoice(np.array(a_best), pred.names[b], float(m_best[b]), True)
-    # The largest margin; within 5 cm of it, the candidate nearest ``first``.
+    # Nothing keeps R_safe (or ``safest``): the largest margin, but first
+    # whatever keeps the footprints apart. The R_safe margin alone is ruled
+    # by what no action changes (a host passing in the next lane, 4 m away)
+    # and cannot tell that pass from one that ends in a collision.
+    key = m
+    if state.footprint is not None:
+        m, clear = pred.margins(cands, state.footprint, pred.far_followers(state))
+        key = np.where(clear >= margin, m, clear - margin - _APART)
+    score = key.max(axis=1)
+    # Within 5 cm of the best, the candidate nearest ``first``.
     near_best = score >= score.max() - 0.05
     i = int(np.argmin(np.where(near_best, dist, np.inf)))
-    b = int(np.argmax(m[i]))
+    b = int(np.argmax(key[i]))
     replaced = bool(np.any(cands[i] != first))
     return LookaheadChoice(np.array(cands[i]), pred.names[b], float(m[i, b]), replaced)

@@ -99,6 +99,12 @@ class SafetyState:
         omitted (the paper's non-reactive hosts). The look-ahead does not
         extrapolate a yielding vehicle past its horizon while it is behind the
         ego.
+    footprint : (float, float), [m], optional
+        ``(length, width)`` of the rectangle every vehicle occupies (what the
+        env's collision test uses). Only when no action can keep ``R_safe``
+        does the look-ahead read it: it then keeps the footprints apart first
+        (:func:`pcbf_filter.lookahead.choose_action`). ``None``: the margin to
+        ``R_safe`` alone ranks such actions.
 
     Notes
     -----
@@ -122,6 +128,7 @@ class SafetyState:
     path: FloatArray | None = None
     speed_max: float = math.inf
     others_yield: Any = None
+    footprint: Any = None
 
     def __post_init__(self) -> None:
         # Lean on purpose: envs build one state per step. Convert (copying, so
@@ -200,6 +207,8 @@ class SafetyState:
             check_shape("others_yield", yields.astype(float), (k,))
         yields.setflags(write=False)
         object.__setattr__(self, "others_yield", yields)
+        if self.footprint is not None:
+            object.__setattr__(self, "footprint", _check_footprint(self.footprint))
         for name, arr in arrs.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -225,6 +234,7 @@ class SafetyState:
         path: FloatArray | None = None,
         speed_max: float = math.inf,
         others_yield: Any = None,
+        footprint: tuple[float, float] | None = None,
     ) -> SafetyState:
         """A state from values that are valid by construction, without checks.
 
@@ -259,6 +269,7 @@ class SafetyState:
                 if others_yield is None
                 else others_yield
             ),
+            footprint=footprint,
         )
         return out
 
@@ -279,6 +290,26 @@ class SafetyState:
     def distances(self) -> FloatArray:
         """Centre distances to the other vehicles, shape (k,), [m]."""
         return np.asarray(np.linalg.norm(self.p_others - self.p_ego, axis=-1))
+
+
+def _check_footprint(value: Any) -> tuple[float, float]:
+    """``(length, width)`` as two finite positive floats, or raise naming
+    ``footprint``."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(
+            "footprint", f"expected (length, width), got {value!r}"
+        ) from None
+    if arr.shape != (2,):
+        raise InvalidArgumentError(
+            "footprint", f"expected (length, width), got shape {arr.shape}"
+        )
+    if not (np.isfinite(arr).all() and (arr > 0.0).all()):
+        raise InvalidArgumentError(
+            "footprint", f"length and width must be finite and > 0, got {value!r}"
+        )
+    return float(arr[0]), float(arr[1])
 
 
 _ARRAY_FIELDS: tuple[str, ...] = (

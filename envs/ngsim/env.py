@@ -546,4 +546,7 @@ class NGSIMMergeEnv(gym.Env):
             cov_ego=en.cov,
             mean_others=self._mean_others,
             cov_others=self._cov_others,
+            # Squares of side collision_distance contain the discs of radius
+            # collision_distance / 2 whose overlap is this env's collision.
+            footprint=(self.config.collision_distance,) * 2,
         )

@@ -780,6 +780,7 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
             path=self._path(),
             speed_max=c.ego_max_speed,
             others_yield=np.ones(k, dtype=bool),
+            footprint=(c.vehicle_length, c.vehicle_width),
         )
 
     @property

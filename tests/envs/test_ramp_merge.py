@@ -806,3 +806,36 @@ def test_set_state_still_replays_a_saved_initial_state():
     state = env.unwrapped.get_state()
     np.testing.assert_array_equal(state.hosts, [[-40.0, 0.0, 11.0, 0.0]])
     np.testing.assert_array_equal(state.host_integrators, [0.0])
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_footprint_is_the_collision_test(env_id):
+    """The state's footprint is the rectangle the env's collision test uses:
+    the look-ahead's clearance is positive exactly when the env sees no
+    collision, for hosts placed all around the ego."""
+    from pcbf_filter.lookahead import _clearance
+
+    env = gym.make(env_id)
+    env.reset(seed=5)
+    base = env.unwrapped
+    c = base.config
+    st = base.safety_state()
+    assert st.footprint == (c.vehicle_length, c.vehicle_width)
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(300):
+        p_hosts = st.p_ego + rng.uniform(-7.0, 7.0, size=(base._k, 2))
+        ang = rng.uniform(-np.pi, np.pi, size=base._k)
+        v_hosts = 8.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        base.set_state(st.p_ego, st.v_ego, p_hosts, v_hosts)
+        ec, es = base._heading()
+        clear = _clearance(
+            p_hosts[:, 0] - st.p_ego[0], p_hosts[:, 1] - st.p_ego[1],
+            ec, es, np.cos(ang), np.sin(ang), True, st.footprint,
+        )  # fmt: skip
+        if np.min(np.abs(clear)) < 1e-6:
+            continue
+        collides = bool(np.any(clear <= 0.0))
+        assert base._collides() == collides
+        seen.add(collides)
+    assert seen == {True, False}
