@@ -727,7 +727,10 @@ def choose_action(
 ) -> LookaheadChoice:
     """Keep ``first`` if it is recoverable, else the recoverable action nearest
     to it; with ``safest`` (or when nothing is recoverable) the action whose
-    best backup keeps the largest margin.
+    best backup keeps the largest margin; with a ``state.footprint``, among
+    those first the actions whose best backup keeps the vehicles' rectangles
+    ``margin`` apart (ignoring :meth:`_Prediction.far_followers`; module
+    docstring, "Footprints").
 
     The candidates are ``first`` with its tangential acceleration set to each of
     a grid over the box's range (its lateral part, if any, kept; refined between

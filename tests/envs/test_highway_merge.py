@@ -479,3 +479,31 @@ def test_safety_state_path_accelerations_speed_cap_and_yielding_hosts() -> None:
         assert np.min(np.linalg.norm(rel - tau[:, None] * seg, axis=1)) < 2.5
     # ... and ends on the right main lane, where the merge takes it.
     assert st.path[-1, 1] == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("speed", [10.0, 16.0])
+def test_path_lane_change_is_where_the_lane_keeping_drives(speed) -> None:
+    """safety_state()'s path reaches the right main lane after about a second
+    of driving: the ego, held at ``speed``, is half way across within 30 % of
+    where the path is (the first release's fixed 20 m put that point 2.4x too
+    far at 10 m/s), and the path is the one the state hands out."""
+    env = gym.make("HighwayRampMerge-v0", n_hosts=0, ego_speed_range=(speed, speed))
+    env.reset(seed=0)
+    base = env.unwrapped
+    hold = np.array(
+        [-(base.cfg.u_max + base.cfg.u_min) / (base.cfg.u_max - base.cfg.u_min)]
+    )
+    half_way = None
+    while half_way is None:
+        path = base.safety_state().path
+        _, _, term, trunc, _ = env.step(hold)
+        assert not (term or trunc)
+        if base.vehicle.position[1] <= 6.0:  # lanes at y = 8 (parallel) and 4
+            half_way = float(base.vehicle.position[0])
+    # The path's own half-way point (its last segment into the main lane).
+    down = np.flatnonzero(np.diff(path[:, 1]) < -1.0)[-1]
+    a, b = path[down], path[down + 1]
+    path_half = a[0] + (b[0] - a[0]) * (a[1] - 6.0) / (a[1] - b[1])
+    length = b[0] - a[0]
+    assert length == pytest.approx(speed * 1.0)
+    assert abs(half_way - path_half) <= 0.3 * 0.5 * length

@@ -174,3 +174,34 @@ def test_without_r_safe_the_fallback_keeps_the_footprints_apart(x_h, v_e, v_h):
     assert apart.action[0] <= plain.action[0]  # never brakes less; in closed loop:
     assert closed_loop_overlaps(None, x_h, v_e, v_h) > 0
     assert closed_loop_overlaps(FOOT, x_h, v_e, v_h) == 0
+
+
+def test_far_followers_are_the_ones_that_can_stop_for_the_ego():
+    """A yielding car behind the ego by more than its stopping distance at
+    YIELD_DECEL plus a length is left out of the ranking; a closer one, one
+    ahead, or one that does not yield is not."""
+    from pcbf_filter.lookahead import YIELD_DECEL, _Prediction
+
+    v = 18.0
+    stop = v**2 / (2 * YIELD_DECEL) + FOOT[0]  # 59 m at 18 m/s
+    gaps = [-(stop + 1.0), -(stop - 1.0), stop + 30.0, -(stop + 1.0)]
+
+    def with_hosts(foot):
+        return SafetyState(
+            p_ego=[0.0, 0.0],
+            v_ego=[10.0, 0.0],
+            p_others=[[g, 4.0] for g in gaps],
+            v_others=[[v, 0.0]] * 4,
+            action_matrix=[[4.0], [0.0]],
+            action_offset=[-1.0, 0.0],
+            action_low=[-1.0],
+            action_high=[1.0],
+            dt=0.2,
+            others_yield=[True, True, True, False],
+            footprint=foot,
+        )
+
+    s = with_hosts(FOOT)
+    pred = _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0)
+    assert pred.far_followers(s).tolist() == [True, False, False, False]
+    assert pred.far_followers(with_hosts(None)) is None
