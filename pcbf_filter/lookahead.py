@@ -518,21 +518,25 @@ class _Prediction:
         goals = np.where(np.isnan(self.goals), ego.v_t, self.goals)
         return np.stack([ego.realise(ego.step_ut(float(g))) for g in goals])
 
-    def margins(
+    def margins(self, actions: FloatArray) -> FloatArray:
+        """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B)."""
+        return self.evaluate(actions)[0]
+
+    def evaluate(
         self,
         actions: FloatArray,
         footprint: tuple[float, float] | None = None,
         ignore: Any = None,
-    ) -> Any:
-        """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B); with a
-        ``footprint`` also the footprints' clearance (see :func:`_clearance`),
-        ``(margins, clearances)``; other vehicles flagged in ``ignore`` (k,)
-        are left out."""
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """``(m(c, b), clearance(c, b))`` [m] of candidate actions (C, n_a),
+        each (C, B): the clearance of the rectangles ``footprint`` (see
+        :func:`_clearance`; ``None`` without a footprint). Other vehicles
+        flagged in ``ignore`` (k,) are left out of both."""
         ego, t = self.ego, self.t
         C = actions.shape[0]
         if self.k == 0:
             m = np.full((C, self.goals.shape[0]), np.inf)
-            return m if footprint is None else (m, m)
+            return m, (None if footprint is None else m)
         # np.minimum / np.maximum / ufunc.reduce rather than np.clip and the
         # array methods: their dispatch costs more than the arithmetic on
         # these small arrays (same values).
@@ -607,7 +611,7 @@ class _Prediction:
         if not isinstance(over, float):  # bends checked
             margin = np.where(over > 0.0, np.minimum(margin, -over), margin)
         if footprint is None:
-            return np.asarray(margin)
+            return np.asarray(margin), None
         # The ego's heading at each sample: its path's direction there.
         ux = np.interp(s + 0.5, ego.ps, ego.px) - np.interp(s, ego.ps, ego.px)
         uy = np.interp(s + 0.5, ego.ps, ego.py) - np.interp(s, ego.ps, ego.py)
@@ -709,9 +713,7 @@ def lookahead_margins(
         others.
     """
     pred = _Prediction(state, r_safe, z, horizon, step, margin)
-    return cast(
-        FloatArray, pred.margins(np.atleast_2d(np.asarray(actions, dtype=np.float64)))
-    )
+    return pred.margins(np.atleast_2d(np.asarray(actions, dtype=np.float64)))
 
 
 def choose_action(
@@ -792,8 +794,9 @@ def choose_action(
     # and cannot tell that pass from one that ends in a collision.
     key = m
     if state.footprint is not None:
-        m, clear = pred.margins(cands, state.footprint, pred.far_followers(state))
-        key = np.where(clear >= margin, m, clear - margin - _APART)
+        m, clear = pred.evaluate(cands, state.footprint, pred.far_followers(state))
+        gap = cast(FloatArray, clear) - margin
+        key = np.where(gap >= 0.0, m, gap - _APART)
     score = key.max(axis=1)
     # Within 5 cm of the best, the candidate nearest ``first``.
     near_best = score >= score.max() - 0.05
