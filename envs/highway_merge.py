@@ -928,9 +928,11 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         the lateral motion comes from highway-env's steering, which the filter
         does not control. ``path`` is the centre line the lane keeping follows
         (ramp, converging section, parallel lane, then the right main lane from
-        ``merge_offset`` into the parallel lane, reached 20 m later: the
-        measured lane change); ``speed_max`` is ``ego_max_speed``; every host
-        yields (IDM brakes for a vehicle ahead in its lane).
+        ``merge_offset`` into the parallel lane, reached
+        :func:`_lane_change_length` later at the ego's current speed);
+        ``speed_max`` is ``ego_max_speed``; every host yields (IDM brakes for a
+        vehicle ahead in its lane); ``footprint`` is highway-env's vehicle
+        rectangle (its collision test).
         """
         c = self.cfg
         ego = self.vehicle
