@@ -611,7 +611,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         self._prev_x = 0.0
         self._policy_steps = 0
         self._reached_end = False
-        self._path: dict[float, np.ndarray] | None = None
+        self._paths: dict[float, np.ndarray] = {}  # by lane-change length
         super().__init__(
             config={**_highway_keys(config), **render}, render_mode=render_mode
         )
@@ -766,7 +766,7 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             self.configure(edited)
         if self._next_cfg is not self.cfg:
             self.cfg = self._next_cfg
-            self._path = None
+            self._paths = {}
         if self._viewer_stale and self.viewer is not None:
             self.viewer.close()
             self.viewer = None
@@ -970,15 +970,13 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             footprint=(ego.LENGTH, ego.WIDTH),
         )
 
-    def _ego_path(self, speed: float | None = None) -> np.ndarray:
+    def _ego_path(self, speed: float) -> np.ndarray:
         """The polyline the ego's lane keeping follows, shape (P, 2) [m], its
         lane change into the right main lane reached after
-        :func:`_lane_change_length` of ``speed`` (the longest without one;
-        computed once per length: the road does not change)."""
+        :func:`_lane_change_length` of ``speed`` (computed once per length:
+        the road does not change)."""
         length = _lane_change_length(speed)
-        if self._path is None:
-            self._path = {}
-        path = self._path.get(length)
+        path = self._paths.get(length)
         if path is None:
             net = self.road.network
             converge = net.get_lane(("k", "b", 0))
@@ -995,17 +993,15 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             ]
             path = np.array(pts, dtype=float)
             path.flags.writeable = False
-            self._path[length] = path
+            self._paths[length] = path
         return path
 
 
-def _lane_change_length(speed: float | None) -> float:
+def _lane_change_length(speed: float) -> float:
     """Distance [m] in which the ego's lane keeping moves it the 4 m into the
     right main lane at ``speed`` [m/s]: about one second of driving
     (highway-env's lateral controller closes the offset with a 0.6 s time
     constant), at least 6 m (its heading stays within 45 degrees of the
     lane's), at most the 20 m measured at cruising speed; whole metres, so the
     few paths are computed once."""
-    if speed is None:
-        return _LANE_CHANGE_MAX
     return float(math.floor(min(max(speed * _LANE_CHANGE_TIME, 6.0), _LANE_CHANGE_MAX)))

@@ -794,9 +794,9 @@ def choose_action(
     # and cannot tell that pass from one that ends in a collision.
     key = m
     if state.footprint is not None:
-        m, clear = pred.evaluate(cands, state.footprint, pred.far_followers(state))
+        m_near, clear = pred.evaluate(cands, state.footprint, pred.far_followers(state))
         gap = cast(FloatArray, clear) - margin
-        key = np.where(gap >= 0.0, m, gap - _APART)
+        key = np.where(gap >= 0.0, m_near, gap - _APART)
     score = key.max(axis=1)
     # Within 5 cm of the best, the candidate nearest ``first``.
     near_best = score >= score.max() - 0.05

@@ -295,21 +295,18 @@ class SafetyState:
 def _check_footprint(value: Any) -> tuple[float, float]:
     """``(length, width)`` as two finite positive floats, or raise naming
     ``footprint``."""
+    # Plain floats: the checked constructor runs once per env step.
     try:
-        arr = np.array(value, dtype=np.float64)
+        length, width = (float(x) for x in value)
     except (TypeError, ValueError):
         raise InvalidArgumentError(
             "footprint", f"expected (length, width), got {value!r}"
         ) from None
-    if arr.shape != (2,):
-        raise InvalidArgumentError(
-            "footprint", f"expected (length, width), got shape {arr.shape}"
-        )
-    if not (np.isfinite(arr).all() and (arr > 0.0).all()):
+    if not (0.0 < length < math.inf and 0.0 < width < math.inf):
         raise InvalidArgumentError(
             "footprint", f"length and width must be finite and > 0, got {value!r}"
         )
-    return float(arr[0]), float(arr[1])
+    return length, width
 
 
 _ARRAY_FIELDS: tuple[str, ...] = (
