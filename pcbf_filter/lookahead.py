@@ -195,6 +195,7 @@ class _Ego:
             )
             self.ut_lo, self.ut_hi = float(min(lo, hi)), float(max(lo, hi))
             self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
+            self._set_divisors()
             return
         if self.steers:
             e = float(self.offset @ self.n0)
@@ -210,6 +211,13 @@ class _Ego:
         if self.fut_lo > min(self.fut_hi, 0.0):  # keep a usable range
             self.fut_lo = min(self.fut_lo, 0.0)
             self.fut_hi = max(self.fut_hi, self.fut_lo)
+        self._set_divisors()
+
+    def _set_divisors(self) -> None:
+        # The backups divide a speed change by these: +-inf where the range
+        # cannot make it (the time to the goal speed is then 0).
+        self.fut_hi_div = self.fut_hi if self.fut_hi > 0.0 else math.inf
+        self.fut_lo_div = self.fut_lo if self.fut_lo < 0.0 else -math.inf
 
     def _range_along(
         self, t_dirs: FloatArray, u_lat: Any
@@ -237,27 +245,25 @@ class _Ego:
 
     def _set_path(self, path: FloatArray) -> None:
         geo = _path_geometry(path)
-        start, seg, length, cum = geo.start, geo.seg, geo.length, geo.cum
-        rel = self.pe - start
+        length, cum = geo.length, geo.cum
+        rel = complex(*self.pe.tolist()) - geo.zstart
         # (np.minimum / np.maximum: np.clip's dispatch costs more here.)
-        tau = np.minimum(
-            np.maximum(np.einsum("ij,ij->i", rel, seg) / geo.length2, 0.0), 1.0
-        )
-        foot = start + tau[:, None] * seg
-        gap = self.pe - foot
-        i = int(np.einsum("ij,ij->i", gap, gap).argmin())
+        tau = np.minimum(np.maximum((rel * geo.zseg_conj).real / geo.length2, 0.0), 1.0)
+        gap = rel - tau * geo.zseg
+        i = int(np.abs(gap).argmin())
         self.s0 = float(cum[i] + tau[i] * length[i])
         self.t0 = geo.unit[i]
         if self.M.shape[1] > 1:
             # Directions of the path ahead (for a 2-D action's range).
             near = np.flatnonzero((cum[1:] > self.s0) & (cum[:-1] < self.s0 + _AHEAD))
             self.ahead: FloatArray = geo.unit[near]
-        self.offset = gap[i]
-        self.px, self.py, self.ps = geo.px, geo.py, geo.ps
+        g = complex(gap[i])
+        self.offset = np.array([g.real, g.imag])
+        self.px, self.py, self.ps, self.pz = geo.px, geo.py, geo.ps, geo.pz
         self.kappa = geo.kappa[i]
         self.curve_s: FloatArray | None = None
         self.curve_v: FloatArray | None = None
-        if self.M.shape[1] > 1 and len(seg) > 1:
+        if self.M.shape[1] > 1 and len(length) > 1:
             key = (self.M.tobytes(), self.lo.tobytes(), self.hi.tobytes())
             limits = geo.curve_limits.get(key)
             if limits is None:
@@ -343,6 +349,11 @@ class _PathGeometry:
         self.px = np.concatenate([[back[0]], path[:, 0], [far[0]]])
         self.py = np.concatenate([[back[1]], path[:, 1], [far[1]]])
         self.ps = np.concatenate([[-_FAR], cum, [cum[-1] + _FAR]])
+        # The same in complex form (x + iy): half the array operations.
+        self.pz = self.px + 1j * self.py
+        self.zstart = self.start[:, 0] + 1j * self.start[:, 1]
+        self.zseg = seg[:, 0] + 1j * seg[:, 1]
+        self.zseg_conj = self.zseg.conj()
         # Signed curvature at the end knot of each segment (0 after the last).
         rows = unit.tolist()
         self.kappa = [0.0] * len(seg)
@@ -352,8 +363,9 @@ class _PathGeometry:
             self.kappa[i] = turn / (0.5 * float(length[i] + length[i + 1]))
         for arr in (self.start, seg, length, self.length2, cum, unit):
             arr.flags.writeable = False
-        for arr in (self.px, self.py, self.ps):
+        for arr in (self.px, self.py, self.ps, self.pz, self.zstart, self.zseg):
             arr.flags.writeable = False
+        self.zseg_conj.flags.writeable = False
         self.curve_limits: dict[
             tuple[bytes, bytes, bytes], tuple[FloatArray | None, FloatArray | None]
         ] = {}
@@ -433,6 +445,35 @@ def _grid(
     return t, t_abs, decay
 
 
+@functools.lru_cache(maxsize=32)
+def _grid_ext(horizon: float, step: float, dt: float) -> tuple[FloatArray, FloatArray]:
+    """The sample times ``t`` with the last repeated, (J + 1,), and the arc
+    length added to each (half a metre to the last: a point past the
+    horizon's end gives the path's direction there)."""
+    t = _grid(horizon, step, dt)[0]
+    t_ext = np.append(t, t[-1])
+    bump = np.zeros_like(t_ext)
+    bump[-1] = 0.5
+    for arr in (t_ext, bump):
+        arr.flags.writeable = False
+    return t_ext, bump
+
+
+@functools.lru_cache(maxsize=64)
+def _hold_column(n_backups: int) -> Any:
+    """(B,) bool: the column of the "hold" backup."""
+    mask = np.zeros(n_backups, dtype=bool)
+    mask[_HOLD] = True
+    mask.flags.writeable = False
+    return mask
+
+
+def _complex(a: FloatArray) -> Any:
+    """(k, 2) points or vectors as (k,) complex numbers ``x + iy`` (a view
+    when ``a`` is contiguous)."""
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.complex128)[:, 0]
+
+
 class _Prediction:
     """Everything of one state's look-ahead that does not depend on the action."""
 
@@ -450,43 +491,42 @@ class _Prediction:
         self.names = backup_names(k)
         self.threshold = r_safe + margin
         self.t, self.t_abs, decay = _grid(horizon, step, ego.dt)
+        self.t_ext, self.bump = _grid_ext(horizon, step, ego.dt)
         t_abs = self.t_abs
-        po, vo, ao = state.p_others, state.v_others, state.accel_others
-        if ao is None:
-            ao = np.zeros_like(po)
-        speeds = np.hypot(vo[:, 0], vo[:, 1])
+        # Positions and velocities as complex numbers x + iy: every vector
+        # operation below is then one array operation instead of two.
+        zpo, zvo = _complex(state.p_others), _complex(state.v_others)
+        ao = state.accel_others
+        zao = np.zeros_like(zvo) if ao is None else _complex(ao)
+        speeds = np.abs(zvo)
         # Others: acceleration for ACCEL_HOLD (or until they stop), then
-        # constant velocity; (k, J, 2) after the first control step.
-        along = np.einsum("ij,ij->i", ao, vo) / np.maximum(speeds, 1e-12)
+        # constant velocity; (k, J) after the first control step.
+        along = (zao * zvo.conj()).real / np.maximum(speeds, 1e-12)
         t_acc = np.where(
             along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
             ACCEL_HOLD,
         )  # fmt: skip
-        ta = np.minimum(t_abs[None, :], t_acc[:, None])
-        self.p_o = (
-            po[:, None, :]
-            + vo[:, None, :] * t_abs[None, :, None]
-            + ao[:, None, :] * (ta * (t_abs[None, :] - 0.5 * ta))[..., None]
-        )
-        v_end = vo + ao * t_acc[:, None]
-        self.xo, self.yo = self.p_o[..., 0], self.p_o[..., 1]  # (k, J)
-        self.vxo, self.vyo = v_end[:, 0], v_end[:, 1]
+        ta = np.minimum(t_abs, t_acc[:, None])
+        self.zo = zpo[:, None] + zvo[:, None] * t_abs
+        self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
+        self.wo = wo = zvo + zao * t_acc  # velocities after the acceleration
         yields = state.others_yield
         self.yields = (
             np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
         )
-        self.any_yield = bool(self.yields.any())
-        end_speeds = np.hypot(self.vxo, self.vyo)
+        # (a list's ``in``: ndarray.any's dispatch costs more on k entries.)
+        self.any_yield = True in self.yields.tolist()
+        end_speeds = np.abs(wo)
         if self.any_yield:
             # Heading of each other vehicle at the horizon (for yielding ones).
-            end_speed = np.maximum(end_speeds, 1e-12)
-            self.hxo, self.hyo = self.vxo / end_speed, self.vyo / end_speed
+            self.ho_conj = (wo / np.maximum(end_speeds, 1e-12)).conj()
         # Goal speeds: stop, (hold: NaN = the speed after the first step), cap,
         # the others' predicted speeds.
         self.goals = np.concatenate(
             [[0.0, np.nan, ego.v_max], np.minimum(end_speeds, ego.v_max)]
         )
-        self.off_x, self.off_y = decay * ego.offset[0], decay * ego.offset[1]
+        self.hold = _hold_column(3 + k)
+        self.off = decay * complex(*ego.offset.tolist())  # lateral offset, decaying
         if k == 0:
             return
         cov_o, cov_e = cast(FloatArray, state.cov_others), state.cov_ego
@@ -547,63 +587,60 @@ class _Prediction:
         v1 = np.minimum(ego.v_t + u_t * ego.dt, ego.v_max)
         s1 = 0.5 * (ego.v_t + v1) * ego.dt
         # Then each backup: full acceleration or braking to its goal speed.
-        goal = np.repeat(self.goals[None], C, axis=0)  # (C, B)
-        goal[:, _HOLD] = v1
-        dv = goal - v1[:, None]
-        ut = np.where(dv > 0.0, ego.fut_hi, ego.fut_lo)
-        t_end = np.where(ut * dv > 0.0, dv / np.where(ut == 0.0, 1.0, ut), 0.0)
-        tt = np.minimum(t, t_end[..., None])  # (C, B, J)
-        ut3, v13 = ut[..., None], v1[:, None, None]
-        s = (ego.s0 + s1)[:, None, None] + v13 * tt + 0.5 * ut3 * tt * tt
-        s += (v13 + ut3 * tt) * (t - tt)
-        # The samples and, last, half a metre past the horizon's end (for the
-        # path's direction there): one interpolation per coordinate.
-        s_ext = np.concatenate([s, s[..., -1:] + 0.5], axis=-1)
-        x_ext = np.interp(s_ext, ego.ps, ego.px)
-        y_ext = np.interp(s_ext, ego.ps, ego.py)
-        x, y = x_ext[..., :-1], y_ext[..., :-1]
+        v1c = v1[:, None]
+        goal = np.where(self.hold, v1c, self.goals)  # (C, B)
+        dv = goal - v1c
+        up = dv > 0.0
+        ut = np.where(up, ego.fut_hi, ego.fut_lo)
+        # Time to reach the goal speed: dv / ut, or 0 where ut cannot get
+        # there (it is the divisor ``+-inf`` then).
+        t_end = dv / np.where(up, ego.fut_hi_div, ego.fut_lo_div)
+        # Arc length at the samples and, last, half a metre past the
+        # horizon's end (for the path's direction there), (C, B, J + 1).
+        T = self.t_ext
+        tt = np.minimum(T, t_end[..., None])
+        ut3 = ut[..., None]
+        v13 = v1[:, None, None]
+        s_ext = (ego.s0 + s1)[:, None, None] + v13 * tt + 0.5 * ut3 * tt * tt
+        s_ext += (v13 + ut3 * tt) * (T - tt)
+        s_ext += self.bump
+        z_ext = np.interp(s_ext, ego.ps, ego.pz)  # one interpolation, x + iy
+        z, s = z_ext[..., :-1], s_ext[..., :-1]
         over = 0.0
         if ego.curve_s is not None and ego.curve_v is not None:
             # A backup that reaches a bend faster than the ego can turn there
             # leaves its path: not a way out (by how much, in m/s).
-            v = v13 + ut3 * tt
+            v = v13 + ut3 * tt[..., :-1]
             limit = ego.curve_v[np.searchsorted(ego.curve_s, s)]
             over = np.maximum.reduce(np.maximum(v - limit, 0.0), axis=-1)  # (C, B)
         # End-of-horizon velocity along the path's direction there.
-        hx = x_ext[..., -1] - x[..., -1]
-        hy = y_ext[..., -1] - y[..., -1]
-        v_end = np.where(t_end < t[-1], goal, v1[:, None] + ut * t[-1])
-        scale = v_end / np.maximum(np.hypot(hx, hy), 1e-12)
-        x += self.off_x  # the lateral offset, decaying
-        y += self.off_y
-        # Relative positions at the samples, (C, B, k, J).
-        rx = x[:, :, None, :] - self.xo
-        ry = y[:, :, None, :] - self.yo
+        h = z_ext[..., -1] - z_ext[..., -2]
+        v_end = np.where(t_end < t[-1], goal, v1c + ut * t[-1])
+        w_end = h * (v_end / np.maximum(np.abs(h), 1e-12))
+        # Relative positions at the samples (the lateral offset decaying),
+        # (C, B, k, J).
+        r = (z + self.off)[:, :, None, :] - self.zo
         # Tail: constant velocities for TAIL seconds after the horizon, except
         # for a yielding vehicle that is then behind the ego (it brakes). It
         # is one more segment, from the last sample by ``span`` times the
-        # relative velocity ``w`` (TAIL is a power of two: the scaling is
-        # exact, so this is the closest approach over ``[0, TAIL]`` seconds).
-        ex, ey = rx[..., -1], ry[..., -1]  # (C, B, k)
-        wx = (hx * scale)[..., None] - self.vxo
-        wy = (hy * scale)[..., None] - self.vyo
+        # relative velocity (TAIL is a power of two: the scaling is exact, so
+        # this is the closest approach over ``[0, TAIL]`` seconds).
         span: Any = TAIL
         if self.any_yield:
-            behind = self.yields & (ex * self.hxo + ey * self.hyo > 0.0)
+            behind = self.yields & ((r[..., -1] * self.ho_conj).real > 0.0)
             span = np.where(behind, 0.0, TAIL)
-        drx = np.concatenate([rx[..., 1:] - rx[..., :-1], (span * wx)[..., None]], -1)
-        dry = np.concatenate([ry[..., 1:] - ry[..., :-1], (span * wy)[..., None]], -1)
+        dr = np.empty_like(r)
+        np.subtract(r[..., 1:], r[..., :-1], out=dr[..., :-1])
+        np.multiply(w_end[..., None] - self.wo, span, out=dr[..., -1])
         # Closest approach on each segment, (C, B, k, J): J - 1 between the
         # samples, then the tail.
+        drc = dr.conj()
         tau = np.minimum(
-            np.maximum(
-                -(rx * drx + ry * dry) / np.maximum(drx * drx + dry * dry, 1e-18),
-                0.0,
-            ),
+            np.maximum(-(r * drc).real / np.maximum((dr * drc).real, 1e-18), 0.0),
             1.0,
         )
-        cx, cy = rx + tau * drx, ry + tau * dry
-        d = np.sqrt(cx * cx + cy * cy) - self.noise
+        c = r + tau * dr
+        d = np.abs(c) - self.noise
         if ignore is not None:
             left_out = np.asarray(ignore)[:, None]
             d = np.where(left_out, np.inf, d)
@@ -613,19 +650,19 @@ class _Prediction:
         if footprint is None:
             return np.asarray(margin), None
         # The ego's heading at each sample: its path's direction there.
-        ux = np.interp(s + 0.5, ego.ps, ego.px) - np.interp(s, ego.ps, ego.px)
-        uy = np.interp(s + 0.5, ego.ps, ego.py) - np.interp(s, ego.ps, ego.py)
-        norm = np.maximum(np.hypot(ux, uy), 1e-12)
-        ux, uy = (ux / norm)[:, :, None], (uy / norm)[:, :, None]  # (C, B, 1, J)
+        u = np.interp(s + 0.5, ego.ps, ego.pz) - z
+        u = (u / np.maximum(np.abs(u), 1e-12))[:, :, None]  # (C, B, 1, J)
+        ux, uy = u.real, u.imag
         # Segments j (between samples j and j + 1) at the headings of both
         # ends; the tail at the horizon's.
         ux1 = np.concatenate([ux[..., 1:], ux[..., -1:]], -1)
         uy1 = np.concatenate([uy[..., 1:], uy[..., -1:]], -1)
-        end_speed = np.hypot(self.vxo, self.vyo)
+        end_speed = np.abs(self.wo)
         known = end_speed > _STOP_SPEED
-        ox = np.where(known, self.vxo, 1.0) / np.where(known, end_speed, 1.0)
-        oy = np.where(known, self.vyo, 0.0) / np.where(known, end_speed, 1.0)
+        ox = np.where(known, self.wo.real, 1.0) / np.where(known, end_speed, 1.0)
+        oy = np.where(known, self.wo.imag, 0.0) / np.where(known, end_speed, 1.0)
         o = (ox[:, None], oy[:, None], known[:, None])  # (k, 1)
+        cx, cy, rx, ry = c.real, c.imag, r.real, r.imag
         clear = np.minimum(
             np.minimum(
                 _clearance(cx, cy, ux, uy, *o, footprint),
