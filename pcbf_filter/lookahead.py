@@ -22,7 +22,10 @@ The ego moves along ``state.path`` (the polyline its own controller follows;
 its lateral offset from the path decays with time constant
 :data:`LATERAL_TAU`), or, without a path, along the straight line of its
 heading. Every other vehicle keeps its reported acceleration for at most
-:data:`ACCEL_HOLD` seconds (never reversing), then its velocity.
+:data:`ACCEL_HOLD` seconds (never reversing), then its velocity; a vehicle
+that ``state.others_yield`` says is reactive and that drives ahead of the ego
+is not counted on to speed up (only its braking and lateral acceleration are
+kept: it reacts to traffic the ego does not see).
 
 Margin
 ------
@@ -54,7 +57,9 @@ that ends in a collision. A state with a ``footprint`` therefore ranks such
 candidates by the clearance of the vehicles' rectangles first (separating-axis
 gap along the predicted headings, less the noise margin): every candidate whose
 best backup keeps the rectangles ``margin`` metres apart ranks above every one
-that does not, and among those the largest ``m`` wins.
+that does not, and among those the largest ``m`` wins. Yielding vehicles
+that can stop behind every backup (:meth:`_Prediction.far_followers`) do not
+take part in that ranking.
 """
 
 from __future__ import annotations
@@ -72,6 +77,7 @@ from .state import SafetyState
 __all__ = [
     "ACCEL_HOLD",
     "LATERAL_TAU",
+    "RANK_TAIL",
     "TAIL",
     "YIELD_DECEL",
     "LookaheadChoice",
@@ -99,6 +105,10 @@ TAIL = 4.0
 velocity. Long enough to see a host that will pass a stopped ego; finite,
 because with constant velocities any two vehicles on one lane at different
 speeds collide *eventually*, which says nothing about the next seconds."""
+
+RANK_TAIL = 8.0
+"""How long [s] the tail lasts when no action keeps ``R_safe`` and the ways
+out are ranked (see :func:`choose_action`); a power of two, as :data:`TAIL`."""
 
 _HOLD = 1  # column of the "hold" backup
 _STOP_SPEED = 0.1  # [m/s] below this the ego's velocity gives no heading
@@ -400,16 +410,21 @@ def _path_geometry(path: FloatArray) -> _PathGeometry:
 
 
 def _noise_margins(
-    cov_others: FloatArray, cov_ego: FloatArray, z: float, dt: float, t_abs: FloatArray
+    cov_others: FloatArray,
+    cov_ego: FloatArray,
+    z: float,
+    dt: float,
+    t_abs: FloatArray,
+    tail: float = TAIL,
 ) -> FloatArray:
     """The noise margin of each other vehicle at each segment's later end
-    and, last, at the end of the tail, (1, 1, k, J) [m]."""
+    and, last, at the end of a ``tail`` seconds long tail, (1, 1, k, J) [m]."""
     cov = cov_others + cov_ego
     a, d = cov[:, 0, 0], cov[:, 1, 1]
     b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
     lam = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
     noise = z * np.sqrt(lam[:, None] * dt * t_abs[None, 1:])
-    noise_tail = z * np.sqrt(lam * dt * (t_abs[-1] + TAIL))
+    noise_tail = z * np.sqrt(lam * dt * (t_abs[-1] + tail))
     # The segments' later ends, then the tail's; broadcast over (C, B).
     out = np.concatenate([noise, noise_tail[:, None]], axis=1)[None, None]
     out.flags.writeable = False
@@ -499,9 +514,24 @@ class _Prediction:
         ao = state.accel_others
         zao = np.zeros_like(zvo) if ao is None else _complex(ao)
         speeds = np.abs(zvo)
+        along = (zao * zvo.conj()).real / np.maximum(speeds, 1e-12)
+        yields = state.others_yield
+        self.yields = (
+            np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
+        )
+        # (a list's ``in``: ndarray.any's dispatch costs more on k entries.)
+        self.any_yield = True in self.yields.tolist()
+        if self.any_yield:
+            # A reactive driver ahead of the ego is not counted on to speed
+            # up: it reacts to traffic the ego does not see and may brake
+            # instead (its braking is kept).
+            ahead = (complex(*state.p_ego.tolist()) - zpo) * zvo.conj()
+            up = self.yields & (ahead.real < 0.0) & (along > 0.0)
+            if True in up.tolist():
+                zao = np.where(up, zao - along * zvo / np.maximum(speeds, 1e-12), zao)
+                along = np.where(up, 0.0, along)
         # Others: acceleration for ACCEL_HOLD (or until they stop), then
         # constant velocity; (k, J) after the first control step.
-        along = (zao * zvo.conj()).real / np.maximum(speeds, 1e-12)
         t_acc = np.where(
             along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
             ACCEL_HOLD,
@@ -510,12 +540,6 @@ class _Prediction:
         self.zo = zpo[:, None] + zvo[:, None] * t_abs
         self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
         self.wo = wo = zvo + zao * t_acc  # velocities after the acceleration
-        yields = state.others_yield
-        self.yields = (
-            np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
-        )
-        # (a list's ``in``: ndarray.any's dispatch costs more on k entries.)
-        self.any_yield = True in self.yields.tolist()
         end_speeds = np.abs(wo)
         if self.any_yield:
             # Heading of each other vehicle at the horizon (for yielding ones).
@@ -529,28 +553,58 @@ class _Prediction:
         self.off = decay * complex(*ego.offset.tolist())  # lateral offset, decaying
         if k == 0:
             return
-        cov_o, cov_e = cast(FloatArray, state.cov_others), state.cov_ego
-        self.noise = _memo(
-            "noise",
-            (cov_o, cov_e),
-            (float(z), ego.dt, horizon, step),
-            lambda: _noise_margins(cov_o, cov_e, z, ego.dt, t_abs),
+        self._noise_key = (
+            cast(FloatArray, state.cov_others),
+            state.cov_ego,
+            float(z),
+            horizon,
+            step,
+        )
+        self.noise = self._noise(TAIL)
+
+    def _noise(self, tail: float) -> FloatArray:
+        """The (cached) noise margins with a ``tail`` seconds long tail."""
+        cov_o, cov_e, z, horizon, step = self._noise_key
+        dt, t_abs = self.ego.dt, self.t_abs
+        return cast(
+            FloatArray,
+            _memo(
+                "noise",
+                (cov_o, cov_e),
+                (z, dt, horizon, step, tail),
+                lambda: _noise_margins(cov_o, cov_e, z, dt, t_abs, tail),
+            ),
         )
 
     def far_followers(self, state: SafetyState) -> Any:
-        """Yielding vehicles (k,) behind the ego, along their heading, by more
-        than their stopping distance at :data:`YIELD_DECEL` plus a footprint
-        length: whatever the ego does, they can stop short of it (and they are
+        """Yielding vehicles (k,) behind the ego that can stop for it: braking
+        at :data:`YIELD_DECEL` from now, each stays a footprint length behind
+        the ego (along its own heading) while the ego brakes as hard as its
+        action box allows, the shortest way any backup drives, so behind every
+        backup. Whatever the ego does they can stop short of it (and they are
         the ones that brake for it), so they do not rank the ways out of a
         state that cannot keep ``R_safe``. ``None`` if there are none."""
         if not self.any_yield or state.footprint is None:
             return None
         rel = state.p_ego - state.p_others
-        speed = np.hypot(state.v_others[:, 0], state.v_others[:, 1])
-        heading = state.v_others / np.maximum(speed, 1e-12)[:, None]
-        behind = np.einsum("ij,ij->i", rel, heading)
-        far = self.yields & (speed > _STOP_SPEED)
-        far &= behind - state.footprint[0] > speed**2 / (2.0 * YIELD_DECEL)
+        v_f = np.hypot(state.v_others[:, 0], state.v_others[:, 1])
+        heading = state.v_others / np.maximum(v_f, 1e-12)[:, None]
+        gap = np.einsum("ij,ij->i", rel, heading)  # > 0: the ego is ahead
+        v_e = np.maximum(heading @ state.v_ego, 0.0)  # along each heading
+        b_e = max(-self.ego.fut_lo, 0.0)  # the ego's hardest braking [m/s^2]
+        a_f = YIELD_DECEL
+        # The gap g(t) = gap + x_e(t) - x_f(t) of two braking vehicles is
+        # smallest at t = 0, where their speeds are equal, or where one stops.
+        t_e = v_e / b_e if b_e > 0.0 else np.full_like(v_e, np.inf)
+        t_f = v_f / a_f
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_eq = np.where(b_e != a_f, (v_e - v_f) / (b_e - a_f), 0.0)
+        t_eq = np.clip(np.nan_to_num(t_eq), 0.0, np.minimum(t_e, t_f))
+        times = np.stack([np.zeros_like(t_f), t_eq, np.minimum(t_e, t_f), t_f])
+        te, tf = np.minimum(times, t_e), np.minimum(times, t_f)
+        g = gap + v_e * te - 0.5 * b_e * te * te - (v_f * tf - 0.5 * a_f * tf * tf)
+        far = self.yields & (v_f > _STOP_SPEED) & (gap > 0.0)
+        far &= g.min(axis=0) > state.footprint[0]
         return far if far.any() else None
 
     def backup_actions(self) -> FloatArray:
@@ -567,11 +621,13 @@ class _Prediction:
         actions: FloatArray,
         footprint: tuple[float, float] | None = None,
         ignore: Any = None,
+        tail: float = TAIL,
     ) -> tuple[FloatArray, FloatArray | None]:
         """``(m(c, b), clearance(c, b))`` [m] of candidate actions (C, n_a),
         each (C, B): the clearance of the rectangles ``footprint`` (see
         :func:`_clearance`; ``None`` without a footprint). Other vehicles
-        flagged in ``ignore`` (k,) are left out of both."""
+        flagged in ``ignore`` (k,) are left out of both; the constant-velocity
+        tail lasts ``tail`` seconds (a power of two keeps its scaling exact)."""
         ego, t = self.ego, self.t
         C = actions.shape[0]
         if self.k == 0:
@@ -625,10 +681,10 @@ class _Prediction:
         # is one more segment, from the last sample by ``span`` times the
         # relative velocity (TAIL is a power of two: the scaling is exact, so
         # this is the closest approach over ``[0, TAIL]`` seconds).
-        span: Any = TAIL
+        span: Any = tail
         if self.any_yield:
             behind = self.yields & ((r[..., -1] * self.ho_conj).real > 0.0)
-            span = np.where(behind, 0.0, TAIL)
+            span = np.where(behind, 0.0, tail)
         dr = np.empty_like(r)
         np.subtract(r[..., 1:], r[..., :-1], out=dr[..., :-1])
         np.multiply(w_end[..., None] - self.wo, span, out=dr[..., -1])
@@ -640,7 +696,8 @@ class _Prediction:
             1.0,
         )
         c = r + tau * dr
-        d = np.abs(c) - self.noise
+        noise = self.noise if tail == TAIL else self._noise(tail)
+        d = np.abs(c) - noise
         if ignore is not None:
             left_out = np.asarray(ignore)[:, None]
             d = np.where(left_out, np.inf, d)
@@ -672,7 +729,7 @@ class _Prediction:
         )
         if ignore is not None:
             clear = np.where(left_out, np.inf, clear)
-        clear = np.minimum.reduce(clear - self.noise, axis=(-2, -1))
+        clear = np.minimum.reduce(clear - noise, axis=(-2, -1))
         return np.asarray(margin), np.asarray(clear)
 
 
@@ -829,11 +886,14 @@ def choose_action(
     # whatever keeps the footprints apart. The R_safe margin alone is ruled
     # by what no action changes (a host passing in the next lane, 4 m away)
     # and cannot tell that pass from one that ends in a collision.
-    key = m
-    if state.footprint is not None:
-        m_near, clear = pred.evaluate(cands, state.footprint, pred.far_followers(state))
-        gap = cast(FloatArray, clear) - margin
-        key = np.where(gap >= 0.0, m_near, gap - _APART)
+    # Ranked with a longer tail: a plan whose margin is set by the end of
+    # the tail (a host still closing on a stopped ego) looks better than it
+    # is and loses that host's speed times dt every step the window slides.
+    ignore = pred.far_followers(state)
+    key, clear = pred.evaluate(cands, state.footprint, ignore, tail=RANK_TAIL)
+    if clear is not None:
+        gap = clear - margin
+        key = np.where(gap >= 0.0, key, gap - _APART)
     score = key.max(axis=1)
     # Within 5 cm of the best, the candidate nearest ``first``.
     near_best = score >= score.max() - 0.05

@@ -176,32 +176,106 @@ def test_without_r_safe_the_fallback_keeps_the_footprints_apart(x_h, v_e, v_h):
     assert closed_loop_overlaps(FOOT, x_h, v_e, v_h) == 0
 
 
-def test_far_followers_are_the_ones_that_can_stop_for_the_ego():
-    """A yielding car behind the ego by more than its stopping distance at
-    YIELD_DECEL plus a length is left out of the ranking; a closer one, one
-    ahead, or one that does not yield is not."""
+def _min_gap_oracle(gap, v_e, b_e, v_f, a_f, t_end=60.0, n=600_001):
+    """Smallest gap [m] over time between an ego braking at ``b_e`` and a
+    follower braking at ``a_f`` behind it, on a fine time grid."""
+    t = np.linspace(0.0, t_end, n)
+    te, tf = np.minimum(t, v_e / b_e), np.minimum(t, v_f / a_f)
+    x_e = v_e * te - 0.5 * b_e * te**2
+    x_f = v_f * tf - 0.5 * a_f * tf**2
+    return float(np.min(gap + x_e - x_f))
+
+
+def _follow_state(gaps, v_f, v_e, yields, foot=FOOT, lateral=4.0):
+    # Full brake: 4 * (-1) - 1 = -5 m/s^2.
+    return SafetyState(
+        p_ego=[0.0, 0.0],
+        v_ego=[v_e, 0.0],
+        p_others=[[-g, lateral] for g in gaps],
+        v_others=[[v, 0.0] for v in v_f],
+        action_matrix=[[4.0], [0.0]],
+        action_offset=[-1.0, 0.0],
+        action_low=[-1.0],
+        action_high=[1.0],
+        dt=0.2,
+        others_yield=yields,
+        footprint=foot,
+    )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    gap=st.floats(1.0, 150.0),
+    v_e=st.floats(0.5, 35.0),
+    v_f=st.floats(0.5, 35.0),
+)
+def test_far_followers_can_stop_behind_the_ego_braking_hardest(gap, v_e, v_f):
+    """A yielding car behind the ego is left out of the ranking exactly when,
+    braking at YIELD_DECEL, it stays a footprint length behind the ego braking
+    as hard as its box allows (5 m/s^2 here): against a time-grid oracle."""
+    from pcbf_filter.lookahead import YIELD_DECEL, _Prediction
+
+    s = _follow_state([gap], [v_f], v_e, [True])
+    got = _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0).far_followers(s)
+    want = _min_gap_oracle(gap, v_e, 5.0, v_f, YIELD_DECEL) - FOOT[0]
+    if abs(want) > 1e-3:  # the grid resolves the minimum to ~1e-4 m
+        assert (got is not None and bool(got[0])) == (want > 0.0)
+
+
+def test_far_followers_are_behind_yielding_and_moving():
+    """One ahead, one that does not yield, one standing and a state without a
+    footprint are never far followers; the ego's own braking distance counts
+    (a car 50 m behind at 18 m/s could not stop for a standing ego, 52 m at
+    YIELD_DECEL plus a length, but can for one braking from 10 m/s)."""
     from pcbf_filter.lookahead import YIELD_DECEL, _Prediction
 
     v = 18.0
-    stop = v**2 / (2 * YIELD_DECEL) + FOOT[0]  # 59 m at 18 m/s
-    gaps = [-(stop + 1.0), -(stop - 1.0), stop + 30.0, -(stop + 1.0)]
+    assert v**2 / (2 * YIELD_DECEL) + FOOT[0] > 50.0
+    gaps = [50.0, -80.0, 80.0, 80.0]
+    s = _follow_state(gaps, [v, v, v, 0.0], 10.0, [True, True, False, True])
+    pred = _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0)
+    assert pred.far_followers(s).tolist() == [True, False, False, False]
+    standing = _follow_state(gaps, [v, v, v, 0.0], 0.0, [True, True, False, True])
+    assert (
+        _Prediction(standing, 8.0, 2.33, 6.0, 0.2, 1.0).far_followers(standing) is None
+    )
+    no_foot = _follow_state(gaps, [v] * 4, 10.0, [True] * 4, foot=None)
+    assert _Prediction(no_foot, 8.0, 2.33, 6.0, 0.2, 1.0).far_followers(no_foot) is None
 
-    def with_hosts(foot):
-        return SafetyState(
+
+def test_a_reactive_leader_is_not_counted_on_to_speed_up():
+    """The prediction drops the along-track acceleration of a yielding vehicle
+    ahead of the ego that speeds up (it may brake for traffic the ego does not
+    see), keeps its lateral part, and keeps the acceleration of one that
+    brakes, of one behind the ego and of one that does not yield."""
+    from pcbf_filter.lookahead import ACCEL_HOLD, _Prediction
+
+    def pred(x_o, a_along, a_lat, yields):
+        s = SafetyState(
             p_ego=[0.0, 0.0],
             v_ego=[10.0, 0.0],
-            p_others=[[g, 4.0] for g in gaps],
-            v_others=[[v, 0.0]] * 4,
+            p_others=[[x_o, 4.0]],
+            v_others=[[20.0, 0.0]],
+            accel_others=[[a_along, a_lat]],
             action_matrix=[[4.0], [0.0]],
             action_offset=[-1.0, 0.0],
             action_low=[-1.0],
             action_high=[1.0],
             dt=0.2,
-            others_yield=[True, True, True, False],
-            footprint=foot,
+            others_yield=[yields],
         )
+        return _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0)
 
-    s = with_hosts(FOOT)
-    pred = _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0)
-    assert pred.far_followers(s).tolist() == [True, False, False, False]
-    assert pred.far_followers(with_hosts(None)) is None
+    def end_velocity(p):
+        return complex(p.wo[0])
+
+    t_hold = ACCEL_HOLD
+    assert end_velocity(pred(30.0, 2.0, 0.5, True)) == pytest.approx(
+        complex(20.0, 0.5 * t_hold)
+    )
+    for x_o, a, yields in ((30.0, -2.0, True), (-30.0, 2.0, True), (30.0, 2.0, False)):
+        v = end_velocity(pred(x_o, a, 0.5, yields))
+        assert v.real == pytest.approx(20.0 + a * t_hold)
+    # Positions follow: the reactive leader at constant speed along the lane.
+    p = pred(30.0, 2.0, 0.0, True)
+    np.testing.assert_allclose(p.zo[0].real, 30.0 + 20.0 * p.t_abs, atol=1e-12)
