@@ -59,7 +59,11 @@ gap along the predicted headings, less the noise margin): every candidate whose
 best backup keeps the rectangles ``margin`` metres apart ranks above every one
 that does not, and among those the largest ``m`` wins. Yielding vehicles
 that can stop behind every backup (:meth:`_Prediction.far_followers`) do not
-take part in that ranking.
+take part in that ranking, and its tail lasts :data:`RANK_TAIL` seconds: a
+plan whose margin is set by the end of the 4 s tail (a host still closing on
+an ego that brakes to a stop) looks better than it is, and loses that host's
+speed times ``dt`` every step the window slides, so the ego chose "brake a
+little now, to a stop later" step after step and never braked.
 """
 
 from __future__ import annotations
@@ -175,14 +179,17 @@ class _Ego:
             self._set_path(np.array([self.pe - t0, self.pe + t0]))
         tx, ty = self.t0.tolist()
         self.n0 = np.array([-ty, tx])
+        # (Two-vectors' dot products in plain floats: cheaper than numpy's.)
+        vx, vy = self.ve.tolist()
+        ux, uy = self.u0.tolist()
         # Signed: an env whose action box lets the ego reverse (its action_low
         # does not stop it at zero) may already be rolling backwards.
-        self.v_t = float(self.ve @ self.t0)
+        self.v_t = float(vx * tx + vy * ty)
         # A finite cap (no inf arithmetic downstream): 1 km/s is no cap here.
         self.v_max = min(max(float(s.speed_max), abs(self.v_t)), _V_CAP)
         # Tangential acceleration of an action: a @ gain_t + u0_t [m/s^2].
         self.gain_t = self.M.T @ self.t0
-        self.u0_t = float(self.u0 @ self.t0)
+        self.u0_t = float(ux * tx + uy * ty)
         self._set_range()
 
     def _set_range(self) -> None:
@@ -199,11 +206,10 @@ class _Ego:
         counted on."""
         self.u_lat = 0.0
         if self.M.shape[1] == 1:
-            lo, hi = (
-                self.lo @ self.gain_t + self.u0_t,
-                self.hi @ self.gain_t + self.u0_t,
-            )
-            self.ut_lo, self.ut_hi = float(min(lo, hi)), float(max(lo, hi))
+            g = float(self.gain_t[0])
+            lo_t = float(self.lo[0]) * g + self.u0_t
+            hi_t = float(self.hi[0]) * g + self.u0_t
+            self.ut_lo, self.ut_hi = min(lo_t, hi_t), max(lo_t, hi_t)
             self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
             self._set_divisors()
             return
@@ -474,6 +480,17 @@ def _grid_ext(horizon: float, step: float, dt: float) -> tuple[FloatArray, Float
     return t_ext, bump
 
 
+@functools.lru_cache(maxsize=32)
+def _held(horizon: float, step: float, dt: float) -> FloatArray:
+    """``ta (t - ta / 2)`` at the sample times ``t`` with ``ta = min(t,
+    ACCEL_HOLD)``: the displacement per unit acceleration held that long."""
+    t_abs = _grid(horizon, step, dt)[1]
+    ta = np.minimum(t_abs, ACCEL_HOLD)
+    out = ta * (t_abs - 0.5 * ta)
+    out.flags.writeable = False
+    return out
+
+
 @functools.lru_cache(maxsize=64)
 def _hold_column(n_backups: int) -> Any:
     """(B,) bool: the column of the "hold" backup."""
@@ -532,13 +549,17 @@ class _Prediction:
                 along = np.where(up, 0.0, along)
         # Others: acceleration for ACCEL_HOLD (or until they stop), then
         # constant velocity; (k, J) after the first control step.
-        t_acc = np.where(
-            along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
-            ACCEL_HOLD,
-        )  # fmt: skip
-        ta = np.minimum(t_abs, t_acc[:, None])
         self.zo = zpo[:, None] + zvo[:, None] * t_abs
-        self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
+        if k and min(along.tolist()) < 0.0:
+            t_acc: Any = np.where(
+                along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
+                ACCEL_HOLD,
+            )  # fmt: skip
+            ta = np.minimum(t_abs, t_acc[:, None])
+            self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
+        else:  # nobody brakes: every acceleration is held ACCEL_HOLD seconds
+            t_acc = ACCEL_HOLD
+            self.zo += zao[:, None] * _held(horizon, step, ego.dt)
         self.wo = wo = zvo + zao * t_acc  # velocities after the acceleration
         end_speeds = np.abs(wo)
         if self.any_yield:

@@ -277,3 +277,50 @@ def test_margins_are_finite_at_the_limits(n_a):
         assert np.all(np.isfinite(m))
         c = choose_action(s, np.zeros(n_a), **KW)
         assert np.all(np.isfinite(c.action)) and np.isfinite(c.margin)
+
+
+def _sandwich_min_gap() -> float:
+    """Closed loop on a straight lane: a full-throttle ego at 19.3 m/s, 14.8 m
+    behind a leader at 11.1 m/s, a non-reactive host 90 m behind at 11.1 m/s
+    (RampMergeMulti-v0, seed 5033). Returns the smallest leader gap [m]
+    (centre to centre; the footprints touch below 4.5 m)."""
+    filt = SafetyFilter(FilterConfig(), CBFQP(1, -1.0, 1.0))
+    x_e, v_e, dt = 0.0, 19.3, 0.1
+    x_o, v_o = np.array([-90.0, 14.8]), np.array([11.1, 11.1])
+    gaps = []
+    for _ in range(80):
+        state = SafetyState(
+            p_ego=[x_e, 0.0],
+            v_ego=[v_e, 0.0],
+            p_others=np.stack([x_o, np.zeros(2)], axis=1),
+            v_others=np.stack([v_o, np.zeros(2)], axis=1),
+            action_matrix=[[4.474], [0.0]],
+            action_offset=[-0.854, 0.0],
+            # No reverse: braking stops at standstill.
+            action_low=[max(-1.0, (0.854 - v_e / dt) / 4.474)],
+            action_high=[1.0],
+            dt=dt,
+            cov_others=np.broadcast_to(0.062 * np.eye(2), (2, 2, 2)),
+            cov_ego=0.003 * np.eye(2),
+            others_yield=[False, False],
+            footprint=(4.5, 1.8),
+        )
+        u = 4.474 * float(filt.filter(state, [1.0]).action[0]) - 0.854
+        x_e += v_e * dt + 0.5 * u * dt * dt
+        v_e = max(v_e + u * dt, 0.0)
+        x_o = x_o + v_o * dt
+        gaps.append(x_o[1] - x_e)
+    return min(gaps)
+
+
+def test_a_sandwiched_ego_slows_to_the_leader_instead_of_deferring(monkeypatch):
+    """Too fast behind a slower leader with a host far behind, no action keeps
+    R_safe. Ranked with the 4 s tail, "brake a little now and to a stop later"
+    wins every step (the rear host reaching the stopped ego only at the tail's
+    end looks harmless), the braking never comes and the ego hits the leader;
+    ranked with RANK_TAIL it brakes to the leader's speed and keeps R_safe."""
+    from pcbf_filter import lookahead
+
+    assert _sandwich_min_gap() > 8.0
+    monkeypatch.setattr(lookahead, "RANK_TAIL", TAIL)
+    assert _sandwich_min_gap() < 4.5
