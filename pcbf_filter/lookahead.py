@@ -124,6 +124,11 @@ _AHEAD = 120.0  # [m] of path whose directions bound a 2-D action's range
 _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
 _APART = 1e6  # [m] ranks every action that keeps the footprints apart first
+# [m/s] the bends' speed limits are kept this far below sqrt(u_n / kappa):
+# entering a bend the ego's heading still lags the path, and the lateral demand
+# exceeds kappa v^2 (by 30 % on RampMerge2D-v0, seed 5009, full throttle, where
+# the ego entered a 10.1 m/s bend at 11.1 m/s, lost its braking and collided).
+_BEND_SPEED_MARGIN = 0.5
 
 
 @functools.lru_cache(maxsize=64)
@@ -293,9 +298,10 @@ class _Ego:
     ) -> None:
         """Speeds above which an ego with fixed action axes cannot follow the
         path's bends and still brake: ``sqrt(u_n / |kappa|)`` at each inner
-        knot, with ``u_n`` the normal acceleration the box allows there while
-        it also brakes at half its capacity along the path (a 1-D action's
-        lateral part is the env's own path follower, with no such limit)."""
+        knot, less :data:`_BEND_SPEED_MARGIN`, with ``u_n`` the normal
+        acceleration the box allows there while it also brakes at half its
+        capacity along the path (a 1-D action's lateral part is the env's own
+        path follower, with no such limit)."""
         cross = unit[:-1, 0] * unit[1:, 1] - unit[:-1, 1] * unit[1:, 0]
         dot = np.einsum("ij,ij->i", unit[:-1], unit[1:])
         kappa = np.abs(np.arctan2(cross, dot)) / (0.5 * (length[:-1] + length[1:]))
@@ -311,7 +317,9 @@ class _Ego:
         u_n = np.minimum(np.abs(lo), np.abs(hi))
         self.curve_s = cum[1:-1][bends]
         # The limit of the next bend ahead; none after the last one.
-        self.curve_v = np.append(np.sqrt(u_n / kappa[bends]), np.inf)
+        self.curve_v = np.append(
+            np.maximum(np.sqrt(u_n / kappa[bends]) - _BEND_SPEED_MARGIN, 0.0), np.inf
+        )
 
     def realise(self, ut: float) -> FloatArray:
         """The action in the box whose acceleration best matches ``t0 ut`` (plus
