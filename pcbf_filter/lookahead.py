@@ -111,8 +111,11 @@ because with constant velocities any two vehicles on one lane at different
 speeds collide *eventually*, which says nothing about the next seconds."""
 
 RANK_TAIL = 8.0
-"""How long [s] the tail lasts when no action keeps ``R_safe`` and the ways
-out are ranked (see :func:`choose_action`); a power of two, as :data:`TAIL`."""
+"""How long [s] the tail of a vehicle that does not yield lasts when no
+action keeps ``R_safe`` and the ways out are ranked (see :func:`choose_action`);
+a power of two, as :data:`TAIL`. Yielding vehicles keep :data:`TAIL`: on
+HighwayRampMerge-v0, whose IDM drivers react, the longer tail made coasting and
+speed-holding egos collide (seeds 5036, 5094)."""
 
 _HOLD = 1  # column of the "hold" backup
 _STOP_SPEED = 0.1  # [m/s] below this the ego's velocity gives no heading
@@ -429,10 +432,11 @@ def _noise_margins(
     z: float,
     dt: float,
     t_abs: FloatArray,
-    tail: float = TAIL,
+    tail: Any = TAIL,
 ) -> FloatArray:
     """The noise margin of each other vehicle at each segment's later end
-    and, last, at the end of a ``tail`` seconds long tail, (1, 1, k, J) [m]."""
+    and, last, at the end of its ``tail`` (scalar or (k,)) seconds long
+    tail, (1, 1, k, J) [m]."""
     cov = cov_others + cov_ego
     a, d = cov[:, 0, 0], cov[:, 1, 1]
     b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
@@ -591,8 +595,9 @@ class _Prediction:
         )
         self.noise = self._noise(TAIL)
 
-    def _noise(self, tail: float) -> FloatArray:
-        """The (cached) noise margins with a ``tail`` seconds long tail."""
+    def _noise(self, tail: Any) -> FloatArray:
+        """The (cached) noise margins with tails of ``tail`` (scalar or (k,))
+        seconds."""
         cov_o, cov_e, z, horizon, step = self._noise_key
         dt, t_abs = self.ego.dt, self.t_abs
         return cast(
@@ -600,7 +605,7 @@ class _Prediction:
             _memo(
                 "noise",
                 (cov_o, cov_e),
-                (z, dt, horizon, step, tail),
+                (z, dt, horizon, step, tuple(np.atleast_1d(tail).tolist())),
                 lambda: _noise_margins(cov_o, cov_e, z, dt, t_abs, tail),
             ),
         )
@@ -656,7 +661,9 @@ class _Prediction:
         each (C, B): the clearance of the rectangles ``footprint`` (see
         :func:`_clearance`; ``None`` without a footprint). Other vehicles
         flagged in ``ignore`` (k,) are left out of both; the constant-velocity
-        tail lasts ``tail`` seconds (a power of two keeps its scaling exact)."""
+        tail lasts ``tail`` seconds (a power of two keeps its scaling exact)
+        for vehicles that do not yield, :data:`TAIL` for those that do (they
+        react: their constant velocity is not to be extrapolated long)."""
         ego, t = self.ego, self.t
         C = actions.shape[0]
         if self.k == 0:
@@ -710,10 +717,13 @@ class _Prediction:
         # is one more segment, from the last sample by ``span`` times the
         # relative velocity (TAIL is a power of two: the scaling is exact, so
         # this is the closest approach over ``[0, TAIL]`` seconds).
-        span: Any = tail
+        tails: Any = tail
+        if tail != TAIL and self.any_yield:
+            tails = np.where(self.yields, TAIL, tail)
+        span: Any = tails
         if self.any_yield:
             behind = self.yields & ((r[..., -1] * self.ho_conj).real > 0.0)
-            span = np.where(behind, 0.0, tail)
+            span = np.where(behind, 0.0, tails)
         dr = np.empty_like(r)
         np.subtract(r[..., 1:], r[..., :-1], out=dr[..., :-1])
         np.multiply(w_end[..., None] - self.wo, span, out=dr[..., -1])
@@ -725,7 +735,7 @@ class _Prediction:
             1.0,
         )
         c = r + tau * dr
-        noise = self.noise if tail == TAIL else self._noise(tail)
+        noise = self.noise if tail == TAIL else self._noise(tails)
         d = np.abs(c) - noise
         if ignore is not None:
             left_out = np.asarray(ignore)[:, None]

@@ -62,5 +62,10 @@ def test_pcbf_evaluate_reproduces_the_card(name, tmp_path, capsys):
             continue
         if value is None:  # NaN (e.g. no merge) is written as null
             assert got[key] is None, key
+        elif key.endswith("_rate"):  # counts of episodes or steps: exact
+            assert got[key] == value, key
         else:
-            assert got[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+            # Sums and means of floats to 1e-6: torch's CPU kernels differ
+            # between machines in their last bits (the cards' machine and
+            # another 2-core one: returns 1e-9 to 5e-9 apart).
+            assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-12), key
