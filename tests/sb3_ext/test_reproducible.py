@@ -104,10 +104,11 @@ def _demo_shaped_run() -> list[dict[str, Any]]:
 
 def _same(a: Any, b: Any) -> bool:
     if isinstance(a, float) and isinstance(b, float):
-        # The table prints 2-3 decimals; equality to 1e-9 relative is bit-level
-        # agreement up to the JSON round trip.
+        # The table prints 2-3 decimals. 1e-6 relative: same-machine reruns
+        # agree to the JSON round trip, but torch's CPU kernels differ between
+        # machines in their last bits (1e-8 apart on another 2-core machine).
         return (math.isnan(a) and math.isnan(b)) or math.isclose(
-            a, b, rel_tol=1e-9, abs_tol=1e-12
+            a, b, rel_tol=1e-6, abs_tol=1e-12
         )
     return a == b
 

@@ -339,7 +339,10 @@ def test_seeded_update_matches_the_recorded_parameters(kw, cases, param_sum):
     model.learn(256)
     params = th.cat([p.detach().reshape(-1) for p in model.policy.parameters()])
     assert logged == cases
-    assert float(params.double().sum()) == pytest.approx(param_sum, rel=1e-9)
+    # 1e-5: bit-identical on one machine, but torch's CPU kernels differ
+    # between machines in their last bits and four trust-region updates grow
+    # that to 3e-8 .. 8e-7 relative (another 2-core machine).
+    assert float(params.double().sum()) == pytest.approx(param_sum, rel=1e-5)
 
 
 def test_saporm_alone_leaves_ep_cost_mean_to_the_callback():
