@@ -492,17 +492,6 @@ def _grid_ext(horizon: float, step: float, dt: float) -> tuple[FloatArray, Float
     return t_ext, bump
 
 
-@functools.lru_cache(maxsize=32)
-def _held(horizon: float, step: float, dt: float) -> FloatArray:
-    """``ta (t - ta / 2)`` at the sample times ``t`` with ``ta = min(t,
-    ACCEL_HOLD)``: the displacement per unit acceleration held that long."""
-    t_abs = _grid(horizon, step, dt)[1]
-    ta = np.minimum(t_abs, ACCEL_HOLD)
-    out = ta * (t_abs - 0.5 * ta)
-    out.flags.writeable = False
-    return out
-
-
 @functools.lru_cache(maxsize=64)
 def _hold_column(n_backups: int) -> Any:
     """(B,) bool: the column of the "hold" backup."""
@@ -561,17 +550,13 @@ class _Prediction:
                 along = np.where(up, 0.0, along)
         # Others: acceleration for ACCEL_HOLD (or until they stop), then
         # constant velocity; (k, J) after the first control step.
+        t_acc = np.where(
+            along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
+            ACCEL_HOLD,
+        )  # fmt: skip
+        ta = np.minimum(t_abs, t_acc[:, None])
         self.zo = zpo[:, None] + zvo[:, None] * t_abs
-        if k and min(along.tolist()) < 0.0:
-            t_acc: Any = np.where(
-                along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
-                ACCEL_HOLD,
-            )  # fmt: skip
-            ta = np.minimum(t_abs, t_acc[:, None])
-            self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
-        else:  # nobody brakes: every acceleration is held ACCEL_HOLD seconds
-            t_acc = ACCEL_HOLD
-            self.zo += zao[:, None] * _held(horizon, step, ego.dt)
+        self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
         self.wo = wo = zvo + zao * t_acc  # velocities after the acceleration
         end_speeds = np.abs(wo)
         if self.any_yield:
