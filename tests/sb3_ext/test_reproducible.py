@@ -7,10 +7,19 @@ numbers as when the reference was stored. The reference is
 ``tests/data/demo_reference.json``; regenerate it (after a deliberate change of
 behaviour, with the reason in the commit) with
 ``PCBF_UPDATE_REFERENCE=1 scripts/test.sh tests/sb3_ext/test_reproducible.py``.
+
+Training amplifies last-bit differences of torch's CPU kernels (AVX2 vs
+AVX-512, MKL's code paths on Intel vs AMD): the same seeded run on two machine
+types gives two policies (measured: 551 vs 558 steps in one SAPORM row). The
+reference therefore holds one entry per *torch arithmetic fingerprint*, a hash
+of a small float32 training computation using the demo's kernels. A machine
+whose fingerprint has an entry must reproduce it; one without an entry must at
+least reproduce its own run (two runs, equal), and recording adds its entry.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -113,15 +122,91 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
+def torch_arithmetic_fingerprint() -> str:
+    """Hash of a tiny seeded float32 training run (linear layers, tanh, a
+    Gaussian log-likelihood, Adam; one thread, as training uses): equal on two
+    machines only if torch's CPU kernels give them bit-equal results."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        net = torch.nn.Sequential(
+            torch.nn.Linear(11, 64),
+            torch.nn.Tanh(),
+            torch.nn.Linear(64, 64),
+            torch.nn.Tanh(),
+            torch.nn.Linear(64, 1),
+        )
+        with torch.no_grad():
+            for param in net.parameters():
+                param.copy_(torch.randn(param.shape, generator=gen) * 0.3)
+        log_std = torch.nn.Parameter(torch.zeros(1))
+        opt = torch.optim.Adam([*net.parameters(), log_std], lr=3e-4)
+        x, y = torch.randn(256, 11, generator=gen), torch.randn(256, 1, generator=gen)
+        for _ in range(20):
+            dist = torch.distributions.Normal(net(x), log_std.exp())
+            loss = -dist.log_prob(y).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        blob = b"".join(p.detach().numpy().tobytes() for p in net.parameters())
+    finally:
+        torch.set_num_threads(threads)
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _diff(rows: list[dict[str, Any]], reference: list[dict[str, Any]]) -> list[str]:
+    if len(rows) != len(reference):
+        return [f"{len(rows)} rows vs {len(reference)}"]
+    out = []
+    for got, want in zip(rows, reference, strict=True):
+        if got.keys() != want.keys():
+            out.append(f"keys {sorted(got.keys() ^ want.keys())}")
+            continue
+        diff = {k: (got[k], want[k]) for k in want if not _same(got[k], want[k])}
+        if diff:
+            out.append(f"{want.get('algo')}/{want.get('filter')}: {diff}")
+    return out
+
+
+def test_the_fingerprint_is_stable_and_sees_a_changed_bit() -> None:
+    import torch
+
+    first = torch_arithmetic_fingerprint()
+    assert first == torch_arithmetic_fingerprint()
+    # A learning rate 8 float32 ulps larger changes the hash: it sees last-bit changes.
+    adam = torch.optim.Adam
+    try:
+        torch.optim.Adam = lambda params, lr: adam(params, lr=lr * (1 + 2**-20))  # type: ignore[assignment,misc]
+        assert torch_arithmetic_fingerprint() != first
+    finally:
+        torch.optim.Adam = adam  # type: ignore[misc]
+
+
 @locked_env
 def test_demo_shaped_run_matches_the_stored_reference() -> None:
     rows = _demo_shaped_run()
+    fingerprint = torch_arithmetic_fingerprint()
+    entries = json.loads(REFERENCE.read_text())["references"]
+    mine = [e for e in entries if e["torch_arithmetic"] == fingerprint]
     if os.environ.get("PCBF_UPDATE_REFERENCE") == "1":
-        REFERENCE.parent.mkdir(parents=True, exist_ok=True)
-        REFERENCE.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
-    reference = json.loads(REFERENCE.read_text())
-    assert len(rows) == len(reference)
-    for got, want in zip(rows, reference, strict=True):
-        assert got.keys() == want.keys()
-        diff = {k: (got[k], want[k]) for k in want if not _same(got[k], want[k])}
-        assert not diff, f"{want.get('algo')}/{want.get('filter')}: {diff}"
+        import torch
+
+        entry = {
+            "torch_arithmetic": fingerprint,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "rows": rows,
+        }
+        others = [e for e in entries if e["torch_arithmetic"] != fingerprint]
+        text = json.dumps({"references": [*others, entry]}, indent=1, sort_keys=True)
+        REFERENCE.write_text(text + "\n")
+        mine = [entry]
+    if mine:
+        problems = _diff(rows, mine[0]["rows"])
+        assert not problems, problems
+    else:
+        # No entry for this machine's arithmetic: its own rerun must agree.
+        problems = _diff(rows, _demo_shaped_run())
+        assert not problems, f"two seeded runs differ on one machine: {problems}"
