@@ -23,6 +23,19 @@ CASES = [
     ("RampMergeMulti-v0", {"host_speed_kmh": 40.0}, "throttle_0.6", 5033),
     # Entered a bend above its speed limit with a 2-D action box.
     ("RampMerge2D-v0", {"host_speed_kmh": 20.0}, "full_throttle", 5009),
+    # A MOBIL host beside the merging ego steers into it 0.4 s before the
+    # contact, with nothing in the state announcing it (docs/filter_safety.md,
+    # "Where a violation cannot be avoided", panel c). Strict: if it ever stays
+    # clear, that section is out of date.
+    pytest.param(
+        "HighwayRampMerge-v0",
+        {"host_lane_change": True},
+        "throttle_0.3",
+        5043,
+        marks=pytest.mark.xfail(
+            strict=True, raises=AssertionError, reason="an unannounced cut-in"
+        ),
+    ),
 ]
 
 
