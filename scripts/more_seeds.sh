@@ -4,21 +4,29 @@
 # each policy unfiltered on the 200-episode protocol (env seeds 10000+).
 #   bash scripts/more_seeds.sh 3 4 5      (out/more_seeds/, JSON per run in
 #   benchmarks/results/more_seeds/)
+# Variants: COST_LIMIT (default 0.2, the recipe's), ALGOS (default "saporm ppo"),
+# TAG (default more_seeds: the output folders' name), e.g.
+#   COST_LIMIT=0.05 ALGOS=saporm TAG=cost0.05_64 bash scripts/more_seeds.sh 0 1 2
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
+COST_LIMIT=${COST_LIMIT:-0.2}
+ALGOS=${ALGOS:-saporm ppo}
+TAG=${TAG:-more_seeds}
 export OMP_NUM_THREADS=1
-RECIPE='{"n_steps": 2000, "filter_kwargs": {"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0}, "cost_limit": 0.2}'
-mkdir -p benchmarks/results/more_seeds out/more_seeds
+RECIPE='{"n_steps": 2000, "filter_kwargs": {"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0}, "cost_limit": '"$COST_LIMIT"'}'
+mkdir -p "benchmarks/results/$TAG" "out/$TAG"
 run() {  # algo seed kwargs
-    local out="out/more_seeds/$1_s$2"
+    local out="out/$TAG/$1_s$2"
     "$PY" -m sb3_ext.cli train --algo "$1" --seed "$2" --timesteps 200000 \
         --net-arch 64,64 --algo-kwargs "$3" --out "$out" --no-tensorboard >/dev/null
     "$PY" -m sb3_ext.cli evaluate "$out/model.zip" --no-filter --episodes 200 \
-        --seed-base 10000 --json "benchmarks/results/more_seeds/$1_s$2.json" >/dev/null
+        --seed-base 10000 --json "benchmarks/results/$TAG/$1_s$2.json" >/dev/null
 }
 for s in "$@"; do
-    run saporm "$s" "$RECIPE" &
-    run ppo "$s" '{}'
+    for algo in $ALGOS; do
+        if [ "$algo" = saporm ]; then kwargs=$RECIPE; else kwargs='{}'; fi
+        run "$algo" "$s" "$kwargs" &
+    done
     wait
 done
