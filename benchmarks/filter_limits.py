@@ -1,4 +1,4 @@
-"""Where no filter can keep R_safe: pictures of three situations, from real
+"""Where no filter can keep R_safe: pictures of the two situations, from real
 env states (``docs/filter_safety.md``, "Where a violation cannot be avoided").
 
 (a) HighwayRampMerge-v0: the parallel acceleration lane runs 4 m beside the
@@ -7,11 +7,6 @@ env states (``docs/filter_safety.md``, "Where a violation cannot be avoided").
     (seed, driver) with the most such steps behind the default filter.
 (b) NGSIMMerge-v0: recorded episodes that start with the host inside R_safe;
     the distance over time unfiltered and behind the default filter.
-(c) HighwayRampMerge-v0 with MOBIL lane changes: the benchmark's one collision
-    behind the default filter (throttle 0.3, seed 5043): a host beside the
-    merging ego changes lanes into it, steering 0.2 s before the contact
-    (highway-env's MOBIL checks the vehicles of its target lane only, and the
-    ego, still in the parallel lane, is not one of them).
 
 Usage::
 
@@ -64,46 +59,6 @@ def _worst_highway(seeds=range(5000, 5030), driver="coast"):
     return best
 
 
-def _cut_in(seed=5043, driver="throttle_0.3"):
-    """After each step of the filtered MOBIL episode: ego and host positions
-    and headings, which hosts are changing lanes, whether the step collided."""
-    env = PCBFWrapper(gym.make("HighwayRampMerge-v0", host_lane_change=True))
-    base = env.unwrapped
-    d = make_driver(driver)
-    env.reset(seed=seed)
-    d.reset(seed=seed)
-    rows, done = [], False
-    while not done:
-        _, _, term, trunc, info = env.step(d(base.safety_state()))
-        done = term or trunc
-        hosts = base.hosts
-        rows.append(
-            {
-                "ego": (np.array(base.vehicle.position), base.vehicle.heading),
-                "hosts": [(np.array(h.position), h.heading) for h in hosts],
-                "changing": [h.target_lane_index != h.lane_index for h in hosts],
-                "collision": bool(info.get("collision", False)),
-            }
-        )
-    env.close()
-    return rows
-
-
-def _rectangle(ax, centre, heading, color, label=None, ls="-"):
-    from matplotlib.patches import Rectangle
-
-    length, width = 5.0, 2.0  # highway-env's vehicle rectangle
-    c, s = np.cos(heading), np.sin(heading)
-    corner = (
-        centre[0] - (c * length - s * width) / 2,
-        centre[1] - (s * length + c * width) / 2,
-    )
-    ax.add_patch(
-        Rectangle(corner, length, width, angle=np.degrees(heading), fill=False,
-                  ec=color, ls=ls, lw=1.3, label=label)
-    )  # fmt: skip
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument(
@@ -118,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(18, 4.4))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.2))
     n, seed, rows = _worst_highway()
     k = min(range(len(rows)), key=lambda i: rows[i][2])
     p_e, p_o, d = rows[k]
@@ -180,46 +135,6 @@ def main(argv: list[str] | None = None) -> int:
         fontsize=9,
     )
     ax2.legend(fontsize=7)
-
-    rows = _cut_in()
-    hit = next((i for i, r in enumerate(rows) if r["collision"]), None)
-    if hit is None:
-        raise SystemExit("panel (c): seed 5043 no longer collides; update the figure")
-    # The host the ego hit: the nearest one at the contact step.
-    p_e = rows[hit - 1]["ego"][0]
-    j = int(np.argmin([np.linalg.norm(p - p_e) for p, _ in rows[hit - 1]["hosts"]]))
-    start = hit
-    while start > 0 and rows[start - 1]["changing"][j]:
-        start -= 1
-    for y in (0.0, 4.0, 8.0):
-        ax3.axhline(y, color="0.6", lw=8, alpha=0.35)
-    first = max(start - 5, 0)
-    ego_track = np.array([r["ego"][0] for r in rows[first:hit]])
-    host_track = np.array([r["hosts"][j][0] for r in rows[first:hit]])
-    ax3.plot(*ego_track.T, "g.-", lw=1, label="ego (filtered), every 0.2 s")
-    ax3.plot(*host_track.T, "b.-", lw=1, label=f"host {j} (MOBIL)")
-    # rows[i] is the state after step i (t = 0.2 (i + 1) s); the contact
-    # happens during step ``hit``, whose start is rows[hit - 1] (highway-env
-    # pushes crashed vehicles apart, so rows[hit] shows them separated).
-    for i, ls in ((start, "--"), (hit - 1, "-")):
-        _rectangle(ax3, *rows[i]["ego"], "g", ls=ls)
-        _rectangle(ax3, *rows[i]["hosts"][j], "b", ls=ls)
-    ax3.plot(
-        [], [], "k--", lw=1, label=f"t = {0.2 * (start + 1):.1f} s: the host steers"
-    )
-    ax3.plot([], [], "k-", lw=1, label=f"t = {0.2 * hit:.1f} s: contact within 0.2 s")
-    mid = 0.5 * (ego_track[-1] + host_track[-1])
-    ax3.set_xlim(mid[0] - 30, mid[0] + 12)
-    ax3.set_ylim(-4, 12)
-    ax3.set_aspect("equal")
-    ax3.set_xlabel("x [m]")
-    ax3.set_title(
-        "(c) HighwayRampMerge-v0, MOBIL hosts, throttle 0.3, seed 5043: a host\n"
-        f"beside the merging ego changes lanes into it {(hit - start) * 0.2:.1f} s "
-        "before the contact",
-        fontsize=9,
-    )
-    ax3.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=120)

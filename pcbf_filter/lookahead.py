@@ -127,6 +127,15 @@ _AHEAD = 120.0  # [m] of path whose directions bound a 2-D action's range
 _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
 _APART = 1e6  # [m] ranks every action that keeps the footprints apart first
+# [m] when no candidate is recoverable, those this close to the best margin
+# count as equal (the one nearest ``first`` wins). Small: the choice recurs
+# every step, so a candidate that is worse by the band defers the manoeuvre and
+# the losses add up. With 5 cm an ego braking for a host 60 m behind on
+# RampMerge2D-v0 (60 km/h, full throttle, seed 5000) took 4.8 of its 6 m/s^2
+# step after step, crept on 3.4 m further than with 1 cm, to 7.6 m from the main
+# lane (9.3 m with 1 cm), and was inside R_safe with the QP infeasible when the
+# host passed.
+_TIE = 0.01
 # [m/s] the bends' speed limits are kept this far below sqrt(u_n / kappa):
 # entering a bend the ego's heading still lags the path, and the lateral demand
 # exceeds kappa v^2 (by 30 % on RampMerge2D-v0, seed 5009, full throttle, where
@@ -919,8 +928,8 @@ def choose_action(
         gap = clear - margin
         key = np.where(gap >= 0.0, key, gap - _APART)
     score = key.max(axis=1)
-    # Within 5 cm of the best, the candidate nearest ``first``.
-    near_best = score >= score.max() - 0.05
+    # Within _TIE of the best, the candidate nearest ``first``.
+    near_best = score >= score.max() - _TIE
     i = int(np.argmin(np.where(near_best, dist, np.inf)))
     b = int(np.argmax(key[i]))
     replaced = bool(np.any(cands[i] != first))

@@ -23,19 +23,10 @@ CASES = [
     ("RampMergeMulti-v0", {"host_speed_kmh": 40.0}, "throttle_0.6", 5033),
     # Entered a bend above its speed limit with a 2-D action box.
     ("RampMerge2D-v0", {"host_speed_kmh": 20.0}, "full_throttle", 5009),
-    # A MOBIL host beside the merging ego steers into it 0.4 s before the
-    # contact, with nothing in the state announcing it (docs/filter_safety.md,
-    # "Where a violation cannot be avoided", panel c). Strict: if it ever stays
-    # clear, that section is out of date.
-    pytest.param(
-        "HighwayRampMerge-v0",
-        {"host_lane_change": True},
-        "throttle_0.3",
-        5043,
-        marks=pytest.mark.xfail(
-            strict=True, raises=AssertionError, reason="an unannounced cut-in"
-        ),
-    ),
+    # Overtaking a braking host, the ego eased off its throttle step after
+    # step (a 5 cm tie band among unrecoverable candidates) and was still
+    # beside it when the host (MOBIL) changed lanes into it.
+    ("HighwayRampMerge-v0", {"host_lane_change": True}, "throttle_0.3", 5043),
 ]
 
 
@@ -55,3 +46,33 @@ def test_once_colliding_episode_stays_clear(env_id, kwargs, driver, seed):
     env.close()
     assert not collided
     assert steps > 20  # a real episode, not an early reset
+
+
+def _infeasible_and_inside(env_id, kwargs, driver, seed):
+    env = PCBFWrapper(gym.make(env_id, **kwargs))
+    base = env.unwrapped
+    policy = make_driver(driver)
+    env.reset(seed=seed)
+    policy.reset(seed=seed)
+    done, infeasible, inside = False, 0, 0
+    while not done:
+        _, _, term, trunc, info = env.step(policy(base.safety_state()))
+        infeasible += info["pcbf"]["status"] != "optimal"
+        inside += info["cost"] > 0
+        done = term or trunc
+    env.close()
+    return infeasible, inside
+
+
+def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
+    # RampMerge2D-v0, hosts 60 km/h: the ego brakes for a host 60 m behind.
+    # Ranking unrecoverable candidates with a 5 cm tie band it took a little
+    # less than the best braking every step, crept to 7.6 m from the main lane
+    # and was inside R_safe, the QP infeasible, when the host passed.
+    from pcbf_filter import lookahead
+
+    case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5000)
+    assert _infeasible_and_inside(*case) == (0, 0)
+    monkeypatch.setattr(lookahead, "_TIE", 0.05)
+    infeasible, inside = _infeasible_and_inside(*case)
+    assert infeasible >= 3 and inside >= 1
