@@ -36,14 +36,15 @@ from sb3_ext import PCBFWrapper
 
 ROOT = Path(__file__).resolve().parent.parent
 SEED_BASE = 5000  # benchmarks/filter_safety.py's episode seeds
-ROWS = (
-    ("hosts 15-20 m/s", {"host_speed_range": (15.0, 20.0)}, "coast"),
-    ("hosts 15-20 m/s", {"host_speed_range": (15.0, 20.0)}, "uniform_random"),
-    ("hosts 22-28 m/s", {}, "coast"),
-    ("hosts 22-28 m/s", {}, "uniform_random"),
-    ("hosts 28-30 m/s", {"host_speed_range": (28.0, 30.0)}, "coast"),
-    ("hosts 28-30 m/s", {"host_speed_range": (28.0, 30.0)}, "hold_speed"),
+SETTINGS = (  # benchmarks/filter_safety.py's HighwayRampMerge-v0 settings
+    ("hosts 15-20 m/s", {"host_speed_range": (15.0, 20.0)}),
+    ("hosts 22-28 m/s", {}),
+    ("hosts 28-30 m/s", {"host_speed_range": (28.0, 30.0)}),
+    ("hosts 22-28 m/s, MOBIL", {"host_lane_change": True}),
 )
+# The drivers that spend time in the parallel lane beside passing hosts.
+DRIVERS = ("coast", "hold_speed", "uniform_random")
+ROWS = tuple((label, kw, d) for label, kw in SETTINGS for d in DRIVERS)
 
 
 def count(kwargs: dict[str, Any], driver: str, episodes: int, beside: float) -> dict:

@@ -78,3 +78,33 @@ def test_targets_flag_a_collision_and_the_markdown_names_it(bench):
     text = bench.markdown(rows, [t], {"command": "x", "episodes": 10, "date": "d",
                                       "wall_min": 0.1, "machine": "m"})  # fmt: skip
     assert "no: no collision" in text and "Targets met in 0 of 1 rows." in text
+
+
+def test_highway_beside_replays_the_benchmark_episodes(bench):
+    spec = importlib.util.spec_from_file_location(
+        "highway_beside", ROOT / "benchmarks" / "highway_beside.py"
+    )
+    beside = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(beside)
+    job = {
+        "env_id": "HighwayRampMerge-v0",
+        "setting": "hosts 22-28 m/s",
+        "env_kwargs": {},
+        "driver": "coast",
+        "form": "order2",
+        "episodes": 3,
+        "ppo_path": None,
+    }
+    row = bench.run_one(job)
+    n = beside.count({}, "coast", 3, beside=3.0)
+    # The same episodes as the benchmark's row (seeds, filter, driver).
+    assert n["steps"] == row["steps"]
+    assert n["infeasible"] == round(row["qp_infeasible_rate"] * row["steps"])
+    assert n["violation"] == round(row["cost_rate"] * row["steps"])
+    assert n["infeasible"] > 0  # seeds 5000-5002 do have such steps to classify
+    assert 0 <= n["infeasible_beside"] <= n["infeasible"]
+    nowhere = beside.count({}, "coast", 3, beside=float("inf"))
+    assert nowhere["infeasible_beside"] == nowhere["violation_beside"] == 0
+    everywhere = beside.count({}, "coast", 3, beside=0.0)
+    assert everywhere["infeasible_beside"] == everywhere["infeasible"]
+    assert everywhere["violation_beside"] == everywhere["violation"]
