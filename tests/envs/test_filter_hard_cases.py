@@ -30,38 +30,31 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize(("env_id", "kwargs", "driver", "seed"), CASES)
-def test_once_colliding_episode_stays_clear(env_id, kwargs, driver, seed):
+def _replay(env_id, kwargs, driver, seed):
+    """One filtered episode: (collided, steps, QP-infeasible steps, steps
+    inside R_safe)."""
     env = PCBFWrapper(gym.make(env_id, **kwargs))
     base = env.unwrapped
     policy = make_driver(driver)
     env.reset(seed=seed)
     policy.reset(seed=seed)
-    done, collided, steps = False, False, 0
+    done, collided, steps, infeasible, inside = False, False, 0, 0, 0
     while not done:
         _, _, term, trunc, info = env.step(policy(base.safety_state()))
         collided |= bool(info.get("collision", False))
-        done = term or trunc
-        steps += 1
-    env.close()
-    assert not collided
-    assert steps > 20  # a real episode, not an early reset
-
-
-def _infeasible_and_inside(env_id, kwargs, driver, seed):
-    env = PCBFWrapper(gym.make(env_id, **kwargs))
-    base = env.unwrapped
-    policy = make_driver(driver)
-    env.reset(seed=seed)
-    policy.reset(seed=seed)
-    done, infeasible, inside = False, 0, 0
-    while not done:
-        _, _, term, trunc, info = env.step(policy(base.safety_state()))
         infeasible += info["pcbf"]["status"] != "optimal"
         inside += info["cost"] > 0
         done = term or trunc
+        steps += 1
     env.close()
-    return infeasible, inside
+    return collided, steps, infeasible, inside
+
+
+@pytest.mark.parametrize(("env_id", "kwargs", "driver", "seed"), CASES)
+def test_once_colliding_episode_stays_clear(env_id, kwargs, driver, seed):
+    collided, steps, _, _ = _replay(env_id, kwargs, driver, seed)
+    assert not collided
+    assert steps > 20  # a real episode, not an early reset
 
 
 def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
@@ -72,7 +65,7 @@ def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
     from pcbf_filter import lookahead
 
     case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5000)
-    assert _infeasible_and_inside(*case) == (0, 0)
+    assert _replay(*case)[2:] == (0, 0)
     monkeypatch.setattr(lookahead, "_TIE", 0.05)
-    infeasible, inside = _infeasible_and_inside(*case)
+    _, _, infeasible, inside = _replay(*case)
     assert infeasible >= 3 and inside >= 1
