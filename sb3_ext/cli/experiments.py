@@ -47,6 +47,7 @@ _FLAGS = {
     "episodes": "--episodes",
     "seed_base": "--seed-base",
     "algo_kwargs": "--algo-kwargs",
+    "start_states": "--start-states",
     "env_kwargs": "--env-kwargs",
     "policy_kwargs": "--net-arch",
     "checkpoint_every": "--checkpoint-every",
@@ -288,8 +289,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 filter_settings=_filter_settings(args),
                 algo_kwargs=algo_kwargs,
                 policy_kwargs=_net_arch(args.net_arch),
+                start_states=(
+                    None
+                    if args.start_states is None
+                    else _json_option("--start-states", args.start_states)
+                ),
             )
         else:
+            if args.start_states is not None:
+                raise _error("--start-states: a --preset brings its own start states")
             cfg = _preset_config(args, algo, env_id, env_kwargs, algo_kwargs)
     if args.checkpoint_every is not None and args.checkpoint_every <= 0:
         raise _error(f"--checkpoint-every: must be >= 1, got {args.checkpoint_every}")
@@ -645,6 +653,12 @@ def register(subparsers: Any) -> None:
         "saved-state starts, 256-256/256 nets, alpha 0.75, eta 0.99, dt 0.01, "
         "R_safe 8 m, 35 km/h; host speed from --env-kwargs host_speed_kmh, "
         "default 40); explicit options override it (docs/saporm.md)",
+    )
+    p.add_argument(
+        "--start-states",
+        help="JSON object of StartStateSampler keywords: whole training episodes "
+        'start from its mixture, e.g. {"p_reset": 0.8, "p_saved": 0.1} '
+        "(RampMerge family; evaluation keeps the ordinary reset)",
     )
     p.add_argument("--verbose", type=int, default=0, help="SB3 verbosity")
     p.add_argument(

@@ -9,13 +9,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib
+import inspect
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from pcbf_filter._validation import check_config_keys
-from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.errors import InvalidArgumentError, UnknownKeyError
 from pcbf_filter.state import FilterConfig
 
 __all__ = [
@@ -260,6 +261,12 @@ class TrainConfig:
         starts) on ``env_kwargs``; evaluation keeps ``env_kwargs`` with the
         env's ordinary reset and limit. The algorithm and network keywords are
         in ``algo_kwargs``/``policy_kwargs`` (see ``Preset.train_config``).
+    start_states : dict, optional
+        :class:`sb3_ext.start_states.StartStateSampler` keywords: whole training
+        episodes (the env's own limit) start from that sampler's mixture of the
+        ordinary reset, saved states and merge-region states (RampMerge family
+        only; not with ``preset``, which has its own). Evaluation keeps the
+        ordinary reset.
     """
 
     algo: str
@@ -272,6 +279,7 @@ class TrainConfig:
     algo_kwargs: Mapping[str, Any] = field(default_factory=dict)
     policy_kwargs: Mapping[str, Any] = field(default_factory=dict)
     preset: str | None = None
+    start_states: Mapping[str, Any] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "algo", algo_spec(self.algo).name)
@@ -299,6 +307,24 @@ class TrainConfig:
                 f"unknown preset {self.preset!r}; "
                 f"choose from {', '.join(PRESET_NAMES)}",
             )
+        if self.start_states is not None:
+            if self.preset is not None:
+                raise InvalidArgumentError(
+                    "start_states", "a preset brings its own start states"
+                )
+            starts = _json_mapping("start_states", self.start_states)
+            from sb3_ext.start_states import StartStateSampler
+
+            valid = list(inspect.signature(StartStateSampler).parameters)
+            unknown = sorted(set(starts) - set(valid))
+            if unknown:
+                raise UnknownKeyError(
+                    unknown[0],
+                    "unknown start_states key (StartStateSampler keyword); "
+                    f"valid keys: {', '.join(valid)}",
+                )
+            StartStateSampler(**starts)  # a bad value names its keyword
+            object.__setattr__(self, "start_states", starts)
 
     @property
     def spec(self) -> AlgoSpec:
@@ -314,6 +340,11 @@ class TrainConfig:
         d["env_kwargs"] = dict(self.env_kwargs)
         d["algo_kwargs"] = dict(self.algo_kwargs)
         d["policy_kwargs"] = dict(self.policy_kwargs)
+        if self.start_states is None:
+            # Configs without it keep the digest they had before the field.
+            del d["start_states"]
+        else:
+            d["start_states"] = dict(self.start_states)
         return d
 
     @classmethod

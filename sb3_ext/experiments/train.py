@@ -421,6 +421,10 @@ def train(
             host_speed_kmh=float(config.env_kwargs.get("host_speed_kmh", 40.0)),
         )
         sampler = protocol.make_sampler()
+    elif config.start_states is not None:
+        from sb3_ext.start_states import StartStateSampler
+
+        sampler = StartStateSampler(**config.start_states)
 
     def _factory() -> gym.Env:
         if sampler is None:
@@ -430,6 +434,15 @@ def train(
                 filtered=config.train_filtered,
                 filter_settings=config.filter_settings,
             )
+        elif config.preset is None:
+            from sb3_ext.start_states import SavedStateStarts
+
+            # Whole episodes (the env's own limit) from the sampler's starts.
+            env = SavedStateStarts(
+                make_env(config.env_id, env_kwargs=config.env_kwargs), sampler
+            )
+            if config.train_filtered:
+                env = config.filter_settings.wrap(env)
         else:
             from sb3_ext.start_states import SavedStateStarts
 

@@ -453,3 +453,46 @@ def test_train_preset_rejects_bad_options(
     assert main([*args, *extra]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_train_with_start_states(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--start-states: whole training episodes from the sampler's starts. All of
+    them from the merge region here, so a random policy's episodes end within
+    a few seconds (at the destination or in a collision) where the ordinary
+    reset's last hundreds of steps; the card keeps the keywords."""
+    common = ["train", "--algo", "ppo", "--timesteps", "1024", "--net-arch", "16",
+              "--algo-kwargs", '{"n_steps": 512, "n_epochs": 1}',
+              "--no-tensorboard"]  # fmt: skip
+    region, ordinary = tmp_path / "region", tmp_path / "ordinary"
+    starts = '{"p_reset": 0.0, "p_saved": 0.0, "conflict_time_range": [0.0, 1.0]}'
+    assert main([*common, "--out", str(region), "--start-states", starts]) == 0
+    assert main([*common, "--out", str(ordinary)]) == 0
+    card = json.loads((region / "model.json").read_text())
+    cfg = card.get("config", card)
+    assert cfg["start_states"]["conflict_time_range"] == [0.0, 1.0]
+    assert "start_states" not in json.loads((ordinary / "model.json").read_text())
+    n_region = len(pd.read_csv(region / "episodes.csv"))
+    n_ordinary = len(pd.read_csv(ordinary / "episodes.csv"))
+    assert n_region >= 5 * max(n_ordinary, 1)
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--start-states", '{"p_rest": 0.5}'], "p_rest: unknown start_states key"),
+        (["--start-states", '{"p_reset": 1.5}'], "p_reset: must be in [0, 1]"),
+        (["--start-states", "[1]"], "--start-states"),
+        (["--start-states", "{}", "--preset", "paper"], "--start-states: a --preset"),
+    ],
+)
+def test_train_rejects_bad_start_states(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    out = str(tmp_path / "x")
+    args = ["train", "--algo", "ppo", "--timesteps", "2000", "--out", out, *extra]
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
