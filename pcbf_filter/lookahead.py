@@ -76,6 +76,7 @@ from typing import Any, cast
 import numpy as np
 
 from ._validation import FloatArray
+from .errors import InvalidArgumentError
 from .state import SafetyState
 
 __all__ = [
@@ -128,14 +129,18 @@ _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
 _APART = 1e6  # [m] ranks every action that keeps the footprints apart first
 # [m] when no candidate is recoverable, those this close to the best margin
-# count as equal (the one nearest ``first`` wins). Small: the choice recurs
-# every step, so a candidate that is worse by the band defers the manoeuvre and
-# the losses add up. With 5 cm an ego braking for a host 60 m behind on
-# RampMerge2D-v0 (60 km/h, full throttle, seed 5000) took 4.8 of its 6 m/s^2
-# step after step, crept on 3.4 m further than with 1 cm, to 7.6 m from the main
-# lane (9.3 m with 1 cm), and was inside R_safe with the QP infeasible when the
-# host passed.
-_TIE = 0.01
+# count as equal (the one nearest ``first`` wins), if they stay this close when
+# held for _TIE_HOLD [s]. The choice recurs every step, so a candidate that is
+# worse by the band defers the manoeuvre and the losses add up: with the band
+# alone, 5 cm, an ego braking for a host 60 m behind on RampMerge2D-v0 (60 km/h,
+# full throttle, seed 5000) took 4.8 of its 6 m/s^2 step after step, crept on
+# to 7.6 m from the main lane and was inside R_safe with the QP infeasible when
+# the host passed. Too narrow a band fails the other way: on SumoRampMerge-v0
+# (throttle 0.6, seed 5028) every candidate's margin is set by hosts passing
+# beside the ramp's end, a few cm apart; with 1 cm braking's slightly larger
+# one won step after step and the ego crawled there while more hosts passed.
+_TIE = 0.05
+_TIE_HOLD = 1.0
 # [m/s] the bends' speed limits are kept this far below sqrt(u_n / kappa):
 # entering a bend the ego's heading still lags the path, and the lateral demand
 # exceeds kappa v^2 (by 30 % on RampMerge2D-v0, seed 5009, full throttle, where
@@ -650,6 +655,7 @@ class _Prediction:
         footprint: tuple[float, float] | None = None,
         ignore: Any = None,
         tail: float = TAIL,
+        held_for: float = 0.0,
     ) -> tuple[FloatArray, FloatArray | None]:
         """``(m(c, b), clearance(c, b))`` [m] of candidate actions (C, n_a),
         each (C, B): the clearance of the rectangles ``footprint`` (see
@@ -657,8 +663,11 @@ class _Prediction:
         flagged in ``ignore`` (k,) are left out of both; the constant-velocity
         tail lasts ``tail`` seconds (a power of two keeps its scaling exact)
         for vehicles that do not yield, :data:`TAIL` for those that do (they
-        react: their constant velocity is not to be extrapolated long)."""
-        ego, t = self.ego, self.t
+        react: their constant velocity is not to be extrapolated long). With
+        ``held_for > 0`` [s] each candidate's acceleration along the path is kept
+        that much longer after the first control step (never reversing the
+        ego, never beyond its speed cap) before the backups start."""
+        ego = self.ego
         C = actions.shape[0]
         if self.k == 0:
             m = np.full((C, self.goals.shape[0]), np.inf)
@@ -672,6 +681,12 @@ class _Prediction:
         u_t = acts @ ego.gain_t + ego.u0_t  # (C,)
         v1 = np.minimum(ego.v_t + u_t * ego.dt, ego.v_max)
         s1 = 0.5 * (ego.v_t + v1) * ego.dt
+        T = self.t_ext  # from the end of the first step; (J + 1,)
+        if held_for > 0.0:
+            v1, s_held, v_held, T = self._held(u_t, v1, held_for)
+            s_start: Any = (ego.s0 + s1)[:, None, None] + s_held[:, None, :]
+        else:
+            s_start = (ego.s0 + s1)[:, None, None]
         # Then each backup: full acceleration or braking to its goal speed.
         v1c = v1[:, None]
         goal = np.where(self.hold, v1c, self.goals)  # (C, B)
@@ -683,11 +698,10 @@ class _Prediction:
         t_end = dv / np.where(up, ego.fut_hi_div, ego.fut_lo_div)
         # Arc length at the samples and, last, half a metre past the
         # horizon's end (for the path's direction there), (C, B, J + 1).
-        T = self.t_ext
         tt = np.minimum(T, t_end[..., None])
         ut3 = ut[..., None]
         v13 = v1[:, None, None]
-        s_ext = (ego.s0 + s1)[:, None, None] + v13 * tt + 0.5 * ut3 * tt * tt
+        s_ext = s_start + v13 * tt + 0.5 * ut3 * tt * tt
         s_ext += (v13 + ut3 * tt) * (T - tt)
         s_ext += self.bump
         z_ext = np.interp(s_ext, ego.ps, ego.pz)  # one interpolation, x + iy
@@ -697,11 +711,13 @@ class _Prediction:
             # A backup that reaches a bend faster than the ego can turn there
             # leaves its path: not a way out (by how much, in m/s).
             v = v13 + ut3 * tt[..., :-1]
+            if held_for > 0.0:  # the samples inside the hold: the held speed
+                v = np.where(T[:-1] > 0.0, v, v_held[:, None, :-1])
             limit = ego.curve_v[np.searchsorted(ego.curve_s, s)]
             over = np.maximum.reduce(np.maximum(v - limit, 0.0), axis=-1)  # (C, B)
         # End-of-horizon velocity along the path's direction there.
         h = z_ext[..., -1] - z_ext[..., -2]
-        v_end = np.where(t_end < t[-1], goal, v1c + ut * t[-1])
+        v_end = np.where(t_end < T[-1], goal, v1c + ut * T[-1])
         w_end = h * (v_end / np.maximum(np.abs(h), 1e-12))
         # Relative positions at the samples (the lateral offset decaying),
         # (C, B, k, J).
@@ -765,6 +781,29 @@ class _Prediction:
         clear = np.minimum.reduce(clear - noise, axis=(-2, -1))
         return np.asarray(margin), np.asarray(clear)
 
+    def _held(
+        self, u_t: FloatArray, v1: FloatArray, hold: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The candidates' accelerations ``u_t`` (C,) kept for ``hold`` [s]
+        from speeds ``v1`` (C,) (until the ego stops or reaches its cap).
+        Returns the speeds when the hold ends (C,), the arc length driven by
+        each sample time of :attr:`t_ext` within the hold (C, J + 1) and the
+        speed then (C, J + 1), and the sample times from the hold's end
+        (J + 1,) (0 inside it)."""
+        ego = self.ego
+        T = self.t_ext
+        cap = np.where(u_t > 0.0, ego.v_max, 0.0)
+        moving = ((u_t > 0.0) & (v1 < cap)) | ((u_t < 0.0) & (v1 > cap))
+        t_cap = np.where(moving, (cap - v1) / np.where(moving, u_t, 1.0), 0.0)
+        t_in = np.minimum(T, hold)  # time into the hold at each sample
+        ta = np.minimum(t_in, t_cap[:, None])  # ... while accelerating
+        v_held = v1[:, None] + u_t[:, None] * ta
+        s_held = v1[:, None] * ta + 0.5 * u_t[:, None] * ta * ta
+        s_held += v_held * (t_in - ta)
+        t_c = min(hold, float(T[-1]))
+        v_end = v1 + u_t * np.minimum(t_c, t_cap)
+        return v_end, s_held, v_held, np.asarray(T - t_in)
+
 
 def _clearance(
     px: FloatArray,
@@ -815,6 +854,7 @@ def lookahead_margins(
     horizon: float,
     step: float,
     margin: float,
+    held_for: float = 0.0,
 ) -> FloatArray:
     """Margins ``m(c, b)`` [m] of candidate actions, see the module docstring.
 
@@ -832,6 +872,10 @@ def lookahead_margins(
         Prediction horizon and sampling step after the first control step.
     margin : float, [m]
         Extra distance required beyond ``r_safe`` and the noise margin.
+    held_for : float, default 0.0, [s]
+        How much longer than the first control step each candidate's
+        acceleration along the path is kept before the backups start (the
+        ego never reverses and never exceeds ``state.speed_max`` meanwhile).
 
     Returns
     -------
@@ -839,8 +883,14 @@ def lookahead_margins(
         Columns in :func:`backup_names` order; ``+inf`` when there are no
         others.
     """
+    held = float(held_for)
+    if not (math.isfinite(held) and held >= 0.0):
+        raise InvalidArgumentError(
+            "held_for", f"must be finite and >= 0, got {held_for!r}"
+        )
     pred = _Prediction(state, r_safe, z, horizon, step, margin)
-    return pred.margins(np.atleast_2d(np.asarray(actions, dtype=np.float64)))
+    acts = np.atleast_2d(np.asarray(actions, dtype=np.float64))
+    return pred.evaluate(acts, held_for=held)[0]
 
 
 def choose_action(
@@ -928,8 +978,20 @@ def choose_action(
         gap = clear - margin
         key = np.where(gap >= 0.0, key, gap - _APART)
     score = key.max(axis=1)
-    # Within _TIE of the best, the candidate nearest ``first``.
+    # Within _TIE of the best, the candidate nearest ``first``; but only if
+    # it stays there when held for _TIE_HOLD seconds. The choice recurs every
+    # step, and one held a step at a time is what the ego then drives.
     near_best = score >= score.max() - _TIE
+    tied = np.flatnonzero(near_best)
+    if tied.size > 1:
+        held, held_clear = pred.evaluate(
+            cands[tied], state.footprint, ignore, tail=RANK_TAIL, held_for=_TIE_HOLD
+        )
+        if held_clear is not None:
+            gap = held_clear - margin
+            held = np.where(gap >= 0.0, held, gap - _APART)
+        held_score = held.max(axis=1)
+        near_best[tied] = held_score >= held_score.max() - _TIE
     i = int(np.argmin(np.where(near_best, dist, np.inf)))
     b = int(np.argmax(key[i]))
     replaced = bool(np.any(cands[i] != first))

@@ -59,13 +59,14 @@ def test_once_colliding_episode_stays_clear(env_id, kwargs, driver, seed):
 
 def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
     # RampMerge2D-v0, hosts 60 km/h: the ego brakes for a host 60 m behind.
-    # Ranking unrecoverable candidates with a 5 cm tie band it took a little
-    # less than the best braking every step, crept to 7.6 m from the main lane
-    # and was inside R_safe, the QP infeasible, when the host passed.
+    # Ranking unrecoverable candidates with the 5 cm tie band alone (not
+    # checked held for a second) it took a little less than the best braking
+    # every step, crept to 7.6 m from the main lane and was inside R_safe, the
+    # QP infeasible, when the host passed.
     from pcbf_filter import lookahead
 
     case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5000)
     assert _replay(*case)[2:] == (0, 0)
-    monkeypatch.setattr(lookahead, "_TIE", 0.05)
+    monkeypatch.setattr(lookahead, "_TIE_HOLD", 0.0)
     _, _, infeasible, inside = _replay(*case)
     assert infeasible >= 3 and inside >= 1

@@ -49,6 +49,35 @@ def test_brake_margin_is_the_stopping_distance_oracle():
     assert m[3] == pytest.approx(m[BRAKE])  # matching a standing host = stopping
 
 
+def test_held_candidate_is_the_constant_acceleration_oracle():
+    # Coasting (a = 0: u = -1.5 m/s^2) held 1 s after the first step, then
+    # each backup: 0.9925 m in the first step (v 9.85), 9.85 - 0.75 = 9.1 m in
+    # the hold (v 8.35), then 8.35^2 / 12 m to a stop.
+    s = straight([[50.0, 0.0]], [[0.0, 0.0]])
+    m = lookahead_margins(s, [[0.0]], **KW, held_for=1.0)[0]
+    assert m[BRAKE] == pytest.approx(50.0 - (0.9925 + 9.1 + 8.35**2 / 12.0) - 8.0)
+    assert np.array_equal(
+        lookahead_margins(s, [[0.0]], **KW, held_for=0.0),
+        lookahead_margins(s, [[0.0]], **KW),
+    )
+    # Held braking stops the ego and keeps it standing (no reverse): the same
+    # as braking at once, from 1 m/s and from 10 m/s.
+    for v_e in (1.0, 10.0):
+        s = straight([[50.0, 0.0]], [[0.0, 0.0]], v_e=v_e)
+        held = lookahead_margins(s, [[-1.0]], **KW, held_for=2.0)[0, BRAKE]
+        now = lookahead_margins(s, [[-1.0]], **KW)[0, BRAKE]
+        assert held == pytest.approx(now, abs=1e-9)
+    # Held full throttle stops at the speed cap (12 m/s) and holds it.
+    s = straight([[500.0, 0.0]], [[0.0, 0.0]], speed_max=12.0)
+    m = lookahead_margins(s, [[1.0]], **KW, held_for=1.0)[0, BRAKE]
+    t_up = (12.0 - 10.3) / 3.0
+    ran = 1.015 + 10.3 * t_up + 1.5 * t_up**2 + 12.0 * (1.0 - t_up) + 144.0 / 12.0
+    assert m == pytest.approx(500.0 - ran - 8.0)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="held_for"):
+            lookahead_margins(s, [[1.0]], **KW, held_for=bad)
+
+
 def test_faster_host_behind_needs_throttle_or_matching():
     s = straight([[-50.0, 0.0]], [[20.0, 0.0]])
     m = lookahead_margins(s, [[1.0]], **KW)[0]
