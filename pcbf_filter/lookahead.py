@@ -20,9 +20,12 @@ action box allows until it reaches a *goal speed*, then holds that speed:
 
 The ego moves along ``state.path`` (the polyline its own controller follows;
 its lateral offset from the path decays with time constant
-:data:`LATERAL_TAU`), or, without a path, along the straight line of its
-heading. Every other vehicle keeps its reported acceleration for at most
-:data:`ACCEL_HOLD` seconds (never reversing), then its velocity; a vehicle
+:data:`LATERAL_TAU`; an ego whose action box steers it is brought back by the
+backups' path follower, drifting on with its lateral velocity first and
+returning no faster than the box's lateral range allows), or, without a path,
+along the straight line of its heading. Every other vehicle keeps its
+reported acceleration for at most :data:`ACCEL_HOLD` seconds (never
+reversing), then its velocity; a vehicle
 that ``state.others_yield`` says is reactive and that drives ahead of the ego
 is not counted on to speed up (only its braking and lateral acceleration are
 kept: it reacts to traffic the ego does not see).
@@ -128,6 +131,8 @@ _AHEAD = 120.0  # [m] of path whose directions bound a 2-D action's range
 _PATH_KP = 4.0  # [1/s^2] lateral gain of the 2-D backups' path follower
 _PATH_KD = 4.0  # [1/s]
 _APART = 1e6  # [m] ranks every action that keeps the footprints apart first
+_LAT_OMEGA = math.sqrt(_PATH_KP)  # [1/s] the path follower's closing rate
+_LAT_CAP_MIN = 0.1  # [m/s^2] lateral acceleration counted on at the least
 # [m] when no candidate is recoverable, those this close to the best margin
 # count as equal (the one nearest ``first`` wins), if they stay this close when
 # held for _TIE_HOLD [s]. The choice recurs every step, so a candidate that is
@@ -239,6 +244,16 @@ class _Ego:
             e = float(self.offset @ self.n0)
             v_n = float(self.ve @ self.n0)
             self.u_lat = self.kappa * self.v_t**2 - _PATH_KP * e - _PATH_KD * v_n
+            # The lateral error's own state and what the box gives to close
+            # it (see _Prediction.lateral_offsets).
+            self.e_n, self.v_n = e, v_n
+            self.gain_n = self.M.T @ self.n0
+            self.u0_n = float(self.u0 @ self.n0)
+            self.bend_n = self.kappa * self.v_t**2
+            lo_n, hi_n = self._range_along(self.n0[None], 0.0)
+            cap = min(-float(lo_n[0]), float(hi_n[0])) - abs(self.bend_n)
+            self.lat_cap = max(cap, _LAT_CAP_MIN)
+            self.zn0 = complex(*self.n0.tolist())
         lo, hi = self._range_along(self.t0[None], self.u_lat)
         self.ut_lo, self.ut_hi = float(lo[0]), float(hi[0])
         self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
@@ -582,7 +597,9 @@ class _Prediction:
             [[0.0, np.nan, ego.v_max], np.minimum(end_speeds, ego.v_max)]
         )
         self.hold = _hold_column(3 + k)
-        self.off = decay * complex(*ego.offset.tolist())  # lateral offset, decaying
+        # Lateral offset from the path: decaying (the env's own follower), or
+        # per candidate for an ego that steers itself (lateral_offsets).
+        self.off: Any = None if ego.steers else decay * complex(*ego.offset.tolist())
         if k == 0:
             return
         self._noise_key = (
@@ -719,9 +736,10 @@ class _Prediction:
         h = z_ext[..., -1] - z_ext[..., -2]
         v_end = np.where(t_end < T[-1], goal, v1c + ut * T[-1])
         w_end = h * (v_end / np.maximum(np.abs(h), 1e-12))
-        # Relative positions at the samples (the lateral offset decaying),
+        # Relative positions at the samples (with the lateral offset),
         # (C, B, k, J).
-        r = (z + self.off)[:, :, None, :] - self.zo
+        off = self.lateral_offsets(acts)[:, None] if self.off is None else self.off
+        r = (z + off)[:, :, None, :] - self.zo
         # Tail: constant velocities for TAIL seconds after the horizon, except
         # for a yielding vehicle that is then behind the ego (it brakes). It
         # is one more segment, from the last sample by ``span`` times the
@@ -780,6 +798,28 @@ class _Prediction:
             clear = np.where(left_out, np.inf, clear)
         clear = np.minimum.reduce(clear - noise, axis=(-2, -1))
         return np.asarray(margin), np.asarray(clear)
+
+    def lateral_offsets(self, acts: FloatArray) -> Any:
+        """Offsets from the path (C, J), complex, of an ego that steers itself
+        (2-D action box) after candidate actions ``acts`` (C, n_a) [m].
+
+        The first control step applies the candidate's normal acceleration
+        (less what the bend takes); then the backups' path follower closes the
+        error ``e`` critically damped, ``e(t) = (e1 + (w1 + omega e1) t)
+        exp(-omega t)``, at the rate ``omega`` (at most ``sqrt(_PATH_KP)``)
+        whose initial demand ``omega^2 |e1| + 2 omega |w1|`` the box's lateral
+        acceleration can meet. So an ego drifting off its path is predicted to
+        drift on for a while, and to come back no faster than the box allows:
+        8 m off at 3 m/s^2 takes seconds, not the decay's one."""
+        ego, dt, t = self.ego, self.ego.dt, self.t
+        u_n = acts @ ego.gain_n + (ego.u0_n - ego.bend_n)  # (C,) [m/s^2]
+        e1 = ego.e_n + ego.v_n * dt + 0.5 * dt * dt * u_n
+        w1 = ego.v_n + dt * u_n
+        speed, dist, cap = np.abs(w1), np.abs(e1), ego.lat_cap
+        omega = cap / np.maximum(speed + np.sqrt(speed * speed + cap * dist), 1e-12)
+        omega = np.minimum(omega, _LAT_OMEGA)[:, None]
+        e = (e1[:, None] + (w1[:, None] + omega * e1[:, None]) * t) * np.exp(-omega * t)
+        return e * ego.zn0
 
     def _held(
         self, u_t: FloatArray, v1: FloatArray, hold: float
@@ -913,8 +953,9 @@ def choose_action(
 
     The candidates are ``first`` with its tangential acceleration set to each of
     a grid over the box's range (its lateral part, if any, kept; refined between
-    the nearest recoverable one and ``first``) and the backups' own first
-    actions.
+    the nearest recoverable one and ``first``), for an ego that steers itself
+    the same grid with the backups' path-following lateral part, and the
+    backups' own first actions.
 
     Parameters
     ----------
@@ -939,14 +980,13 @@ def choose_action(
         if m0[best0] >= 0.0:
             return LookaheadChoice(first, pred.names[best0], float(m0[best0]), False)
     ego = pred.ego
-    line = ego.tangential_line(first)
-    cands = np.concatenate(
-        [
-            first[None],
-            line(np.linspace(ego.ut_lo, ego.ut_hi, _GRID)),
-            pred.backup_actions(),
-        ]
-    )
+    grid = np.linspace(ego.ut_lo, ego.ut_hi, _GRID)
+    lines = [ego.tangential_line(first)(grid)]
+    if ego.steers:
+        # The same scan with the path follower's lateral part instead of
+        # ``first``'s: a 2-D action may be what drives the ego off its path.
+        lines.append(ego.tangential_line(ego.realise(0.0))(grid))
+    cands = np.concatenate([first[None], *lines, pred.backup_actions()])
     m = pred.margins(cands)
     score = m.max(axis=1)
     dist = np.linalg.norm(cands - first, axis=1)

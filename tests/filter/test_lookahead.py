@@ -353,3 +353,46 @@ def test_a_sandwiched_ego_slows_to_the_leader_instead_of_deferring(monkeypatch):
     assert _sandwich_min_gap() > 8.0
     monkeypatch.setattr(lookahead, "RANK_TAIL", TAIL)
     assert _sandwich_min_gap() < 4.5
+
+
+def _steering(e0, w0, lat=3.0):
+    """A 2-D ego (x: -6 .. 3, y: +-lat m/s^2) at 10 m/s on the x axis, ``e0``
+    [m] beside it and drifting at ``w0`` [m/s]; a standing host far ahead."""
+    return SafetyState(
+        p_ego=[0.0, e0],
+        v_ego=[10.0, w0],
+        p_others=[[300.0, 0.0]],
+        v_others=[[0.0, 0.0]],
+        action_matrix=[[4.5, 0.0], [0.0, lat]],
+        action_offset=[-1.5, 0.0],
+        action_low=[-1.0, -1.0],
+        action_high=[1.0, 1.0],
+        dt=0.1,
+        path=[[-50.0, 0.0], [500.0, 0.0]],
+    )
+
+
+@pytest.mark.parametrize(("e0", "w0", "lat"), [(8.0, 0.0, 3.0), (2.0, 1.5, 3.0),
+                                               (0.5, 0.0, 100.0)])  # fmt: skip
+def test_a_steering_ego_returns_to_its_path_no_faster_than_its_box(e0, w0, lat):
+    """The predicted offset of a 2-D ego is the critically damped return at
+    the fastest rate whose first demand the box's lateral range meets (the
+    path follower's 2 /s when it can): 8 m off at 3 m/s^2 returns at
+    sqrt(3 / 8) /s, not in a second."""
+    from pcbf_filter.lookahead import _Prediction
+
+    pred = _Prediction(_steering(e0, w0, lat), 8.0, 0.0, 6.0, 0.2, 0.0)
+    a_y = 0.2  # the candidate's first step: +0.2 lat m/s^2 off the path
+    off = pred.lateral_offsets(np.array([[0.0, a_y]]))[0]
+    u = a_y * lat
+    e1, w1 = e0 + w0 * 0.1 + 0.005 * u, w0 + 0.1 * u
+    omega = min((-w1 + np.sqrt(w1 * w1 + lat * e1)) / e1, 2.0)
+    t = pred.t
+    expected = (e1 + (w1 + omega * e1) * t) * np.exp(-omega * t)
+    np.testing.assert_allclose(off.imag, expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(off.real, 0.0, atol=1e-12)
+    # The first demand of that return is within the box (equal when capped).
+    demand = omega**2 * e1 + 2 * omega * w1
+    assert demand <= lat * (1 + 1e-9)
+    if omega < 2.0:
+        assert demand == pytest.approx(lat)
