@@ -244,15 +244,11 @@ class _Ego:
             e = float(self.offset @ self.n0)
             v_n = float(self.ve @ self.n0)
             self.u_lat = self.kappa * self.v_t**2 - _PATH_KP * e - _PATH_KD * v_n
-            # The lateral error's own state and what the box gives to close
-            # it (see _Prediction.lateral_offsets).
+            # The lateral error's own state (see _Prediction.lateral_offsets).
             self.e_n, self.v_n = e, v_n
             self.gain_n = self.M.T @ self.n0
             self.u0_n = float(self.u0 @ self.n0)
             self.bend_n = self.kappa * self.v_t**2
-            lo_n, hi_n = self._range_along(self.n0[None], 0.0)
-            cap = min(-float(lo_n[0]), float(hi_n[0])) - abs(self.bend_n)
-            self.lat_cap = max(cap, _LAT_CAP_MIN)
             self.zn0 = complex(*self.n0.tolist())
         lo, hi = self._range_along(self.t0[None], self.u_lat)
         self.ut_lo, self.ut_hi = float(lo[0]), float(hi[0])
@@ -265,6 +261,15 @@ class _Ego:
             self.fut_lo = min(self.fut_lo, 0.0)
             self.fut_hi = max(self.fut_hi, self.fut_lo)
         self._set_divisors()
+        if self.steers:
+            # What the box gives to close the lateral error towards each side
+            # of the path while it also brakes at half its capacity (as the
+            # bends' limits): with fixed axes, braking and steering share it.
+            # The normal's own normal is -t0: a demand of +b on it is braking.
+            lo_n, hi_n = self._range_along(self.n0[None], 0.5 * abs(self.fut_lo))
+            # (The error's acceleration is u_n less the bend's bend_n.)
+            self.lat_cap_neg = max(self.bend_n - float(lo_n[0]), _LAT_CAP_MIN)
+            self.lat_cap_pos = max(float(hi_n[0]) - self.bend_n, _LAT_CAP_MIN)
 
     def _set_divisors(self) -> None:
         # The backups divide a speed change by these: +-inf where the range
@@ -808,14 +813,17 @@ class _Prediction:
         error ``e`` critically damped, ``e(t) = (e1 + (w1 + omega e1) t)
         exp(-omega t)``, at the rate ``omega`` (at most ``sqrt(_PATH_KP)``)
         whose initial demand ``omega^2 |e1| + 2 omega |w1|`` the box's lateral
-        acceleration can meet. So an ego drifting off its path is predicted to
-        drift on for a while, and to come back no faster than the box allows:
-        8 m off at 3 m/s^2 takes seconds, not the decay's one."""
+        acceleration towards the path can meet while it brakes at half its
+        capacity. So an ego drifting off its path is predicted to drift on for
+        a while, and to come back no faster than the box allows: 8 m off at
+        2 m/s^2 takes seconds, not the decay's one."""
         ego, dt, t = self.ego, self.ego.dt, self.t
         u_n = acts @ ego.gain_n + (ego.u0_n - ego.bend_n)  # (C,) [m/s^2]
         e1 = ego.e_n + ego.v_n * dt + 0.5 * dt * dt * u_n
         w1 = ego.v_n + dt * u_n
-        speed, dist, cap = np.abs(w1), np.abs(e1), ego.lat_cap
+        # Returning from the + side of n0 takes a negative normal acceleration.
+        cap = np.where(e1 > 0.0, ego.lat_cap_neg, ego.lat_cap_pos)
+        speed, dist = np.abs(w1), np.abs(e1)
         omega = cap / np.maximum(speed + np.sqrt(speed * speed + cap * dist), 1e-12)
         omega = np.minimum(omega, _LAT_OMEGA)[:, None]
         e = (e1[:, None] + (w1[:, None] + omega * e1[:, None]) * t) * np.exp(-omega * t)

@@ -76,9 +76,10 @@ def test_a_drifting_2d_ego_is_steered_back_before_a_host_passes():
     # RampMerge2D-v0, hosts 40 km/h, uniform random actions: the ego drifted
     # towards the main road at 2-3 m/s while the host closed from 30 m; with
     # its offset predicted to decay in a second (lateral velocity and the
-    # box's 3 m/s^2 ignored) the filter acted only 8 m from the host and the
-    # ego spent 12 steps inside R_safe. Predicted as the box allows, the filter
-    # steers it back from 15 m.
+    # box's lateral range ignored) the filter acted only 8 m from the host and
+    # the ego spent 12 steps inside R_safe. Predicted as the box allows while
+    # it brakes (the path runs at 30 degrees to the box's axes: braking pushes
+    # the ego off the path), the filter steers it back in time.
     case = ("RampMerge2D-v0", {"host_speed_kmh": 40.0}, "uniform_random", 5025)
     collided, _, _, inside = _replay(*case)
-    assert not collided and inside <= 3
+    assert not collided and inside == 0
