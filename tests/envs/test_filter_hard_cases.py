@@ -83,3 +83,21 @@ def test_a_drifting_2d_ego_is_steered_back_before_a_host_passes():
     case = ("RampMerge2D-v0", {"host_speed_kmh": 40.0}, "uniform_random", 5025)
     collided, _, _, inside = _replay(*case)
     assert not collided and inside == 0
+
+
+def test_a_spread_no_action_changes_does_not_hold_the_ego_back(monkeypatch):
+    # SumoRampMerge-v0, throttle 0.6: on the ramp's last 20 m, 3.5 m beside the
+    # right main lane, every candidate's margin is set by hosts passing beside,
+    # a few cm apart. With a 1 cm tie band braking's slightly larger margin won
+    # step after step and the ego crawled there while more hosts passed (70
+    # steps inside R_safe, no merge in the time limit); the 5 cm band, checked
+    # held for 1 s, keeps the policy's throttle.
+    pytest.importorskip("traci", reason="needs the extra pcbf-sb3[sumo]")
+    from pcbf_filter import lookahead
+
+    case = ("SumoRampMerge-v0", {}, "throttle_0.6", 5028)
+    collided, steps, _, inside = _replay(*case)
+    assert not collided and inside <= 25 and steps < 280
+    monkeypatch.setattr(lookahead, "_TIE", 0.01)
+    _, steps_narrow, _, inside_narrow = _replay(*case)
+    assert inside_narrow >= 2 * inside and steps_narrow > steps
