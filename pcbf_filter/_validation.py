@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from collections.abc import Iterable
 from typing import Any
@@ -138,18 +139,27 @@ def check_covariance(name: str, cov: FloatArray, *, atol: float = 1e-9) -> None:
 
 
 def check_config_keys(
-    config_cls: type, keys: Iterable[str], *, extra: Iterable[str] = ()
+    config_cls: type,
+    keys: Iterable[str],
+    *,
+    extra: Iterable[str] = (),
+    label: str | None = None,
 ) -> None:
     """Raise :class:`UnknownKeyError` naming the first (sorted) unknown key.
 
     The project's one key check for config dataclasses: ``keys`` must be
-    ``__init__`` fields of ``config_cls`` (a dataclass) or in ``extra``.
+    ``__init__`` fields of ``config_cls`` (a dataclass; any other class: the
+    keywords of its constructor) or in ``extra``. ``label`` names the mapping
+    in the message (default: the class's name).
     """
-    valid = [f.name for f in dataclasses.fields(config_cls) if f.init]
+    if dataclasses.is_dataclass(config_cls):
+        valid = [f.name for f in dataclasses.fields(config_cls) if f.init]
+    else:
+        valid = list(inspect.signature(config_cls).parameters)
     valid.extend(k for k in extra if k not in valid)
     unknown = sorted(set(keys) - set(valid))
     if unknown:
+        name = label or config_cls.__name__
         raise UnknownKeyError(
-            unknown[0],
-            f"unknown {config_cls.__name__} key; valid keys: {', '.join(valid)}",
+            unknown[0], f"unknown {name} key; valid keys: {', '.join(valid)}"
         )

@@ -78,8 +78,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from ._validation import FloatArray
-from .errors import InvalidArgumentError
+from ._validation import FloatArray, positive_scalar
 from .state import SafetyState
 
 __all__ = [
@@ -284,7 +283,7 @@ class _Ego:
         lateral demand ``u_lat`` (scalar or (D,)); the box's corners bound a
         direction whose lateral demand cannot be met."""
         M, lo, hi = self.M, self.lo[:, None], self.hi[:, None]
-        P = np.linalg.pinv(M)
+        P, corners = _box_geometry(M, self.lo, self.hi)
         n_dirs = np.stack([-t_dirs[:, 1], t_dirs[:, 0]], axis=1)
         base = P @ (n_dirs * np.reshape(u_lat, (-1, 1)) - self.u0).T  # (n, D)
         slope = P @ t_dirs.T
@@ -294,9 +293,6 @@ class _Ego:
         inside = np.all(moves | ((lo <= base) & (base <= hi)), axis=0)
         ut_lo = np.max(np.where(moves, np.minimum(a, b), -np.inf), axis=0)
         ut_hi = np.min(np.where(moves, np.maximum(a, b), np.inf), axis=0)
-        n = lo.shape[0]
-        pick = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1)
-        corners = np.where(pick.T == 0, self.lo, self.hi)
         ut = (corners @ M.T + self.u0) @ t_dirs.T  # (corners, D)
         ok = inside & (ut_lo <= ut_hi)
         return np.where(ok, ut_lo, ut.min(axis=0)), np.where(ok, ut_hi, ut.max(axis=0))
@@ -453,6 +449,27 @@ def _memo(
         del _MEMO[next(iter(_MEMO))]
     _MEMO[key] = value
     return value
+
+
+def _box_geometry(
+    M: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The (cached) pseudo-inverse of the action map ``M`` (n, n_a) and the
+    corners of the box ``[lo, hi]`` (2^n_a, n_a): an env's box changes rarely,
+    and each costs more than the rest of a range computation."""
+
+    def build() -> tuple[FloatArray, FloatArray]:
+        n = lo.shape[0]
+        pick = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1)
+        out = (
+            np.asarray(np.linalg.pinv(M), dtype=np.float64),
+            np.asarray(np.where(pick.T == 0, lo, hi), dtype=np.float64),
+        )
+        for arr in out:
+            arr.flags.writeable = False
+        return out
+
+    return cast(tuple[FloatArray, FloatArray], _memo("box", (M, lo, hi), (), build))
 
 
 def _path_geometry(path: FloatArray) -> _PathGeometry:
@@ -931,11 +948,7 @@ def lookahead_margins(
         Columns in :func:`backup_names` order; ``+inf`` when there are no
         others.
     """
-    held = float(held_for)
-    if not (math.isfinite(held) and held >= 0.0):
-        raise InvalidArgumentError(
-            "held_for", f"must be finite and >= 0, got {held_for!r}"
-        )
+    held = positive_scalar("held_for", held_for, allow_zero=True)
     pred = _Prediction(state, r_safe, z, horizon, step, margin)
     acts = np.atleast_2d(np.asarray(actions, dtype=np.float64))
     return pred.evaluate(acts, held_for=held)[0]
@@ -1021,10 +1034,19 @@ def choose_action(
     # the tail (a host still closing on a stopped ego) looks better than it
     # is and loses that host's speed times dt every step the window slides.
     ignore = pred.far_followers(state)
-    key, clear = pred.evaluate(cands, state.footprint, ignore, tail=RANK_TAIL)
-    if clear is not None:
+
+    def rank(actions: FloatArray, held_for: float = 0.0) -> FloatArray:
+        """(C, B) ranking keys: the R_safe margin where the footprints stay
+        ``margin`` apart, else the clearance's shortfall less _APART."""
+        key, clear = pred.evaluate(
+            actions, state.footprint, ignore, tail=RANK_TAIL, held_for=held_for
+        )
+        if clear is None:
+            return key
         gap = clear - margin
-        key = np.where(gap >= 0.0, key, gap - _APART)
+        return np.asarray(np.where(gap >= 0.0, key, gap - _APART))
+
+    key = rank(cands)
     score = key.max(axis=1)
     # Within _TIE of the best, the candidate nearest ``first``; but only if
     # it stays there when held for _TIE_HOLD seconds. The choice recurs every
@@ -1032,13 +1054,7 @@ def choose_action(
     near_best = score >= score.max() - _TIE
     tied = np.flatnonzero(near_best)
     if tied.size > 1:
-        held, held_clear = pred.evaluate(
-            cands[tied], state.footprint, ignore, tail=RANK_TAIL, held_for=_TIE_HOLD
-        )
-        if held_clear is not None:
-            gap = held_clear - margin
-            held = np.where(gap >= 0.0, held, gap - _APART)
-        held_score = held.max(axis=1)
+        held_score = rank(cands[tied], _TIE_HOLD).max(axis=1)
         near_best[tied] = held_score >= held_score.max() - _TIE
     i = int(np.argmin(np.where(near_best, dist, np.inf)))
     b = int(np.argmax(key[i]))

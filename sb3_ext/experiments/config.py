@@ -9,14 +9,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib
-import inspect
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from pcbf_filter._validation import check_config_keys
-from pcbf_filter.errors import InvalidArgumentError, UnknownKeyError
+from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.state import FilterConfig
 
 __all__ = [
@@ -315,14 +314,7 @@ class TrainConfig:
             starts = _json_mapping("start_states", self.start_states)
             from sb3_ext.start_states import StartStateSampler
 
-            valid = list(inspect.signature(StartStateSampler).parameters)
-            unknown = sorted(set(starts) - set(valid))
-            if unknown:
-                raise UnknownKeyError(
-                    unknown[0],
-                    "unknown start_states key (StartStateSampler keyword); "
-                    f"valid keys: {', '.join(valid)}",
-                )
+            check_config_keys(StartStateSampler, starts, label="start_states")
             StartStateSampler(**starts)  # a bad value names its keyword
             object.__setattr__(self, "start_states", starts)
 

@@ -434,30 +434,16 @@ def train(
                 filtered=config.train_filtered,
                 filter_settings=config.filter_settings,
             )
-        elif config.preset is None:
-            from sb3_ext.start_states import SavedStateStarts
-
-            # Whole episodes (the env's own limit) from the sampler's starts.
-            env = SavedStateStarts(
-                make_env(config.env_id, env_kwargs=config.env_kwargs), sampler
-            )
-            if config.train_filtered:
-                env = config.filter_settings.wrap(env)
         else:
             from sb3_ext.start_states import SavedStateStarts
 
-            # The preset's training episodes: short, from saved-state starts
-            # (seeded by the first reset, i.e. the algorithm's seed).
-            env = SavedStateStarts(
-                make_env(
-                    config.env_id,
-                    env_kwargs={
-                        **config.env_kwargs,
-                        "max_episode_steps": protocol.trajectory_length,
-                    },
-                ),
-                sampler,
-            )
+            # Episodes from the sampler's starts (seeded by the first reset,
+            # i.e. the algorithm's seed): a preset's are short, start_states'
+            # whole (the env's own limit).
+            kwargs = dict(config.env_kwargs)
+            if config.preset is not None:
+                kwargs["max_episode_steps"] = protocol.trajectory_length
+            env = SavedStateStarts(make_env(config.env_id, env_kwargs=kwargs), sampler)
             if config.train_filtered:
                 env = config.filter_settings.wrap(env)
         return CostMonitor(
