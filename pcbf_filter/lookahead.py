@@ -185,8 +185,9 @@ class LookaheadChoice:
 class _Ego:
     """The ego's path, heading and limits at one state."""
 
-    def __init__(self, state: SafetyState) -> None:
+    def __init__(self, state: SafetyState, pd_follower: bool = False) -> None:
         s = state
+        self.pd_follower = pd_follower
         self.pe, self.ve = s.p_ego, s.v_ego
         self.M, self.u0 = s.action_matrix, s.action_offset
         self.lo, self.hi = s.action_low, s.action_high
@@ -229,7 +230,11 @@ class _Ego:
         ``M a + u0 = t ut + n u_lat`` inside the box, which changes with the
         path's direction ``t``; the backups use the smallest range over the
         directions ahead, so a path that turns away from the strong axis is not
-        counted on."""
+        counted on. An ego that steers itself demands ``u_lat`` of the path
+        follower the prediction drives (:func:`_lateral_rate`'s critically
+        damped return, whose first demand the box meets while braking at half
+        its capacity), so its backups' actions brake and return as predicted;
+        with ``pd_follower`` (the scripted drivers) the fixed PD gains."""
         self.u_lat = 0.0
         if self.M.shape[1] == 1:
             g = float(self.gain_t[0])
@@ -242,13 +247,37 @@ class _Ego:
         if self.steers:
             e = float(self.offset @ self.n0)
             v_n = float(self.ve @ self.n0)
-            self.u_lat = self.kappa * self.v_t**2 - _PATH_KP * e - _PATH_KD * v_n
             # The lateral error's own state (see _Prediction.lateral_offsets).
             self.e_n, self.v_n = e, v_n
             self.gain_n = self.M.T @ self.n0
             self.u0_n = float(self.u0 @ self.n0)
             self.bend_n = self.kappa * self.v_t**2
             self.zn0 = complex(*self.n0.tolist())
+            # Braking over the path ahead first (the bend's own lateral
+            # demand only): the lateral capacity below is what the box leaves
+            # while it brakes at half of it.
+            lo, _ = self._range_along(self.t0[None], self.bend_n)
+            brake = float(lo[0])
+            if len(self.ahead):
+                brake = max(brake, float(self._range_along(self.ahead, 0.0)[0].max()))
+            # What the box gives to close the lateral error towards each side
+            # of the path while it also brakes at half its capacity (as the
+            # bends' limits): with fixed axes, braking and steering share it.
+            # The normal's own normal is -t0: a demand of +b on it is braking.
+            lo_n, hi_n = self._range_along(self.n0[None], 0.5 * abs(min(brake, 0.0)))
+            # (The error's acceleration is u_n less the bend's bend_n.)
+            self.lat_cap_neg = max(self.bend_n - float(lo_n[0]), _LAT_CAP_MIN)
+            self.lat_cap_pos = max(float(hi_n[0]) - self.bend_n, _LAT_CAP_MIN)
+            if self.pd_follower:
+                gain = _LAT_OMEGA
+            else:
+                # The path follower the prediction drives: critically damped
+                # at the rate whose first demand fits that capacity (a stiff
+                # PD demand far off the path saturates the box, and its
+                # clipped action neither brakes nor returns as predicted).
+                cap = self.lat_cap_neg if e > 0.0 else self.lat_cap_pos
+                gain = float(_lateral_rate(e, v_n, cap))
+            self.u_lat = self.bend_n - gain * gain * e - 2.0 * gain * v_n
         lo, hi = self._range_along(self.t0[None], self.u_lat)
         self.ut_lo, self.ut_hi = float(lo[0]), float(hi[0])
         self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
@@ -260,15 +289,6 @@ class _Ego:
             self.fut_lo = min(self.fut_lo, 0.0)
             self.fut_hi = max(self.fut_hi, self.fut_lo)
         self._set_divisors()
-        if self.steers:
-            # What the box gives to close the lateral error towards each side
-            # of the path while it also brakes at half its capacity (as the
-            # bends' limits): with fixed axes, braking and steering share it.
-            # The normal's own normal is -t0: a demand of +b on it is braking.
-            lo_n, hi_n = self._range_along(self.n0[None], 0.5 * abs(self.fut_lo))
-            # (The error's acceleration is u_n less the bend's bend_n.)
-            self.lat_cap_neg = max(self.bend_n - float(lo_n[0]), _LAT_CAP_MIN)
-            self.lat_cap_pos = max(float(hi_n[0]) - self.bend_n, _LAT_CAP_MIN)
 
     def _set_divisors(self) -> None:
         # The backups divide a speed change by these: +-inf where the range
@@ -477,6 +497,16 @@ def _path_geometry(path: FloatArray) -> _PathGeometry:
     return cast(_PathGeometry, _memo("path", (path,), (), lambda: _PathGeometry(path)))
 
 
+def _lateral_rate(e: Any, w: Any, cap: Any) -> Any:
+    """The path follower's closing rate ``omega`` [1/s] (floats or arrays): the
+    largest, at most ``sqrt(_PATH_KP)``, whose first demand ``omega^2 |e| + 2
+    omega |w|`` on a lateral error ``e`` [m] moving at ``w`` [m/s] is the
+    capacity ``cap`` [m/s^2]."""
+    speed, dist = abs(w), abs(e)
+    omega = cap / np.maximum(speed + (speed * speed + cap * dist) ** 0.5, 1e-12)
+    return np.minimum(omega, _LAT_OMEGA)
+
+
 def _noise_margins(
     cov_others: FloatArray,
     cov_ego: FloatArray,
@@ -503,15 +533,17 @@ def _noise_margins(
 def tangential_range(state: SafetyState) -> tuple[float, float]:
     """Smallest and largest acceleration [m/s^2] along the ego's path (or
     heading) that the state's action box allows."""
-    ego = _Ego(state)
+    ego = _Ego(state, pd_follower=True)
     return ego.ut_lo, ego.ut_hi
 
 
 def tangential_action(state: SafetyState, ut: float) -> FloatArray:
     """The action, shape (n_a,), whose acceleration along the ego's path is
     ``ut`` [m/s^2] (clipped to the box; with a 2-D action it also follows the
-    path, with the look-ahead's own lateral PD gains)."""
-    return _Ego(state).realise(float(ut))
+    path, with the look-ahead's lateral PD gains uncapped: far off the path
+    their demand saturates the box, and the clipped action then does not
+    realise ``ut``)."""
+    return _Ego(state, pd_follower=True).realise(float(ut))
 
 
 @functools.lru_cache(maxsize=32)
@@ -840,9 +872,7 @@ class _Prediction:
         w1 = ego.v_n + dt * u_n
         # Returning from the + side of n0 takes a negative normal acceleration.
         cap = np.where(e1 > 0.0, ego.lat_cap_neg, ego.lat_cap_pos)
-        speed, dist = np.abs(w1), np.abs(e1)
-        omega = cap / np.maximum(speed + np.sqrt(speed * speed + cap * dist), 1e-12)
-        omega = np.minimum(omega, _LAT_OMEGA)[:, None]
+        omega = _lateral_rate(e1, w1, cap)[:, None]
         e = (e1[:, None] + (w1[:, None] + omega * e1[:, None]) * t) * np.exp(-omega * t)
         return e * ego.zn0
 

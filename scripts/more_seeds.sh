@@ -5,7 +5,8 @@
 #   bash scripts/more_seeds.sh 3 4 5      (out/more_seeds/, JSON per run in
 #   benchmarks/results/more_seeds/)
 # Variants: COST_LIMIT (default 0.2, the recipe's), ALGOS (default "saporm ppo"),
-# TAG (default more_seeds: the output folders' name), START_STATES (default
+# TAG (default more_seeds: the output folders' name), TIMESTEPS (default
+# 200000: training steps per run), START_STATES (default
 # none: a JSON object of StartStateSampler keywords for `pcbf train
 # --start-states`), e.g.
 #   COST_LIMIT=0.05 ALGOS=saporm TAG=cost0.05_64 bash scripts/more_seeds.sh 0 1 2
@@ -16,6 +17,7 @@ COST_LIMIT=${COST_LIMIT:-0.2}
 ALGOS=${ALGOS:-saporm ppo}
 TAG=${TAG:-more_seeds}
 START_STATES=${START_STATES:-}
+TIMESTEPS=${TIMESTEPS:-200000}
 export OMP_NUM_THREADS=1
 RECIPE='{"n_steps": 2000, "filter_kwargs": {"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0}, "cost_limit": '"$COST_LIMIT"'}'
 mkdir -p "benchmarks/results/$TAG" "out/$TAG"
@@ -23,7 +25,7 @@ run() {  # algo seed kwargs
     local out="out/$TAG/$1_s$2"
     local starts=()
     if [ -n "$START_STATES" ]; then starts=(--start-states "$START_STATES"); fi
-    "$PY" -m sb3_ext.cli train --algo "$1" --seed "$2" --timesteps 200000 \
+    "$PY" -m sb3_ext.cli train --algo "$1" --seed "$2" --timesteps "$TIMESTEPS" \
         --net-arch 64,64 --algo-kwargs "$3" --out "$out" --no-tensorboard \
         "${starts[@]}" >/dev/null
     "$PY" -m sb3_ext.cli evaluate "$out/model.zip" --no-filter --episodes 200 \

@@ -4,12 +4,16 @@ each case is what the look-ahead now handles (docs/filter_safety.md)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import pytest
 
 import envs  # noqa: F401  (registers the ids)
 from envs.drivers import make_driver
 from sb3_ext import PCBFWrapper
+
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 CASES = [
     # A reactive leader's +1.8 m/s^2 counted on for a second; it braked later.
@@ -101,3 +105,42 @@ def test_a_spread_no_action_changes_does_not_hold_the_ego_back(monkeypatch):
     monkeypatch.setattr(lookahead, "_TIE", 0.01)
     _, steps_narrow, _, inside_narrow = _replay(*case)
     assert inside_narrow >= 2 * inside and steps_narrow > steps
+
+
+def test_a_2d_ego_pushed_off_its_path_is_kept_from_the_main_road(monkeypatch):
+    # RampMerge2D-v0, hosts 60 km/h: the nominal actions (recorded open loop)
+    # of benchmarks/filter_safety.py's trained PPO, which steers off the ramp
+    # towards the main road from the first step (unfiltered it leaves the
+    # road after ~40 steps, before any host is near). The backups' path
+    # follower was a stiff PD whose demand, 5 m off the path at 5 m/s, far
+    # exceeded the box: its clipped action accelerated along the path instead
+    # of braking, the ego stopped 6 m from the main lane and a host passed
+    # within R_safe (7 steps, 8 QP-infeasible). Closing the error at the rate
+    # the box gives (as the prediction does), the filter keeps it clear.
+    import functools
+
+    import numpy as np
+
+    from pcbf_filter import lookahead
+
+    actions = np.load(DATA / "ppo2d_60kmh_seed5037_actions.npy")
+
+    def replay():
+        env = PCBFWrapper(gym.make("RampMerge2D-v0", host_speed_kmh=60.0))
+        env.reset(seed=5037)
+        inside = infeasible = 0
+        for a in actions:
+            _, _, term, trunc, info = env.step(a)
+            assert not info["collision"]
+            inside += info["cost"] > 0
+            infeasible += info["pcbf"]["status"] != "optimal"
+            if term or trunc:
+                break
+        return inside, infeasible
+
+    assert replay() == (0, 0)
+    monkeypatch.setattr(
+        lookahead, "_Ego", functools.partial(lookahead._Ego, pd_follower=True)
+    )
+    inside, infeasible = replay()
+    assert inside >= 3 and infeasible >= 3

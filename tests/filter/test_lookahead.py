@@ -14,7 +14,12 @@ from pcbf_filter import (
     backup_names,
     lookahead_margins,
 )
-from pcbf_filter.lookahead import TAIL, choose_action, tangential_range
+from pcbf_filter.lookahead import (
+    TAIL,
+    backup_actions,
+    choose_action,
+    tangential_range,
+)
 
 KW = dict(r_safe=8.0, z=0.0, horizon=6.0, step=0.2, margin=0.0)
 BRAKE, HOLD, THROTTLE = 0, 1, 2
@@ -370,6 +375,58 @@ def _steering(e0, w0, lat=3.0):
         dt=0.1,
         path=[[-50.0, 0.0], [500.0, 0.0]],
     )
+
+
+def _steering_at_30_degrees(e0, w0):
+    """The ``_steering`` ego on a path at 30 degrees to the box's axes (as
+    RampMerge2D-v0's ramp): braking along the path and returning to it from
+    the side of the main road both take the box's -y."""
+    t0 = np.array([np.cos(np.pi / 6), np.sin(np.pi / 6)])
+    n0 = np.array([-t0[1], t0[0]])
+    state = SafetyState(
+        p_ego=e0 * n0,
+        v_ego=10.0 * t0 + w0 * n0,
+        p_others=[[300.0, 0.0]],
+        v_others=[[0.0, 0.0]],
+        action_matrix=[[4.5, 0.0], [0.0, 3.0]],
+        action_offset=[-1.5, 0.0],
+        action_low=[-1.0, -1.0],
+        action_high=[1.0, 1.0],
+        dt=0.1,
+        path=[-100.0 * t0, 500.0 * t0],
+    )
+    return state, t0, n0
+
+
+@pytest.mark.parametrize(("e0", "w0"), [(4.5, 4.7), (8.0, 0.0), (0.3, 0.2)])
+def test_a_steering_egos_brake_backup_brakes_and_returns_as_predicted(e0, w0):
+    """The brake backup's first action realises what the prediction drives:
+    the capped path follower's lateral demand (closed form: braking at half
+    the box's -6 m/s^2 along the path leaves sqrt(3) m/s^2 towards it) and the
+    braking the box has left beside it. A stiff PD demand (-4 e - 4 w, -36.8
+    m/s^2 at 4.5 m off and 4.7 m/s away) saturates the box, and its clipped
+    action accelerates along the path at +1.1 m/s^2 instead of braking."""
+    from pcbf_filter.lookahead import _Ego
+
+    state, t0, n0 = _steering_at_30_degrees(e0, w0)
+    brake = backup_actions(state)[0]
+    acc = state.action_matrix @ brake + state.action_offset
+    # Half braking (3 m/s^2 along the path) takes 1.5 of the box's 3 m/s^2
+    # of -y; the rest returns the ego at 1.5 / cos(30) = sqrt(3) m/s^2.
+    cap = np.sqrt(3.0)
+    assert acc @ n0 == pytest.approx(-cap, abs=1e-9)
+    # Returning at sqrt(3) takes 1.5 of -y again, which leaves braking at
+    # 1.5 / sin(30) = 3 m/s^2.
+    assert acc @ t0 == pytest.approx(-3.0, abs=1e-9)
+    assert np.all(np.abs(brake) <= 1.0 + 1e-12)
+    ego = _Ego(state)
+    assert ego.fut_lo == pytest.approx(-3.0, abs=1e-9)
+    # The drivers keep the PD follower: far off the path its clipped action
+    # does not brake (what the backups did before).
+    pd = _Ego(state, pd_follower=True)
+    if e0 > 1.0:
+        acc_pd = state.action_matrix @ pd.realise(pd.step_ut(0.0)) + state.action_offset
+        assert acc_pd @ t0 > 1.0
 
 
 @pytest.mark.parametrize(("e0", "w0", "lat"), [(8.0, 0.0, 3.0), (2.0, 1.5, 3.0),
