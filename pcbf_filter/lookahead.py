@@ -1005,8 +1005,8 @@ def choose_action(
     The candidates are ``first`` with its tangential acceleration set to each of
     a grid over the box's range (its lateral part, if any, kept; refined between
     the nearest recoverable one and ``first``), for an ego that steers itself
-    the same grid with the backups' path-following lateral part, and the
-    backups' own first actions.
+    the same grid with the backups' path-following lateral part and the box's
+    corners, and the backups' own first actions.
 
     Parameters
     ----------
@@ -1037,6 +1037,10 @@ def choose_action(
         # The same scan with the path follower's lateral part instead of
         # ``first``'s: a 2-D action may be what drives the ego off its path.
         lines.append(ego.tangential_line(ego.realise(0.0))(grid))
+        # And the box's corners: its hardest braking sits in one, beyond the
+        # range the path follower's own demand leaves (that range is what the
+        # prediction counts on after the first step, not all the box has).
+        lines.append(_box_geometry(ego.M, ego.lo, ego.hi)[1])
     cands = np.concatenate([first[None], *lines, pred.backup_actions()])
     m = pred.margins(cands)
     score = m.max(axis=1)

@@ -72,8 +72,11 @@ def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
     case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5000)
     assert _replay(*case)[2:] == (0, 0)
     monkeypatch.setattr(lookahead, "_TIE_HOLD", 0.0)
-    _, _, infeasible, inside = _replay(*case)
-    assert infeasible >= 3 and inside >= 1
+    # (Since the box's corners are candidates too, the deferring ego brakes
+    # hard enough in the end to stay outside R_safe, but not to keep the QP
+    # feasible.)
+    _, _, infeasible, _ = _replay(*case)
+    assert infeasible >= 3
 
 
 def test_a_drifting_2d_ego_is_steered_back_before_a_host_passes():
