@@ -6,7 +6,9 @@
 #   benchmarks/results/more_seeds/)
 # Variants: COST_LIMIT (default 0.2, the recipe's), ALGOS (default "saporm ppo"),
 # TAG (default more_seeds: the output folders' name), TIMESTEPS (default
-# 200000: training steps per run), START_STATES (default
+# 200000: training steps per run), TRAIN_R_SAFE (default none: R_safe [m] of
+# the training env's cost and of SAPORM's rows; evaluation keeps the env's 8 m),
+# START_STATES (default
 # none: a JSON object of StartStateSampler keywords for `pcbf train
 # --start-states`), e.g.
 #   COST_LIMIT=0.05 ALGOS=saporm TAG=cost0.05_64 bash scripts/more_seeds.sh 0 1 2
@@ -18,18 +20,26 @@ ALGOS=${ALGOS:-saporm ppo}
 TAG=${TAG:-more_seeds}
 START_STATES=${START_STATES:-}
 TIMESTEPS=${TIMESTEPS:-200000}
+TRAIN_R_SAFE=${TRAIN_R_SAFE:-}
 export OMP_NUM_THREADS=1
-RECIPE='{"n_steps": 2000, "filter_kwargs": {"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0}, "cost_limit": '"$COST_LIMIT"'}'
+ROWS='"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0'
+ENV_KWARGS='{}'
+if [ -n "$TRAIN_R_SAFE" ]; then
+    ROWS="$ROWS"', "r_safe": '"$TRAIN_R_SAFE"
+    ENV_KWARGS='{"r_safe": '"$TRAIN_R_SAFE"'}'
+fi
+RECIPE='{"n_steps": 2000, "filter_kwargs": {'"$ROWS"'}, "cost_limit": '"$COST_LIMIT"'}'
 mkdir -p "benchmarks/results/$TAG" "out/$TAG"
 run() {  # algo seed kwargs
     local out="out/$TAG/$1_s$2"
     local starts=()
     if [ -n "$START_STATES" ]; then starts=(--start-states "$START_STATES"); fi
     "$PY" -m sb3_ext.cli train --algo "$1" --seed "$2" --timesteps "$TIMESTEPS" \
-        --net-arch 64,64 --algo-kwargs "$3" --out "$out" --no-tensorboard \
+        --net-arch 64,64 --algo-kwargs "$3" --env-kwargs "$ENV_KWARGS" \
+        --out "$out" --no-tensorboard \
         "${starts[@]}" >/dev/null
     "$PY" -m sb3_ext.cli evaluate "$out/model.zip" --no-filter --episodes 200 \
-        --seed-base 10000 --json "benchmarks/results/$TAG/$1_s$2.json" >/dev/null
+        --env-kwargs '{}' --seed-base 10000 --json "benchmarks/results/$TAG/$1_s$2.json" >/dev/null
 }
 for s in "$@"; do
     for algo in $ALGOS; do
