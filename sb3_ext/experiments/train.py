@@ -310,14 +310,29 @@ def _build_model(
     if spec.name == "saporm":
         # SAPORM builds the same CBF rows as the wrapper; give it the same
         # paper parameters unless the caller set them explicitly.
+        # A field the caller put in ``filter_kwargs`` is SAPORM's own choice:
+        # the filter settings' default does not override it (SAPORM rejects a
+        # field given both ways); an explicit, different setting is an error.
+        from pcbf_filter.errors import InvalidArgumentError
+
         fs = config.filter_settings
-        for key, value in (
-            ("alpha", fs.alpha),
-            ("eta", fs.eta),
-            ("cbf_dt", fs.dt),
-            ("r_safe", fs.r_safe),
+        own = kwargs.get("filter_kwargs") or {}
+        default = FilterSettings()
+        for key, field in (
+            ("alpha", "alpha"),
+            ("eta", "eta"),
+            ("cbf_dt", "dt"),
+            ("r_safe", "r_safe"),
         ):
-            kwargs.setdefault(key, value)
+            value = getattr(fs, field)
+            if field not in own:
+                kwargs.setdefault(key, value)
+            elif value != getattr(default, field) and value != own[field]:
+                raise InvalidArgumentError(
+                    field,
+                    f"filter setting {value!r} disagrees with "
+                    f"algo_kwargs['filter_kwargs'][{field!r}] = {own[field]!r}",
+                )
     return cls(
         "MlpPolicy",
         venv,

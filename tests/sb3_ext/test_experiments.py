@@ -547,3 +547,34 @@ def test_progress_reporter_survives_and_stops_after_a_failed_write(
     report(3, 10)
     assert len(calls) == 1  # quiet after the first failure, no retry per call
     assert json.loads(path.read_text()) == {"steps": 1, "total": 10}
+
+
+def test_saporm_filter_kwargs_are_not_overridden_by_default_settings() -> None:
+    """``algo_kwargs={"filter_kwargs": {"r_safe": 10}}`` trains SAPORM on 10 m
+    rows (the filter settings' default 8 m used to be passed as SAPORM's
+    ``r_safe`` keyword too, which SAPORM rejects as given both ways); an
+    explicit filter setting that disagrees is an error naming the field."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    import envs  # noqa: F401  (registers RampMerge-v0)
+    from sb3_ext.experiments.train import _build_model
+
+    venv = DummyVecEnv([lambda: gym.make("RampMerge-v0")])
+    kw = {"n_steps": 64, "batch_size": 32, "filter_kwargs": {"r_safe": 10.0}}
+
+    def build(settings: FilterSettings) -> Any:
+        cfg = TrainConfig(
+            algo="saporm",
+            algo_kwargs=kw,
+            policy_kwargs={"net_arch": [8]},
+            filter_settings=settings,
+        )
+        return _build_model(cfg, venv, None, 0)
+
+    assert build(FilterSettings()).filter_config.r_safe == 10.0
+    model = build(FilterSettings(r_safe=10.0, eta=0.95))
+    assert model.filter_config.r_safe == 10.0 and model.filter_config.eta == 0.95
+    with pytest.raises(InvalidArgumentError) as info:
+        build(FilterSettings(r_safe=9.0))
+    assert info.value.argument == "r_safe"
+    venv.close()
