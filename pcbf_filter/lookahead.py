@@ -187,7 +187,6 @@ class _Ego:
 
     def __init__(self, state: SafetyState, pd_follower: bool = False) -> None:
         s = state
-        self.pd_follower = pd_follower
         self.pe, self.ve = s.p_ego, s.v_ego
         self.M, self.u0 = s.action_matrix, s.action_offset
         self.lo, self.hi = s.action_low, s.action_high
@@ -217,9 +216,9 @@ class _Ego:
         # Tangential acceleration of an action: a @ gain_t + u0_t [m/s^2].
         self.gain_t = self.M.T @ self.t0
         self.u0_t = float(ux * tx + uy * ty)
-        self._set_range()
+        self._set_range(pd_follower)
 
-    def _set_range(self) -> None:
+    def _set_range(self, pd_follower: bool) -> None:
         """Tangential acceleration range of the action box, now
         (``ut_lo, ut_hi``) and over the path ahead (``fut_lo, fut_hi``).
 
@@ -244,6 +243,10 @@ class _Ego:
             self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
             self._set_divisors()
             return
+        ahead: tuple[float, float] | None = None
+        if len(self.ahead):
+            lo, hi = self._range_along(self.ahead, 0.0)
+            ahead = float(lo.max()), float(hi.min())
         if self.steers:
             e = float(self.offset @ self.n0)
             v_n = float(self.ve @ self.n0)
@@ -257,9 +260,7 @@ class _Ego:
             # demand only): the lateral capacity below is what the box leaves
             # while it brakes at half of it.
             lo, _ = self._range_along(self.t0[None], self.bend_n)
-            brake = float(lo[0])
-            if len(self.ahead):
-                brake = max(brake, float(self._range_along(self.ahead, 0.0)[0].max()))
+            brake = float(lo[0]) if ahead is None else max(float(lo[0]), ahead[0])
             # What the box gives to close the lateral error towards each side
             # of the path while it also brakes at half its capacity (as the
             # bends' limits): with fixed axes, braking and steering share it.
@@ -268,7 +269,7 @@ class _Ego:
             # (The error's acceleration is u_n less the bend's bend_n.)
             self.lat_cap_neg = max(self.bend_n - float(lo_n[0]), _LAT_CAP_MIN)
             self.lat_cap_pos = max(float(hi_n[0]) - self.bend_n, _LAT_CAP_MIN)
-            if self.pd_follower:
+            if pd_follower:
                 gain = _LAT_OMEGA
             else:
                 # The path follower the prediction drives: critically damped
@@ -281,10 +282,9 @@ class _Ego:
         lo, hi = self._range_along(self.t0[None], self.u_lat)
         self.ut_lo, self.ut_hi = float(lo[0]), float(hi[0])
         self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
-        if len(self.ahead):
-            lo, hi = self._range_along(self.ahead, 0.0)
-            self.fut_lo = max(self.fut_lo, float(lo.max()))
-            self.fut_hi = min(self.fut_hi, float(hi.min()))
+        if ahead is not None:
+            self.fut_lo = max(self.fut_lo, ahead[0])
+            self.fut_hi = min(self.fut_hi, ahead[1])
         if self.fut_lo > min(self.fut_hi, 0.0):  # keep a usable range
             self.fut_lo = min(self.fut_lo, 0.0)
             self.fut_hi = max(self.fut_hi, self.fut_lo)

@@ -309,21 +309,17 @@ def _build_model(
         kwargs["policy_kwargs"] = dict(config.policy_kwargs)
     if spec.name == "saporm":
         # SAPORM builds the same CBF rows as the wrapper; give it the same
-        # paper parameters unless the caller set them explicitly.
-        # A field the caller put in ``filter_kwargs`` is SAPORM's own choice:
-        # the filter settings' default does not override it (SAPORM rejects a
-        # field given both ways); an explicit, different setting is an error.
+        # paper parameters unless the caller set them explicitly, as a keyword
+        # or in ``filter_kwargs`` (SAPORM rejects a field given both ways); an
+        # explicit filter setting that disagrees with the latter is an error.
         from pcbf_filter.errors import InvalidArgumentError
+        from sb3_ext.saporm.saporm import _SHORTHANDS
 
         fs = config.filter_settings
         own = kwargs.get("filter_kwargs") or {}
         default = FilterSettings()
-        for key, field in (
-            ("alpha", "alpha"),
-            ("eta", "eta"),
-            ("cbf_dt", "dt"),
-            ("r_safe", "r_safe"),
-        ):
+        for key in ("alpha", "eta", "cbf_dt", "r_safe"):
+            field = _SHORTHANDS[key]
             value = getattr(fs, field)
             if field not in own:
                 kwargs.setdefault(key, value)
