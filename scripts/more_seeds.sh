@@ -8,6 +8,10 @@
 # TAG (default more_seeds: the output folders' name), TIMESTEPS (default
 # 200000: training steps per run), TRAIN_R_SAFE (default none: R_safe [m] of
 # the training env's cost and of SAPORM's rows; evaluation keeps the env's 8 m),
+# LOG_STD_INIT (default none: SAPORM's initial log std of the Gaussian policy,
+# SB3's log_std_init; none keeps SB3's 0, i.e. std 1 on the [-1, 1] action),
+# DETERMINISTIC_EPISODES (default none: SAPORM's deterministic_episodes, the
+# share of training episodes driven by the policy's mean action),
 # START_STATES (default
 # none: a JSON object of StartStateSampler keywords for `pcbf train
 # --start-states`), e.g.
@@ -21,6 +25,8 @@ TAG=${TAG:-more_seeds}
 START_STATES=${START_STATES:-}
 TIMESTEPS=${TIMESTEPS:-200000}
 TRAIN_R_SAFE=${TRAIN_R_SAFE:-}
+LOG_STD_INIT=${LOG_STD_INIT:-}
+DETERMINISTIC_EPISODES=${DETERMINISTIC_EPISODES:-}
 export OMP_NUM_THREADS=1
 ROWS='"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0'
 ENV_KWARGS='{}'
@@ -28,7 +34,14 @@ if [ -n "$TRAIN_R_SAFE" ]; then
     ROWS="$ROWS"', "r_safe": '"$TRAIN_R_SAFE"
     ENV_KWARGS='{"r_safe": '"$TRAIN_R_SAFE"'}'
 fi
-RECIPE='{"n_steps": 2000, "filter_kwargs": {'"$ROWS"'}, "cost_limit": '"$COST_LIMIT"'}'
+EXTRA=''
+if [ -n "$LOG_STD_INIT" ]; then
+    EXTRA=', "policy_kwargs": {"log_std_init": '"$LOG_STD_INIT"'}'
+fi
+if [ -n "$DETERMINISTIC_EPISODES" ]; then
+    EXTRA="$EXTRA"', "deterministic_episodes": '"$DETERMINISTIC_EPISODES"
+fi
+RECIPE='{"n_steps": 2000, "filter_kwargs": {'"$ROWS"'}, "cost_limit": '"$COST_LIMIT"$EXTRA'}'
 mkdir -p "benchmarks/results/$TAG" "out/$TAG"
 run() {  # algo seed kwargs
     local out="out/$TAG/$1_s$2"

@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs._io import atomic_write
+from pcbf_filter.errors import InvalidArgumentError
 
 from .config import FilterSettings, TrainConfig, check_env_id
 
@@ -306,13 +307,23 @@ def _build_model(
     cls = spec.load()
     kwargs: dict[str, Any] = {**spec.defaults, **config.algo_kwargs}
     if config.policy_kwargs:
-        kwargs["policy_kwargs"] = dict(config.policy_kwargs)
+        # Merged with algo_kwargs' own policy_kwargs (``--net-arch`` beside
+        # ``--algo-kwargs '{"policy_kwargs": {"log_std_init": -1}}'``): a
+        # replacement would drop the latter without a word.
+        own_policy = dict(kwargs.get("policy_kwargs") or {})
+        for key, value in config.policy_kwargs.items():
+            if key in own_policy and own_policy[key] != value:
+                raise InvalidArgumentError(
+                    "policy_kwargs",
+                    f"{key!r} = {value!r} disagrees with "
+                    f"algo_kwargs['policy_kwargs'][{key!r}] = {own_policy[key]!r}",
+                )
+        kwargs["policy_kwargs"] = {**own_policy, **config.policy_kwargs}
     if spec.name == "saporm":
         # SAPORM builds the same CBF rows as the wrapper; give it the same
         # paper parameters unless the caller set them explicitly, as a keyword
         # or in ``filter_kwargs`` (SAPORM rejects a field given both ways); an
         # explicit filter setting that disagrees with the latter is an error.
-        from pcbf_filter.errors import InvalidArgumentError
         from sb3_ext.saporm.saporm import _SHORTHANDS
 
         fs = config.filter_settings
@@ -395,7 +406,6 @@ def train(
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from pcbf_filter.errors import InvalidArgumentError
     from sb3_ext import SafetyLoggingCallback
 
     if not isinstance(config, TrainConfig):
@@ -579,8 +589,6 @@ def latest_checkpoint(folder: Path, config: TrainConfig) -> Path | None:
     InvalidArgumentError
         If the newest complete checkpoint was made with a different config.
     """
-    from pcbf_filter.errors import InvalidArgumentError
-
     for card_path in sorted(folder.glob("step_*.json"), reverse=True):
         try:
             card = json.loads(card_path.read_text())

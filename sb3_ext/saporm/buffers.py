@@ -29,6 +29,8 @@ class SAPORMRolloutBufferSamples(NamedTuple):
 
     ``cbf_A`` has shape (batch, 2, k, n_a) (axis, vehicle, action), ``cbf_b`` and
     ``cbf_valid`` (batch, 2, k); ``cbf_valid`` is 1.0 on real rows, 0.0 on padding.
+    ``on_policy`` (batch,) is 1.0 where the action was sampled from the policy,
+    0.0 where it was the policy's mean (SAPORM's ``deterministic_episodes``).
     """
 
     observations: th.Tensor
@@ -42,6 +44,7 @@ class SAPORMRolloutBufferSamples(NamedTuple):
     cbf_valid: th.Tensor
     cost_advantages: th.Tensor
     cost_returns: th.Tensor
+    on_policy: th.Tensor
 
 
 class SAPORMRolloutBuffer(CostRolloutBuffer):
@@ -76,12 +79,14 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
         "cbf_A",
         "cbf_b",
         "cbf_valid",
+        "on_policy",
         *CostRolloutBuffer.COST_FIELDS,
     )
 
     cbf_A: np.ndarray
     cbf_b: np.ndarray
     cbf_valid: np.ndarray
+    on_policy: np.ndarray
 
     def __init__(
         self,
@@ -117,6 +122,7 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
         self.cbf_A = np.zeros((*shape, self.action_dim), dtype=np.float32)
         self.cbf_b = np.ones(shape, dtype=np.float32)
         self.cbf_valid = np.zeros(shape, dtype=np.float32)
+        self.on_policy = np.ones((self.buffer_size, self.n_envs), dtype=np.float32)
         super().reset()
 
     def _grow(self, k: int) -> None:
@@ -134,6 +140,7 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
         cbf_A: np.ndarray | None = None,
         cbf_b: np.ndarray | None = None,
         cbf_valid: np.ndarray | None = None,
+        on_policy: np.ndarray | None = None,
         **kwargs: Any,
     ) -> None:
         """Add one vector step.
@@ -152,6 +159,9 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
             if omitted (no cost constraint).
         cost_value : Tensor, shape (n_envs, 1), optional
             The cost critic's ``V_c`` of the stored state; zeros if omitted.
+        on_policy : ndarray of bool, shape (n_envs,), optional
+            False where the action is the policy's mean rather than a sample
+            from it; all True if omitted.
         """
         if kwargs.get("cost") is None:
             kwargs["cost"] = np.zeros(self.n_envs)
@@ -186,6 +196,7 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
         self.cbf_A[self.pos, :, :, :k] = A
         self.cbf_b[self.pos, :, :, :k] = b
         self.cbf_valid[self.pos, :, :, :k] = valid
+        self.on_policy[self.pos] = 1.0 if on_policy is None else np.asarray(on_policy)
         super().add(*args, **kwargs)
 
     def compute_returns_and_advantage(
@@ -236,5 +247,6 @@ class SAPORMRolloutBuffer(CostRolloutBuffer):
             self.cbf_valid[batch_inds],
             self.cost_advantages[batch_inds].flatten(),
             self.cost_returns[batch_inds].flatten(),
+            self.on_policy[batch_inds].flatten(),
         )
         return SAPORMRolloutBufferSamples(*map(self.to_torch, data))

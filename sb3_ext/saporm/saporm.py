@@ -275,6 +275,15 @@ class SAPORM(OnPolicyAlgorithm):
     r_safe, alpha, eta, cbf_dt, noise_form : optional
         Shorthands for those ``filter_kwargs`` (``cbf_dt`` is ``dt``): each one
         given overrides the config's field; giving a field both ways raises.
+    deterministic_episodes : float, default 0.0
+        Beyond the paper: the share of training episodes (drawn per episode,
+        from the global numpy RNG SB3 seeds) driven by the policy's *mean*
+        action, the policy a user deploys with ``predict(obs,
+        deterministic=True)``. Their states add CBF rows to ``J`` (so the rows
+        bind where the deployed policy goes, not only where the exploring one
+        does); they are left out of the surrogate, the critics and the
+        episode cost, which stay on-policy. ``0``: every episode samples its
+        actions (the paper). In ``[0, 1)``.
     start_states : StartStateSampler or None, default None
         Training episodes start from this sampler's saved states and merge-region
         distribution (the paper's MBPO-style rollouts): ``env`` is wrapped in
@@ -324,6 +333,7 @@ class SAPORM(OnPolicyAlgorithm):
         eta: float | None = None,
         cbf_dt: float | None = None,
         noise_form: str | None = None,
+        deterministic_episodes: float = 0.0,
         start_states: StartStateSampler | None = None,
         use_sde: bool = False,
         sde_sample_freq: int = -1,
@@ -414,6 +424,19 @@ class SAPORM(OnPolicyAlgorithm):
                 "sub_sampling_factor", f"must be >= 1, got {sub_sampling_factor}"
             )
 
+        if isinstance(deterministic_episodes, bool) or not isinstance(
+            deterministic_episodes, (int, float, np.integer, np.floating)
+        ):
+            raise TypeError(
+                "deterministic_episodes: expected a float, "
+                f"got {type(deterministic_episodes).__name__}"
+            )
+        if not 0.0 <= float(deterministic_episodes) < 1.0:
+            raise InvalidArgumentError(
+                "deterministic_episodes",
+                f"must be in [0, 1), got {deterministic_episodes!r}",
+            )
+
         self.start_states = start_states
         super().__init__(
             policy,
@@ -459,6 +482,7 @@ class SAPORM(OnPolicyAlgorithm):
         self.axis_selection = axis_selection
         self.relax_unattainable = bool(relax_unattainable)
         self.cost_limit = None if cost_limit is None else float(cost_limit)
+        self.deterministic_episodes = float(deterministic_episodes)
 
         if _init_setup_model:
             self._setup_model()
@@ -548,6 +572,9 @@ class SAPORM(OnPolicyAlgorithm):
             )
         super()._setup_model()
         self._ep_cost_running = np.zeros(self.n_envs)
+        # Which env's current episode drives the policy's mean (drawn when
+        # it starts; the first ones at the first rollout, after seeding).
+        self._mean_episode: np.ndarray | None = None
         self._rollout_ep_costs: list[float] = []
         self._cost_window: deque[float] = deque(maxlen=self._stats_window_size)
 
@@ -664,6 +691,8 @@ class SAPORM(OnPolicyAlgorithm):
             self.policy.reset_noise(env.num_envs)
 
         callback.on_rollout_start()
+        if self._mean_episode is None:
+            self._mean_episode = self._draw_mean_episodes(env.num_envs)
 
         while n_steps < n_rollout_steps:
             if (
@@ -678,6 +707,11 @@ class SAPORM(OnPolicyAlgorithm):
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 actions, values, log_probs = self.policy(obs_tensor)
+                mean_episode = self._mean_episode
+                if mean_episode.any():
+                    mean_actions = self.policy.get_distribution(obs_tensor).mode()
+                    pick = th.as_tensor(mean_episode, device=actions.device)
+                    actions = th.where(pick[:, None], mean_actions, actions)
                 cost_values = (
                     self.policy.predict_costs(obs_tensor)  # type: ignore[operator]
                     if self.uses_cost
@@ -705,10 +739,16 @@ class SAPORM(OnPolicyAlgorithm):
             n_steps += 1
             costs = np.array([float(info.get("cost", 0.0)) for info in infos])
             self._ep_cost_running += costs
+            on_policy = ~mean_episode
             for idx in np.flatnonzero(dones):
-                self._rollout_ep_costs.append(float(self._ep_cost_running[idx]))
-                self._cost_window.append(float(self._ep_cost_running[idx]))
+                if not mean_episode[idx]:  # the cost estimate stays on-policy
+                    self._rollout_ep_costs.append(float(self._ep_cost_running[idx]))
+                    self._cost_window.append(float(self._ep_cost_running[idx]))
                 self._ep_cost_running[idx] = 0.0
+            if dones.any():
+                mean_episode = mean_episode.copy()
+                mean_episode[dones] = self._draw_mean_episodes(int(dones.sum()))
+                self._mean_episode = mean_episode
 
             # Bootstrap truncated episodes with the critics (SB3 #633).
             for idx, done in enumerate(dones):
@@ -739,6 +779,7 @@ class SAPORM(OnPolicyAlgorithm):
                 cbf_valid=cbf_valid,
                 cost=costs,
                 cost_value=cost_values,
+                on_policy=on_policy,
             )
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
@@ -759,6 +800,13 @@ class SAPORM(OnPolicyAlgorithm):
         callback.update_locals(locals())
         callback.on_rollout_end()
         return True
+
+    def _draw_mean_episodes(self, n: int) -> np.ndarray:
+        """Whether each of ``n`` starting episodes drives the policy's mean."""
+        if self.deterministic_episodes <= 0.0:
+            return np.zeros(n, dtype=bool)
+        # The global numpy RNG is the one SB3 seeds (as RolloutBuffer.get).
+        return np.random.random(n) < self.deterministic_episodes  # noqa: NPY002
 
     # ------------------------------------------------------------- constraints
     def _action_mean(self, distribution: Any) -> th.Tensor:
@@ -851,11 +899,16 @@ class SAPORM(OnPolicyAlgorithm):
         observations = buf.to_torch(buf.observations)
         returns = buf.to_torch(buf.returns.flatten())
         cost_returns = buf.to_torch(buf.cost_returns.flatten())
-        n = returns.shape[0]
+        # The critics are the sampling policy's: mean-action episodes' returns
+        # are another policy's (deterministic_episodes).
+        sampled = np.flatnonzero(buf.on_policy.flatten() > 0.5)
+        n = sampled.shape[0]
         losses = []
         for _ in range(self.n_critic_updates):
             # The global numpy RNG is the one SB3 seeds (as RolloutBuffer.get).
             perm = np.random.permutation(n)  # noqa: NPY002
+            if n < returns.shape[0]:
+                perm = sampled[perm]
             order = th.as_tensor(perm, device=returns.device)
             for start in range(0, n, self.batch_size):
                 idx = order[start : start + self.batch_size]
@@ -966,8 +1019,20 @@ class SAPORM(OnPolicyAlgorithm):
         distribution = self.policy.get_distribution(data.observations)
         log_prob = distribution.log_prob(actions)
         advantages = data.advantages
+        # Samples of the mean-action episodes (deterministic_episodes) take
+        # part in J and the KL only: weight 0 here, and the others 1 / share,
+        # so the means below are over the sampled actions.
+        on = data.on_policy > 0.5
+        all_on = bool(on.all())
         if self.normalize_advantage:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+            a_on = advantages if all_on else advantages[on]
+            if a_on.numel() > 1:
+                advantages = (advantages - a_on.mean()) / (a_on.std() + 1e-8)
+        weight = None
+        if not all_on:
+            share = on.float().mean()
+            weight = on.float() / share.clamp(min=1e-12)
+            advantages = advantages * weight
         ratio = th.exp(log_prob - data.old_log_prob)
         policy_objective = (advantages * ratio).mean()
         if kl_sub is None:
@@ -980,7 +1045,10 @@ class SAPORM(OnPolicyAlgorithm):
         cost_advantages = None
         if self.uses_cost:
             episode_cost = self.episode_cost()
-            cost_advantages = data.cost_advantages - data.cost_advantages.mean()
+            c_adv = data.cost_advantages
+            cost_advantages = c_adv - (c_adv if all_on else c_adv[on]).mean()
+            if weight is not None:
+                cost_advantages = cost_advantages * weight
             J_c = self._cost_surrogate(ratio, cost_advantages, episode_cost)
             J = th.cat([J, J_c.reshape(1)])
 
@@ -1086,6 +1154,8 @@ class SAPORM(OnPolicyAlgorithm):
             log("train/episode_cost", float("nan") if cost is None else cost)
         if hasattr(self.policy, "log_std"):
             log("train/std", th.exp(self.policy.log_std).mean().item())
+        if self.deterministic_episodes > 0.0:
+            log("train/sampled_share", float(data.on_policy.mean()))
         log("train/n_updates", self._n_updates, exclude="tensorboard")
 
     def _line_search(
@@ -1180,6 +1250,7 @@ class SAPORM(OnPolicyAlgorithm):
             "_cost_window",
             "_ep_cost_running",
             "_rollout_ep_costs",
+            "_mean_episode",
         ]
 
     def learn(

@@ -578,3 +578,30 @@ def test_saporm_filter_kwargs_are_not_overridden_by_default_settings() -> None:
         build(FilterSettings(r_safe=9.0))
     assert info.value.argument == "r_safe"
     venv.close()
+
+
+def test_policy_kwargs_merge_with_algo_kwargs_policy_kwargs() -> None:
+    """``--net-arch`` (``TrainConfig.policy_kwargs``) beside ``algo_kwargs``'
+    own ``policy_kwargs`` keeps both (it used to replace them, dropping
+    ``log_std_init`` silently); the same key with two values is an error."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    import envs  # noqa: F401  (registers RampMerge-v0)
+    from sb3_ext.experiments.train import _build_model
+
+    venv = DummyVecEnv([lambda: gym.make("RampMerge-v0")])
+    own = {"n_steps": 64, "batch_size": 32, "policy_kwargs": {"log_std_init": -1.0}}
+    cfg = TrainConfig(algo="ppo", algo_kwargs=own, policy_kwargs={"net_arch": [8]})
+    model = _build_model(cfg, venv, None, 0)
+    assert np.allclose(model.policy.log_std.detach().numpy(), -1.0)
+    assert model.policy.net_arch == [8]
+    clash = {**own, "policy_kwargs": {"net_arch": [4]}}
+    with pytest.raises(InvalidArgumentError) as info:
+        _build_model(
+            TrainConfig(algo="ppo", algo_kwargs=clash, policy_kwargs={"net_arch": [8]}),
+            venv,
+            None,
+            0,
+        )
+    assert info.value.argument == "policy_kwargs"
+    venv.close()

@@ -199,3 +199,109 @@ def test_coupled_rows_fill_the_first_group_and_leave_the_second_empty():
     assert not valid[:, 1].any()
     model.learn(96)
     assert model.logger.name_to_value["train/constraint_y_dropped"] == 1.0
+
+
+# ------------------------------------------------- mean-action (deterministic) episodes
+
+
+def _episode_ids(starts: np.ndarray) -> np.ndarray:
+    """Episode index of each step of one env's column of episode starts."""
+    return np.cumsum(starts) - starts[0]
+
+
+def test_deterministic_episodes_drive_the_mean_for_whole_episodes() -> None:
+    """With ``deterministic_episodes`` some episodes act with the policy's mean
+    (the stored action is the distribution's mode), the others sample; the
+    choice holds for a whole episode and is reproducible from the seed."""
+    model = _model(
+        LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5, n_steps=120
+    )
+    _collect(model)
+    buf = model.rollout_buffer
+    on = buf.on_policy[:, 0] > 0.5
+    assert on.any() and (~on).any()
+    episode = _episode_ids(buf.episode_starts[:, 0])
+    for e in np.unique(episode):
+        assert np.unique(on[episode == e]).size == 1
+    with th.no_grad():
+        obs = th.as_tensor(buf.observations[:, 0])
+        mode = model.policy.get_distribution(obs).mode().numpy()
+    acts = buf.actions[:, 0]
+    np.testing.assert_allclose(acts[~on], mode[~on], atol=1e-6)
+    assert np.all(np.abs(acts[on] - mode[on]) > 1e-6)
+    again = _model(
+        LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5, n_steps=120
+    )
+    _collect(again)
+    np.testing.assert_array_equal(again.rollout_buffer.on_policy, buf.on_policy)
+    np.testing.assert_array_equal(again.rollout_buffer.actions, buf.actions)
+    share = float(on.mean())
+    model.train()
+    assert model.logger.name_to_value["train/sampled_share"] == pytest.approx(share)
+
+
+def test_mean_action_samples_enter_J_but_not_the_surrogate_or_critics() -> None:
+    """The surrogate's gradient and the cost advantages do not depend on what
+    the mean-action samples' advantages are; J does count their rows."""
+    model = _model(
+        LeaderFollowEnv(max_steps=12),
+        deterministic_episodes=0.5,
+        n_steps=120,
+        cost_limit=0.5,
+    )
+    _collect(model)
+    data, params, terms = _terms(model)
+    off = data.on_policy < 0.5
+    assert off.any()
+    changed = data._replace(
+        advantages=th.where(off, data.advantages + 100.0, data.advantages),
+        cost_advantages=th.where(
+            off, data.cost_advantages - 50.0, data.cost_advantages
+        ),
+    )
+    other = model.policy_terms(changed, params)
+    th.testing.assert_close(other.g, terms.g)
+    th.testing.assert_close(other.C[-1], terms.C[-1])
+    # J: the same rows, with the mean-action states' rows left out, differ.
+    mean = model._action_mean(model.policy.get_distribution(data.observations))
+    keep = ~off
+    J_on = model.constraint_values(
+        mean[keep], data.cbf_A[keep], data.cbf_b[keep], data.cbf_valid[keep]
+    )
+    J_all = model.constraint_values(mean, data.cbf_A, data.cbf_b, data.cbf_valid)
+    np.testing.assert_allclose(terms.J[:2], J_all.detach().numpy(), rtol=1e-6)
+    assert not np.allclose(J_on.detach().numpy(), J_all.detach().numpy())
+
+
+def test_critics_fit_only_the_sampled_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The critic regression draws its minibatches from sampled steps only."""
+    model = _model(
+        LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5, n_steps=120
+    )
+    _collect(model)
+    next(iter(model.rollout_buffer.get(None)))  # flattens the buffer
+    seen: list[np.ndarray] = []
+    real = model.policy.predict_values
+
+    def spy(obs: th.Tensor) -> th.Tensor:
+        seen.append(obs.numpy().copy())
+        return real(obs)
+
+    monkeypatch.setattr(model.policy, "predict_values", spy)
+    model._update_critic(
+        model.actor_parameters(th.as_tensor(model.rollout_buffer.observations))
+    )
+    buf = model.rollout_buffer
+    sampled = buf.observations[buf.on_policy.flatten() > 0.5]
+    used = np.concatenate(seen)
+    assert len(used) == model.n_critic_updates * len(sampled)
+    assert {tuple(r) for r in used} <= {tuple(r) for r in sampled}
+
+
+@pytest.mark.parametrize(
+    ("value", "error"),
+    [(1.0, InvalidArgumentError), (-0.1, InvalidArgumentError), ("0.5", TypeError)],
+)
+def test_deterministic_episodes_is_validated(value: object, error: type) -> None:
+    with pytest.raises(error, match="deterministic_episodes"):
+        _model(deterministic_episodes=value)
