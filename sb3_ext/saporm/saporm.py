@@ -63,6 +63,16 @@ __all__ = [
 
 SelfSAPORM = TypeVar("SelfSAPORM", bound="SAPORM")
 
+
+def _recent_mean(rollout: list[float], window: deque[float]) -> float | None:
+    """Mean episode cost of the last rollout, else of the window, else None."""
+    if rollout:
+        return float(np.mean(rollout))
+    if window:
+        return float(np.mean(window))
+    return None
+
+
 AXIS_NAMES = ("x", "y")
 #: Log-key suffixes of the constraints: the two CBF groups, then the cost.
 CONSTRAINT_NAMES = (*AXIS_NAMES, "c")
@@ -281,9 +291,11 @@ class SAPORM(OnPolicyAlgorithm):
         action, the policy a user deploys with ``predict(obs,
         deterministic=True)``. Their states add CBF rows to ``J`` (so the rows
         bind where the deployed policy goes, not only where the exploring one
-        does); they are left out of the surrogate, the critics and the
-        episode cost, which stay on-policy. ``0``: every episode samples its
-        actions (the paper). In ``[0, 1)``.
+        does); they are left out of the surrogate and the critics, which stay
+        on-policy. With ``cost_limit``, ``J_c``'s measured value is the larger
+        of the sampled and the mean-action episodes' costs (the gradient stays
+        the sampled one's). ``0``: every episode samples its actions (the
+        paper). In ``[0, 1)``.
     start_states : StartStateSampler or None, default None
         Training episodes start from this sampler's saved states and merge-region
         distribution (the paper's MBPO-style rollouts): ``env`` is wrapped in
@@ -577,6 +589,9 @@ class SAPORM(OnPolicyAlgorithm):
         self._mean_episode: np.ndarray | None = None
         self._rollout_ep_costs: list[float] = []
         self._cost_window: deque[float] = deque(maxlen=self._stats_window_size)
+        # The same for the mean-action episodes (deterministic_episodes).
+        self._rollout_mean_costs: list[float] = []
+        self._mean_cost_window: deque[float] = deque(maxlen=self._stats_window_size)
 
     @property
     def uses_cost(self) -> bool:
@@ -592,11 +607,15 @@ class SAPORM(OnPolicyAlgorithm):
 
     def episode_cost(self) -> float | None:
         """Mean ``info["cost"]`` sum of the episodes that ended in the last
-        rollout (the recent-episode window if none ended; None before any)."""
-        if self._rollout_ep_costs:
-            return float(np.mean(self._rollout_ep_costs))
-        if self._cost_window:
-            return float(np.mean(self._cost_window))
+        rollout (the recent-episode window if none ended; None before any);
+        with ``deterministic_episodes``, the larger of that and the same mean
+        over the mean-action episodes."""
+        sampled = _recent_mean(self._rollout_ep_costs, self._cost_window)
+        deployed = _recent_mean(self._rollout_mean_costs, self._mean_cost_window)
+        if sampled is None or deployed is None:
+            return sampled
+        # The deployed (mean-action) policy's cost counts when it is the larger.
+        return max(sampled, deployed)
         return None
 
     # ---------------------------------------------------------------- rollouts
@@ -687,6 +706,7 @@ class SAPORM(OnPolicyAlgorithm):
         n_steps = 0
         rollout_buffer.reset()
         self._rollout_ep_costs = []
+        self._rollout_mean_costs = []
         if self.use_sde:
             self.policy.reset_noise(env.num_envs)
 
@@ -741,9 +761,13 @@ class SAPORM(OnPolicyAlgorithm):
             self._ep_cost_running += costs
             on_policy = ~mean_episode
             for idx in np.flatnonzero(dones):
-                if not mean_episode[idx]:  # the cost estimate stays on-policy
-                    self._rollout_ep_costs.append(float(self._ep_cost_running[idx]))
-                    self._cost_window.append(float(self._ep_cost_running[idx]))
+                ep_cost = float(self._ep_cost_running[idx])
+                if mean_episode[idx]:
+                    self._rollout_mean_costs.append(ep_cost)
+                    self._mean_cost_window.append(ep_cost)
+                else:
+                    self._rollout_ep_costs.append(ep_cost)
+                    self._cost_window.append(ep_cost)
                 self._ep_cost_running[idx] = 0.0
             if dones.any():
                 mean_episode = mean_episode.copy()
@@ -1251,6 +1275,8 @@ class SAPORM(OnPolicyAlgorithm):
             "_ep_cost_running",
             "_rollout_ep_costs",
             "_mean_episode",
+            "_rollout_mean_costs",
+            "_mean_cost_window",
         ]
 
     def learn(

@@ -10,6 +10,8 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -108,3 +110,31 @@ def test_highway_beside_replays_the_benchmark_episodes(bench):
     everywhere = beside.count({}, "coast", 3, beside=0.0)
     assert everywhere["infeasible_beside"] == everywhere["infeasible"]
     assert everywhere["violation_beside"] == everywhere["violation"]
+
+
+def test_highway_oracle_drives_plans_on_copies_of_the_benchmark_episode(monkeypatch):
+    """The oracle's filter count is the benchmark episode's (seed 5001, coast:
+    4 steps inside R_safe), its best plan never does worse on them, and
+    driving a plan from a copy is deterministic (the same count twice)."""
+    spec = importlib.util.spec_from_file_location(
+        "highway_oracle", ROOT / "benchmarks" / "highway_oracle.py"
+    )
+    oracle = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(oracle)
+    monkeypatch.setattr(oracle, "LEVELS", (-1.0, 1.0))
+    monkeypatch.setattr(oracle, "SWITCH_S", (1.0,))
+    assert len(oracle.plans(0.2)) == 4
+    job = {"kwargs": {}, "driver": "coast", "leads": [1.0]}
+    assert oracle.episode({**job, "seed": 5003}) is None  # kept R_safe throughout
+    out = oracle.episode({**job, "seed": 5001})
+    (lead,) = out["leads"]
+    assert lead["filter_inside"] == 4 and out["first_inside_step"] == 38
+    assert lead["best_inside"] is not None and lead["best_inside"] <= 4
+    env = gym.make("HighwayRampMerge-v0").unwrapped
+    env.reset(seed=5001)
+    for _ in range(10):
+        env.step(np.array([0.0], dtype=np.float32))
+    a = oracle.drive(env, (-1.0, 5, 1.0))
+    assert a == oracle.drive(env, (-1.0, 5, 1.0))
+    assert a != oracle.drive(env, (1.0, 0, 1.0))
+    env.close()

@@ -298,6 +298,24 @@ def test_critics_fit_only_the_sampled_episodes(monkeypatch: pytest.MonkeyPatch) 
     assert {tuple(r) for r in used} <= {tuple(r) for r in sampled}
 
 
+def test_cost_level_is_the_larger_of_sampled_and_mean_action_episodes() -> None:
+    """``J_c``'s measured value counts the deployed (mean-action) policy's
+    episode cost when it is the larger; its episodes alone never set it."""
+    model = _model(LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5)
+    model._rollout_ep_costs, model._rollout_mean_costs = [1.0, 3.0], [5.0]
+    assert model.episode_cost() == 5.0
+    model._rollout_mean_costs = [0.5]
+    assert model.episode_cost() == 2.0
+    model._rollout_ep_costs = []
+    model._cost_window.clear()
+    assert model.episode_cost() is None
+    _collect(model)
+    costs = model._rollout_ep_costs + model._rollout_mean_costs
+    assert model._rollout_ep_costs and model._rollout_mean_costs
+    ended = model.rollout_buffer.episode_starts[1:].sum() + model._last_episode_starts
+    assert len(costs) == int(ended.sum())
+
+
 @pytest.mark.parametrize(
     ("value", "error"),
     [(1.0, InvalidArgumentError), (-0.1, InvalidArgumentError), ("0.5", TypeError)],
