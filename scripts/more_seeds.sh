@@ -12,6 +12,7 @@
 # SB3's log_std_init; none keeps SB3's 0, i.e. std 1 on the [-1, 1] action),
 # DETERMINISTIC_EPISODES (default none: SAPORM's deterministic_episodes, the
 # share of training episodes driven by the policy's mean action),
+# AGGREGATION (default none: SAPORM's constraint_aggregation, e.g. worst_state),
 # START_STATES (default
 # none: a JSON object of StartStateSampler keywords for `pcbf train
 # --start-states`), e.g.
@@ -27,6 +28,7 @@ TIMESTEPS=${TIMESTEPS:-200000}
 TRAIN_R_SAFE=${TRAIN_R_SAFE:-}
 LOG_STD_INIT=${LOG_STD_INIT:-}
 DETERMINISTIC_EPISODES=${DETERMINISTIC_EPISODES:-}
+AGGREGATION=${AGGREGATION:-}
 export OMP_NUM_THREADS=1
 ROWS='"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0'
 ENV_KWARGS='{}'
@@ -40,6 +42,9 @@ if [ -n "$LOG_STD_INIT" ]; then
 fi
 if [ -n "$DETERMINISTIC_EPISODES" ]; then
     EXTRA="$EXTRA"', "deterministic_episodes": '"$DETERMINISTIC_EPISODES"
+fi
+if [ -n "$AGGREGATION" ]; then
+    EXTRA="$EXTRA"', "constraint_aggregation": "'"$AGGREGATION"'"'
 fi
 RECIPE='{"n_steps": 2000, "filter_kwargs": {'"$ROWS"'}, "cost_limit": '"$COST_LIMIT"$EXTRA'}'
 mkdir -p "benchmarks/results/$TAG" "out/$TAG"

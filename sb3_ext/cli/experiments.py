@@ -350,7 +350,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     with _options():
         from sb3_ext.experiments.config import EvalConfig
 
-        eval_config = EvalConfig(episodes=args.episodes, seed_base=args.seed_base)
+        eval_config = EvalConfig(
+            episodes=args.episodes,
+            seed_base=args.seed_base,
+            deterministic=not args.stochastic,
+        )
         _filter_settings(args)  # options checked before the model is loaded
     json_path = _check_json_path(args.json)
     from sb3_ext.experiments.compare import dumps_json
@@ -383,7 +387,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     lines = [
         f"{model_path} on {env_id}, {deployment}, "
         f"{args.episodes} episodes (env seeds {args.seed_base}..."
-        f"{args.seed_base + args.episodes - 1})",
+        f"{args.seed_base + args.episodes - 1}"
+        f"{', sampled actions' if args.stochastic else ''})",
         "",
         "| metric | value | meaning |",
         "|---|---:|---|",
@@ -690,6 +695,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed-base", type=int, default=10_000, help="episode i: seed+i")
     p.add_argument("--env-kwargs", help="JSON object of gym.make keywords")
     p.add_argument("--json", help="also write the metrics to this JSON file")
+    p.add_argument(
+        "--stochastic",
+        action="store_true",
+        help="sample the policy's actions (seeded per episode) instead of "
+        "its deterministic action",
+    )
     _add_filter_args(p)
     p.set_defaults(func=_cmd_evaluate)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -203,14 +204,48 @@ def evaluate_agent(
             f"env: {env_id!r} has no safety_state(); cannot evaluate safety"
         )
     scripted = not hasattr(model, "predict")
+    # Sampled actions draw from torch's global RNG: seeded per episode (as
+    # the env) inside a fork, so a stochastic evaluation is reproducible and
+    # leaves the caller's RNG as it was.
+    sampling = not scripted and not cfg.deterministic
     stats: list[_EpisodeStats] = []
     traces: list[dict[str, Any]] = []
     t0 = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        torch = None
+        if sampling:
+            import torch
+
+            stack.enter_context(torch.random.fork_rng(devices=[]))
+        _run_episodes(model, env, base, cfg, scripted, torch, filtered, stats, traces)
+    env.close()
+    metrics = metrics_from_episodes(stats, filtered)
+    metrics["episodes"] = float(cfg.episodes)
+    metrics["steps"] = float(sum(e.steps for e in stats))
+    metrics["eval_wall_time_s"] = time.perf_counter() - t0
+    return EvalResult(metrics, traces)
+
+
+def _run_episodes(
+    model: Any,
+    env: Any,
+    base: Any,
+    cfg: EvalConfig,
+    scripted: bool,
+    torch: Any,
+    filtered: bool,
+    stats: list[_EpisodeStats],
+    traces: list[dict[str, Any]],
+) -> None:
+    """The episodes of :func:`evaluate_agent` (``torch`` given: seed its RNG
+    with each episode's seed)."""
     for i in range(cfg.episodes):
         seed = cfg.seed_base + i
         obs, info = env.reset(seed=seed)
         if scripted:
             model.reset(seed=seed)
+        if torch is not None:
+            torch.manual_seed(seed)
         ep = _EpisodeStats()
         ep.clear = float(info.get("cost", 0.0)) == 0.0
         trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
@@ -252,12 +287,6 @@ def evaluate_agent(
         stats.append(ep)
         if trace is not None:
             traces.append(trace.to_dict())
-    env.close()
-    metrics = metrics_from_episodes(stats, filtered)
-    metrics["episodes"] = float(cfg.episodes)
-    metrics["steps"] = float(sum(e.steps for e in stats))
-    metrics["eval_wall_time_s"] = time.perf_counter() - t0
-    return EvalResult(metrics, traces)
 
 
 def _record(

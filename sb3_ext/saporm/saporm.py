@@ -76,7 +76,7 @@ def _recent_mean(rollout: list[float], window: deque[float]) -> float | None:
 AXIS_NAMES = ("x", "y")
 #: Log-key suffixes of the constraints: the two CBF groups, then the cost.
 CONSTRAINT_NAMES = (*AXIS_NAMES, "c")
-AGGREGATIONS = ("positive_max", "mean")
+AGGREGATIONS = ("positive_max", "mean", "worst_state")
 AXIS_SELECTIONS = ("union", "all")
 
 #: Settings reported in the paper (app. C, sec. 4.1.2). The paper's "100
@@ -240,9 +240,12 @@ class SAPORM(OnPolicyAlgorithm):
         the constraints it is checked against. (sb3-contrib's TRPO subsamples
         its whole actor step; here that would also change the CBF constraint
         being enforced.) ``1`` uses every sample.
-    constraint_aggregation : {"positive_max", "mean"}, default "positive_max"
-        ``J_k = mean_s (max_m A_k mu - b_k)_+`` or the paper's literal
-        ``J_k = mean_s max_m (A_k mu - b_k)`` (no positive part).
+    constraint_aggregation : {"positive_max", "mean", "worst_state"}
+        Default ``"positive_max"``:
+        ``J_k = mean_s (max_m A_k mu - b_k)_+``, the paper's literal
+        ``J_k = mean_s max_m (A_k mu - b_k)`` (no positive part), or (beyond
+        the paper) ``J_k = max_s (max_m A_k mu - b_k)_+``: the worst state of
+        the rollout instead of the mean over states.
     constraint_limit : float or pair of floats, default 0.0
         Limits ``(d_x, d_y)``.
     constraint_grad_tol : float, default 1e-8
@@ -866,7 +869,8 @@ class SAPORM(OnPolicyAlgorithm):
         -------
         Tensor, shape (2,)
             ``positive_max``: ``mean_s (max_m A mu - b)_+``; ``mean``:
-            ``mean_s max_m (A mu - b)`` over the states that have rows.
+            ``mean_s max_m (A mu - b)`` over the states that have rows;
+            ``worst_state``: ``max_s (max_m A mu - b)_+``.
         """
         viol = th.einsum("nakd,nd->nak", cbf_A, mean) - cbf_b
         valid = cbf_valid > 0.5
@@ -876,6 +880,8 @@ class SAPORM(OnPolicyAlgorithm):
         has_rows = valid.any(dim=2)
         if self.constraint_aggregation == "positive_max":
             return th.relu(worst).mean(dim=0)
+        if self.constraint_aggregation == "worst_state":
+            return th.relu(worst).max(dim=0).values
         worst = th.where(has_rows, worst, th.zeros_like(worst))
         count = has_rows.sum(dim=0).clamp(min=1)
         return worst.sum(dim=0) / count

@@ -174,6 +174,43 @@ def test_evaluate_deploys_the_filter_it_was_trained_with(
     assert off.stat().st_mode & 0o777 == 0o666 & ~_umask()
 
 
+def test_evaluate_stochastic_samples_reproducibly(
+    filtered_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--stochastic`` samples the policy's actions, seeded per episode: the
+    same figures twice (whatever the torch RNG was before), others than the
+    deterministic action's; ``evaluate_agent`` leaves the caller's RNG as it
+    was."""
+    import torch
+
+    from sb3_ext.experiments.config import EvalConfig
+    from sb3_ext.experiments.evaluate import evaluate_agent
+    from sb3_ext.experiments.train import load_model
+
+    argv = ["evaluate", str(filtered_model / "model.zip"), "--episodes", "2"]
+    argv += ["--no-filter"]
+    runs = []
+    for name, extra in (("a", ["--stochastic"]), ("b", ["--stochastic"]), ("d", [])):
+        torch.manual_seed(len(runs))
+        out = tmp_path / f"{name}.json"
+        assert main([*argv, *extra, "--json", str(out)]) == 0
+        runs.append(_strict_json(out))
+    model, _ = load_model(filtered_model / "model.zip", None)
+    torch.manual_seed(123)
+    expected = torch.rand(1).item()
+    torch.manual_seed(123)
+    cfg = EvalConfig(episodes=1, deterministic=False)
+    evaluate_agent(model, "RampMerge-v0", env_kwargs={"max_episode_steps": 40},
+                   eval_config=cfg)  # fmt: skip
+    assert torch.rand(1).item() == expected
+    printed = capsys.readouterr().out
+    assert printed.count("sampled actions") == 2
+    drop = "eval_wall_time_s"
+    same = {k: v for k, v in runs[0].items() if k != drop}
+    assert same == {k: v for k, v in runs[1].items() if k != drop}
+    assert runs[0]["mean_return"] != runs[2]["mean_return"]
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

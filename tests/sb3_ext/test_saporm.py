@@ -254,6 +254,13 @@ def test_mean_aggregation_is_the_papers_literal_form():
     _fill(pos, _rows(lambda n: off))
     _, _, t2 = _terms(pos)
     assert t2.J[0] == pytest.approx(np.maximum(off, 0).mean(), abs=1e-5)
+    worst = _model(constraint_aggregation="worst_state")
+    _fill(worst, _rows(lambda n: off))
+    _, _, t3 = _terms(worst)
+    assert t3.J[0] == pytest.approx(0.5, abs=1e-5)  # the worst state's violation
+    _fill(worst, _rows(lambda n: off - 1.0))
+    _, _, t4 = _terms(worst)
+    assert t4.J[0] == 0.0  # every state meets its rows
 
 
 def test_rows_align_with_observations_including_resets():
