@@ -1,0 +1,34 @@
+"""benchmarks/saporm_deployed.py's closed form of the clipped Gaussian's mean."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location(
+        "saporm_deployed", ROOT / "benchmarks" / "saporm_deployed.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_clipped_mean_matches_monte_carlo_and_its_limits():
+    bench = _bench()
+    rng = np.random.default_rng(0)
+    mu = np.array([-1.5, -0.45, 0.0, 0.52, 1.2])
+    sigma = np.array([1.09, 1.09, 0.3, 1.09, 0.64])
+    draws = rng.normal(mu, sigma, size=(400_000, mu.size))
+    mc = np.clip(draws, -1.0, 1.0).mean(axis=0)
+    np.testing.assert_allclose(bench.clipped_mean(mu, sigma), mc, atol=4e-3)
+    # A narrow Gaussian is its clipped mean; a wide one shrinks towards 0.
+    np.testing.assert_allclose(
+        bench.clipped_mean(mu, np.full(5, 1e-6)), np.clip(mu, -1, 1), atol=1e-9
+    )
+    assert abs(bench.clipped_mean(np.array([0.52]), np.array([1.09]))[0]) < 0.52
