@@ -60,6 +60,8 @@ FORMS: dict[str, dict[str, Any] | None] = {
     "order2-off": {"lookahead": "off"},
     "order2-fallback": {"lookahead": "fallback"},
     "paper-guard": {"order": 1, "alpha": 0.75, "dt": 0.01},
+    # A wider look-ahead margin (default 1 m): the plans chosen pass farther.
+    "order2-margin3": {"lookahead_margin": 3.0},
 }
 
 DRIVERS = (
@@ -340,6 +342,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     forms = [
         f for f in ("none", "paper", "order2") if any(r["form"] == f for r in rows)
     ]
+    if not forms:  # only variants (e.g. --forms order2-margin3): no figure
+        return
     drivers = [d for d in DRIVERS if any(r["driver"] == d for r in rows)]
     fig, ax = plt.subplots(figsize=(10, 4))
     width = 0.8 / len(forms)

@@ -138,3 +138,26 @@ def test_highway_oracle_drives_plans_on_copies_of_the_benchmark_episode(monkeypa
     assert a == oracle.drive(env, (-1.0, 5, 1.0))
     assert a != oracle.drive(env, (1.0, 0, 1.0))
     env.close()
+
+
+def test_filter_safety_compare_sets_a_variant_beside_the_default():
+    """A variant row that collides where the default filter did not loses its
+    targets, and the table names the failed check."""
+    import json
+
+    spec = importlib.util.spec_from_file_location(
+        "filter_safety_compare", ROOT / "benchmarks" / "filter_safety_compare.py"
+    )
+    cmp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cmp)
+    rows = json.loads((ROOT / "benchmarks/results/filter_safety.json").read_text())
+    key = ("HighwayRampMerge-v0", "hosts 22-28 m/s", "hold_speed")
+    base = [r for r in rows["rows"] if (r["env_id"], r["setting"], r["driver"]) == key]
+    assert sorted(r["form"] for r in base) == ["none", "order2", "paper"]
+    default = next(r for r in base if r["form"] == "order2")
+    assert default["collisions"] == 0
+    variant = {**default, "form": "v", "collisions": 1, "collision_rate": 0.01}
+    text = cmp.compare(base, [variant])
+    assert "targets met 1 -> 0 of 1 rows" in text
+    assert "| hosts 22-28 m/s | hold_speed | 0 -> 1 |" in text
+    assert text.rstrip().endswith("yes / no | no collision |")
