@@ -211,82 +211,68 @@ def evaluate_agent(
     stats: list[_EpisodeStats] = []
     traces: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        torch = None
-        if sampling:
-            import torch
+    guard: Any = contextlib.nullcontext()
+    seed_torch = None
+    if sampling:
+        import torch
 
-            stack.enter_context(torch.random.fork_rng(devices=[]))
-        _run_episodes(model, env, base, cfg, scripted, torch, filtered, stats, traces)
+        guard = torch.random.fork_rng(devices=[])
+        seed_torch = torch.manual_seed
+    with guard:
+        for i in range(cfg.episodes):
+            seed = cfg.seed_base + i
+            obs, info = env.reset(seed=seed)
+            if scripted:
+                model.reset(seed=seed)
+            if seed_torch is not None:
+                seed_torch(seed)
+            ep = _EpisodeStats()
+            ep.clear = float(info.get("cost", 0.0)) == 0.0
+            trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
+            done = False
+            while not done:
+                if scripted:
+                    action = model(base.safety_state())
+                else:
+                    action, _ = model.predict(obs, deterministic=cfg.deterministic)
+                obs, reward, terminated, truncated, info = env.step(action)
+                done = bool(terminated or truncated)
+                state = base.safety_state()
+                ep.dt = float(state.dt)
+                ep.ret += float(reward)
+                inside = float(info.get("cost", 0.0)) > 0.0
+                clear_before = ep.clear  # the state the action was taken in
+                ep.cost_steps += inside
+                ep.clear = ep.clear or not inside
+                ep.initial_cost_steps += inside and not ep.clear
+                ep.collision |= bool(info.get("collision", False))
+                # As SB3's Monitor/EvalCallback: success is read from the last step.
+                ep.success = bool(info.get("is_success", False))
+                if ep.first_merge_step is None and bool(info.get("merged", False)):
+                    ep.first_merge_step = ep.steps
+                dist = float(info.get("min_distance", math.inf))
+                ep.min_distance = min(ep.min_distance, dist)
+                speed = float(np.linalg.norm(state.v_ego))
+                ep.speed_sum += speed
+                pcbf = info.get("pcbf")
+                if filtered and pcbf is not None:
+                    ep.interventions += bool(pcbf["intervened"])
+                    infeasible = _status_value(pcbf["status"]) == "infeasible_relaxed"
+                    ep.infeasible += infeasible
+                    ep.initial_infeasible += infeasible and not clear_before
+                    ep.fallbacks += bool(pcbf.get("fallback"))
+                ep.steps += 1
+                if trace is not None:
+                    _record(trace, ep, state, info, action, pcbf, dist, speed)
+            stats.append(ep)
+            if trace is not None:
+                traces.append(trace.to_dict())
     env.close()
     metrics = metrics_from_episodes(stats, filtered)
     metrics["episodes"] = float(cfg.episodes)
     metrics["steps"] = float(sum(e.steps for e in stats))
     metrics["eval_wall_time_s"] = time.perf_counter() - t0
     return EvalResult(metrics, traces)
-
-
-def _run_episodes(
-    model: Any,
-    env: Any,
-    base: Any,
-    cfg: EvalConfig,
-    scripted: bool,
-    torch: Any,
-    filtered: bool,
-    stats: list[_EpisodeStats],
-    traces: list[dict[str, Any]],
-) -> None:
-    """The episodes of :func:`evaluate_agent` (``torch`` given: seed its RNG
-    with each episode's seed)."""
-    for i in range(cfg.episodes):
-        seed = cfg.seed_base + i
-        obs, info = env.reset(seed=seed)
-        if scripted:
-            model.reset(seed=seed)
-        if torch is not None:
-            torch.manual_seed(seed)
-        ep = _EpisodeStats()
-        ep.clear = float(info.get("cost", 0.0)) == 0.0
-        trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
-        done = False
-        while not done:
-            if scripted:
-                action = model(base.safety_state())
-            else:
-                action, _ = model.predict(obs, deterministic=cfg.deterministic)
-            obs, reward, terminated, truncated, info = env.step(action)
-            done = bool(terminated or truncated)
-            state = base.safety_state()
-            ep.dt = float(state.dt)
-            ep.ret += float(reward)
-            inside = float(info.get("cost", 0.0)) > 0.0
-            clear_before = ep.clear  # the state the action was taken in
-            ep.cost_steps += inside
-            ep.clear = ep.clear or not inside
-            ep.initial_cost_steps += inside and not ep.clear
-            ep.collision |= bool(info.get("collision", False))
-            # As SB3's Monitor/EvalCallback: success is read from the last step.
-            ep.success = bool(info.get("is_success", False))
-            if ep.first_merge_step is None and bool(info.get("merged", False)):
-                ep.first_merge_step = ep.steps
-            dist = float(info.get("min_distance", math.inf))
-            ep.min_distance = min(ep.min_distance, dist)
-            speed = float(np.linalg.norm(state.v_ego))
-            ep.speed_sum += speed
-            pcbf = info.get("pcbf")
-            if filtered and pcbf is not None:
-                ep.interventions += bool(pcbf["intervened"])
-                infeasible = _status_value(pcbf["status"]) == "infeasible_relaxed"
-                ep.infeasible += infeasible
-                ep.initial_infeasible += infeasible and not clear_before
-                ep.fallbacks += bool(pcbf.get("fallback"))
-            ep.steps += 1
-            if trace is not None:
-                _record(trace, ep, state, info, action, pcbf, dist, speed)
-        stats.append(ep)
-        if trace is not None:
-            traces.append(trace.to_dict())
 
 
 def _record(

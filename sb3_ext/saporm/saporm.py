@@ -619,7 +619,6 @@ class SAPORM(OnPolicyAlgorithm):
             return sampled
         # The deployed (mean-action) policy's cost counts when it is the larger.
         return max(sampled, deployed)
-        return None
 
     # ---------------------------------------------------------------- rollouts
     def _cbf_rows(self, env: VecEnv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -7,7 +7,6 @@ behind the filter), on a few episodes, through the benchmark's own code.
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import gymnasium as gym
@@ -18,13 +17,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location(
-        "filter_safety", ROOT / "benchmarks" / "filter_safety.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def bench(load_benchmark):
+    return load_benchmark("filter_safety")
 
 
 HEADLINE = [
@@ -82,12 +76,8 @@ def test_targets_flag_a_collision_and_the_markdown_names_it(bench):
     assert "no: no collision" in text and "Targets met in 0 of 1 rows." in text
 
 
-def test_highway_beside_replays_the_benchmark_episodes(bench):
-    spec = importlib.util.spec_from_file_location(
-        "highway_beside", ROOT / "benchmarks" / "highway_beside.py"
-    )
-    beside = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(beside)
+def test_highway_beside_replays_the_benchmark_episodes(bench, load_benchmark):
+    beside = load_benchmark("highway_beside")
     job = {
         "env_id": "HighwayRampMerge-v0",
         "setting": "hosts 22-28 m/s",
@@ -112,15 +102,13 @@ def test_highway_beside_replays_the_benchmark_episodes(bench):
     assert everywhere["violation_beside"] == everywhere["violation"]
 
 
-def test_highway_oracle_drives_plans_on_copies_of_the_benchmark_episode(monkeypatch):
+def test_highway_oracle_drives_plans_on_copies_of_the_benchmark_episode(
+    monkeypatch, load_benchmark
+):
     """The oracle's filter count is the benchmark episode's (seed 5001, coast:
     4 steps inside R_safe), its best plan never does worse on them, and
     driving a plan from a copy is deterministic (the same count twice)."""
-    spec = importlib.util.spec_from_file_location(
-        "highway_oracle", ROOT / "benchmarks" / "highway_oracle.py"
-    )
-    oracle = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(oracle)
+    oracle = load_benchmark("highway_oracle")
     monkeypatch.setattr(oracle, "LEVELS", (-1.0, 1.0))
     monkeypatch.setattr(oracle, "SWITCH_S", (1.0,))
     assert len(oracle.plans(0.2)) == 4
@@ -140,16 +128,12 @@ def test_highway_oracle_drives_plans_on_copies_of_the_benchmark_episode(monkeypa
     env.close()
 
 
-def test_filter_safety_compare_sets_a_variant_beside_the_default():
+def test_filter_safety_compare_sets_a_variant_beside_the_default(load_benchmark):
     """A variant row that collides where the default filter did not loses its
     targets, and the table names the failed check."""
     import json
 
-    spec = importlib.util.spec_from_file_location(
-        "filter_safety_compare", ROOT / "benchmarks" / "filter_safety_compare.py"
-    )
-    cmp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cmp)
+    cmp = load_benchmark("filter_safety_compare")
     rows = json.loads((ROOT / "benchmarks/results/filter_safety.json").read_text())
     key = ("HighwayRampMerge-v0", "hosts 22-28 m/s", "hold_speed")
     base = [r for r in rows["rows"] if (r["env_id"], r["setting"], r["driver"]) == key]

@@ -2,25 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _bench():
-    spec = importlib.util.spec_from_file_location(
-        "saporm_deployed", ROOT / "benchmarks" / "saporm_deployed.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_clipped_mean_matches_monte_carlo_and_its_limits():
-    bench = _bench()
+def test_clipped_mean_matches_monte_carlo_and_its_limits(load_benchmark):
+    bench = load_benchmark("saporm_deployed")
     rng = np.random.default_rng(0)
     mu = np.array([-1.5, -0.45, 0.0, 0.52, 1.2])
     sigma = np.array([1.09, 1.09, 0.3, 1.09, 0.64])
