@@ -62,6 +62,9 @@ FORMS: dict[str, dict[str, Any] | None] = {
     "paper-guard": {"order": 1, "alpha": 0.75, "dt": 0.01},
     # A wider look-ahead margin (default 1 m): the plans chosen pass farther.
     "order2-margin3": {"lookahead_margin": 3.0},
+    # Counting on the hosts' reported accelerations (HighwayRampMerge-v0's
+    # states carry host_accel_spread = 1.5 m/s^2; the other envs' 0).
+    "order2-accel0": {"lookahead_accel": 0.0},
 }
 
 DRIVERS = (

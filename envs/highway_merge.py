@@ -171,6 +171,14 @@ class HighwayRampMergeConfig(ConfigMixin):
         The noise model ``safety_state()`` reports for each host, resolved by
         :func:`envs.noise_presets.resolve_noise`; ``None`` means the true model,
         ``NoiseModel.isotropic(host_perturbation_sigma)``.
+    host_accel_spread : float, default 1.5
+        ``safety_state().accel_spread`` [m/s^2]: how much harder than they report
+        the IDM hosts may accelerate in the next seconds (an IDM follower speeds
+        up when its leader leaves; seed 5001 of ``benchmarks/filter_safety.py``
+        had one take 1 m/s^2 against the 0.1 it reported). 1.5 is the smallest
+        of 0.5 / 1 / 1.5 that kept the coast, uniform-random and stop-and-go
+        drivers within 1 % of steps inside R_safe (docs/filter_safety.md); 0
+        counts on the reported accelerations.
     merge_offset : float, default 10.0
         Distance into the parallel lane where the lane keeping controller switches
         to the main lane [m] (0 to 60).
@@ -201,6 +209,7 @@ class HighwayRampMergeConfig(ConfigMixin):
     host_lane_change: bool = False
     host_perturbation_sigma: float = 0.5
     host_noise: Any = None
+    host_accel_spread: float = 1.5
     merge_offset: float = 10.0
     r_safe: float = 8.0
     w_progress: float = 1.0
@@ -288,6 +297,10 @@ class HighwayRampMergeConfig(ConfigMixin):
             positive(
                 "host_perturbation_sigma", self.host_perturbation_sigma, allow_zero=True
             ),
+        )
+        self._put(
+            "host_accel_spread",
+            positive("host_accel_spread", self.host_accel_spread, allow_zero=True),
         )
         # Resolve now so a bad spec fails at construction, not at the first step.
         self._put(
@@ -932,7 +945,8 @@ class HighwayRampMergeEnv(MergeGenericEnv):
         :func:`_lane_change_length` later at the ego's current speed);
         ``speed_max`` is ``ego_max_speed``; every host yields (IDM brakes for a
         vehicle ahead in its lane); ``footprint`` is highway-env's vehicle
-        rectangle (its collision test).
+        rectangle (its collision test); ``accel_spread`` is
+        ``host_accel_spread``.
         """
         c = self.cfg
         ego = self.vehicle
@@ -968,6 +982,11 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             others_yield=np.ones(k, dtype=bool),
             # highway-env's collision test: rectangles of this size.
             footprint=(ego.LENGTH, ego.WIDTH),
+            accel_spread=c.host_accel_spread,
+            # IDM accelerates only towards its desired speed.
+            others_speed_max=np.array(
+                [_desired_speed(h) for h in self.hosts], dtype=float
+            ).reshape(k),
         )
 
     def _ego_path(self, speed: float) -> np.ndarray:
@@ -995,6 +1014,18 @@ class HighwayRampMergeEnv(MergeGenericEnv):
             path.flags.writeable = False
             self._paths[length] = path
         return path
+
+
+def _desired_speed(vehicle: Any) -> float:
+    """The speed [m/s] highway-env's IDM accelerates a host towards: its
+    ``target_speed``, clipped to its lane's speed limit, as
+    ``IDMVehicle.acceleration`` does."""
+    target = float(getattr(vehicle, "target_speed", vehicle.speed))
+    lane = getattr(vehicle, "lane", None)
+    limit = getattr(lane, "speed_limit", None) if lane is not None else None
+    if limit is not None:
+        target = min(max(target, 0.0), float(limit))
+    return max(target, 0.0)
 
 
 def _lane_change_length(speed: float) -> float:

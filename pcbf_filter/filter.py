@@ -71,12 +71,13 @@ class SafetyFilter:
         self.config = config
         self.qp = qp
         c = config
-        self._look = dict(
+        self._look: dict[str, Any] = dict(
             r_safe=c.r_safe,
             z=c.z,
             horizon=c.horizon,
             step=c.lookahead_step,
             margin=c.lookahead_margin,
+            accel_spread=c.lookahead_accel,
         )
 
     def filter(self, state: SafetyState, action: Any) -> FilterResult:

@@ -51,6 +51,23 @@ The margin of candidate ``c`` and backup
 The current instant is not part of the margin (no action changes it), so a
 state already inside ``R_safe`` still ranks actions by what follows.
 
+Unpredicted acceleration
+------------------------
+Drivers that react to traffic the ego does not see change their acceleration
+without notice: an IDM follower speeds up when its leader leaves. With
+``state.accel_spread = a > 0`` [m/s^2] each other vehicle may, by time ``t``,
+be up to ``0.5 a t^2`` (``t`` capped at ``horizon``; once it would exceed
+``state.others_speed_max``, its desired speed, it gains no more speed) *further
+along its heading* than predicted, never less far (its braking is what it
+reports, and the prediction keeps it): of the relative position in that
+vehicle's frame, the part by which the ego is ahead of it shrinks by that
+much, the part across its heading does not. So a plan that gets ahead of a
+vehicle coming from behind needs the room that vehicle could take, while a
+vehicle passing beside a stopped ego is as close as before. On
+HighwayRampMerge-v0 (IDM hosts) the guard, keeping plans that got ahead of a
+host in the next lane, was caught when that host sped up (1 m/s^2 against
+the 0.1 it reported; seed 5001).
+
 Footprints
 ----------
 When no candidate is recoverable, the largest ``m`` is often set by something
@@ -601,6 +618,7 @@ class _Prediction:
         horizon: float,
         step: float,
         margin: float,
+        accel_spread: float | None = None,
     ) -> None:
         self.ego = ego = _Ego(state)
         self.k = k = state.n_others
@@ -664,6 +682,26 @@ class _Prediction:
             step,
         )
         self.noise = self._noise(TAIL)
+        spread = state.accel_spread if accel_spread is None else accel_spread
+        self.ahead: Any = None
+        if spread > 0.0:
+            # Each vehicle may be up to 0.5 a t^2 further along its heading
+            # than predicted (t capped at the horizon): of the relative
+            # position, the part ahead of it along its heading shrinks by that
+            # much, the part across it (a pass beside) does not.
+            # A vehicle gains at most its headroom to state.others_speed_max:
+            # 0.5 a t^2 while it accelerates, then that gain times the time.
+            t_end = np.minimum(np.append(t_abs[1:], t_abs[-1]), horizon)
+            cap = np.minimum(state.others_speed_max, _V_CAP)
+            gain = np.maximum(cap - end_speeds, 0.0)[:, None]
+            t_up = np.minimum(t_end, gain / spread)
+            shift = 0.5 * spread * t_up * t_up
+            shift += np.where(t_end > t_up, gain * (t_end - t_up), 0.0)
+            moving = end_speeds > _STOP_SPEED
+            self.ahead = np.where(moving[:, None], shift, 0.0)
+            self.heading_conj = np.where(
+                moving, (wo / np.maximum(end_speeds, 1e-12)).conj(), 1.0
+            )[:, None]
 
     def _noise(self, tail: Any) -> FloatArray:
         """The (cached) noise margins with tails of ``tail`` (scalar or (k,))
@@ -818,7 +856,13 @@ class _Prediction:
         )
         c = r + tau * dr
         noise = self.noise if tail == TAIL else self._noise(tails)
-        d = np.abs(c) - noise
+        if self.ahead is None:
+            d = np.abs(c) - noise
+        else:  # the others' unpredicted acceleration (state.accel_spread)
+            cl = c * self.heading_conj  # in each vehicle's frame; > 0: ego ahead
+            ahead = np.maximum(cl.real - self.ahead, 0.0)
+            along = np.where(cl.real < 0.0, cl.real, ahead)
+            d = np.hypot(along, cl.imag) - noise
         if ignore is not None:
             left_out = np.asarray(ignore)[:, None]
             d = np.where(left_out, np.inf, d)
@@ -950,6 +994,7 @@ def lookahead_margins(
     step: float,
     margin: float,
     held_for: float = 0.0,
+    accel_spread: float | None = None,
 ) -> FloatArray:
     """Margins ``m(c, b)`` [m] of candidate actions, see the module docstring.
 
@@ -971,6 +1016,9 @@ def lookahead_margins(
         How much longer than the first control step each candidate's
         acceleration along the path is kept before the backups start (the
         ego never reverses and never exceeds ``state.speed_max`` meanwhile).
+    accel_spread : float or None, default None, [m/s^2]
+        Overrides ``state.accel_spread`` (module docstring, "Unpredicted
+        acceleration").
 
     Returns
     -------
@@ -979,7 +1027,9 @@ def lookahead_margins(
         others.
     """
     held = positive_scalar("held_for", held_for, allow_zero=True)
-    pred = _Prediction(state, r_safe, z, horizon, step, margin)
+    if accel_spread is not None:
+        accel_spread = positive_scalar("accel_spread", accel_spread, allow_zero=True)
+    pred = _Prediction(state, r_safe, z, horizon, step, margin, accel_spread)
     acts = np.atleast_2d(np.asarray(actions, dtype=np.float64))
     return pred.evaluate(acts, held_for=held)[0]
 
@@ -994,6 +1044,7 @@ def choose_action(
     step: float,
     margin: float,
     safest: bool = False,
+    accel_spread: float | None = None,
 ) -> LookaheadChoice:
     """Keep ``first`` if it is recoverable, else the recoverable action nearest
     to it; with ``safest`` (or when nothing is recoverable) the action whose
@@ -1018,12 +1069,14 @@ def choose_action(
     safest : bool
         Choose the largest margin outright (what an infeasible QP asks for: its
         least-violating action says nothing about the next seconds).
+    accel_spread : float or None, default None, [m/s^2]
+        Overrides ``state.accel_spread``.
 
     Returns
     -------
     LookaheadChoice
     """
-    pred = _Prediction(state, r_safe, z, horizon, step, margin)
+    pred = _Prediction(state, r_safe, z, horizon, step, margin, accel_spread)
     first = np.asarray(first, dtype=np.float64).reshape(-1)
     if not safest:
         m0 = pred.margins(first[None])[0]

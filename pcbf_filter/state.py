@@ -105,6 +105,18 @@ class SafetyState:
         does the look-ahead read it: it then keeps the footprints apart first
         (:func:`pcbf_filter.lookahead.choose_action`). ``None``: the margin to
         ``R_safe`` alone ranks such actions.
+    accel_spread : float, [m/s^2], default 0.0
+        How much harder than ``accel_others`` says the other vehicles may
+        accelerate along their headings in the next seconds (drivers that
+        react to traffic the ego does not see: an IDM follower speeds up when
+        its leader leaves). The look-ahead counts each up to ``0.5 accel_spread
+        t^2`` further along its heading than predicted (module
+        :mod:`pcbf_filter.lookahead`, "Unpredicted acceleration"); ``0``: as
+        predicted (the paper's constant-speed hosts).
+    others_speed_max : ndarray, shape (k,), [m/s], optional
+        Speeds the other vehicles do not accelerate beyond (a driver's desired
+        speed); ``inf`` if omitted. Bounds what ``accel_spread`` adds: a
+        vehicle at its desired speed is not counted on to speed up.
 
     Notes
     -----
@@ -129,6 +141,8 @@ class SafetyState:
     speed_max: float = math.inf
     others_yield: Any = None
     footprint: Any = None
+    accel_spread: float = 0.0
+    others_speed_max: Any = None
 
     def __post_init__(self) -> None:
         # Lean on purpose: envs build one state per step. Convert (copying, so
@@ -209,6 +223,14 @@ class SafetyState:
         object.__setattr__(self, "others_yield", yields)
         if self.footprint is not None:
             object.__setattr__(self, "footprint", _check_footprint(self.footprint))
+        object.__setattr__(
+            self,
+            "accel_spread",
+            positive_scalar("accel_spread", self.accel_spread, allow_zero=True),
+        )
+        object.__setattr__(
+            self, "others_speed_max", _check_speed_caps(self.others_speed_max, k)
+        )
         for name, arr in arrs.items():
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
@@ -235,6 +257,8 @@ class SafetyState:
         speed_max: float = math.inf,
         others_yield: Any = None,
         footprint: tuple[float, float] | None = None,
+        accel_spread: float = 0.0,
+        others_speed_max: FloatArray | None = None,
     ) -> SafetyState:
         """A state from values that are valid by construction, without checks.
 
@@ -270,6 +294,12 @@ class SafetyState:
                 else others_yield
             ),
             footprint=footprint,
+            accel_spread=accel_spread,
+            others_speed_max=(
+                _no_speed_caps(p_others.shape[0])
+                if others_speed_max is None
+                else others_speed_max
+            ),
         )
         return out
 
@@ -290,6 +320,35 @@ class SafetyState:
     def distances(self) -> FloatArray:
         """Centre distances to the other vehicles, shape (k,), [m]."""
         return np.asarray(np.linalg.norm(self.p_others - self.p_ego, axis=-1))
+
+
+@functools.lru_cache(maxsize=64)
+def _no_speed_caps(k: int) -> FloatArray:
+    """A read-only (k,) array of ``inf`` (shared: states are snapshots)."""
+    caps = np.full(k, math.inf)
+    caps.setflags(write=False)
+    return caps
+
+
+def _check_speed_caps(value: Any, k: int) -> FloatArray:
+    """``others_speed_max`` as a read-only (k,) float array (``inf`` where
+    omitted), or raise naming it."""
+    if value is None:
+        return _no_speed_caps(k)
+    else:
+        try:
+            caps = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError(
+                "others_speed_max", f"not a numeric array ({exc})"
+            ) from None
+        check_shape("others_speed_max", caps, (k,))
+        if np.isnan(caps).any() or (caps < 0.0).any():
+            raise InvalidArgumentError(
+                "others_speed_max", f"must be >= 0 (inf: no cap), got {caps}"
+            )
+    caps.setflags(write=False)
+    return caps
 
 
 def _check_footprint(value: Any) -> tuple[float, float]:
@@ -385,6 +444,10 @@ class FilterConfig:
         acceleration, the ego's path-following error). Measured on
         HighwayRampMerge-v0 at full throttle: 0.5 m left 0.3-0.8 % of steps
         inside R_safe, 1.0 m none (``benchmarks/filter_safety.py``).
+    lookahead_accel : float or None, default None
+        The look-ahead's bound [m/s^2] on the other vehicles' unpredicted
+        acceleration; ``None``: each state's own ``accel_spread`` (what its env
+        knows about its drivers), a number overrides it.
     """
 
     r_safe: float = 8.0
@@ -400,6 +463,7 @@ class FilterConfig:
     horizon: float = 6.0
     lookahead_step: float = 0.2
     lookahead_margin: float = 1.0
+    lookahead_accel: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(
@@ -430,6 +494,14 @@ class FilterConfig:
             "lookahead_margin",
             positive_scalar("lookahead_margin", self.lookahead_margin, allow_zero=True),
         )
+        if self.lookahead_accel is not None:
+            object.__setattr__(
+                self,
+                "lookahead_accel",
+                positive_scalar(
+                    "lookahead_accel", self.lookahead_accel, allow_zero=True
+                ),
+            )
 
     @functools.cached_property
     def quantile(self) -> float:

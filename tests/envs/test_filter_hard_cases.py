@@ -147,3 +147,18 @@ def test_a_2d_ego_pushed_off_its_path_is_kept_from_the_main_road(monkeypatch):
     )
     inside, infeasible = replay()
     assert inside >= 3 and infeasible >= 3
+
+
+@pytest.mark.parametrize("seed", [5001, 5006])
+def test_a_host_that_speeds_up_again_is_allowed_for(seed):
+    # HighwayRampMerge-v0, coast, hosts 22-28 m/s: the guard kept a plan that
+    # got ahead of a host coming from behind in the next lane, and that host
+    # (IDM, below its desired speed) sped up. Counting on its reported
+    # acceleration alone (host_accel_spread=0) the ego ends up inside R_safe
+    # with the QP infeasible; with the default bound it never does.
+    case = ("HighwayRampMerge-v0", {}, "coast", seed)
+    assert _replay(*case)[2:] == (0, 0)
+    _, _, infeasible, inside = _replay(
+        "HighwayRampMerge-v0", {"host_accel_spread": 0.0}, "coast", seed
+    )
+    assert inside >= 4 and infeasible >= 5

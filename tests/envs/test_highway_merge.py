@@ -56,6 +56,8 @@ def test_misspelt_keyword_raises_type_error_naming_it() -> None:
         ("host_lanes", (2,)),
         ("host_spawn_range", (0.0, 30.0)),  # too short for 3 hosts 20 m apart
         ("host_perturbation_sigma", -0.1),
+        ("host_accel_spread", -0.5),
+        ("host_accel_spread", float("inf")),
         ("host_noise", "no-such-preset"),
         ("merge_offset", 75.0),
         ("ego_max_speed", 45.0),
@@ -305,6 +307,21 @@ def test_host_noise_override_reaches_safety_state() -> None:
     s = env.safety_state()
     np.testing.assert_allclose(s.mean_others, np.tile([0.1, 0.0], (3, 1)))
     np.testing.assert_allclose(s.cov_others[2], np.diag([0.5, 0.2]))
+
+
+def test_host_accel_spread_reaches_safety_state() -> None:
+    env = gym.make("HighwayRampMerge-v0")
+    env.reset(seed=0)
+    st = env.unwrapped.safety_state().checked()
+    assert st.accel_spread == 1.5
+    # IDM accelerates towards its desired speed (its spawn speed, under the
+    # lane's limit), never beyond.
+    np.testing.assert_allclose(
+        st.others_speed_max, [h.target_speed for h in env.unwrapped.hosts]
+    )
+    env = gym.make("HighwayRampMerge-v0", host_accel_spread=0.0)
+    env.reset(seed=0)
+    assert env.unwrapped.safety_state().accel_spread == 0.0
 
 
 def test_host_perturbation_moves_hosts_by_drawn_noise() -> None:

@@ -116,6 +116,88 @@ def test_noise_margin_grows_with_time():
     assert m0 - m1 == pytest.approx(2.0 * np.sqrt(0.25 * 0.1 * (6.1 + TAIL)), rel=1e-6)
 
 
+HOLD_U0 = 1.0 / 3.0  # u = 4.5 a - 1.5 = 0: the ego keeps its 10 m/s
+
+
+def test_accel_spread_moves_a_follower_up_by_half_a_t_squared():
+    """A host 30 m behind at the ego's speed: with ``accel_spread = 1`` it may
+    be 0.5 * 1 * 6^2 = 18 m closer by the horizon (and in the tail, whose
+    time is capped there), so holding the speed keeps 30 - 18 - 8 m."""
+    plain = straight([[-30.0, 0.0]], [[10.0, 0.0]])
+    spread = straight([[-30.0, 0.0]], [[10.0, 0.0]], accel_spread=1.0)
+    assert lookahead_margins(plain, [[HOLD_U0]], **KW)[0, HOLD] == pytest.approx(22.0)
+    m = lookahead_margins(spread, [[HOLD_U0]], **KW)[0]
+    assert m[HOLD] == pytest.approx(30.0 - 18.0 - 8.0)
+    # Full throttle pulls away from it, braking lets it close in.
+    assert m[THROTTLE] > m[HOLD] > m[BRAKE]
+    # The argument overrides the state's bound.
+    np.testing.assert_array_equal(
+        lookahead_margins(spread, [[HOLD_U0]], **KW, accel_spread=0.0),
+        lookahead_margins(plain, [[HOLD_U0]], **KW),
+    )
+
+
+def test_accel_spread_stops_at_the_desired_speed():
+    """The same follower with 2 m/s of headroom to its desired speed: it
+    gains 2 m/s in 2 s (2 m), then 2 m/s for the other 4 s (8 m): 10 m."""
+    s = straight(
+        [[-30.0, 0.0]], [[10.0, 0.0]], accel_spread=1.0, others_speed_max=[12.0]
+    )
+    m = lookahead_margins(s, [[HOLD_U0]], **KW)[0]
+    assert m[HOLD] == pytest.approx(30.0 - 10.0 - 8.0)
+    at_cap = straight(
+        [[-30.0, 0.0]], [[10.0, 0.0]], accel_spread=1.0, others_speed_max=[10.0]
+    )
+    assert lookahead_margins(at_cap, [[HOLD_U0]], **KW)[0, HOLD] == pytest.approx(22.0)
+
+
+@pytest.mark.parametrize("bad", [[-1.0], [float("nan")], [1.0, 2.0], "x"])
+def test_others_speed_max_is_validated(bad):
+    with pytest.raises(ValueError, match="others_speed_max"):
+        straight([[-30.0, 0.0]], [[10.0, 0.0]], others_speed_max=bad)
+
+
+@pytest.mark.parametrize(
+    ("p_o", "v_e"),
+    [
+        ([30.0, 0.0], 10.0),  # a leader: it may speed up, not brake harder
+        ([-100.0, 6.0], 0.0),  # a pass beside a stopped ego: as close as before
+    ],
+)
+def test_accel_spread_leaves_leaders_and_passes_beside_alone(p_o, v_e):
+    v_o = [[10.0 if v_e else 20.0, 0.0]]
+    act = [[HOLD_U0 if v_e else -1.0]]
+    plain = lookahead_margins(straight([p_o], v_o, v_e=v_e), act, **KW)
+    spread = lookahead_margins(
+        straight([p_o], v_o, v_e=v_e, accel_spread=2.0), act, **KW
+    )
+    col = HOLD if v_e else BRAKE
+    assert spread[0, col] == pytest.approx(plain[0, col], abs=1e-9)
+
+
+def test_filter_reads_accel_spread_from_the_state_unless_configured():
+    s = straight([[-30.0, 0.0]], [[10.0, 0.0]], accel_spread=1.0)
+    qp = CBFQP(1, -1.0, 1.0)
+    own = SafetyFilter(FilterConfig(), qp).filter(s, [HOLD_U0]).backup_margin
+    zero = SafetyFilter(FilterConfig(lookahead_accel=0.0), qp).filter(s, [HOLD_U0])
+    plain = SafetyFilter(FilterConfig(), qp).filter(
+        straight([[-30.0, 0.0]], [[10.0, 0.0]]), [HOLD_U0]
+    )
+    assert zero.backup_margin == plain.backup_margin > own
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), "x"])
+def test_accel_spread_is_validated(bad):
+    with pytest.raises(ValueError, match="accel_spread"):
+        straight([[-30.0, 0.0]], [[10.0, 0.0]], accel_spread=bad)
+    with pytest.raises(ValueError, match="lookahead_accel"):
+        FilterConfig(lookahead_accel=bad)
+    with pytest.raises(ValueError, match="accel_spread"):
+        lookahead_margins(
+            straight([[-30.0, 0.0]], [[10.0, 0.0]]), [[0.0]], **KW, accel_spread=bad
+        )
+
+
 def test_speed_cap_limits_the_throttle_backup():
     s = straight([[-40.0, 0.0]], [[20.0, 0.0]])
     capped = straight([[-40.0, 0.0]], [[20.0, 0.0]], speed_max=12.0)
