@@ -14,6 +14,10 @@ distance to it is set by the lane spacing.
 Usage::
 
     python benchmarks/highway_beside.py [--episodes 100] [--out benchmarks/results]
+        [--host-accel-spread A]
+
+``--host-accel-spread 0`` replays the filter before the hosts'
+unpredicted-acceleration bound (the committed results).
 """
 
 from __future__ import annotations
@@ -82,16 +86,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--beside", type=float, default=3.0, help="[m] lateral offset")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument(
+        "--host-accel-spread",
+        type=float,
+        default=None,
+        help="[m/s^2] the env's host_accel_spread (default: the env's); 0 is "
+        "the filter before the hosts' unpredicted-acceleration bound",
+    )
     args = p.parse_args(argv)
+    extra = (
+        {}
+        if args.host_accel_spread is None
+        else {"host_accel_spread": args.host_accel_spread}
+    )
     t0 = time.perf_counter()
     rows = []
     for label, kwargs, driver in ROWS:
-        n = count(kwargs, driver, args.episodes, args.beside)
+        n = count({**kwargs, **extra}, driver, args.episodes, args.beside)
         rows.append({"setting": label, "driver": driver, **n})
     lines = [
         "# HighwayRampMerge-v0: infeasible and violation steps beside the ego",
         "",
-        f"`python benchmarks/highway_beside.py --episodes {args.episodes}` "
+        f"`python benchmarks/highway_beside.py --episodes {args.episodes}"
+        + (
+            ""
+            if args.host_accel_spread is None
+            else f" --host-accel-spread {args.host_accel_spread:g}"
+        )
+        + "` "
         f"({time.strftime('%Y-%m-%d')}, {(time.perf_counter() - t0) / 60:.1f} min); "
         f"default filter, seeds {SEED_BASE}+; *beside*: the nearest host at least "
         f"{args.beside} m to the ego's side after the step.",

@@ -1,7 +1,8 @@
 """Could any simple plan have kept R_safe where the default filter did not?
 
-HighwayRampMerge-v0's three rows that miss the filter targets
-(docs/filter_safety.md) are hosts passing in the next lane. Are those steps
+HighwayRampMerge-v0's three rows that missed the filter targets before the
+hosts' unpredicted-acceleration bound (docs/filter_safety.md; ``--host-accel-spread
+0`` is that filter) are hosts passing in the next lane. Are those steps
 inside R_safe unavoidable, or could the ego have kept clear by acting earlier?
 For each episode of ``benchmarks/filter_safety.py`` (same seeds, default
 filter) with a step inside R_safe, the env is deep-copied ``lead`` seconds
@@ -17,6 +18,7 @@ causal filter could have known how.
 Usage::
 
     python benchmarks/highway_oracle.py [--episodes 30] [--leads 1,3] [--jobs 2]
+        [--host-accel-spread A]
 """
 
 from __future__ import annotations
@@ -128,11 +130,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--leads", default="1,3", help="[s] comma-separated")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument(
+        "--host-accel-spread",
+        type=float,
+        default=None,
+        help="[m/s^2] the env's host_accel_spread (default: the env's); 0 is "
+        "the filter before the hosts' unpredicted-acceleration bound",
+    )
     args = p.parse_args(argv)
+    extra = (
+        {}
+        if args.host_accel_spread is None
+        else {"host_accel_spread": args.host_accel_spread}
+    )
     leads = [float(x) for x in args.leads.split(",")]
     t_start = time.perf_counter()
     jobs = [
-        {"row": i, "kwargs": kw, "driver": d, "seed": SEED_BASE + e, "leads": leads}
+        {
+            "row": i,
+            "kwargs": {**kw, **extra},
+            "driver": d,
+            "seed": SEED_BASE + e,
+            "leads": leads,
+        }
         for i, (_, kw, d) in enumerate(ROWS)
         for e in range(args.episodes)
     ]
@@ -170,7 +190,13 @@ def main(argv: list[str] | None = None) -> int:
         "# HighwayRampMerge-v0: could a plan with foresight have kept R_safe?",
         "",
         f"`python benchmarks/highway_oracle.py --episodes {args.episodes} "
-        f"--leads {args.leads} --jobs {args.jobs}` ({time.strftime('%Y-%m-%d')}, "
+        f"--leads {args.leads} --jobs {args.jobs}"
+        + (
+            ""
+            if args.host_accel_spread is None
+            else f" --host-accel-spread {args.host_accel_spread:g}"
+        )
+        + f"` ({time.strftime('%Y-%m-%d')}, "
         f"{minutes:.1f} min); default filter, seeds {SEED_BASE}+; from *lead* "
         "seconds before an episode's first step inside R_safe, the best of "
         f"{len(plans(0.2))} two-phase plans (a1 for t1, then a2) driven on "

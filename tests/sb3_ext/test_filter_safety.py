@@ -78,26 +78,29 @@ def test_targets_flag_a_collision_and_the_markdown_names_it(bench):
 
 def test_highway_beside_replays_the_benchmark_episodes(bench, load_benchmark):
     beside = load_benchmark("highway_beside")
+    # The filter before the hosts' unpredicted-acceleration bound, whose
+    # misses these tools classify (with it, seeds 5000-5002 keep R_safe).
+    old = {"host_accel_spread": 0.0}
     job = {
         "env_id": "HighwayRampMerge-v0",
         "setting": "hosts 22-28 m/s",
-        "env_kwargs": {},
+        "env_kwargs": old,
         "driver": "coast",
         "form": "order2",
         "episodes": 3,
         "ppo_path": None,
     }
     row = bench.run_one(job)
-    n = beside.count({}, "coast", 3, beside=3.0)
+    n = beside.count(old, "coast", 3, beside=3.0)
     # The same episodes as the benchmark's row (seeds, filter, driver).
     assert n["steps"] == row["steps"]
     assert n["infeasible"] == round(row["qp_infeasible_rate"] * row["steps"])
     assert n["violation"] == round(row["cost_rate"] * row["steps"])
     assert n["infeasible"] > 0  # seeds 5000-5002 do have such steps to classify
     assert 0 <= n["infeasible_beside"] <= n["infeasible"]
-    nowhere = beside.count({}, "coast", 3, beside=float("inf"))
+    nowhere = beside.count(old, "coast", 3, beside=float("inf"))
     assert nowhere["infeasible_beside"] == nowhere["violation_beside"] == 0
-    everywhere = beside.count({}, "coast", 3, beside=0.0)
+    everywhere = beside.count(old, "coast", 3, beside=0.0)
     assert everywhere["infeasible_beside"] == everywhere["infeasible"]
     assert everywhere["violation_beside"] == everywhere["violation"]
 
@@ -112,7 +115,9 @@ def test_highway_oracle_drives_plans_on_copies_of_the_benchmark_episode(
     monkeypatch.setattr(oracle, "LEVELS", (-1.0, 1.0))
     monkeypatch.setattr(oracle, "SWITCH_S", (1.0,))
     assert len(oracle.plans(0.2)) == 4
-    job = {"kwargs": {}, "driver": "coast", "leads": [1.0]}
+    # The filter before the hosts' unpredicted-acceleration bound (with it,
+    # seed 5001 keeps R_safe: tests/envs/test_filter_hard_cases.py).
+    job = {"kwargs": {"host_accel_spread": 0.0}, "driver": "coast", "leads": [1.0]}
     assert oracle.episode({**job, "seed": 5003}) is None  # kept R_safe throughout
     out = oracle.episode({**job, "seed": 5001})
     (lead,) = out["leads"]
