@@ -13,6 +13,8 @@
 # DETERMINISTIC_EPISODES (default none: SAPORM's deterministic_episodes, the
 # share of training episodes driven by the policy's mean action),
 # AGGREGATION (default none: SAPORM's constraint_aggregation, e.g. worst_state),
+# LOG_STD_FINAL (default none: SAPORM's log_std_final, the log std the
+# exploration is annealed to over the run),
 # START_STATES (default
 # none: a JSON object of StartStateSampler keywords for `pcbf train
 # --start-states`), e.g.
@@ -29,6 +31,7 @@ TRAIN_R_SAFE=${TRAIN_R_SAFE:-}
 LOG_STD_INIT=${LOG_STD_INIT:-}
 DETERMINISTIC_EPISODES=${DETERMINISTIC_EPISODES:-}
 AGGREGATION=${AGGREGATION:-}
+LOG_STD_FINAL=${LOG_STD_FINAL:-}
 export OMP_NUM_THREADS=1
 ROWS='"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0'
 ENV_KWARGS='{}'
@@ -45,6 +48,9 @@ if [ -n "$DETERMINISTIC_EPISODES" ]; then
 fi
 if [ -n "$AGGREGATION" ]; then
     EXTRA="$EXTRA"', "constraint_aggregation": "'"$AGGREGATION"'"'
+fi
+if [ -n "$LOG_STD_FINAL" ]; then
+    EXTRA="$EXTRA"', "log_std_final": '"$LOG_STD_FINAL"
 fi
 RECIPE='{"n_steps": 2000, "filter_kwargs": {'"$ROWS"'}, "cost_limit": '"$COST_LIMIT"$EXTRA'}'
 mkdir -p "benchmarks/results/$TAG" "out/$TAG"

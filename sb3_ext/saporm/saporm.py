@@ -299,6 +299,18 @@ class SAPORM(OnPolicyAlgorithm):
         of the sampled and the mean-action episodes' costs (the gradient stays
         the sampled one's). ``0``: every episode samples its actions (the
         paper). In ``[0, 1)``.
+    log_std_final : float or None, default None
+        Beyond the paper: anneal the Gaussian policy's log standard deviation
+        linearly over the training run, from its initial value
+        (``policy_kwargs["log_std_init"]``, SB3's 0 by default) to this one,
+        instead of learning it. The env clips a sample to the action box, so
+        with the std near its initial 1 the exploring policy drives milder
+        actions than its clipped mean, which ``predict(obs,
+        deterministic=True)`` deploys (``benchmarks/saporm_deployed.py``);
+        annealing lets the last updates see, and constrain, nearly the
+        deployed behaviour while the first still explore. Set at the start of
+        each rollout; ``log_std`` is left out of the trust-region step. Needs
+        a policy with a state-independent ``log_std`` (not ``use_sde``).
     start_states : StartStateSampler or None, default None
         Training episodes start from this sampler's saved states and merge-region
         distribution (the paper's MBPO-style rollouts): ``env`` is wrapped in
@@ -349,6 +361,7 @@ class SAPORM(OnPolicyAlgorithm):
         cbf_dt: float | None = None,
         noise_form: str | None = None,
         deterministic_episodes: float = 0.0,
+        log_std_final: float | None = None,
         start_states: StartStateSampler | None = None,
         use_sde: bool = False,
         sde_sample_freq: int = -1,
@@ -498,6 +511,24 @@ class SAPORM(OnPolicyAlgorithm):
         self.relax_unattainable = bool(relax_unattainable)
         self.cost_limit = None if cost_limit is None else float(cost_limit)
         self.deterministic_episodes = float(deterministic_episodes)
+        if log_std_final is not None:
+            if isinstance(log_std_final, bool) or not isinstance(
+                log_std_final, (int, float, np.integer, np.floating)
+            ):
+                raise TypeError(
+                    "log_std_final: expected a float or None, "
+                    f"got {type(log_std_final).__name__}"
+                )
+            if not np.isfinite(log_std_final):
+                raise InvalidArgumentError(
+                    "log_std_final", f"must be finite, got {log_std_final!r}"
+                )
+            if use_sde:
+                raise InvalidArgumentError(
+                    "log_std_final", "needs a state-independent std (use_sde=False)"
+                )
+            log_std_final = float(log_std_final)
+        self.log_std_final = log_std_final
 
         if _init_setup_model:
             self._setup_model()
@@ -595,6 +626,25 @@ class SAPORM(OnPolicyAlgorithm):
         # The same for the mean-action episodes (deterministic_episodes).
         self._rollout_mean_costs: list[float] = []
         self._mean_cost_window: deque[float] = deque(maxlen=self._stats_window_size)
+        self._log_std_start: float | None = None
+        if self.log_std_final is not None:
+            log_std = getattr(self.policy, "log_std", None)
+            if not isinstance(log_std, th.Tensor):
+                raise TypeError(
+                    "log_std_final: the policy has no state-independent log_std "
+                    f"({type(self.policy).__name__})"
+                )
+            self._log_std_start = float(log_std.detach().mean())
+
+    def _anneal_log_std(self) -> None:
+        """Set ``policy.log_std`` to this point of the ``log_std_final``
+        schedule (linear in the progress SB3 tracks, ``1 -> 0``)."""
+        if self.log_std_final is None or self._log_std_start is None:
+            return
+        done = 1.0 - self._current_progress_remaining
+        value = self._log_std_start + done * (self.log_std_final - self._log_std_start)
+        with th.no_grad():
+            self.policy.log_std.fill_(value)  # type: ignore[operator]
 
     @property
     def uses_cost(self) -> bool:
@@ -707,6 +757,7 @@ class SAPORM(OnPolicyAlgorithm):
 
         n_steps = 0
         rollout_buffer.reset()
+        self._anneal_log_std()
         self._rollout_ep_costs = []
         self._rollout_mean_costs = []
         if self.use_sde:
@@ -908,6 +959,8 @@ class SAPORM(OnPolicyAlgorithm):
         for name, param in self.policy.named_parameters():
             if "value" in name:
                 continue
+            if name == "log_std" and self.log_std_final is not None:
+                continue  # on a schedule (log_std_final), not learnt
             (grad,) = th.autograd.grad(
                 probe, param, retain_graph=True, allow_unused=True
             )

@@ -323,3 +323,63 @@ def test_cost_level_is_the_larger_of_sampled_and_mean_action_episodes() -> None:
 def test_deterministic_episodes_is_validated(value: object, error: type) -> None:
     with pytest.raises(error, match="deterministic_episodes"):
         _model(deterministic_episodes=value)
+
+
+def test_log_std_follows_its_schedule_and_is_not_learnt() -> None:
+    """``log_std_final``: at each rollout ``log_std`` is the linear schedule's
+    value for SB3's progress (from ``log_std_init``), and the trust-region
+    step leaves it out, so it is exactly that value after the last update."""
+    kw = {"net_arch": {"pi": [16, 16], "vf": [16]}, "log_std_init": -0.2}
+    model = _model(LeaderFollowEnv(max_steps=12), log_std_final=-1.4, policy_kwargs=kw)
+    _collect(model)
+    data = next(iter(model.rollout_buffer.get(None)))
+    assert all(
+        p is not model.policy.log_std for p in model.actor_parameters(data.observations)
+    )
+    seen = []
+
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _Record(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            seen.append(None)
+
+        def _on_step(self) -> bool:
+            if len(seen) and seen[-1] is None:
+                seen[-1] = (
+                    self.model._current_progress_remaining,
+                    float(self.model.policy.log_std.detach().mean()),
+                )
+            return True
+
+    model.learn(total_timesteps=4 * model.n_steps, callback=_Record())
+    assert len(seen) == 4
+    for progress, value in seen:
+        assert value == pytest.approx(-0.2 + (1.0 - progress) * (-1.4 + 0.2), abs=1e-6)
+    # The first rollout explores at the initial std, later ones less.
+    assert seen[0][1] == pytest.approx(-0.2, abs=1e-6)
+    assert seen[-1][1] < seen[1][1] < seen[0][1]
+    # The update does not move it (no gradient step on a scheduled parameter).
+    assert float(model.policy.log_std.detach().mean()) == pytest.approx(
+        seen[-1][1], abs=1e-6
+    )
+
+
+def test_without_log_std_final_the_std_is_learnt() -> None:
+    model = _model(LeaderFollowEnv(max_steps=12))
+    _collect(model)
+    data = next(iter(model.rollout_buffer.get(None)))
+    assert any(
+        p is model.policy.log_std for p in model.actor_parameters(data.observations)
+    )
+
+
+@pytest.mark.parametrize(
+    ("value", "error"),
+    [(float("nan"), InvalidArgumentError), ("-1", TypeError), (True, TypeError)],
+)
+def test_log_std_final_is_validated(value: object, error: type) -> None:
+    with pytest.raises(error, match="log_std_final"):
+        _model(log_std_final=value)
+    with pytest.raises(InvalidArgumentError, match="log_std_final"):
+        _model(log_std_final=-1.0, use_sde=True)
