@@ -2,7 +2,10 @@
 
 (a) a naive per-step ``qpsolvers.solve_qp(..., solver="osqp")`` (new OSQP set-up
     every call), (b) our OSQP workspace (set up once, update + warm start),
-(c) our exact path on one problem, (d) our exact path batched over 1024 problems.
+(c) our exact path on one problem, (d) our exact path batched over 1024 problems,
+(e) the floor of (b): OSQP's public ``update`` + ``solve`` alone on a set-up
+    workspace of the same pattern, with none of (b)'s checks or bookkeeping
+    (what any workspace on OSQP's public calls costs at least).
 All problems have an unsafe nominal action, so every call really solves a QP.
 The four are timed in interleaved rounds and each keeps its best round, so a
 slow spell of a shared machine hits them alike rather than one of them.
@@ -20,7 +23,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+import osqp
 import qpsolvers
+import scipy.sparse as sp
 
 from pcbf_filter import CBFQP
 
@@ -67,6 +72,47 @@ def naive(a_nom, A, b):
     )
 
 
+def osqp_floor(n, m):
+    """(e): ``f(a_nom, A, b)`` doing only OSQP's public ``update`` and ``solve``
+    on one set-up workspace (dense pattern [A; I], as (b) uses)."""
+    solver = osqp.OSQP()
+    C = np.vstack([np.ones((m, n)), np.eye(n)])
+    big = float(osqp.constant("OSQP_INFTY"))
+    lower = np.concatenate([np.full(m, -big), -np.ones(n)])
+    upper = np.ones(m + n)
+    # Every entry stored, zeros too: value updates must keep the pattern.
+    rows, cols = C.shape
+    dense_pattern = sp.csc_matrix(
+        (
+            C.T.reshape(-1).copy(),
+            np.tile(np.arange(rows), cols),
+            np.arange(0, rows * cols + 1, rows),
+        ),
+        shape=C.shape,
+    )
+    solver.setup(
+        P=sp.csc_matrix(2.0 * np.eye(n)),
+        q=np.zeros(n),
+        A=dense_pattern,
+        l=lower,
+        u=upper,
+        verbose=False,
+        eps_abs=1e-6,
+        eps_rel=1e-6,
+        polishing=True,
+        scaling=0,
+    )
+    CT = np.ascontiguousarray(C.T)
+
+    def solve(a_nom, A, b):
+        CT[:, :m] = A.T
+        upper[:m] = b
+        solver.update(q=-2.0 * a_nom, l=lower, u=upper, Ax=CT.reshape(-1))
+        return solver.solve(raise_error=False).x
+
+    return solve
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", type=int, default=300)
@@ -81,16 +127,18 @@ def main(argv=None):
             probs = make_problems(rng, n, m, args.problems)
             qp_osqp = CBFQP(n, -1, 1, backend="osqp")
             qp_exact = CBFQP(n, -1, 1, backend="exact")
+            floor = osqp_floor(n, m)
             batch = make_problems(rng, n, m, args.batch)
             an = np.stack([p[0] for p in batch])
             A = np.stack([p[1] for p in batch])
             b = np.stack([p[2] for p in batch])
             naive_probs = probs[: max(50, args.problems // 3)]
-            t_a = t_b = t_c = t_d = np.inf
+            t_a = t_b = t_c = t_d = t_e = np.inf
             for _ in range(args.rounds):
                 t_a = min(t_a, per_call_us(naive, naive_probs))
                 t_b = min(t_b, per_call_us(qp_osqp.solve, probs))
                 t_c = min(t_c, per_call_us(qp_exact.solve, probs))
+                t_e = min(t_e, per_call_us(floor, probs))
                 for _ in range(3):
                     t_d = min(t_d, per_action_batch_us(qp_exact.solve_batch, an, A, b))
             # Same answers (sanity, not timing).
@@ -105,8 +153,10 @@ def main(argv=None):
                     "osqp_workspace_us": t_b,
                     "exact_single_us": t_c,
                     "exact_batch1024_us": t_d,
+                    "osqp_public_calls_us": t_e,
                     "speedup_b_vs_a": t_a / t_b,
                     "speedup_d_vs_a": t_a / t_d,
+                    "speedup_e_vs_a": t_a / t_e,
                     "max_abs_diff_osqp_exact": agree,
                 }
             )
@@ -124,14 +174,16 @@ def main(argv=None):
     (args.out / "filter_speed.json").write_text(payload)
     head = (
         "| n_a | rows | (a) naive qpsolvers [us] | (b) OSQP workspace [us] | "
-        "(c) exact, one [us] | (d) exact, batch 1024 [us/action] | b vs a | d vs a |\n"
-        "|---|---|---|---|---|---|---|---|\n"
+        "(c) exact, one [us] | (d) exact, batch 1024 [us/action] | "
+        "(e) OSQP update + solve alone [us] | b vs a | d vs a | e vs a |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     body = "".join(
         f"| {r['n_a']} | {r['rows']} | {r['naive_qpsolvers_us']:.0f} | "
         f"{r['osqp_workspace_us']:.1f} | {r['exact_single_us']:.1f} | "
-        f"{r['exact_batch1024_us']:.2f} | {r['speedup_b_vs_a']:.0f}x | "
-        f"{r['speedup_d_vs_a']:.0f}x |\n"
+        f"{r['exact_batch1024_us']:.2f} | {r['osqp_public_calls_us']:.1f} | "
+        f"{r['speedup_b_vs_a']:.1f}x | {r['speedup_d_vs_a']:.0f}x | "
+        f"{r['speedup_e_vs_a']:.1f}x |\n"
         for r in rows
     )
     md = head + body
