@@ -11,6 +11,7 @@ from typing import Any
 
 _LAZY = {
     "PCBFWrapper": "sb3_ext.wrappers",
+    "InterventionCost": "sb3_ext.wrappers",
     "PCBFVecEnvFilter": "sb3_ext.wrappers",
     "SafetyLoggingCallback": "sb3_ext.callbacks",
     "SAPORM": "sb3_ext.saporm",

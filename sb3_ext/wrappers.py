@@ -27,7 +27,7 @@ from pcbf_filter import (
 )
 from pcbf_filter.noise import NoiseModel
 
-__all__ = ["PCBFVecEnvFilter", "PCBFWrapper", "apply_noise_model"]
+__all__ = ["InterventionCost", "PCBFVecEnvFilter", "PCBFWrapper", "apply_noise_model"]
 
 
 def _check_box(space: gym.Space[Any], what: str) -> gym.spaces.Box:
@@ -250,6 +250,56 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         obs, reward, terminated, truncated, info = self.env.step(safe)
         info = dict(info)
         info["pcbf"] = _info_entry(res)
+        return obs, reward, terminated, truncated, info
+
+
+class InterventionCost(
+    gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs
+):
+    """Count the filter's interventions as cost: ``info["cost"] += weight`` on
+    each step where the :class:`PCBFWrapper` inside replaced the action.
+
+    For training a constrained agent (``SAPORM(cost_limit=...)``,
+    :class:`sb3_ext.PPOLagrangian`) *behind* the filter: behind it the agent
+    rarely comes inside ``r_safe``, so the env's own cost says little, while
+    what the filter replaces is what the agent would have to avoid without
+    it. The learner keeps its own (nominal) actions, as with any action
+    wrapper.
+
+    Parameters
+    ----------
+    env : gym.Env
+        Must contain a :class:`PCBFWrapper` (its ``info["pcbf"]`` is read).
+    weight : float, default 1.0
+        Cost of one intervention (the env's R_safe cost counts 1 per step).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], weight: float = 1.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, weight=weight)
+        gym.Wrapper.__init__(self, env)
+        inner: Any = env
+        while not isinstance(inner, PCBFWrapper):
+            if not isinstance(inner, gym.Wrapper):
+                raise TypeError(
+                    f"env: InterventionCost needs a PCBFWrapper inside, got {env!r}"
+                )
+            inner = inner.env
+        if isinstance(weight, bool) or not isinstance(
+            weight, (int, float, np.integer, np.floating)
+        ):
+            raise TypeError(f"weight: expected a float, got {weight!r}")
+        if not (np.isfinite(weight) and weight > 0):
+            raise InvalidArgumentError(
+                "weight", f"must be finite and > 0, got {weight}"
+            )
+        self.weight = float(weight)
+
+    def step(
+        self, action: Any
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if info["pcbf"]["intervened"]:
+            info["cost"] = float(info.get("cost", 0.0)) + self.weight
         return obs, reward, terminated, truncated, info
 
 

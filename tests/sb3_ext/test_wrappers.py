@@ -26,7 +26,12 @@ from pcbf_filter import (
     constraints_from_state,
 )
 from pcbf_filter.noise import NoiseModel
-from sb3_ext import PCBFVecEnvFilter, PCBFWrapper, SafetyLoggingCallback
+from sb3_ext import (
+    InterventionCost,
+    PCBFVecEnvFilter,
+    PCBFWrapper,
+    SafetyLoggingCallback,
+)
 
 U_MIN, U_MAX, DT = -6.0, 3.0, 0.1
 
@@ -113,6 +118,31 @@ def test_wrapper_prevents_the_crash_of_full_throttle():
         assert not any(i["collision"] for i in filt)
         assert min(i["min_distance"] for i in filt) > 8.0
         assert any(i["pcbf"]["intervened"] for i in filt)
+
+
+def test_intervention_cost_adds_the_weight_where_the_filter_replaced():
+    """Each step's cost is the env's R_safe cost plus ``weight`` exactly where
+    ``info["pcbf"]["intervened"]``; full throttle at a leader is replaced on
+    some steps and not on others."""
+    plain = run(PCBFWrapper(Follow()), 150)
+    costed = run(InterventionCost(PCBFWrapper(Follow()), weight=2.5), 150)
+    assert len(plain) == len(costed)
+    flags = [i["pcbf"]["intervened"] for i in plain]
+    assert any(flags) and not all(flags)
+    for a, b in zip(plain, costed, strict=True):
+        assert b["pcbf"]["intervened"] == a["pcbf"]["intervened"]
+        assert b["cost"] == a["cost"] + 2.5 * a["pcbf"]["intervened"]
+
+
+def test_intervention_cost_needs_a_filter_and_a_positive_weight():
+    with pytest.raises(TypeError, match="PCBFWrapper"):
+        InterventionCost(Follow())
+    for bad, error in ((0.0, ValueError), (float("nan"), ValueError), ("1", TypeError)):
+        with pytest.raises(error, match="weight"):
+            InterventionCost(PCBFWrapper(Follow()), weight=bad)
+    # Other wrappers between it and the filter are fine.
+    env = InterventionCost(gym.wrappers.TimeLimit(PCBFWrapper(Follow()), 10))
+    assert env.weight == 1.0
 
 
 @pytest.mark.parametrize(
