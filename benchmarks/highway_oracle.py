@@ -44,7 +44,8 @@ from sb3_ext import PCBFWrapper
 
 ROOT = Path(__file__).resolve().parent.parent
 SEED_BASE = 5000  # benchmarks/filter_safety.py's episode seeds
-# The rows that miss a target (benchmarks/results/filter_safety.json).
+# The rows that missed a target before the hosts' unpredicted-acceleration
+# bound (--host-accel-spread 0 replays that filter).
 ROWS = (
     ("hosts 15-20 m/s", {"host_speed_range": (15.0, 20.0)}, "uniform_random"),
     ("hosts 22-28 m/s", {}, "coast"),
