@@ -357,6 +357,9 @@ def test_filter_and_filter_batch_agree(mode):
                 rng.normal([30.0, 0.0], [25.0, 4.0], (k, 2)),
                 rng.normal([8.0, 0.0], [4.0, 0.5], (k, 2)),
                 v_e=float(rng.uniform(0.0, 15.0)),
+                # Every other one with an unpredicted-acceleration bound.
+                accel_spread=1.5 * (i % 4 == 1),
+                others_speed_max=rng.uniform(5.0, 15.0, k),
             )
         else:
             s = crossing_state(
