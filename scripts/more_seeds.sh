@@ -14,7 +14,9 @@
 # share of training episodes driven by the policy's mean action),
 # AGGREGATION (default none: SAPORM's constraint_aggregation, e.g. worst_state),
 # LOG_STD_FINAL (default none: SAPORM's log_std_final, the log std the
-# exploration is annealed to over the run),
+# exploration is annealed to over the run), SQUASH (default none: 1 = a
+# tanh-squashed Gaussian with state-dependent exploration, SB3's use_sde=True,
+# sde_sample_freq=4, policy_kwargs squash_output=True),
 # START_STATES (default
 # none: a JSON object of StartStateSampler keywords for `pcbf train
 # --start-states`), e.g.
@@ -32,6 +34,7 @@ LOG_STD_INIT=${LOG_STD_INIT:-}
 DETERMINISTIC_EPISODES=${DETERMINISTIC_EPISODES:-}
 AGGREGATION=${AGGREGATION:-}
 LOG_STD_FINAL=${LOG_STD_FINAL:-}
+SQUASH=${SQUASH:-}
 export OMP_NUM_THREADS=1
 ROWS='"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0'
 ENV_KWARGS='{}'
@@ -40,8 +43,16 @@ if [ -n "$TRAIN_R_SAFE" ]; then
     ENV_KWARGS='{"r_safe": '"$TRAIN_R_SAFE"'}'
 fi
 EXTRA=''
+POLICY=''
 if [ -n "$LOG_STD_INIT" ]; then
-    EXTRA=', "policy_kwargs": {"log_std_init": '"$LOG_STD_INIT"'}'
+    POLICY='"log_std_init": '"$LOG_STD_INIT"
+fi
+if [ -n "$SQUASH" ]; then
+    POLICY="${POLICY:+$POLICY, }"'"squash_output": true'
+    EXTRA=', "use_sde": true, "sde_sample_freq": 4'
+fi
+if [ -n "$POLICY" ]; then
+    EXTRA="$EXTRA"', "policy_kwargs": {'"$POLICY"'}'
 fi
 if [ -n "$DETERMINISTIC_EPISODES" ]; then
     EXTRA="$EXTRA"', "deterministic_episodes": '"$DETERMINISTIC_EPISODES"
