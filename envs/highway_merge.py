@@ -1024,7 +1024,7 @@ def _desired_speed(vehicle: Any) -> float:
     lane = getattr(vehicle, "lane", None)
     limit = getattr(lane, "speed_limit", None) if lane is not None else None
     if limit is not None:
-        target = min(max(target, 0.0), float(limit))
+        target = min(target, float(limit))
     return max(target, 0.0)
 
 

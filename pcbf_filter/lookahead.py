@@ -685,12 +685,9 @@ class _Prediction:
         spread = state.accel_spread if accel_spread is None else accel_spread
         self.ahead: Any = None
         if spread > 0.0:
-            # Each vehicle may be up to 0.5 a t^2 further along its heading
-            # than predicted (t capped at the horizon): of the relative
-            # position, the part ahead of it along its heading shrinks by that
-            # much, the part across it (a pass beside) does not.
-            # A vehicle gains at most its headroom to state.others_speed_max:
-            # 0.5 a t^2 while it accelerates, then that gain times the time.
+            # How much further along its heading each vehicle may be (module
+            # docstring): 0.5 a t^2 while it gains speed, then its headroom to
+            # state.others_speed_max times the time (t capped at the horizon).
             t_end = np.minimum(np.append(t_abs[1:], t_abs[-1]), horizon)
             cap = np.minimum(state.others_speed_max, _V_CAP)
             gain = np.maximum(cap - end_speeds, 0.0)[:, None]

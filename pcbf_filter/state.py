@@ -335,18 +335,17 @@ def _check_speed_caps(value: Any, k: int) -> FloatArray:
     omitted), or raise naming it."""
     if value is None:
         return _no_speed_caps(k)
-    else:
-        try:
-            caps = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidArgumentError(
-                "others_speed_max", f"not a numeric array ({exc})"
-            ) from None
-        check_shape("others_speed_max", caps, (k,))
-        if np.isnan(caps).any() or (caps < 0.0).any():
-            raise InvalidArgumentError(
-                "others_speed_max", f"must be >= 0 (inf: no cap), got {caps}"
-            )
+    try:
+        caps = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(
+            "others_speed_max", f"not a numeric array ({exc})"
+        ) from None
+    check_shape("others_speed_max", caps, (k,))
+    if np.isnan(caps).any() or (caps < 0.0).any():
+        raise InvalidArgumentError(
+            "others_speed_max", f"must be >= 0 (inf: no cap), got {caps}"
+        )
     caps.setflags(write=False)
     return caps
 

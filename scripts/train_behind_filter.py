@@ -23,7 +23,6 @@ command).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -50,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import envs  # noqa: F401  (registers the ids)
     from sb3_ext import SAPORM, InterventionCost, PCBFWrapper
+    from sb3_ext.experiments.compare import dumps_json
     from sb3_ext.experiments.config import EvalConfig
     from sb3_ext.experiments.evaluate import evaluate_agent
 
@@ -84,15 +84,14 @@ def main(argv: list[str] | None = None) -> int:
         ),
     )
     record = {
-        # NaN (e.g. no merge to time) as null: strict JSON.
-        **{k: (float(v) if v == v else None) for k, v in res.metrics.items()},
+        **res.metrics,
         "command": "python scripts/train_behind_filter.py " + " ".join(sys.argv[1:]),
         "train_wall_s": train_s,
         "date": time.strftime("%Y-%m-%d"),
     }
     dest = ROOT / "benchmarks" / "results" / args.tag
     dest.mkdir(parents=True, exist_ok=True)
-    (dest / f"saporm_s{args.seed}.json").write_text(json.dumps(record, indent=2))
+    (dest / f"saporm_s{args.seed}.json").write_text(dumps_json(record, indent=2))
     return 0
 
 
