@@ -1,5 +1,6 @@
 """stable-baselines3 glue: PCBFWrapper, the batched VecEnv filter, the safety
-callback, the SAPORM and PPO-Lagrangian algorithms, and saved-state starts.
+callback, the SAPORM and PPO-Lagrangian algorithms, saved-state starts, and
+the filter's distillation into a policy.
 
 Names are imported lazily so ``import sb3_ext`` stays cheap.
 """
@@ -18,6 +19,7 @@ _LAZY = {
     "PPOLagrangian": "sb3_ext.ppo_lagrangian",
     "StartStateSampler": "sb3_ext.start_states",
     "SavedStateStarts": "sb3_ext.start_states",
+    "distill_filter": "sb3_ext.distill",
 }
 
 __all__ = sorted(_LAZY)

@@ -1,0 +1,315 @@
+"""Distil the filter into the policy: DAgger on the filter's safe actions.
+
+Behind :class:`~sb3_ext.PCBFWrapper` a trained policy is safe; without it, it
+is only as safe as its training made it. :func:`distill_filter` makes the
+filtered policy the *teacher* of the unfiltered one (DAgger, Ross, Gordon and
+Bagnell 2011): the teacher is ``filter(pi_0(s))``, the filter applied to the
+policy's deterministic action as it was when distillation began (a frozen
+copy), and the student is the policy itself, deployed unfiltered.
+
+Each iteration
+
+1. drives ``episodes`` episodes with the *student* unfiltered (the first
+   ``teacher_iterations`` with the teacher, i.e. filtered), so the states are
+   those the deployed policy reaches, including the ones it reaches only
+   because it was not filtered;
+2. labels every visited state with the teacher's action (the filter's answer
+   at that state; the state is the env's own, no prediction);
+3. fits the policy's deterministic action to the aggregated labels of all
+   iterations so far (squared error; a label on a bound of the action box is
+   met by any action beyond it, which the deployed, clipped, policy maps
+   onto the bound).
+
+The student's deterministic action is SB3's ``policy._predict(obs,
+deterministic=True)`` (the Gaussian's mean; ``tanh`` of it for a squashed
+policy, compared in the policy's [-1, 1] scale). Only what shapes that action
+moves: the value networks and the log std have no gradient. This goes beyond
+the paper (docs/saporm.md, section 7): the paper's policy is safe by its
+constrained update alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pcbf_filter.errors import InvalidArgumentError
+from sb3_ext.wrappers import PCBFWrapper
+
+__all__ = ["DistillIteration", "DistillResult", "distill_filter"]
+
+
+@dataclass(frozen=True)
+class DistillIteration:
+    """Figures of one DAgger iteration (its rollouts, then its fit).
+
+    Attributes
+    ----------
+    driver : {"teacher", "student"}
+        Who drove this iteration's episodes.
+    episodes, steps : int
+        Episodes driven and transitions labelled.
+    collisions : int
+        Episodes that ended in a collision.
+    cost_steps : int
+        Steps with ``info["cost"] > 0`` (inside ``r_safe``).
+    student_intervention_rate : float
+        Share of the visited states where the filter would replace the
+        student's (pre-fit) deterministic action.
+    samples : int
+        Labelled states aggregated so far (the fit's data set).
+    loss : float
+        Weighted mean squared error of the fit after its last epoch, in the
+        policy's action scale.
+    """
+
+    driver: str
+    episodes: int
+    steps: int
+    collisions: int
+    cost_steps: int
+    student_intervention_rate: float
+    samples: int
+    loss: float
+
+
+@dataclass(frozen=True)
+class DistillResult:
+    """What :func:`distill_filter` did: one entry per iteration."""
+
+    iterations: tuple[DistillIteration, ...]
+
+    @property
+    def env_steps(self) -> int:
+        """Environment steps taken in all iterations together."""
+        return sum(it.steps for it in self.iterations)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "env_steps": self.env_steps,
+            "iterations": [it.__dict__.copy() for it in self.iterations],
+        }
+
+
+def _positive_int(name: str, value: Any, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected an int, got {value!r}")
+    if value < minimum:
+        raise InvalidArgumentError(name, f"must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _positive_float(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise TypeError(f"{name}: expected a float, got {value!r}")
+    if not (np.isfinite(value) and value > 0):
+        raise InvalidArgumentError(name, f"must be finite and > 0, got {value}")
+    return float(value)
+
+
+def _deterministic(policy: Any, obs: np.ndarray) -> np.ndarray:
+    """The action ``policy.predict(obs, deterministic=True)`` deploys."""
+    action, _ = policy.predict(obs, deterministic=True)
+    return np.asarray(action, dtype=np.float64)
+
+
+def distill_filter(
+    model: Any,
+    env: PCBFWrapper,
+    *,
+    iterations: int = 8,
+    episodes: int = 40,
+    teacher_iterations: int = 1,
+    epochs: int = 10,
+    batch_size: int = 256,
+    learning_rate: float = 3e-4,
+    intervention_weight: float = 1.0,
+    seed: int | None = None,
+) -> DistillResult:
+    """Fit ``model``'s policy to its own filtered actions (DAgger), in place.
+
+    Parameters
+    ----------
+    model : stable_baselines3 on-policy algorithm
+        Its ``policy`` must be an ``ActorCriticPolicy`` over ``env``'s Box
+        action space (SAPORM, PPO, TRPO, PPOLagrangian).
+    env : PCBFWrapper
+        The filter that teaches, around a single (not vectorised) env; its
+        ``noise_model`` must not be ``"online"`` (the student's steps bypass
+        the wrapper, so an online estimator would miss them). A teacher a
+        little more cautious than the deployment's radius (e.g.
+        ``PCBFWrapper(env, r_safe=9.0)`` for the env's 8 m) leaves the student
+        room for its imitation error (docs/saporm.md, section 7).
+    iterations : int, default 8
+        DAgger iterations (rollouts, then a fit).
+    episodes : int, default 40
+        Episodes per iteration.
+    teacher_iterations : int, default 1
+        How many of the first iterations the teacher drives (filtered), so
+        the first fit sees the states the filtered policy visits.
+    epochs : int, default 10
+        Passes over the aggregated data per iteration.
+    batch_size : int, default 256
+        Minibatch size of the fit.
+    learning_rate : float, default 3e-4
+        Adam's step size (a fresh optimiser; the model's own is untouched).
+    intervention_weight : float, default 1.0
+        Weight of a state where the filter replaces the teacher's nominal
+        action, relative to 1 for the others (those are rare and are the
+        ones that matter).
+    seed : int, optional
+        Seeds the first episode's reset and the minibatch order; a seeded
+        call is reproducible.
+
+    Returns
+    -------
+    DistillResult
+        Per-iteration figures; ``env_steps`` counts every step taken.
+    """
+    import torch as th
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    if not isinstance(env, PCBFWrapper):
+        raise TypeError(f"env: expected a PCBFWrapper, got {type(env).__name__}")
+    if env._online is not None:
+        raise InvalidArgumentError(
+            "env", "a PCBFWrapper with noise_model='online' cannot teach"
+        )
+    policy = getattr(model, "policy", None)
+    if not isinstance(policy, ActorCriticPolicy):
+        raise TypeError(
+            f"model: expected an algorithm with an ActorCriticPolicy, got {model!r}"
+        )
+    if policy.action_space != env.action_space:
+        raise InvalidArgumentError(
+            "model",
+            f"action space {policy.action_space} differs from env's {env.action_space}",
+        )
+    iterations = _positive_int("iterations", iterations)
+    episodes = _positive_int("episodes", episodes)
+    teacher_iterations = _positive_int("teacher_iterations", teacher_iterations, 0)
+    epochs = _positive_int("epochs", epochs)
+    batch_size = _positive_int("batch_size", batch_size)
+    learning_rate = _positive_float("learning_rate", learning_rate)
+    intervention_weight = _positive_float("intervention_weight", intervention_weight)
+    if seed is not None:
+        seed = _positive_int("seed", seed, 0)
+
+    # A fresh policy with the same weights (a gSDE policy's exploration
+    # matrix is not a leaf tensor, so it cannot be deep-copied).
+    teacher = type(policy)(**policy._get_constructor_parameters()).to(policy.device)
+    teacher.load_state_dict(policy.state_dict())
+    teacher.set_training_mode(False)
+    low = policy.action_space.low.astype(np.float64)
+    high = policy.action_space.high.astype(np.float64)
+    squash = bool(policy.squash_output)
+    rng = np.random.default_rng(seed)
+    optimizer = th.optim.Adam(policy.parameters(), lr=learning_rate)
+    inner = env.env
+
+    observations: list[np.ndarray] = []
+    labels: list[np.ndarray] = []
+    weights: list[float] = []
+    report: list[DistillIteration] = []
+    reset_seed = seed
+    for it in range(iterations):
+        by_teacher = it < teacher_iterations
+        n_steps = collisions = cost_steps = student_interventions = 0
+        for _ in range(episodes):
+            obs, _ = env.reset(seed=reset_seed)
+            reset_seed = None
+            done = False
+            while not done:
+                state = env.current_state()
+                taught = env.safety_filter.filter(state, _deterministic(teacher, obs))
+                student = _deterministic(policy, obs)
+                student_interventions += env.safety_filter.filter(
+                    state, student
+                ).intervened
+                observations.append(np.array(obs, dtype=np.float32))
+                labels.append(taught.action.astype(np.float64))
+                weights.append(intervention_weight if taught.intervened else 1.0)
+                act = taught.action if by_teacher else student
+                obs, _, terminated, truncated, info = inner.step(
+                    act.astype(env.action_space.dtype, copy=False)
+                )
+                n_steps += 1
+                cost_steps += float(info.get("cost", 0.0)) > 0.0
+                done = terminated or truncated
+                collisions += bool(done and info.get("collision", False))
+        loss = _fit(
+            policy,
+            optimizer,
+            np.stack(observations),
+            np.stack(labels),
+            np.asarray(weights),
+            (low, high, squash),
+            epochs,
+            batch_size,
+            rng,
+        )
+        report.append(
+            DistillIteration(
+                driver="teacher" if by_teacher else "student",
+                episodes=episodes,
+                steps=n_steps,
+                collisions=collisions,
+                cost_steps=cost_steps,
+                student_intervention_rate=student_interventions / n_steps,
+                samples=len(labels),
+                loss=loss,
+            )
+        )
+    policy.set_training_mode(False)
+    return DistillResult(tuple(report))
+
+
+def _fit(
+    policy: Any,
+    optimizer: Any,
+    obs: np.ndarray,
+    labels: np.ndarray,
+    weights: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray, bool],
+    epochs: int,
+    batch_size: int,
+    rng: np.random.Generator,
+) -> float:
+    """Weighted squared error of the deterministic action to ``labels``;
+    returns the last epoch's mean loss."""
+    import torch as th
+
+    low, high, squash = box
+    # A label on a bound is met by any action past it (the deployed action
+    # is clipped there); a squashed policy never reaches the bound, so its
+    # labels are taken in its [-1, 1] scale.
+    at_low = th.as_tensor(labels <= low)
+    at_high = th.as_tensor(labels >= high)
+    target = policy.scale_action(labels) if squash else labels
+    target_t = th.as_tensor(target, dtype=th.float32)
+    weight_t = th.as_tensor(weights / weights.mean(), dtype=th.float32)
+    obs_t = th.as_tensor(obs).to(policy.device)
+    policy.set_training_mode(True)
+    n = len(labels)
+    total = 0.0
+    for _ in range(epochs):
+        order = rng.permutation(n)
+        total = 0.0
+        for start in range(0, n, batch_size):
+            idx = th.as_tensor(order[start : start + batch_size])
+            pred = policy._predict(obs_t[idx], deterministic=True)
+            diff = pred - target_t[idx]
+            diff = th.where(at_low[idx] & (diff < 0), th.zeros_like(diff), diff)
+            diff = th.where(at_high[idx] & (diff > 0), th.zeros_like(diff), diff)
+            per_sample = (diff**2).sum(dim=1) * weight_t[idx]
+            loss = per_sample.mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += float(per_sample.detach().sum())
+        total /= n
+    return total
