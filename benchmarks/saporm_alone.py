@@ -36,6 +36,11 @@ Variants (each row adds one thing to the one above it):
     The recipe with a four times smaller cost limit.
 ``ppo``
     SB3 PPO, ordinary reset, same networks and rollout size.
+``recipe+distill``, ``ppo+distill``
+    The trained model, then the filter distilled into it
+    (``sb3_ext.distill_filter``, :data:`DISTILL_KWARGS`: 12 DAgger iterations
+    of 40 episodes, the default filter with R_safe 9 m as the teacher). Their
+    ``env_steps`` count the distillation's steps too.
 
 Usage::
 
@@ -102,7 +107,23 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
         {"cost_limit": 0.05},
     ),
     "ppo": ("ppo", False, None, {}),
+    "recipe+distill": (
+        "saporm",
+        False,
+        {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
+        {"cost_limit": 0.2},
+    ),
+    "ppo+distill": ("ppo", False, None, {}),
 }
+#: Variants whose trained model is then distilled, and how.
+DISTILLED = {"recipe+distill", "ppo+distill"}
+DISTILL_KWARGS: dict[str, Any] = {
+    "iterations": 12,
+    "episodes": 40,
+    "intervention_weight": 5.0,
+    "seed": 50_000,
+}
+DISTILL_TEACHER_R_SAFE = 9.0
 
 
 def build(variant: str, seed: int, host_kmh: float) -> Any:
@@ -151,8 +172,18 @@ def run(job: tuple[str, int, int, float, int]) -> dict[str, Any]:
         model.train = counted_train
     t0 = time.perf_counter()
     model.learn(steps)
-    train_s = time.perf_counter() - t0
     preset = paper_preset(ENV_ID, host_speed_kmh=host_kmh)
+    distill_steps = 0
+    if variant in DISTILLED:
+        import gymnasium as gym
+
+        from sb3_ext import PCBFWrapper, distill_filter
+
+        teacher = PCBFWrapper(
+            gym.make(ENV_ID, **preset.env_kwargs), r_safe=DISTILL_TEACHER_R_SAFE
+        )
+        distill_steps = distill_filter(model, teacher, **DISTILL_KWARGS).env_steps
+    train_s = time.perf_counter() - t0
     result = evaluate_agent(
         model,
         ENV_ID,
@@ -164,6 +195,7 @@ def run(job: tuple[str, int, int, float, int]) -> dict[str, Any]:
         "variant": variant,
         "seed": seed,
         "steps": steps,
+        "env_steps": steps + distill_steps,
         "train_s": train_s,
         "recovery_updates": sum(c == 3 for c in cases),
         "updates": len(cases),
@@ -211,6 +243,8 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "return_ci95": ret_ci,
             "min_distance": min(r["min_distance"] for r in rs),
             "mean_speed": _mean(rs, "mean_speed"),
+            # Runs logged before distillation existed took only their steps.
+            "env_steps": sum(r.get("env_steps", r["steps"]) for r in rs) / len(rs),
             "recovery_share": (
                 sum(r["recovery_updates"] for r in rs)
                 / max(1, sum(r["updates"] for r in rs))
@@ -251,17 +285,19 @@ def markdown(summary: list[dict[str, Any]], meta: dict[str, Any]) -> str:
         "violation = share of steps with a host inside R_safe = 8 m (mean over "
         "seeds, worst seed in brackets); success = merged and reached the end "
         "(mean, worst seed); return mean ± 95 % Student-t half-width over seeds; "
-        "recovery = share of SAPORM updates that were recovery steps. Targets: "
+        "recovery = share of SAPORM updates that were recovery steps; env steps = "
+        "training and distillation steps per run (mean). Targets: "
         + ", ".join(f"{k} {v}" for k, v in TARGETS.items())
         + ".",
         "",
-        "| variant | seeds | collisions | violation | success | return | "
+        "| variant | seeds | env steps | collisions | violation | success | return | "
         "min dist [m] | speed [m/s] | recovery | targets |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for s in summary:
         lines.append(
-            f"| {s['variant']} | {s['seeds']} | {s['collisions']}/{s['episodes']} | "
+            f"| {s['variant']} | {s['seeds']} | {s['env_steps'] / 1000:.0f}k | "
+            f"{s['collisions']}/{s['episodes']} | "
             f"{s['violation']:.4f} ({s['violation_max']:.4f}) | "
             f"{s['success']:.3f} ({s['success_min']:.3f}) | "
             f"{s['return']:.1f} ± {s['return_ci95']:.1f} | "

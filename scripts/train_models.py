@@ -9,6 +9,12 @@ reset (env seeds 10000+). ``models/<name>.zip`` is the SB3 zip, loadable with
 command, commit, wall time and the evaluation figures, with the ``pcbf
 evaluate`` command that reproduces them.
 
+The ``saporm_distilled_*`` models are not trained: each is the shipped
+``saporm_*`` model of its speed with the filter distilled into it
+(``sb3_ext.distill_filter``, :data:`DISTILL_KWARGS`; the card's ``distilled``
+entry says how, ``train_wall_s`` is the distillation's wall time), so the
+source must be in ``--out`` first.
+
 Usage::
 
     python scripts/train_models.py [--only saporm_rampmerge_40kmh,...]
@@ -49,7 +55,24 @@ MODELS: dict[str, tuple[str, float, dict[str, Any]]] = {
     "saporm_rampmerge_30kmh": ("saporm", 30.0, SAPORM_RECIPE),
     "saporm_rampmerge_40kmh": ("saporm", 40.0, SAPORM_RECIPE),
     "ppo_rampmerge_40kmh": ("ppo", 40.0, PPO_RECIPE),
+    "saporm_distilled_rampmerge_20kmh": ("saporm", 20.0, SAPORM_RECIPE),
+    "saporm_distilled_rampmerge_30kmh": ("saporm", 30.0, SAPORM_RECIPE),
+    "saporm_distilled_rampmerge_40kmh": ("saporm", 40.0, SAPORM_RECIPE),
 }
+#: Models that are not trained but distilled (``sb3_ext.distill_filter``) from
+#: another shipped one: name -> source name. docs/saporm.md section 7, item 9.
+DISTILLED_FROM = {
+    f"saporm_distilled_rampmerge_{s}kmh": f"saporm_rampmerge_{s}kmh"
+    for s in (20, 30, 40)
+}
+DISTILL_KWARGS: dict[str, Any] = {
+    "iterations": 12,
+    "episodes": 40,
+    "intervention_weight": 5.0,
+    "seed": 50_000,
+}
+#: [m] the teacher's R_safe (the env's is 8 m): room for the imitation error.
+DISTILL_TEACHER_R_SAFE = 9.0
 CARD_METRICS = (
     "mean_return",
     "collision_rate",
@@ -93,7 +116,7 @@ def train_one(
     from sb3_ext.experiments.compare import dumps_json
     from sb3_ext.experiments.config import EvalConfig, TrainConfig
     from sb3_ext.experiments.evaluate import evaluate_agent
-    from sb3_ext.experiments.train import load_model, model_card, train
+    from sb3_ext.experiments.train import load_model, model_card, save_model, train
 
     algo, host_kmh, algo_kwargs = MODELS[name]
     cfg = TrainConfig(
@@ -108,7 +131,28 @@ def train_one(
     )
     zip_path = out / f"{name}.zip"
     wall: float | None = None
-    if not (reuse and zip_path.is_file()):
+    distill: dict[str, Any] | None = None
+    if name in DISTILLED_FROM and not (reuse and zip_path.is_file()):
+        import gymnasium as gym
+
+        import envs  # noqa: F401  (registers the ids)
+        from sb3_ext import PCBFWrapper, distill_filter
+
+        source, _ = load_model(out / f"{DISTILLED_FROM[name]}.zip")
+        teacher = PCBFWrapper(
+            gym.make(ENV_ID, **cfg.env_kwargs), r_safe=DISTILL_TEACHER_R_SAFE
+        )
+        t0 = time.perf_counter()
+        report = distill_filter(source, teacher, **DISTILL_KWARGS)
+        wall = time.perf_counter() - t0
+        save_model(source, zip_path, cfg)
+        distill = {
+            "source": f"{out.name}/{DISTILLED_FROM[name]}.zip",
+            "teacher_r_safe": DISTILL_TEACHER_R_SAFE,
+            **DISTILL_KWARGS,
+            "env_steps": report.env_steps,
+        }
+    elif not (reuse and zip_path.is_file()):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             res = train(cfg, Path(tmp) / "run")
@@ -135,6 +179,7 @@ def train_one(
             f"Python {platform.python_version()}, torch {torch.__version__}",
             # None: the zip came from an earlier run of the same command (--reuse).
             "train_wall_s": None if wall is None else round(wall, 1),
+            **({} if distill is None else {"distilled": distill}),
             "evaluate_command": f"pcbf evaluate {out.name}/{name}.zip "
             f"--episodes {episodes}",
             "evaluation": {
