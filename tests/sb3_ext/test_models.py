@@ -18,6 +18,9 @@ NAMES = (
     "saporm_rampmerge_30kmh",
     "saporm_rampmerge_40kmh",
     "ppo_rampmerge_40kmh",
+    "saporm_distilled_rampmerge_20kmh",
+    "saporm_distilled_rampmerge_30kmh",
+    "saporm_distilled_rampmerge_40kmh",
 )
 
 
@@ -69,3 +72,15 @@ def test_pcbf_evaluate_reproduces_the_card(name, tmp_path, capsys):
             # between machines in their last bits (the cards' machine and
             # another 2-core one: returns 1e-9 to 5e-9 apart).
             assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-12), key
+
+
+@pytest.mark.parametrize("speed", (20, 30, 40))
+def test_a_distilled_model_names_its_source_and_keeps_its_settings(speed):
+    card = _card(f"saporm_distilled_rampmerge_{speed}kmh")
+    distilled = card["card"]["distilled"]
+    source = _card(Path(distilled["source"]).stem)
+    assert Path(distilled["source"]).stem == f"saporm_rampmerge_{speed}kmh"
+    assert distilled["teacher_r_safe"] > card["env_kwargs"].get("r_safe", 8.0)
+    for key in ("algo", "algo_kwargs", "env_kwargs", "policy_kwargs", "seed"):
+        assert card[key] == source[key], key
+    assert card["model_sha256"] != source["model_sha256"]
