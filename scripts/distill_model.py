@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         "--filter-kwargs",
         default="{}",
         help="JSON of FilterConfig fields for the teacher's filter, e.g. "
-        '\'{"r_safe": 9.0}\' (default: the deployed filter, FilterConfig())',
+        "'{\"r_safe\": 9.0}' (default: the deployed filter, FilterConfig())",
     )
     args = p.parse_args(argv)
     filter_kwargs = json.loads(args.filter_kwargs)
