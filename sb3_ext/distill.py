@@ -33,6 +33,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from pcbf_filter.errors import InvalidArgumentError
@@ -183,6 +184,11 @@ def distill_filter(
     if not isinstance(policy, ActorCriticPolicy):
         raise TypeError(
             f"model: expected an algorithm with an ActorCriticPolicy, got {model!r}"
+        )
+    if not isinstance(policy.observation_space, gym.spaces.Box):
+        raise TypeError(
+            "model: distill_filter needs a Box observation space, got "
+            f"{policy.observation_space}"
         )
     if policy.action_space != env.action_space:
         raise InvalidArgumentError(

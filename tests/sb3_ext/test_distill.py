@@ -143,6 +143,23 @@ def test_squashed_policies_learn_the_filters_answers():
     assert np.all(np.abs(actions) < 1.0)
 
 
+class _DictObs(gym.Env):
+    """The leader-following action space with a Dict observation."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Dict(
+            {"x": gym.spaces.Box(-1.0, 1.0, (2,), np.float32)}
+        )
+        self.action_space = LeaderFollowEnv().action_space
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return {"x": np.zeros(2, np.float32)}, {}
+
+    def step(self, action):
+        return {"x": np.zeros(2, np.float32)}, 0.0, False, True, {}
+
+
 def test_bad_arguments_are_named():
     env = PCBFWrapper(LeaderFollowEnv())
     model = _full_throttle(env)
@@ -160,6 +177,9 @@ def test_bad_arguments_are_named():
         distill_filter(model, env, learning_rate=float("nan"))
     with pytest.raises(InvalidArgumentError, match="intervention_weight"):
         distill_filter(model, env, intervention_weight=0)
+    dict_obs = PPO("MultiInputPolicy", _DictObs(), seed=0, device="cpu")
+    with pytest.raises(TypeError, match="Box observation"):
+        distill_filter(dict_obs, env)
     pendulum = PPO("MlpPolicy", gym.make("Pendulum-v1"), seed=0, device="cpu")
     with pytest.raises(InvalidArgumentError, match="model"):
         distill_filter(pendulum, env)
