@@ -183,3 +183,34 @@ def test_bad_arguments_are_named():
     pendulum = PPO("MlpPolicy", gym.make("Pendulum-v1"), seed=0, device="cpu")
     with pytest.raises(InvalidArgumentError, match="model"):
         distill_filter(pendulum, env)
+
+
+def test_the_example_distils_a_shipped_model(monkeypatch, capsys, tmp_path):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "distilled.zip"
+    monkeypatch.chdir(root)
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "distill_filter.py",
+            "--iterations",
+            "1",
+            "--episodes",
+            "2",
+            "--eval-episodes",
+            "3",
+            "--out",
+            str(out),
+        ],
+    )
+    runpy.run_path(str(root / "examples" / "distill_filter.py"), run_name="__main__")
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("distillation: ")
+    assert int(lines[0].split()[1]) > 0
+    assert [ln.split(":")[0].strip() for ln in lines[1:]] == ["trained", "distilled"]
+    assert out.is_file()
