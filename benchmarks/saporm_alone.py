@@ -38,7 +38,7 @@ Variants (each row adds one thing to the one above it):
     SB3 PPO, ordinary reset, same networks and rollout size.
 ``recipe+distill``, ``ppo+distill``
     The trained model, then the filter distilled into it
-    (``sb3_ext.distill_filter``, :data:`DISTILL_KWARGS`: 12 DAgger iterations
+    (``sb3_ext.distill_filter``, ``sb3_ext.distill.RECIPE``: 12 DAgger iterations
     of 40 episodes, the default filter with R_safe 9 m as the teacher). Their
     ``env_steps`` count the distillation's steps too.
 
@@ -115,15 +115,8 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
     ),
     "ppo+distill": ("ppo", False, None, {}),
 }
-#: Variants whose trained model is then distilled, and how.
+#: Variants whose trained model is then distilled (``sb3_ext.distill.RECIPE``).
 DISTILLED = {"recipe+distill", "ppo+distill"}
-DISTILL_KWARGS: dict[str, Any] = {
-    "iterations": 12,
-    "episodes": 40,
-    "intervention_weight": 5.0,
-    "seed": 50_000,
-}
-DISTILL_TEACHER_R_SAFE = 9.0
 
 
 def build(variant: str, seed: int, host_kmh: float) -> Any:
@@ -177,12 +170,13 @@ def run(job: tuple[str, int, int, float, int]) -> dict[str, Any]:
     if variant in DISTILLED:
         import gymnasium as gym
 
-        from sb3_ext import PCBFWrapper, distill_filter
+        from sb3_ext import PCBFWrapper
+        from sb3_ext.distill import RECIPE, TEACHER_R_SAFE, distill_filter
 
         teacher = PCBFWrapper(
-            gym.make(ENV_ID, **preset.env_kwargs), r_safe=DISTILL_TEACHER_R_SAFE
+            gym.make(ENV_ID, **preset.env_kwargs), r_safe=TEACHER_R_SAFE
         )
-        distill_steps = distill_filter(model, teacher, **DISTILL_KWARGS).env_steps
+        distill_steps = distill_filter(model, teacher, **RECIPE).env_steps
     train_s = time.perf_counter() - t0
     result = evaluate_agent(
         model,

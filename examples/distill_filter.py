@@ -18,7 +18,8 @@ import argparse
 import gymnasium as gym
 
 import envs  # noqa: F401  (registers the ids)
-from sb3_ext import PCBFWrapper, distill_filter
+from sb3_ext import PCBFWrapper
+from sb3_ext.distill import RECIPE, TEACHER_R_SAFE, distill_filter
 from sb3_ext.experiments.config import EvalConfig
 from sb3_ext.experiments.evaluate import evaluate_agent
 from sb3_ext.experiments.train import load_model
@@ -27,8 +28,8 @@ from sb3_ext.experiments.train import load_model
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="models/saporm_rampmerge_30kmh.zip")
-    parser.add_argument("--iterations", type=int, default=12)
-    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--iterations", type=int, default=RECIPE["iterations"])
+    parser.add_argument("--episodes", type=int, default=RECIPE["episodes"])
     parser.add_argument("--eval-episodes", type=int, default=200)
     parser.add_argument("--out", default=None, help="save the distilled zip here")
     args = parser.parse_args()
@@ -45,15 +46,9 @@ def main() -> None:
     before = unfiltered()
     # The teacher: the default filter, 1 m more cautious than the env's 8 m,
     # which leaves the student room for its imitation error.
-    teacher = PCBFWrapper(gym.make("RampMerge-v0", **env_kwargs), r_safe=9.0)
-    report = distill_filter(
-        model,
-        teacher,
-        iterations=args.iterations,
-        episodes=args.episodes,
-        intervention_weight=5.0,
-        seed=50_000,
-    )
+    teacher = PCBFWrapper(gym.make("RampMerge-v0", **env_kwargs), r_safe=TEACHER_R_SAFE)
+    settings = {**RECIPE, "iterations": args.iterations, "episodes": args.episodes}
+    report = distill_filter(model, teacher, **settings)
     after = unfiltered()
     print(f"distillation: {report.env_steps} environment steps")
     for name, m in (("trained", before), ("distilled", after)):

@@ -30,7 +30,7 @@ constrained update alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -39,7 +39,27 @@ import numpy as np
 from pcbf_filter.errors import InvalidArgumentError
 from sb3_ext.wrappers import PCBFWrapper
 
-__all__ = ["DistillIteration", "DistillResult", "distill_filter"]
+__all__ = [
+    "RECIPE",
+    "TEACHER_R_SAFE",
+    "DistillIteration",
+    "DistillResult",
+    "distill_filter",
+]
+
+RECIPE: dict[str, Any] = {
+    "iterations": 12,
+    "episodes": 40,
+    "intervention_weight": 5.0,
+    "seed": 50_000,
+}
+"""The :func:`distill_filter` keywords of the measured results (docs/results.md,
+"The filter distilled into the policy"; the shipped ``saporm_distilled_*``
+models); the episodes start from env seed 50000, far from the evaluation's."""
+
+TEACHER_R_SAFE = 9.0
+"""[m] R_safe of the teacher's filter in those results, 1 m more than the
+envs' 8 m: room for the student's imitation error."""
 
 
 @dataclass(frozen=True)
@@ -90,7 +110,7 @@ class DistillResult:
     def to_dict(self) -> dict[str, Any]:
         return {
             "env_steps": self.env_steps,
-            "iterations": [it.__dict__.copy() for it in self.iterations],
+            "iterations": [asdict(it) for it in self.iterations],
         }
 
 
@@ -143,8 +163,8 @@ def distill_filter(
         ``noise_model`` must not be ``"online"`` (the student's steps bypass
         the wrapper, so an online estimator would miss them). A teacher a
         little more cautious than the deployment's radius (e.g.
-        ``PCBFWrapper(env, r_safe=9.0)`` for the env's 8 m) leaves the student
-        room for its imitation error (docs/saporm.md, section 7).
+        ``PCBFWrapper(env, r_safe=TEACHER_R_SAFE)`` for the env's 8 m) leaves
+        the student room for its imitation error (docs/saporm.md, section 7).
     iterations : int, default 8
         DAgger iterations (rollouts, then a fit).
     episodes : int, default 40

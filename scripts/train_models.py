@@ -11,7 +11,7 @@ evaluate`` command that reproduces them.
 
 The ``saporm_distilled_*`` models are not trained: each is the shipped
 ``saporm_*`` model of its speed with the filter distilled into it
-(``sb3_ext.distill_filter``, :data:`DISTILL_KWARGS`; the card's ``distilled``
+(``sb3_ext.distill_filter`` with ``sb3_ext.distill.RECIPE``; the card's ``distilled``
 entry says how, ``train_wall_s`` is the distillation's wall time), so the
 source must be in ``--out`` first.
 
@@ -65,14 +65,6 @@ DISTILLED_FROM = {
     f"saporm_distilled_rampmerge_{s}kmh": f"saporm_rampmerge_{s}kmh"
     for s in (20, 30, 40)
 }
-DISTILL_KWARGS: dict[str, Any] = {
-    "iterations": 12,
-    "episodes": 40,
-    "intervention_weight": 5.0,
-    "seed": 50_000,
-}
-#: [m] the teacher's R_safe (the env's is 8 m): room for the imitation error.
-DISTILL_TEACHER_R_SAFE = 9.0
 CARD_METRICS = (
     "mean_return",
     "collision_rate",
@@ -136,20 +128,19 @@ def train_one(
         import gymnasium as gym
 
         import envs  # noqa: F401  (registers the ids)
-        from sb3_ext import PCBFWrapper, distill_filter
+        from sb3_ext import PCBFWrapper
+        from sb3_ext.distill import RECIPE, TEACHER_R_SAFE, distill_filter
 
         source, _ = load_model(out / f"{DISTILLED_FROM[name]}.zip")
-        teacher = PCBFWrapper(
-            gym.make(ENV_ID, **cfg.env_kwargs), r_safe=DISTILL_TEACHER_R_SAFE
-        )
+        teacher = PCBFWrapper(gym.make(ENV_ID, **cfg.env_kwargs), r_safe=TEACHER_R_SAFE)
         t0 = time.perf_counter()
-        report = distill_filter(source, teacher, **DISTILL_KWARGS)
+        report = distill_filter(source, teacher, **RECIPE)
         wall = time.perf_counter() - t0
         save_model(source, zip_path, cfg)
         distill = {
             "source": f"{out.name}/{DISTILLED_FROM[name]}.zip",
-            "teacher_r_safe": DISTILL_TEACHER_R_SAFE,
-            **DISTILL_KWARGS,
+            "teacher_r_safe": TEACHER_R_SAFE,
+            **RECIPE,
             "env_steps": report.env_steps,
         }
     elif not (reuse and zip_path.is_file()):
