@@ -11,11 +11,15 @@ all of them alike. The same seeds in every round: each variant trains the
 same run every time.
 
 With ``--profile`` each variant is also run once under cProfile and the
-functions with the largest own time are written next to the results.
+functions with the largest own time are written next to the results. With
+``--breakdown`` the default variant is run once more with the look-ahead's
+``choose_action`` timed per outcome: kept by the broad phase (no prediction
+sampled), kept by the samples, replaced by a recoverable action, or ranked
+because no candidate is recoverable (count, mean time inside PPO, share).
 
 Usage: ``python benchmarks/training_overhead.py [--steps 16384] [--rounds 3]
-[--out benchmarks/results] [--profile]``. Writes ``training_overhead.json`` and
-``training_overhead.md``.
+[--out benchmarks/results] [--profile] [--breakdown]``. Writes
+``training_overhead.json`` and ``training_overhead.md``.
 """
 
 from __future__ import annotations
@@ -77,6 +81,56 @@ def profile(variant: str, steps: int, n_steps: int, top: int = 25) -> str:
     return buf.getvalue()
 
 
+def breakdown(steps: int, n_steps: int) -> dict[str, dict[str, float]]:
+    """Count and time the look-ahead's outcomes over one guarded PPO run."""
+    import pcbf_filter.filter as filter_module
+    from pcbf_filter import lookahead
+
+    choose, evaluate = filter_module.choose_action, lookahead._Prediction.evaluate
+    sampled = [0]
+    stats: dict[str, list[float]] = {}
+
+    def counted(self, *args, **kwargs):
+        sampled[0] += 1
+        return evaluate(self, *args, **kwargs)
+
+    def timed(state, first, **kwargs):
+        sampled[0] = 0
+        t0 = time.perf_counter()
+        choice = choose(state, first, **kwargs)
+        wall = time.perf_counter() - t0
+        if choice.margin < 0.0:
+            key = "no recoverable action (ranked)"
+        elif choice.replaced:
+            key = "replaced by a recoverable action"
+        elif sampled[0] == 0:
+            key = "kept by the broad phase"
+        else:
+            key = "kept by the samples"
+        entry = stats.setdefault(key, [0, 0.0])
+        entry[0] += 1
+        entry[1] += wall
+        return choice
+
+    filter_module.choose_action = timed
+    lookahead._Prediction.evaluate = counted
+    try:
+        train("pcbf_guard", steps, n_steps)
+    finally:
+        filter_module.choose_action = choose
+        lookahead._Prediction.evaluate = evaluate
+    total = sum(w for _, w in stats.values())
+    return {
+        key: {
+            "steps": int(n),
+            "share_of_steps": n / steps,
+            "mean_us": w / n * 1e6,
+            "share_of_time": w / total,
+        }
+        for key, (n, w) in sorted(stats.items(), key=lambda kv: -kv[1][1])
+    }
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=16384)
@@ -84,6 +138,7 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--breakdown", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     walls: dict[str, list[float]] = {v: [] for v in VARIANTS}
@@ -105,6 +160,8 @@ def main(argv=None):
         "torch": torch.__version__,
     }
     payload = {"meta": meta, "wall_s": walls, "best_s": best, "ratio_to_bare": ratio}
+    if args.breakdown:
+        payload["lookahead_breakdown"] = breakdown(args.steps, args.n_steps)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "training_overhead.json").write_text(json.dumps(payload, indent=2))
     lines = [
@@ -121,6 +178,17 @@ def main(argv=None):
             f"{ratio[v]:.3f}x | {rounds} |"
         )
     md = "\n".join(lines) + "\n"
+    if args.breakdown:
+        md += (
+            "\n## The look-ahead per outcome (pcbf_guard, one more run)\n\n"
+            "| outcome | steps | share of steps | mean inside PPO [us] "
+            "| share of look-ahead time |\n|---|---:|---:|---:|---:|\n"
+        )
+        for key, row in payload["lookahead_breakdown"].items():
+            md += (
+                f"| {key} | {row['steps']} | {row['share_of_steps']:.3f} | "
+                f"{row['mean_us']:.0f} | {row['share_of_time']:.2f} |\n"
+            )
     if args.profile:
         for v in VARIANTS:
             md += f"\n## cProfile, {v} (top own time)\n\n```\n"

@@ -68,6 +68,19 @@ HighwayRampMerge-v0 (IDM hosts) the guard, keeping plans that got ahead of a
 host in the next lane, was caught when that host sped up (1 m/s^2 against
 the 0.1 it reported; seed 5001).
 
+Broad phase
+-----------
+Most states are far from any conflict: the ego can stop well clear of every
+path another vehicle can take in the window. :func:`choose_action` first
+bounds the brake backup's margin from bounding volumes (a disc around the
+ego that holds its braking path, a capsule around each other vehicle's
+predicted track; :meth:`_Prediction.brake_bound`, a handful of float
+operations per vehicle) and keeps the action when that lower bound is
+``>= 0``, without sampling any prediction. The action is the one the
+samples would have kept (some backup recoverable); the reported margin is
+then the bound, a lower bound of ``max_b m(c, b)``. Where the bound is
+negative the samples decide, as before.
+
 Footprints
 ----------
 When no candidate is recoverable, the largest ``m`` is often set by something
@@ -188,7 +201,9 @@ class LookaheadChoice:
         The backup whose prediction certifies ``action`` (or, when none does,
         keeps the largest margin).
     margin : float, [m]
-        ``max_b m(action, b)``; ``>= 0`` means recoverable.
+        ``max_b m(action, b)``; ``>= 0`` means recoverable. Where the broad
+        phase kept the action, its lower bound of the brake backup's margin
+        (``backup`` is then ``"brake"``).
     replaced : bool
         Whether ``action`` differs from the candidate that was checked first.
     """
@@ -650,28 +665,22 @@ class _Prediction:
                 zao = np.where(up, zao - along * zvo / np.maximum(speeds, 1e-12), zao)
                 along = np.where(up, 0.0, along)
         # Others: acceleration for ACCEL_HOLD (or until they stop), then
-        # constant velocity; (k, J) after the first control step.
+        # constant velocity.
         t_acc = np.where(
             along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
             ACCEL_HOLD,
         )  # fmt: skip
-        ta = np.minimum(t_abs, t_acc[:, None])
-        self.zo = zpo[:, None] + zvo[:, None] * t_abs
-        self.zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
         self.wo = wo = zvo + zao * t_acc  # velocities after the acceleration
+        self.zpo, self._zvo, self._zao, self._t_acc = zpo, zvo, zao, t_acc
+        # Each predicted position (the tail's included) is within
+        # |zao| t_acc^2 / 2 of the line zpo + wo t (brake_bound's capsules).
+        self.deviation = 0.5 * np.abs(zao) * t_acc * t_acc
+        self._decay = decay
+        self.hold = _hold_column(3 + k)
         end_speeds = np.abs(wo)
         if self.any_yield:
             # Heading of each other vehicle at the horizon (for yielding ones).
             self.ho_conj = (wo / np.maximum(end_speeds, 1e-12)).conj()
-        # Goal speeds: stop, (hold: NaN = the speed after the first step), cap,
-        # the others' predicted speeds.
-        self.goals = np.concatenate(
-            [[0.0, np.nan, ego.v_max], np.minimum(end_speeds, ego.v_max)]
-        )
-        self.hold = _hold_column(3 + k)
-        # Lateral offset from the path: decaying (the env's own follower), or
-        # per candidate for an ego that steers itself (lateral_offsets).
-        self.off: Any = None if ego.steers else decay * complex(*ego.offset.tolist())
         if k == 0:
             return
         self._noise_key = (
@@ -699,6 +708,33 @@ class _Prediction:
             self.heading_conj = np.where(
                 moving, (wo / np.maximum(end_speeds, 1e-12)).conj(), 1.0
             )[:, None]
+
+    # The samples every candidate shares, computed on first use: where
+    # brake_bound certifies the action, no candidate is sampled.
+    @functools.cached_property
+    def zo(self) -> Any:
+        """The others' positions (k, J) after the first control step, complex."""
+        t_abs, zao = self.t_abs, self._zao
+        ta = np.minimum(t_abs, self._t_acc[:, None])
+        zo = self.zpo[:, None] + self._zvo[:, None] * t_abs
+        zo += zao[:, None] * (ta * (t_abs - 0.5 * ta))
+        return zo
+
+    @functools.cached_property
+    def goals(self) -> FloatArray:
+        """Goal speeds (B,) [m/s]: stop, (hold: NaN = the speed after the
+        first step), cap, the others' predicted speeds."""
+        v_max = self.ego.v_max
+        speeds = np.minimum(np.abs(self.wo), v_max)
+        return np.concatenate([[0.0, np.nan, v_max], speeds])
+
+    @functools.cached_property
+    def off(self) -> Any:
+        """The ego's lateral offset from the path (J,), complex: decaying (the
+        env's own follower), or ``None`` for an ego that steers itself (per
+        candidate: :meth:`lateral_offsets`)."""
+        ego = self.ego
+        return None if ego.steers else self._decay * complex(*ego.offset.tolist())
 
     def _noise(self, tail: Any) -> FloatArray:
         """The (cached) noise margins with tails of ``tail`` (scalar or (k,))
@@ -745,6 +781,85 @@ class _Prediction:
         far = self.yields & (v_f > _STOP_SPEED) & (gap > 0.0)
         far &= g.min(axis=0) > state.footprint[0]
         return far if far.any() else None
+
+    def brake_bound(self, action: FloatArray) -> float:
+        """A lower bound [m] of ``m(action, "brake")`` from bounding volumes,
+        without the samples: the broad phase of :func:`choose_action`.
+
+        Braking along the path after the first control step, the ego stays
+        within ``R_e`` of ``p_ego``: the arc length it drives (the path is no
+        longer than its arc) plus its offset from the path (which decays).
+        Every predicted position of other vehicle ``j``, the tail's included,
+        lies within ``deviation_j = |a_j| t_acc^2 / 2`` of the segment from
+        ``p_j`` to ``p_j + w_j (t_end + TAIL)`` (``w_j`` its velocity after the
+        acceleration). The closest approaches :meth:`evaluate` takes between
+        samples are between points of those two convex sets, so every one is
+        at least the distance of ``p_ego`` from the segment less ``R_e`` and
+        ``deviation_j``; the noise margin is at most its value at the tail's
+        end and an unpredicted acceleration takes at most its largest shift.
+        ``-inf`` where the bound does not apply (an ego that steers itself or
+        has speed limits in bends: its brake margin depends on more), ``+inf``
+        with no other vehicles.
+
+        Parameters
+        ----------
+        action : ndarray, shape (n_a,)
+
+        Returns
+        -------
+        float, [m]
+        """
+        ego = self.ego
+        if self.k == 0:
+            return math.inf
+        if ego.steers or ego.curve_s is not None:
+            return -math.inf
+        # (Plain floats: a handful of numbers, cheaper than numpy's dispatch.)
+        u_t = ego.u0_t
+        for x, lo, hi, g in zip(
+            action.tolist(),
+            ego.lo.tolist(),
+            ego.hi.tolist(),
+            ego.gain_t.tolist(),
+            strict=True,
+        ):
+            u_t += min(max(x, lo), hi) * g
+        v1 = min(ego.v_t + u_t * ego.dt, ego.v_max)
+        t_max = float(self.t_ext[-1])
+        # Arc length from the end of the first step to the goal speed 0, as in
+        # evaluate: at fut_lo (fut_hi for an ego rolling backwards), or on at
+        # |v1| where the range cannot get there (its time to the goal is 0).
+        speed = abs(v1)
+        rate = -ego.fut_lo if v1 > 0.0 else ego.fut_hi
+        stretch, v_end = speed * t_max, 0.0
+        if rate > 0.0:
+            t_in = min(speed / rate, t_max)
+            stretch = speed * t_in - 0.5 * rate * t_in * t_in
+            v_end = speed - rate * t_in
+        ox, oy = ego.offset.tolist()
+        r_e = abs(0.5 * (ego.v_t + v1) * ego.dt) + stretch + v_end * TAIL
+        r_e += math.hypot(ox, oy)
+        span = float(self.t_abs[-1]) + TAIL
+        px, py = ego.pe.tolist()
+        ahead = (
+            [0.0] * self.k if self.ahead is None else self.ahead.max(axis=1).tolist()
+        )
+        gap = math.inf
+        for zp, w, dev, noise, shift in zip(
+            self.zpo.tolist(),
+            self.wo.tolist(),
+            self.deviation.tolist(),
+            self.noise[0, 0, :, -1].tolist(),
+            ahead,
+            strict=True,
+        ):
+            rx, ry = px - zp.real, py - zp.imag
+            sx, sy = w.real * span, w.imag * span
+            n2 = sx * sx + sy * sy
+            tau = min(max((rx * sx + ry * sy) / n2, 0.0), 1.0) if n2 > 0.0 else 0.0
+            d = math.hypot(rx - tau * sx, ry - tau * sy) - dev - noise - shift
+            gap = min(gap, d)
+        return gap - r_e - self.threshold
 
     def backup_actions(self) -> FloatArray:
         ego = self.ego
@@ -1043,9 +1158,10 @@ def choose_action(
     safest: bool = False,
     accel_spread: float | None = None,
 ) -> LookaheadChoice:
-    """Keep ``first`` if it is recoverable, else the recoverable action nearest
-    to it; with ``safest`` (or when nothing is recoverable) the action whose
-    best backup keeps the largest margin; with a ``state.footprint``, among
+    """Keep ``first`` if it is recoverable (first by the broad phase's bound,
+    see the module docstring, then by the samples), else the recoverable
+    action nearest to it; with ``safest`` (or when nothing is recoverable) the
+    action whose best backup keeps the largest margin; with a ``state.footprint``, among
     those first the actions whose best backup keeps the vehicles' rectangles
     ``margin`` apart (ignoring :meth:`_Prediction.far_followers`; module
     docstring, "Footprints").
@@ -1076,6 +1192,11 @@ def choose_action(
     pred = _Prediction(state, r_safe, z, horizon, step, margin, accel_spread)
     first = np.asarray(first, dtype=np.float64).reshape(-1)
     if not safest:
+        # Broad phase first: most states are far from any conflict, and
+        # there the bound certifies ``first`` without the samples.
+        bound = pred.brake_bound(first)
+        if bound >= 0.0:
+            return LookaheadChoice(first, "brake", bound, False)
         m0 = pred.margins(first[None])[0]
         best0 = int(m0.argmax())
         if m0[best0] >= 0.0:

@@ -168,7 +168,9 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
     ``info["pcbf"]`` carries ``nominal_action``, ``safe_action``, ``intervened``,
     ``status`` (of the QP), ``violation`` (of the rows by the applied action),
     ``fallback`` (``""``, or the backup that certifies an action the look-ahead
-    put in place of the QP's) and ``backup_margin`` [m] for the step;
+    put in place of the QP's) and ``backup_margin`` [m] for the step (a lower
+    bound where the look-ahead's broad phase kept the action: see
+    :attr:`pcbf_filter.FilterResult.backup_margin`);
     :attr:`last_result` the full :class:`pcbf_filter.FilterResult`.
 
     Examples

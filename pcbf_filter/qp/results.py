@@ -64,7 +64,8 @@ class FilterResult:
         that replaced it (``"brake"``, ``"hold"`` or ``"throttle"``).
     backup_margin : float or None, [m]
         The look-ahead margin of ``action`` (``>= 0``: some backup keeps
-        ``R_safe`` over the horizon); ``None`` when the look-ahead did not run.
+        ``R_safe`` over the horizon; a lower bound of it where the look-ahead's
+        broad phase kept the action); ``None`` when the look-ahead did not run.
     """
 
     action: FloatArray
