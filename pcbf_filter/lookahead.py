@@ -420,7 +420,9 @@ class _Ego:
     def tangential_line(self, a: FloatArray) -> Any:
         """``ut -> actions``: ``a`` with only its tangential acceleration
         changed to ``ut`` (its lateral part kept), clipped to the box."""
-        direction = np.linalg.pinv(self.M) @ self.t0  # d action / d ut
+        # d action / d ut (the box's cached pseudo-inverse: an SVD per call
+        # cost more than the rest of a replacement scan's set-up).
+        direction = _box_geometry(self.M, self.lo, self.hi)[0] @ self.t0
         ut_a = float((self.M @ a + self.u0) @ self.t0)
 
         def line(ut: FloatArray) -> FloatArray:
@@ -997,12 +999,21 @@ class _Prediction:
         oy = np.where(known, self.wo.imag, 0.0) / np.where(known, end_speed, 1.0)
         o = (ox[:, None], oy[:, None], known[:, None])  # (k, 1)
         cx, cy, rx, ry = c.real, c.imag, r.real, r.imag
+        # Shared by the three calls: the pair's reach at the headings (at the
+        # later ends': the same, shifted by one sample) and the closest
+        # points' projections on the others' axes.
+        reach = _pair_reach(ux, uy, o[0], o[1], footprint)
+        reach1 = (
+            np.concatenate([reach[0][..., 1:], reach[0][..., -1:]], -1),
+            np.concatenate([reach[1][..., 1:], reach[1][..., -1:]], -1),
+        )
+        other = (np.abs(cx * o[0] + cy * o[1]), np.abs(cy * o[0] - cx * o[1]))
         clear = np.minimum(
             np.minimum(
-                _clearance(cx, cy, ux, uy, *o, footprint),
-                _clearance(cx, cy, ux1, uy1, *o, footprint),
+                _clearance(cx, cy, ux, uy, *o, footprint, reach, other),
+                _clearance(cx, cy, ux1, uy1, *o, footprint, reach1, other),
             ),
-            _clearance(rx, ry, ux, uy, *o, footprint),
+            _clearance(rx, ry, ux, uy, *o, footprint, reach),
         )
         if ignore is not None:
             clear = np.where(left_out, np.inf, clear)
@@ -1056,6 +1067,22 @@ class _Prediction:
         return v_end, s_held, v_held, np.asarray(T - t_in)
 
 
+def _pair_reach(
+    ux: FloatArray,
+    uy: FloatArray,
+    ox: FloatArray,
+    oy: FloatArray,
+    footprint: tuple[float, float],
+) -> tuple[FloatArray, FloatArray]:
+    """Half-extents [m] of two ``footprint`` rectangles with headings ``u`` and
+    ``o`` together, along either heading and across it (of
+    :func:`_clearance`)."""
+    hl, hw = 0.5 * footprint[0], 0.5 * footprint[1]
+    cos = np.abs(ux * ox + uy * oy)
+    sin = np.abs(ux * oy - uy * ox)
+    return hl + hl * cos + hw * sin, hw + hl * sin + hw * cos
+
+
 def _clearance(
     px: FloatArray,
     py: FloatArray,
@@ -1065,26 +1092,34 @@ def _clearance(
     oy: FloatArray,
     o_known: Any,
     footprint: tuple[float, float],
+    reach: tuple[FloatArray, FloatArray] | None = None,
+    other: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
     """Clearance [m] of two ``footprint = (length, width)`` rectangles, the
     ego's (heading ``u``) at ``p`` from the other's (heading ``o``), by the
     separating-axis test on the four axes: the largest gap between their
     projections. ``> 0``: the rectangles do not overlap; ``<= 0`` they may.
     An other vehicle without a heading (``o_known`` false, stopped) is taken
-    in every orientation (its half-diagonal)."""
+    in every orientation (its half-diagonal). ``reach``
+    (:func:`_pair_reach` of ``u`` and ``o``) and ``other`` (``|p . o|,
+    |p x o|``) may be passed where several calls share them."""
     hl, hw = 0.5 * footprint[0], 0.5 * footprint[1]
-    cos = np.abs(ux * ox + uy * oy)
-    sin = np.abs(ux * oy - uy * ox)
-    reach_l = hl + hl * cos + hw * sin  # half-extent of the pair along a heading
-    reach_w = hw + hl * sin + hw * cos  # ... across it
+    reach_l, reach_w = (
+        _pair_reach(ux, uy, ox, oy, footprint) if reach is None else reach
+    )
+    along_o, across_o = (
+        (np.abs(px * ox + py * oy), np.abs(py * ox - px * oy))
+        if other is None
+        else other
+    )
     along_e = np.abs(px * ux + py * uy)
     across_e = np.abs(py * ux - px * uy)
     gap = np.maximum(
-        np.maximum(
-            np.abs(px * ox + py * oy) - reach_l, np.abs(py * ox - px * oy) - reach_w
-        ),
+        np.maximum(along_o - reach_l, across_o - reach_w),
         np.maximum(along_e - reach_l, across_e - reach_w),
     )
+    if np.all(o_known):  # (every other vehicle has a heading)
+        return np.asarray(gap)
     diag = math.hypot(hl, hw)
     unknown = np.maximum(along_e - (hl + diag), across_e - (hw + diag))
     return np.asarray(np.where(o_known, gap, unknown))

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from pcbf_filter import CBFQP, FilterConfig, SafetyFilter, SafetyState
 from pcbf_filter.errors import InvalidArgumentError
-from pcbf_filter.lookahead import _clearance, choose_action
+from pcbf_filter.lookahead import _clearance, _pair_reach, choose_action
 
 FOOT = (5.0, 2.0)
 
@@ -279,3 +279,28 @@ def test_a_reactive_leader_is_not_counted_on_to_speed_up():
     # Positions follow: the reactive leader at constant speed along the lane.
     p = pred(30.0, 2.0, 0.0, True)
     np.testing.assert_allclose(p.zo[0].real, 30.0 + 20.0 * p.t_abs, atol=1e-12)
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_shared_reach_and_projections_give_the_same_clearances(known):
+    """The look-ahead passes the pair's reach (shifted by one sample for the
+    segments' later ends) and the others' projections to three clearance
+    calls; each equals the clearance computed from scratch."""
+    rng = np.random.default_rng(7)
+    shape = (5, 4, 3, 9)  # (C, B, k, J)
+    px, py = rng.normal(0.0, 6.0, shape), rng.normal(0.0, 6.0, shape)
+    h = rng.uniform(-np.pi, np.pi, (5, 4, 1, 9))
+    ux, uy = np.cos(h), np.sin(h)
+    g = rng.uniform(-np.pi, np.pi, (3, 1))
+    ox, oy = np.cos(g), np.sin(g)
+    o_known = np.array([[True], [known], [True]])
+    reach = _pair_reach(ux, uy, ox, oy, FOOT)
+    shifted = tuple(np.concatenate([x[..., 1:], x[..., -1:]], -1) for x in reach)
+    ux1 = np.concatenate([ux[..., 1:], ux[..., -1:]], -1)
+    uy1 = np.concatenate([uy[..., 1:], uy[..., -1:]], -1)
+    other = (np.abs(px * ox + py * oy), np.abs(py * ox - px * oy))
+    for u, r in (((ux, uy), reach), ((ux1, uy1), shifted)):
+        plain = _clearance(px, py, *u, ox, oy, o_known, FOOT)
+        np.testing.assert_array_equal(
+            _clearance(px, py, *u, ox, oy, o_known, FOOT, r, other), plain
+        )
