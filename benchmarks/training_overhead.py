@@ -1,7 +1,8 @@
 """Training overhead of the safety filter: PPO wall time bare vs through PCBFWrapper.
 
 PPO (SB3 defaults, ``MlpPolicy``, CPU, one thread, one env) trains for
-``--steps`` environment steps on RampMerge-v0 four ways: bare, through
+``--steps`` environment steps on RampMerge-v0 (``--env`` another registered
+id) four ways: bare, through
 :class:`sb3_ext.PCBFWrapper` with the default :class:`pcbf_filter.FilterConfig`
 (order-2 rows, look-ahead guard), and through it with ``lookahead="off"`` and
 ``lookahead="fallback"`` (the look-ahead only where the QP is infeasible).
@@ -18,7 +19,7 @@ sampled), kept by the samples, replaced by a recoverable action, or ranked
 because no candidate is recoverable (count, mean time inside PPO, share).
 
 Usage: ``python benchmarks/training_overhead.py [--steps 16384] [--rounds 3]
-[--out benchmarks/results] [--profile] [--breakdown]``. Writes
+[--out benchmarks/results] [--profile] [--breakdown] [--env ID]``. Writes
 ``training_overhead.json`` and ``training_overhead.md``.
 """
 
@@ -54,15 +55,17 @@ VARIANTS = {
 }
 
 
-def make_env(variant: str) -> gym.Env:
-    env = gym.make(ENV_ID)
+def make_env(variant: str, env_id: str = ENV_ID) -> gym.Env:
+    env = gym.make(env_id)
     config = VARIANTS[variant]
     return env if config is None else PCBFWrapper(env, config)
 
 
-def train(variant: str, steps: int, n_steps: int, seed: int = 0) -> float:
+def train(
+    variant: str, steps: int, n_steps: int, seed: int = 0, env_id: str = ENV_ID
+) -> float:
     """Wall time [s] of ``PPO.learn(steps)`` (model set-up excluded)."""
-    env = make_env(variant)
+    env = make_env(variant, env_id)
     model = PPO("MlpPolicy", env, n_steps=n_steps, seed=seed, device="cpu", verbose=0)
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
@@ -71,17 +74,21 @@ def train(variant: str, steps: int, n_steps: int, seed: int = 0) -> float:
     return wall
 
 
-def profile(variant: str, steps: int, n_steps: int, top: int = 25) -> str:
+def profile(
+    variant: str, steps: int, n_steps: int, top: int = 25, env_id: str = ENV_ID
+) -> str:
     pr = cProfile.Profile()
     pr.enable()
-    train(variant, steps, n_steps)
+    train(variant, steps, n_steps, env_id=env_id)
     pr.disable()
     buf = io.StringIO()
     pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(top)
     return buf.getvalue()
 
 
-def breakdown(steps: int, n_steps: int) -> dict[str, dict[str, float]]:
+def breakdown(
+    steps: int, n_steps: int, env_id: str = ENV_ID
+) -> dict[str, dict[str, float]]:
     """Count and time the look-ahead's outcomes over one guarded PPO run."""
     import pcbf_filter.filter as filter_module
     from pcbf_filter import lookahead
@@ -115,7 +122,7 @@ def breakdown(steps: int, n_steps: int) -> dict[str, dict[str, float]]:
     filter_module.choose_action = timed
     lookahead._Prediction.evaluate = counted
     try:
-        train("pcbf_guard", steps, n_steps)
+        train("pcbf_guard", steps, n_steps, env_id=env_id)
     finally:
         filter_module.choose_action = choose
         lookahead._Prediction.evaluate = evaluate
@@ -139,16 +146,19 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--breakdown", action="store_true")
+    ap.add_argument("--env", default=ENV_ID, help="registered env id")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     walls: dict[str, list[float]] = {v: [] for v in VARIANTS}
     for _ in range(args.rounds):
         for variant in VARIANTS:
-            walls[variant].append(train(variant, args.steps, args.n_steps))
+            walls[variant].append(
+                train(variant, args.steps, args.n_steps, env_id=args.env)
+            )
     best = {v: min(w) for v, w in walls.items()}
     ratio = {v: best[v] / best["bare"] for v in VARIANTS}
     meta = {
-        "env": ENV_ID,
+        "env": args.env,
         "steps": args.steps,
         "n_steps": args.n_steps,
         "rounds": args.rounds,
@@ -161,11 +171,11 @@ def main(argv=None):
     }
     payload = {"meta": meta, "wall_s": walls, "best_s": best, "ratio_to_bare": ratio}
     if args.breakdown:
-        payload["lookahead_breakdown"] = breakdown(args.steps, args.n_steps)
+        payload["lookahead_breakdown"] = breakdown(args.steps, args.n_steps, args.env)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "training_overhead.json").write_text(json.dumps(payload, indent=2))
     lines = [
-        f"PPO on {ENV_ID}, {args.steps} steps (n_steps={args.n_steps}), "
+        f"PPO on {args.env}, {args.steps} steps (n_steps={args.n_steps}), "
         f"min of {args.rounds} interleaved rounds",
         "",
         "| variant | best wall [s] | per step [us] | vs bare | rounds [s] |",
@@ -192,7 +202,7 @@ def main(argv=None):
     if args.profile:
         for v in VARIANTS:
             md += f"\n## cProfile, {v} (top own time)\n\n```\n"
-            md += profile(v, args.steps, args.n_steps) + "```\n"
+            md += profile(v, args.steps, args.n_steps, env_id=args.env) + "```\n"
     (args.out / "training_overhead.md").write_text(md)
     print(md)
     return 0
