@@ -3,7 +3,7 @@
 Times, side by side in one run:
 
 (a) RampMerge-v0 bare: ``env.unwrapped`` stepping and the ``gym.make`` stack;
-(b) RampMerge-v0 behind ``sb3_ext.PCBFWrapper`` (paper defaults);
+(b) RampMerge-v0 behind ``sb3_ext.PCBFWrapper`` (the default filter);
 (c) 16 RampMerge-v0 in a ``DummyVecEnv``, bare and behind
     ``sb3_ext.PCBFVecEnvFilter`` (steps counted per sub-env step);
 (d) highway-env ``merge-v0`` with its default settings, for reference;
@@ -241,7 +241,7 @@ def conflicts(n_seeds: int) -> list[dict[str, Any]]:
 def conflicts_markdown(rows: list[dict[str, Any]]) -> str:
     lines = [
         "",
-        "## Conflict shares (seeds 0..N-1, PCBFWrapper paper defaults)",
+        "## Conflict shares (seeds 0..N-1, PCBFWrapper, default filter)",
         "",
         "| case | policy | filter | collisions | within R_safe | R_safe steps "
         "| success |",
