@@ -162,3 +162,21 @@ def test_a_host_that_speeds_up_again_is_allowed_for(seed):
         "HighwayRampMerge-v0", {"host_accel_spread": 0.0}, "coast", seed
     )
     assert inside >= 4 and infeasible >= 5
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open look-ahead defect (docs/envs.md, 'Measured conflict shares'): "
+    "the guard keeps actions at zero tolerance, then ranks a host behind "
+    "against the host ahead",
+)
+@pytest.mark.parametrize("seed", [54, 126])
+def test_full_throttle_behind_a_slower_host_on_the_three_host_ramp(seed):
+    # benchmarks/env_speed.py's conflict shares (RampMergeMulti-v0, default
+    # settings, action +1, seeds 0..199): the ego reaches 22 m/s on the ramp
+    # behind a host at 11 m/s and, behind the default filter, collides on
+    # these two seeds. When fixed, this passes and strict xfail fails it:
+    # then drop the marker.
+    collided, steps, _, _ = _replay("RampMergeMulti-v0", {}, "full_throttle", seed)
+    assert steps > 20
+    assert not collided
