@@ -75,6 +75,10 @@ TARGETS = {
 }
 ORDER2 = {"order": 2}
 ORDER2_COUPLED = {"order": 2, "mode": "coupled"}
+#: The recipe's filter settings (order 2, coupled, gains 2 /s).
+RECIPE_FILTER = {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0}
+#: The recipe: SAPORM behind that filter in training, cost limit 0.2.
+RECIPE_VARIANT = ("saporm", False, RECIPE_FILTER, {"cost_limit": 0.2})
 #: name -> (algo, start-state protocol?, SAPORM filter_kwargs or None, extra kwargs)
 VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
     "paper": ("saporm", True, None, {}),
@@ -94,25 +98,10 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, dict[str, Any]]] = {
         ORDER2_COUPLED,
         {"cost_limit": 1.0},
     ),
-    "recipe": (
-        "saporm",
-        False,
-        {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
-        {"cost_limit": 0.2},
-    ),
-    "recipe+cost0.05": (
-        "saporm",
-        False,
-        {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
-        {"cost_limit": 0.05},
-    ),
+    "recipe": RECIPE_VARIANT,
+    "recipe+cost0.05": ("saporm", False, RECIPE_FILTER, {"cost_limit": 0.05}),
     "ppo": ("ppo", False, None, {}),
-    "recipe+distill": (
-        "saporm",
-        False,
-        {**ORDER2_COUPLED, "alpha1": 2.0, "alpha2": 2.0},
-        {"cost_limit": 0.2},
-    ),
+    "recipe+distill": RECIPE_VARIANT,
     "ppo+distill": ("ppo", False, None, {}),
 }
 #: Variants whose trained model is then distilled (``sb3_ext.distill.RECIPE``).
