@@ -6,9 +6,9 @@ import dataclasses
 import math
 from typing import Any, TypeVar
 
-from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
+from pcbf_filter.validation import check_config_keys
 
 from .noise_presets import resolve_noise
 

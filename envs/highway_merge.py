@@ -56,9 +56,9 @@ from envs._config import (
 )
 from envs.noise_presets import resolve_noise
 from pcbf_filter import SafetyState
-from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.noise import NoiseModel
+from pcbf_filter.validation import check_config_keys
 
 __all__ = ["HighwayRampMergeConfig", "HighwayRampMergeEnv"]
 

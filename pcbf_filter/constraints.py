@@ -74,7 +74,8 @@ from typing import Any, Literal
 import numpy as np
 from scipy.special import ndtri
 
-from ._validation import (
+from .errors import InvalidArgumentError, InvalidShapeError
+from .validation import (
     FloatArray,
     as_finite_array,
     check_covariance,
@@ -82,7 +83,6 @@ from ._validation import (
     check_shape,
     positive_scalar,
 )
-from .errors import InvalidArgumentError, InvalidShapeError
 
 __all__ = [
     "Mode",

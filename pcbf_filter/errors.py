@@ -10,6 +10,7 @@ __all__ = [
     "InfeasibleSafetyError",
     "InvalidArgumentError",
     "InvalidShapeError",
+    "InvalidTypeError",
     "NonFiniteError",
     "PCBFError",
     "UnknownKeyError",
@@ -36,11 +37,28 @@ class InvalidArgumentError(PCBFError, ValueError):
         super().__init__(f"{argument}: {message}")
 
 
+class InvalidTypeError(InvalidArgumentError, TypeError):
+    """An argument has the wrong type (a ``str`` where a number goes, ``bool``
+    for an int, ...).
+
+    A ``TypeError``, as Python raises for a wrong type, and an
+    :class:`InvalidArgumentError` (``ValueError``), so one ``except`` clause
+    catches every bad argument. Accepts ``InvalidTypeError("arg: message")``
+    as :class:`UnknownKeyError` does (gymnasium's ``make`` and unpickling
+    re-create it from its text).
+    """
+
+    def __init__(self, argument: str, message: str | None = None) -> None:
+        if message is None:
+            argument, _, message = argument.partition(": ")
+        super().__init__(argument, message)
+
+
 class UnknownKeyError(InvalidArgumentError, TypeError):
     """A keyword or mapping key names no field of a config dataclass.
 
     The one error of every config's key check in the project
-    (:func:`pcbf_filter._validation.check_config_keys`). ``argument`` is the
+    (:func:`pcbf_filter.validation.check_config_keys`). ``argument`` is the
     misspelt key. It is a ``TypeError`` as Python raises for an unexpected
     keyword, and an :class:`InvalidArgumentError` (``ValueError``) as the
     other bad-value errors.

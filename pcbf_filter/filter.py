@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ._validation import FloatArray, as_finite_array, check_shape
 from .errors import InvalidArgumentError
 from .lookahead import choose_action
 from .qp import CBFQP, BatchFilterResult, FilterResult
@@ -33,6 +32,7 @@ from .state import (
     constraints_from_state,
     constraints_from_states,
 )
+from .validation import FloatArray, as_finite_array, check_shape
 
 __all__ = ["SafetyFilter"]
 

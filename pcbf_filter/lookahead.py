@@ -108,8 +108,8 @@ from typing import Any, cast
 
 import numpy as np
 
-from ._validation import FloatArray, positive_scalar
 from .state import SafetyState
+from .validation import FloatArray, positive_scalar
 
 __all__ = [
     "ACCEL_HOLD",

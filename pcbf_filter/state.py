@@ -17,15 +17,6 @@ from typing import Any, Literal, cast
 import numpy as np
 from scipy.special import ndtri
 
-from ._validation import (
-    FloatArray,
-    as_finite_array,
-    check_config_keys,
-    check_covariance,
-    check_eta,
-    check_shape,
-    positive_scalar,
-)
 from .constraints import (
     Mode,
     NoiseForm,
@@ -35,6 +26,15 @@ from .constraints import (
     rows_unchecked,
 )
 from .errors import InvalidArgumentError
+from .validation import (
+    FloatArray,
+    as_finite_array,
+    check_config_keys,
+    check_covariance,
+    check_eta,
+    check_shape,
+    positive_scalar,
+)
 
 __all__ = [
     "FilterConfig",

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from pcbf_filter._validation import check_config_keys
+from pcbf_filter.validation import check_config_keys
 
 from .loader import FRAME_DT, atomic_write
 

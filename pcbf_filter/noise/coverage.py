@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 from scipy.special import ndtri
 
-from .._validation import (
+from ..errors import InvalidArgumentError, InvalidShapeError
+from ..validation import (
     FloatArray,
     as_finite_array,
     check_eta,
     check_shape,
 )
-from ..errors import InvalidArgumentError, InvalidShapeError
 from .model import NoiseModel
 from .residuals import Predictor, _all_residuals, _trajectories
 

@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import (
+from ..errors import InvalidArgumentError
+from ..validation import (
     FloatArray,
 )
-from ..errors import InvalidArgumentError
 from .coverage import _step_directions, calibrate_noise_model
 from .model import NoiseModel
 from .residuals import Predictor, _all_residuals

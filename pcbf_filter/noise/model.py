@@ -9,14 +9,14 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import (
+from ..errors import InvalidArgumentError
+from ..validation import (
     FloatArray,
     as_finite_array,
     check_covariance,
     check_shape,
     positive_scalar,
 )
-from ..errors import InvalidArgumentError
 
 __all__ = ["NoiseModel"]
 

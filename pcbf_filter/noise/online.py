@@ -9,14 +9,14 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import (
+from ..errors import InvalidArgumentError, InvalidShapeError
+from ..validation import (
     FloatArray,
     as_finite_array,
     check_shape,
     int_at_least,
     positive_scalar,
 )
-from ..errors import InvalidArgumentError, InvalidShapeError
 from .model import NoiseModel
 from .residuals import Predictor, _check_predictor, predicted_velocity
 

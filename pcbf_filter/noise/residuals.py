@@ -8,11 +8,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .._validation import (
+from ..errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
+from ..validation import (
     FloatArray,
     positive_scalar,
 )
-from ..errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
 
 __all__ = ["PREDICTORS", "Predictor", "noise_residuals", "predicted_velocity"]
 

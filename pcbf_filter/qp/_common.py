@@ -7,8 +7,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import FloatArray
 from ..errors import InvalidArgumentError
+from ..validation import FloatArray
 
 EXACT_MAX_ROWS = 6
 """Largest row count the exact backend accepts (its infeasible-case enumeration

@@ -11,8 +11,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .._validation import FloatArray, as_finite_array, check_shape, positive_scalar
 from ..errors import InfeasibleSafetyError, InvalidArgumentError
+from ..validation import FloatArray, as_finite_array, check_shape, positive_scalar
 from ._common import (
     _FEAS_REL,
     _INTERVENTION_TOL,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._validation import FloatArray
+from ..validation import FloatArray
 from ._common import BoolArray
 from .exact_float import solve_1d
 from .relaxed import exact_relaxed

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from .._validation import FloatArray
+from ..validation import FloatArray
 from ._common import _MAGNITUDE_MAX, _RHS_MAX, _ZERO_ROW, _check_magnitude
 from .relaxed import exact_relaxed
 

@@ -18,7 +18,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .._validation import FloatArray
+from ..validation import FloatArray
 from ._common import _FEAS_REL, _OSQP_REL, _RHS_MAX, EXACT_MAX_ROWS, BoolArray
 from .exact_batch import exact_hard
 from .relaxed import exact_relaxed

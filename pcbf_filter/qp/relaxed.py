@@ -14,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import FloatArray
+from ..validation import FloatArray
 from ._common import _FEAS_REL, _RHS_MAX, BoolArray
 
 __all__ = ["exact_relaxed", "relaxed_patterns"]

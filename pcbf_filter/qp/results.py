@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import FloatArray
+from ..validation import FloatArray
 from ._common import BoolArray
 
 __all__ = ["BatchFilterResult", "FilterResult", "FilterStatus"]

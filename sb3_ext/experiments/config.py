@@ -14,9 +14,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from pcbf_filter._validation import check_config_keys
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.state import FilterConfig
+from pcbf_filter.validation import check_config_keys
 
 __all__ = [
     "ALGOS",

@@ -16,8 +16,8 @@ from pcbf_filter import (
     constraints_from_states,
     pairwise_constraints,
 )
-from pcbf_filter._validation import check_covariance
 from pcbf_filter.noise import NoiseModel, OnlineNoiseEstimator
+from pcbf_filter.validation import check_covariance
 
 PRIOR = NoiseModel(mean=[0.0, 0.0], cov=np.eye(2))
 
@@ -135,7 +135,7 @@ def test_rows_that_overflow_name_the_input(k, field, changes):
 
 def test_unknown_config_keys_raise_one_type_that_is_type_and_value_error():
     from pcbf_filter import FilterConfig, UnknownKeyError
-    from pcbf_filter._validation import check_config_keys
+    from pcbf_filter.validation import check_config_keys
 
     assert issubclass(UnknownKeyError, TypeError)
     assert issubclass(UnknownKeyError, InvalidArgumentError)
