@@ -12,7 +12,7 @@ the action (every changed margin stayed >= 0 and below the sampled one).
 
 Re-record (only when a change is *meant* to change actions)::
 
-    PYTHONPATH=$PWD python tests/filter/test_reference_actions.py --record
+    PYTHONPATH=$PWD python tests/envs/test_reference_actions.py --record
 """
 
 from __future__ import annotations
