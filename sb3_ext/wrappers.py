@@ -1,15 +1,17 @@
 """Safety filtering for Gymnasium envs and SB3 VecEnvs.
 
 :class:`PCBFWrapper` filters one env's actions; :class:`PCBFVecEnvFilter` filters
-all sub-envs of a VecEnv in one batched QP call. Both read only
-``env.unwrapped.safety_state()`` and hand it to one
-:class:`pcbf_filter.SafetyFilter` (rows, QP, look-ahead).
+all sub-envs of a VecEnv in one batched call. Both find ``safety_state()``
+through the wrapper chain (``get_wrapper_attr`` / ``env_method``, as SAPORM
+does), take the others' velocity noise from one :class:`_NoiseSource` and hand
+the state to one :class:`pcbf_filter.SafetyFilter` (rows, QP, look-ahead).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, SupportsFloat
+from collections.abc import Callable
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
@@ -22,22 +24,40 @@ from pcbf_filter import (
     FilterConfig,
     FilterResult,
     InvalidArgumentError,
+    InvalidTypeError,
     SafetyFilter,
     SafetyState,
 )
-from pcbf_filter.noise import NoiseModel
+from pcbf_filter.noise import NoiseModel, OnlineNoiseEstimator
+from pcbf_filter.validation import instance, real
 
 __all__ = ["InterventionCost", "PCBFVecEnvFilter", "PCBFWrapper", "apply_noise_model"]
 
 
 def _check_box(space: gym.Space[Any], what: str) -> gym.spaces.Box:
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise TypeError(
-            f"{what}: PCBF filtering needs a 1-D Box action space, got {space!r}"
+        raise InvalidTypeError(
+            what, f"PCBF filtering needs a 1-D Box action space, got {space!r}"
         )
     if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
-        raise TypeError(f"{what}: the Box action space must have finite bounds")
+        raise InvalidTypeError(what, "the Box action space must have finite bounds")
     return space
+
+
+def _safety_state_of(env: gym.Env[Any, Any]) -> Callable[[], SafetyState]:
+    """``env``'s ``safety_state`` method, found through its wrapper chain (the
+    outermost wrapper that defines one wins, as with SB3's ``env_method``)."""
+    try:
+        method = env.get_wrapper_attr("safety_state")
+    except AttributeError:
+        method = None
+    if not callable(method):
+        raise InvalidTypeError(
+            "env",
+            f"{type(env.unwrapped).__name__} has no safety_state() method "
+            "(on the env or a wrapper); PCBFWrapper needs it to build the CBF rows",
+        )
+    return method  # type: ignore[no-any-return]
 
 
 def apply_noise_model(state: SafetyState, model: NoiseModel | None) -> SafetyState:
@@ -52,22 +72,34 @@ def apply_noise_model(state: SafetyState, model: NoiseModel | None) -> SafetySta
     )
 
 
-class _OnlineNoise:
-    """Per-env online estimate of the others' velocity noise (``noise_model="online"``).
+class _NoiseSource:
+    """The others' velocity noise the filter assumes, for one env.
 
-    Starts from the noise the env declares and adapts from the hosts' observed
-    motion, through :class:`pcbf_filter.noise.OnlineNoiseEstimator`.
+    ``noise_model``: ``None`` keeps what the env declares; a
+    :class:`~pcbf_filter.noise.NoiseModel` replaces every other vehicle's;
+    ``"online"`` estimates it from the hosts' observed motion
+    (:class:`~pcbf_filter.noise.OnlineNoiseEstimator`, starting from the
+    noise the env declares), one observation per env step.
     """
 
-    def __init__(self) -> None:
-        self._est: Any = None
+    def __init__(self, noise_model: Any) -> None:
+        if not (noise_model is None or isinstance(noise_model, NoiseModel)) and (
+            noise_model != "online"
+        ):
+            raise InvalidArgumentError(
+                "noise_model",
+                "expected None (use the env's), a NoiseModel or 'online', "
+                f"got {noise_model!r}",
+            )
+        self.online = isinstance(noise_model, str)
+        self._fixed = None if self.online else noise_model
+        self._est: OnlineNoiseEstimator | None = None
 
     def reset(self) -> None:
+        """Forget the online estimate (a new episode has new hosts)."""
         self._est = None
 
-    def _estimator(self, state: SafetyState) -> Any:
-        from pcbf_filter.noise import OnlineNoiseEstimator
-
+    def _estimator(self, state: SafetyState) -> OnlineNoiseEstimator:
         k = state.n_others
         if self._est is None or self._est.n_vehicles != k:
             prior = NoiseModel(
@@ -78,29 +110,18 @@ class _OnlineNoise:
         return self._est
 
     def observe(self, state: SafetyState) -> None:
-        """Consume the hosts' positions and velocities of one (new) step."""
-        self._estimator(state).update(state.p_others, state.v_others, state.dt)
+        """Take the hosts' positions and velocities of a new step (online only)."""
+        if self.online:
+            self._estimator(state).update(state.p_others, state.v_others, state.dt)
 
     def apply(self, state: SafetyState) -> SafetyState:
-        """``state`` with the current estimates as the others' noise."""
+        """``state`` with this source's noise as the others'."""
+        if not self.online:
+            return apply_noise_model(state, self._fixed)
         est = self._estimator(state)
         return dataclasses.replace(
             state, mean_others=est.means(), cov_others=est.covs()
         )
-
-
-def _noise_handler(noise_model: Any) -> tuple[NoiseModel | None, bool]:
-    """Validate ``noise_model``: returns (fixed model or None, online?)."""
-    if noise_model is None:
-        return None, False
-    if isinstance(noise_model, NoiseModel):
-        return noise_model, False
-    if noise_model == "online":
-        return None, True
-    raise InvalidArgumentError(
-        "noise_model",
-        f"expected None (use the env's), a NoiseModel or 'online', got {noise_model!r}",
-    )
 
 
 def _filter_parts(
@@ -114,8 +135,7 @@ def _filter_parts(
     :class:`FilterConfig`) with ``overrides`` applied (unknown keys raise)."""
     if config is None:
         config = FilterConfig()
-    elif not isinstance(config, FilterConfig):
-        raise TypeError(f"config: expected a FilterConfig or None, got {config!r}")
+    instance("config", config, FilterConfig, "a FilterConfig or None")
     if overrides:
         config = config.replace(**overrides)
     qp = CBFQP(box.shape[0], box.low, box.high, backend=backend, strict=strict)  # type: ignore[arg-type]
@@ -137,11 +157,16 @@ def _info_entry(res: FilterResult) -> dict[str, Any]:
 class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Filter every action through the chance-constrained CBF-QP and look-ahead.
 
+    :meth:`action` is the one place that filters (the ``ActionWrapper`` hook,
+    called once per step); :meth:`step` adds the result to ``info``.
+
     Parameters
     ----------
     env : gym.Env
-        An env whose ``unwrapped`` exposes ``safety_state() -> SafetyState`` and
-        whose action space is a finite 1-D ``Box``.
+        An env exposing ``safety_state() -> SafetyState`` (itself or a wrapper
+        in its chain: found with ``get_wrapper_attr``, so a wrapper that
+        changes the state is seen) and whose action space is a finite 1-D
+        ``Box``.
     config : FilterConfig, optional
         Filter parameters; ``None`` is :class:`pcbf_filter.FilterConfig`'s
         defaults (order-2 rows, look-ahead guard, ``r_safe=8`` [m],
@@ -156,7 +181,7 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
     **overrides
         :class:`pcbf_filter.FilterConfig` fields applied on top of ``config``
         (e.g. ``alpha=0.75, order=1, dt=0.01`` for the paper's one-step rows);
-        a misspelt name raises :class:`pcbf_filter.InvalidArgumentError`.
+        a misspelt name raises :class:`pcbf_filter.UnknownKeyError`.
 
     Notes
     -----
@@ -203,55 +228,44 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         )
         gym.ActionWrapper.__init__(self, env)
         box = _check_box(env.action_space, "env.action_space")
-        if not callable(getattr(env.unwrapped, "safety_state", None)):
-            raise TypeError(
-                f"env: {type(env.unwrapped).__name__} has no safety_state() method; "
-                "PCBFWrapper needs it to build the CBF rows"
-            )
+        # Looked up once: the chain below this wrapper does not change.
+        self._safety_state = _safety_state_of(env)
         self.safety_filter = _filter_parts(box, config, overrides, backend, strict)
         self.config = self.safety_filter.config
         self.qp = self.safety_filter.qp
-        self._fixed_noise, online = _noise_handler(noise_model)
-        self._online = _OnlineNoise() if online else None
+        self._noise = _NoiseSource(noise_model)
         self.last_result: FilterResult | None = None
-        # Looked up once: each step would otherwise walk the wrapper chain.
-        self._base: Any = env.unwrapped
         self._dtype = box.dtype
 
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        if self._online is not None:
-            self._online.reset()
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        self._noise.reset()
         self.last_result = None
-        return self.env.reset(**kwargs)
+        return self.env.reset(seed=seed, options=options)
 
     def current_state(self) -> SafetyState:
         """The env's safety state with this wrapper's noise model applied."""
-        state: SafetyState = self._base.safety_state()
-        if self._online is not None:
-            return self._online.apply(state)
-        return apply_noise_model(state, self._fixed_noise)
+        return self._noise.apply(self._safety_state())
 
     def filter(self, action: Any) -> FilterResult:
         """Filter ``action`` at the current state without stepping."""
         return self.safety_filter.filter(self.current_state(), action)
 
     def action(self, action: Any) -> Any:
-        res = self.filter(action)
-        self.last_result = res
-        return res.action.astype(self._dtype, copy=False)
+        """The safe action to apply this step (stored in :attr:`last_result`)."""
+        state = self._safety_state()
+        # One observation per step: the state this action is taken in.
+        self._noise.observe(state)
+        self.last_result = self.safety_filter.filter(self._noise.apply(state), action)
+        return self.last_result.action.astype(self._dtype, copy=False)
 
     def step(
         self, action: Any
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        if self._online is not None:
-            # One observation per step: the state this action is taken in.
-            self._online.observe(self._base.safety_state())
-        res = self.filter(action)
-        self.last_result = res
-        safe = res.action.astype(self._dtype, copy=False)
-        obs, reward, terminated, truncated, info = self.env.step(safe)
-        info = dict(info)
-        info["pcbf"] = _info_entry(res)
+        obs, reward, terminated, truncated, info = super().step(action)
+        # ActionWrapper.step called action(), which set last_result.
+        info = {**info, "pcbf": _info_entry(cast(FilterResult, self.last_result))}
         return obs, reward, terminated, truncated, info
 
 
@@ -282,19 +296,11 @@ class InterventionCost(
         inner: Any = env
         while not isinstance(inner, PCBFWrapper):
             if not isinstance(inner, gym.Wrapper):
-                raise TypeError(
-                    f"env: InterventionCost needs a PCBFWrapper inside, got {env!r}"
+                raise InvalidTypeError(
+                    "env", f"InterventionCost needs a PCBFWrapper inside, got {env!r}"
                 )
             inner = inner.env
-        if isinstance(weight, bool) or not isinstance(
-            weight, (int, float, np.integer, np.floating)
-        ):
-            raise TypeError(f"weight: expected a float, got {weight!r}")
-        if not (np.isfinite(weight) and weight > 0):
-            raise InvalidArgumentError(
-                "weight", f"must be finite and > 0, got {weight}"
-            )
-        self.weight = float(weight)
+        self.weight = real("weight", weight, low=0.0, low_open=True)
 
     def step(
         self, action: Any
@@ -306,12 +312,12 @@ class InterventionCost(
 
 
 class PCBFVecEnvFilter(VecEnvWrapper):
-    """Filter all sub-envs' actions in one batched QP call per vector step.
+    """Filter all sub-envs' actions in one batched call per vector step.
 
     Works with ``DummyVecEnv`` and ``SubprocVecEnv``: the states are fetched with
-    ``env_method("safety_state")``. Parameters are those of :class:`PCBFWrapper`;
-    results equal the per-env wrapper's (padding rows for envs that see fewer
-    vehicles are inactive).
+    ``env_method("safety_state")`` (through each sub-env's wrapper chain).
+    Parameters are those of :class:`PCBFWrapper`; results equal the per-env
+    wrapper's (padding rows for envs that see fewer vehicles are inactive).
     """
 
     def __init__(
@@ -327,28 +333,23 @@ class PCBFVecEnvFilter(VecEnvWrapper):
         super().__init__(venv)
         box = _check_box(venv.action_space, "venv.action_space")
         if not venv.has_attr("safety_state"):
-            raise TypeError("venv: every sub-env must expose safety_state()")
+            raise InvalidTypeError("venv", "every sub-env must expose safety_state()")
         self.safety_filter = _filter_parts(box, config, overrides, backend, strict)
         self.config = self.safety_filter.config
         self.qp = self.safety_filter.qp
-        self._fixed_noise, online = _noise_handler(noise_model)
-        self._online = (
-            [_OnlineNoise() for _ in range(self.num_envs)] if online else None
-        )
+        self._noise = [_NoiseSource(noise_model) for _ in range(self.num_envs)]
         self.last_result: BatchFilterResult | None = None
 
     def _states(self) -> list[SafetyState]:
+        """Each sub-env's state this step, with its noise source's noise."""
         states: list[SafetyState] = self.venv.env_method("safety_state")
-        if self._online is not None:
-            for est, s in zip(self._online, states, strict=True):
-                est.observe(s)
-            return [est.apply(s) for est, s in zip(self._online, states, strict=True)]
-        return [apply_noise_model(s, self._fixed_noise) for s in states]
+        for source, state in zip(self._noise, states, strict=True):
+            source.observe(state)
+        return [s.apply(x) for s, x in zip(self._noise, states, strict=True)]
 
     def reset(self) -> Any:
-        if self._online is not None:
-            for est in self._online:
-                est.reset()
+        for source in self._noise:
+            source.reset()
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -369,6 +370,6 @@ class PCBFVecEnvFilter(VecEnvWrapper):
             raise RuntimeError("step_wait called before step_async")
         for i, info in enumerate(infos):
             info["pcbf"] = _info_entry(res[i])
-            if dones[i] and self._online is not None:
-                self._online[i].reset()
+            if dones[i]:
+                self._noise[i].reset()
         return obs, rewards, dones, infos

@@ -7,6 +7,7 @@ closed form; the RampMerge envs have their own outcome tests in tests/envs.
 from __future__ import annotations
 
 import csv
+import dataclasses
 from typing import ClassVar
 
 import gymnasium as gym
@@ -280,6 +281,39 @@ def test_safety_callback_logs_the_keys(tmp_path):
     assert len(cb.ep_costs) == len(cb.ep_collisions) >= 1
 
 
+class ShiftedLeaders(gym.Wrapper):
+    """A wrapper that changes the safety state: every leader 15 m closer."""
+
+    def safety_state(self):
+        state = self.env.unwrapped.safety_state()
+        return dataclasses.replace(state, p_others=state.p_others - [15.0, 0.0])
+
+
+def test_both_filters_see_the_safety_state_of_a_wrapper_in_the_chain():
+    # The wrapper, the VecEnv filter and SAPORM all find safety_state()
+    # through the chain: a wrapper that changes the state changes what both
+    # filters build their rows from, and the two agree.
+    plain, shifted = PCBFWrapper(Follow()), PCBFWrapper(ShiftedLeaders(Follow()))
+    plain.reset(seed=3)
+    shifted.reset(seed=3)
+    np.testing.assert_array_equal(
+        shifted.current_state().p_others, plain.current_state().p_others - [15.0, 0.0]
+    )
+    action = np.array([1.0], np.float32)
+    near, far = shifted.filter(action), plain.filter(action)
+    assert near.backup_margin < far.backup_margin - 1.0
+
+    venv = PCBFVecEnvFilter(DummyVecEnv([lambda: ShiftedLeaders(Follow())]))
+    venv.seed(3)
+    venv.reset()
+    venv.step(action[None])
+    shifted.reset(seed=3)
+    _, _, _, _, info = shifted.step(action)
+    np.testing.assert_array_equal(
+        venv.last_result[0].action, info["pcbf"]["safe_action"]
+    )
+
+
 def test_online_noise_model_adapts_from_the_observed_hosts():
     # The leaders move deterministically, so the estimate must fall well below
     # the env's declared prior (0.04 I) once enough steps are seen.
@@ -303,7 +337,7 @@ def test_online_noise_model_adapts_from_the_observed_hosts():
     for _ in range(60):
         venv.step(np.zeros((2, 1), np.float32))
     states = venv.venv.env_method("safety_state")
-    for est, state in zip(venv._online, states, strict=True):
+    for est, state in zip(venv._noise, states, strict=True):
         assert np.trace(est.apply(state).cov_others[0]) < 0.1 * np.trace(prior)
 
 
