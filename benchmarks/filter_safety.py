@@ -18,7 +18,7 @@ look-ahead-fallback rates, merge success, time to merge and mean speed. Forms:
 violation), ``order2-fallback`` (look-ahead only when the QP is infeasible),
 ``paper-guard`` (one-step rows with the guard).
 
-The targets (issue 12) are checked for ``order2`` in every row: no collision;
+The targets are checked for ``order2`` in every row: no collision;
 violation-step rate <= 1 - eta and <= the unfiltered run's; QP infeasible on
 <= 1 % of steps; for policies that merge safely unfiltered (no collision, no
 violation, some success) time to merge within 15 % of unfiltered.
@@ -29,8 +29,9 @@ Usage::
         [--envs RampMerge-v0,...] [--drivers full_brake,...] [--forms none,...]
         [--ppo-steps 50000] [--quick]
 
-Writes ``benchmarks/results/filter_safety.json`` / ``.md`` and
-``docs/figures/filter_safety_violation.png``.
+Writes ``benchmarks/results/filter_safety.json`` and
+``docs/figures/filter_safety_violation.png``, prints the tables; ``python
+benchmarks/report.py`` puts them in docs/results.md (:func:`section`).
 """
 
 from __future__ import annotations
@@ -60,11 +61,6 @@ FORMS: dict[str, dict[str, Any] | None] = {
     "order2-off": {"lookahead": "off"},
     "order2-fallback": {"lookahead": "fallback"},
     "paper-guard": {"order": 1, "alpha": 0.75, "dt": 0.01},
-    # A wider look-ahead margin (default 1 m): the plans chosen pass farther.
-    "order2-margin3": {"lookahead_margin": 3.0},
-    # Counting on the hosts' reported accelerations (HighwayRampMerge-v0's
-    # states carry host_accel_spread = 1.5 m/s^2; the other envs' 0).
-    "order2-accel0": {"lookahead_accel": 0.0},
 }
 
 DRIVERS = (
@@ -98,6 +94,8 @@ def settings(env_id: str) -> list[tuple[str, dict[str, Any]]]:
         ]
     if env_id == "NGSIMMerge-v0":
         return [("I-80 episodes (shipped data), whole", {"rollout_length": None})]
+    if env_id == "SumoRampMerge-v0":
+        return [("Krauss hosts, default flow", {})]
     raise ValueError(f"env: no settings for {env_id!r}")
 
 
@@ -107,6 +105,7 @@ ENVS = (
     "RampMergeMulti-v0",
     "HighwayRampMerge-v0",
     "NGSIMMerge-v0",
+    "SumoRampMerge-v0",
 )
 
 
@@ -171,7 +170,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
 def check_targets(
     rows: list[dict[str, Any]], eta: float = 0.99
 ) -> list[dict[str, Any]]:
-    """Per (env, setting, driver): the order-2 row against issue 12's targets."""
+    """Per (env, setting, driver): the order-2 row against the targets."""
     by = {(r["env_id"], r["setting"], r["driver"], r["form"]): r for r in rows}
     out = []
     for (env_id, setting, driver, form), r in by.items():
@@ -259,35 +258,9 @@ def summary(rows: list[dict[str, Any]], targets: list[dict[str, Any]]) -> list[s
     return lines
 
 
-def markdown(
-    rows: list[dict[str, Any]], targets: list[dict[str, Any]], meta: dict
-) -> str:
+def _row_tables(rows: list[dict[str, Any]], targets: list[dict[str, Any]]) -> list[str]:
+    """One table per (env, setting): each policy's row per form and its target."""
     forms = [f for f in FORMS if any(r["form"] == f for r in rows)]
-    lines = [
-        "# Filter safety: every policy, every env",
-        "",
-        f"`{meta['command']}` ({meta['episodes']} episodes per row, seeds "
-        f"{SEED_BASE}+, {meta['date']}, {meta['wall_min']:.1f} min on "
-        f"{meta['machine']}).",
-        *(
-            f"Rows it did not rerun: `{h['command']}` ({h['date']}, "
-            f"{h['wall_min']:.1f} min)."
-            for h in meta.get("history", [])
-        ),
-        "",
-        "Per form: collisions / episodes, R_safe violation-step rate (in brackets, "
-        "without the first steps of episodes that start inside R_safe, which no "
-        "filter can act on), then for the "
-        "filtered forms QP-infeasible and look-ahead-fallback step rates; for "
-        "`order2` also intervention rate, merge success, time to merge [s] and mean "
-        "speed [m/s] (unfiltered in brackets). Target: the `order2` row meets "
-        "issue 12's targets (yes/no, failed checks named).",
-        "",
-        "## Summary (pooled per env id; violation after the first clear step)",
-        "",
-        *summary(rows, targets),
-        "",
-    ]
     tmap = {(t["env_id"], t["setting"], t["driver"]): t for t in targets}
     by = {(r["env_id"], r["setting"], r["driver"], r["form"]): r for r in rows}
     keys = sorted(
@@ -298,41 +271,73 @@ def markdown(
             DRIVERS.index(k[2]),
         ),
     )
-    for env_id in dict.fromkeys(k[0] for k in keys):
-        for setting in dict.fromkeys(k[1] for k in keys if k[0] == env_id):
-            lines += [f"## {env_id}, {setting}", ""]
-            head = ["policy"] + [
-                f"{f}: coll / viol" + ("" if f == "none" else " / infeas / fb")
-                for f in forms
-            ]
-            head += ["order2: interv / success / t merge / speed", "target"]
-            lines.append("| " + " | ".join(head) + " |")
-            lines.append("|" + "---|" * len(head))
-            for k in keys:
-                if k[:2] != (env_id, setting):
-                    continue
-                cells = [k[2]]
-                for f in forms:
-                    r = by.get((*k, f))
-                    if r is None:
-                        cells.append("")
-                        continue
-                    n = int(r["episodes"])
-                    c = f"{r['collisions']}/{n} / {_fmt(r['cost_rate'])}"
-                    if r["cost_rate"] > r["cost_rate_after_clear"]:
-                        c += f" ({_fmt(r['cost_rate_after_clear'])})"
-                    if f != "none":
-                        infeas = _fmt(r["qp_infeasible_rate"])
-                        c += f" / {infeas} / {_fmt(r['fallback_rate'])}"
-                    cells.append(c)
-                r, u = by.get((*k, "order2")), by.get((*k, "none"))
-                cells.append("" if r is None else _order2_cell(r, u))
-                t = tmap.get(k)
-                cells.append("" if t is None else _target_cell(t))
-                lines.append("| " + " | ".join(cells) + " |")
-            lines.append("")
+    lines: list[str] = []
+    for env_id, setting in dict.fromkeys(k[:2] for k in keys):
+        head = ["policy"] + [
+            f"{f}: coll / viol" + ("" if f == "none" else " / infeas / fb")
+            for f in forms
+        ]
+        head += ["order2: interv / success / t merge / speed", "target"]
+        lines += [f"#### {env_id}, {setting}", ""]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for k in (k for k in keys if k[:2] == (env_id, setting)):
+            cells = [k[2]] + [_form_cell(by.get((*k, f)), f) for f in forms]
+            r, u = by.get((*k, "order2")), by.get((*k, "none"))
+            cells.append("" if r is None else _order2_cell(r, u))
+            t = tmap.get(k)
+            cells.append("" if t is None else _target_cell(t))
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _form_cell(r: dict[str, Any] | None, form: str) -> str:
+    if r is None:
+        return ""
+    c = f"{r['collisions']}/{int(r['episodes'])} / {_fmt(r['cost_rate'])}"
+    if r["cost_rate"] > r["cost_rate_after_clear"]:
+        c += f" ({_fmt(r['cost_rate_after_clear'])})"
+    if form != "none":
+        c += f" / {_fmt(r['qp_infeasible_rate'])} / {_fmt(r['fallback_rate'])}"
+    return c
+
+
+def section(result: dict[str, Any]) -> str:
+    """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    rows, targets, meta = result["rows"], result["targets"], result["meta"]
     met = sum(t["met"] for t in targets)
-    lines += [f"Targets met in {met} of {len(targets)} rows.", ""]
+    runs = [*meta.get("history", []), meta]
+    lines = [
+        f"`{meta['command']}`, {meta['episodes']} episodes per row (seeds "
+        f"{SEED_BASE}+); rows of earlier runs kept by `--update`: "
+        + "; ".join(f"`{h['command']}`" for h in runs[:-1])
+        if len(runs) > 1
+        else f"`{meta['command']}`, {meta['episodes']} episodes per row "
+        f"(seeds {SEED_BASE}+).",
+        "",
+        "Per form: collisions / episodes, R_safe violation-step rate (in brackets, "
+        "without the first steps of episodes that start inside R_safe, which no "
+        "filter can act on), then for the filtered forms the QP-infeasible and "
+        "look-ahead-fallback step rates; for `order2` also the intervention "
+        "rate, merge success, time to merge [s] and mean speed [m/s] (unfiltered "
+        "in brackets). Targets of each `order2` row: no collision; violation "
+        "<= 1 - eta and <= unfiltered; QP infeasible <= 1 %; time to merge "
+        "within 15 % of unfiltered for policies that merge safely unfiltered.",
+        "",
+        "Pooled per env id (violation after the first clear step):",
+        "",
+        *summary(rows, targets),
+        "",
+        f"**Targets met in {met} of {len(targets)} rows.**",
+        "",
+        "![violation-step rate per policy](figures/filter_safety_violation.png)",
+        "",
+        "<details><summary>Every row</summary>",
+        "",
+        *_row_tables(rows, targets),
+        "</details>",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -397,24 +402,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--figure", type=Path, default=FIGURE)
     p.add_argument("--quick", action="store_true", help="one setting per env")
     p.add_argument(
-        "--from-json", type=Path, help="re-render the tables and plot of a run"
-    )
-    p.add_argument(
         "--update",
         type=Path,
         help="an earlier run's JSON: this run's rows replace its rows of the same "
         "env, setting, driver and form (e.g. rerun one form after a change)",
     )
     args = p.parse_args(argv)
-    if args.from_json is not None:
-        run = json.loads(args.from_json.read_text())
-        targets = check_targets(run["rows"])
-        text = markdown(run["rows"], targets, run["meta"])
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "filter_safety.md").write_text(text)
-        plot(run["rows"], args.figure)
-        print(text)
-        return 0
     env_ids = [e for e in args.envs.split(",") if e]
     drivers = [d for d in args.drivers.split(",") if d]
     forms = [f for f in args.forms.split(",") if f]
@@ -480,11 +473,11 @@ def main(argv: list[str] | None = None) -> int:
         json.dumps(
             {"meta": meta, "rows": rows, "targets": targets}, indent=1, default=float
         )
+        + "\n"
     )
-    text = markdown(rows, targets, meta)
-    (args.out / "filter_safety.md").write_text(text)
+    result = {"meta": meta, "rows": rows, "targets": targets}
     plot(rows, args.figure)
-    print(text)
+    print(section(result))
     return 0
 
 
