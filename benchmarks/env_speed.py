@@ -10,8 +10,7 @@ Times, side by side in one run:
 (e) HighwayRampMerge-v0 bare and wrapped, if it can be made;
 (f) SumoRampMerge-v0 (extra ``pcbf-sb3[sumo]``) bare on libsumo and on TraCI,
     and behind the filter; timed one after the other (libsumo holds one
-    simulation per process), each keeping its fastest chunk. ``--sumo-only``
-    runs just these and writes ``env_speed_sumo.{json,md}``.
+    simulation per process), each keeping its fastest chunk.
 
 Actions are drawn uniformly from [0, 1] (seeded) so the ego makes progress and
 meets the hosts; resets are included in the timings. The configurations are
@@ -20,22 +19,19 @@ of a shared machine does not land on one side of a ratio.
 
 With ``--conflicts N`` it also measures, over seeds ``0..N-1``, how often the
 full-throttle and constant-speed policies collide / enter R_safe with and without
-the filter (the scenario's conflict shares, quoted in docs/envs.md).
+the filter (the scenario's conflict shares).
 
 Usage::
 
     python benchmarks/env_speed.py [--steps 20000] [--highway-steps 300]
                                    [--conflicts 200] [--sumo-steps 3000]
-    python benchmarks/env_speed.py --sumo-only [--sumo-steps 3000]
 
-Writes ``benchmarks/results/env_speed.json`` and ``env_speed.md``.
+Writes ``benchmarks/results/env_speed.json`` and prints :func:`section`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 import warnings
 from pathlib import Path
@@ -46,7 +42,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the ids)
 
-RESULTS = Path(__file__).resolve().parent / "results"
+from _common import RESULTS, run_meta, table, write_result
 
 
 def _actions(space: gym.Space[Any], n: int, seed: int = 0) -> list[Any]:
@@ -238,24 +234,6 @@ def conflicts(n_seeds: int) -> list[dict[str, Any]]:
     return rows
 
 
-def conflicts_markdown(rows: list[dict[str, Any]]) -> str:
-    lines = [
-        "",
-        "## Conflict shares (seeds 0..N-1, PCBFWrapper, default filter)",
-        "",
-        "| case | policy | filter | collisions | within R_safe | R_safe steps "
-        "| success |",
-        "|---|---|---|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['case']} | {r['policy']} | {'PCBF' if r['filtered'] else 'none'} "
-            f"| {r['collision_share']:.1%} | {r['near_share']:.1%} "
-            f"| {r['violation_step_rate']:.2%} | {r['success_share']:.1%} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
 def run_sumo(steps: int, rounds: int = 5) -> dict[str, Any]:
     """SumoRampMerge-v0 rows, one configuration at a time (see (f))."""
     from sb3_ext import PCBFWrapper
@@ -293,29 +271,46 @@ def run_sumo(steps: int, rounds: int = 5) -> dict[str, Any]:
     return res
 
 
-def markdown(res: dict[str, Any], rat: dict[str, float], meta: dict[str, Any]) -> str:
-    lines = [
-        "# Environment step throughput",
-        "",
-        f"`{meta['command']}` on {meta['machine']} (Python {meta['python']}), "
-        f"{meta['date']}. Targets: bare RampMerge >= 20k steps/s; wrapped step "
-        "time <= 1.5x bare.",
-        "",
-        "| configuration | steps | steps/s | us/step |",
-        "|---|---:|---:|---:|",
-    ]
-    for name, r in res.items():
+def section(result: dict[str, Any]) -> str:
+    """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    rows = []
+    for name, r in result["results"].items():
         if "unavailable" in r:
-            lines.append(f"| {name} | - | unavailable | {r['unavailable']} |")
+            rows.append([name, "-", "unavailable", r["unavailable"]])
         else:
             us = 1e6 / r["steps_per_s"]
-            lines.append(
-                f"| {name} | {r['steps']} | {r['steps_per_s']:,.0f} | {us:,.1f} |"
-            )
-    lines += ["", "| step-time ratio | value | target |", "|---|---:|---:|"]
-    for name, v in rat.items():
-        lines.append(f"| {name} | {v:.2f}x | <= 1.5x |")
-    return "\n".join(lines) + "\n"
+            rows.append([name, r["steps"], f"{r['steps_per_s']:,.0f}", f"{us:,.1f}"])
+    ratios = [[name, f"{v:.2f}x"] for name, v in result["ratios"].items()]
+    lines = [
+        f"`{result['meta']['command']}`: configurations timed in interleaved "
+        "chunks, each keeping its fastest; uniform [0, 1] actions.",
+        "",
+        *table(["configuration", "steps", "steps/s", "us/step"], rows),
+        "",
+        *table(["step-time ratio", "wrapped / bare"], ratios),
+        "",
+    ]
+    if result.get("conflicts"):
+        shares = [
+            [
+                r["case"],
+                r["policy"],
+                "PCBF" if r["filtered"] else "none",
+                f"{r['collision_share']:.1%}",
+                f"{r['near_share']:.1%}",
+                f"{r['violation_step_rate']:.2%}",
+                f"{r['success_share']:.1%}",
+            ]
+            for r in result["conflicts"]
+        ]
+        head = ["case", "policy", "filter", "collisions", "within R_safe"]
+        lines += [
+            "Conflict shares of two fixed policies (seeds 0..N-1, the default filter):",
+            "",
+            *table([*head, "R_safe steps", "success"], shares, "lllrrrr"),
+            "",
+        ]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -335,64 +330,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--sumo-steps", type=int, default=3000, help="steps per SumoRampMerge timing"
     )
-    ap.add_argument(
-        "--sumo-only", action="store_true", help="only the SumoRampMerge-v0 rows"
-    )
     ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
     args = ap.parse_args(argv)
-    if args.sumo_only:
-        return _main_sumo(args)
     if args.steps < 16 or args.highway_steps < 1 or args.conflicts < 0:
         ap.error("--steps must be >= 16, --highway-steps >= 1, --conflicts >= 0")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = run(args.steps, args.highway_steps)
-        res.update(run_sumo(args.sumo_steps))
+        if args.sumo_steps > 0:
+            res.update(run_sumo(args.sumo_steps))
         rows = conflicts(args.conflicts) if args.conflicts > 0 else []
-    rat = ratios(res)
-    meta = {
-        "command": f"python benchmarks/env_speed.py --steps {args.steps} "
-        f"--highway-steps {args.highway_steps} --conflicts {args.conflicts} "
-        f"--sumo-steps {args.sumo_steps}",
-        "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
-        "python": platform.python_version(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    result = {
+        "meta": run_meta("env_speed", argv),
+        "results": res,
+        "ratios": ratios(res),
+        "conflicts": rows,
     }
-    md = markdown(res, rat, meta) + (conflicts_markdown(rows) if rows else "")
-    print(md)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "env_speed.json").write_text(
-        json.dumps(
-            {"meta": meta, "results": res, "ratios": rat, "conflicts": rows}, indent=2
-        )
-        + "\n"
-    )
-    (args.out / "env_speed.md").write_text(md)
-    return 0
-
-
-def _main_sumo(args: argparse.Namespace) -> int:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = run_sumo(args.sumo_steps)
-    meta = {
-        "command": f"python benchmarks/env_speed.py --sumo-only "
-        f"--sumo-steps {args.sumo_steps}",
-        "machine": f"{platform.machine()} {platform.processor() or platform.system()}",
-        "python": platform.python_version(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-    }
-    rat = ratios(res)
-    md = markdown(res, rat, meta).replace(
-        "Targets: bare RampMerge >= 20k steps/s",
-        "Target: bare SumoRampMerge >= 1k steps/s",
-    )
-    print(md)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "env_speed_sumo.json").write_text(
-        json.dumps({"meta": meta, "results": res, "ratios": rat}, indent=2) + "\n"
-    )
-    (args.out / "env_speed_sumo.md").write_text(md)
+    write_result(args.out / "env_speed.json", result)
+    print(section(result))
     return 0
 
 

@@ -7,20 +7,19 @@
     workspace of the same pattern, with none of (b)'s checks or bookkeeping
     (what any workspace on OSQP's public calls costs at least).
 All problems have an unsafe nominal action, so every call really solves a QP.
-The four are timed in interleaved rounds and each keeps its best round, so a
+The five are timed in interleaved rounds and each keeps its best round, so a
 slow spell of a shared machine hits them alike rather than one of them.
 
-Usage: ``python benchmarks/filter_speed.py [--problems 300] [--out benchmarks/results]``
-Writes ``filter_speed.json`` and ``filter_speed.md``.
+Usage: ``python benchmarks/filter_speed.py [--problems 300] [--rounds 5]``
+Writes ``benchmarks/results/filter_speed.json`` and prints :func:`section`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import osqp
@@ -28,6 +27,8 @@ import qpsolvers
 import scipy.sparse as sp
 
 from pcbf_filter import CBFQP
+
+from _common import RESULTS, run_meta, table, write_result
 
 
 def make_problems(rng, n, m, count):
@@ -118,7 +119,7 @@ def main(argv=None):
     ap.add_argument("--problems", type=int, default=300)
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     rows = []
@@ -161,36 +162,58 @@ def main(argv=None):
                 }
             )
     meta = {
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "python": platform.python_version(),
+        **run_meta("filter_speed", argv),
         "numpy": np.__version__,
         "qpsolvers": qpsolvers.__version__,
         "problems_per_case": args.problems,
         "batch": args.batch,
         "rounds": args.rounds,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    payload = json.dumps({"meta": meta, "rows": rows}, indent=2)
-    (args.out / "filter_speed.json").write_text(payload)
-    head = (
-        "| n_a | rows | (a) naive qpsolvers [us] | (b) OSQP workspace [us] | "
-        "(c) exact, one [us] | (d) exact, batch 1024 [us/action] | "
-        "(e) OSQP update + solve alone [us] | b vs a | d vs a | e vs a |\n"
-        "|---|---|---|---|---|---|---|---|---|---|\n"
-    )
-    body = "".join(
-        f"| {r['n_a']} | {r['rows']} | {r['naive_qpsolvers_us']:.0f} | "
-        f"{r['osqp_workspace_us']:.1f} | {r['exact_single_us']:.1f} | "
-        f"{r['exact_batch1024_us']:.2f} | {r['osqp_public_calls_us']:.1f} | "
-        f"{r['speedup_b_vs_a']:.1f}x | {r['speedup_d_vs_a']:.0f}x | "
-        f"{r['speedup_e_vs_a']:.1f}x |\n"
-        for r in rows
-    )
-    md = head + body
-    (args.out / "filter_speed.md").write_text(md)
-    print(md)
+    result = {"meta": meta, "rows": rows}
+    write_result(args.out / "filter_speed.json", result)
+    print(section(result))
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+def section(result: dict[str, Any]) -> str:
+    """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    head = [
+        "n_a",
+        "rows",
+        "(a) naive qpsolvers [us]",
+        "(b) OSQP workspace [us]",
+        "(c) exact, one [us]",
+        "(d) exact, batch 1024 [us/action]",
+        "(e) OSQP update + solve alone [us]",
+        "b vs a",
+        "d vs a",
+        "e vs a",
+    ]
+    rows = [
+        [
+            r["n_a"],
+            r["rows"],
+            f"{r['naive_qpsolvers_us']:.0f}",
+            f"{r['osqp_workspace_us']:.1f}",
+            f"{r['exact_single_us']:.1f}",
+            f"{r['exact_batch1024_us']:.2f}",
+            f"{r['osqp_public_calls_us']:.1f}",
+            f"{r['speedup_b_vs_a']:.1f}x",
+            f"{r['speedup_d_vs_a']:.0f}x",
+            f"{r['speedup_e_vs_a']:.1f}x",
+        ]
+        for r in result["rows"]
+    ]
+    return "\n".join(
+        [
+            f"`{result['meta']['command']}`: microseconds per filtered action, "
+            "the five timed in interleaved rounds (best round kept); every "
+            "problem has an unsafe nominal action, so every call solves a QP. "
+            "(e) is the floor of any workspace on OSQP's public calls: `update` "
+            "+ `solve` on a set-up workspace of the same pattern, nothing "
+            "checked or converted.",
+            "",
+            *table(head, rows),
+            "",
+        ]
+    )

@@ -12,7 +12,7 @@ Run::
 
     .venv/bin/python benchmarks/ngsim_load.py [--rows 1200000] [--keep DIR]
 
-Prints a table and writes ``benchmarks/results/ngsim_load.json``.
+Writes ``benchmarks/results/ngsim_load.json`` and prints :func:`section`.
 """
 
 from __future__ import annotations
@@ -20,15 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
-HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results" / "ngsim_load.json"
+from _common import RESULTS, run_meta, table, write_result
 
 _CHILD = r"""
 import json, resource, sys, time, tracemalloc
@@ -145,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             + (f"  tracemalloc peak {traced:.0f} MB" if traced is not None else "")
         )
     result = {
+        "meta": run_meta("ngsim_load", argv),
         "rows": n_rows,
         "file_mb": size_mb,
         "generate_seconds": gen_s,
@@ -153,17 +153,38 @@ def main(argv: list[str] | None = None) -> int:
         "within_limit": all(
             r["maxrss_mb"] < 2048 for k, r in runs.items() if "naive" not in k
         ),
-        "python": platform.python_version(),
-        "command": "python benchmarks/ngsim_load.py " + " ".join(argv or sys.argv[1:]),
     }
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {RESULTS}")
+    write_result(RESULTS / "ngsim_load.json", result)
+    print(section(result))
     if not args.keep:
         for p in sorted(work.rglob("*"), reverse=True):
             p.unlink() if p.is_file() else p.rmdir()
         work.rmdir()
     return 0
+
+
+def section(result: dict[str, Any]) -> str:
+    """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    rows = [
+        [
+            name,
+            f"{r['seconds']:.2f}",
+            f"{r['maxrss_mb']:.0f}",
+            f"{r['rss_delta_mb']:.0f}",
+        ]
+        for name, r in result["runs"].items()
+        if r["tracemalloc_peak_mb"] is None
+    ]
+    return "\n".join(
+        [
+            f"`{result['meta']['command']}`: a generated raw I-80 file of "
+            f"{result['rows']:,} rows ({result['file_mb']:.0f} MB, the size of one "
+            "real 15-minute period), each load in a fresh process:",
+            "",
+            *table(["load", "wall [s]", "peak RSS [MB]", "over imports [MB]"], rows),
+            "",
+        ]
+    )
 
 
 if __name__ == "__main__":

@@ -47,8 +47,9 @@ Usage::
     python benchmarks/saporm_alone.py [--steps 200000] [--seeds 0,1,2]
         [--episodes 200] [--jobs 2] [--variants paper,...]
 
-Writes ``benchmarks/results/saporm_alone.{json,md}``; the md table is quoted in
-docs/results.md. Runs ``--jobs`` trainings at a time, one torch thread each.
+Writes ``benchmarks/results/saporm_alone.json`` (every run also to
+``saporm_alone_runs.jsonl`` as it ends) and prints :func:`section`. Runs
+``--jobs`` trainings at a time, one torch thread each.
 """
 
 from __future__ import annotations
@@ -65,6 +66,8 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from _common import table, write_result
 
 ENV_ID = "RampMerge-v0"
 TARGETS = {
@@ -249,46 +252,47 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown(summary: list[dict[str, Any]], meta: dict[str, Any]) -> str:
-    lines = [
-        "# SAPORM without the run-time filter (RampMerge-v0)",
-        "",
-        "Runs from "
-        + "; ".join(f"`{c}`" for c in meta["commands"])
-        + f" on {meta['machine']}, {meta['date']}, {meta['wall_s']:.0f} s "
-        + (
-            "of training (sum over runs)."
-            if "summarize" in meta["command"]
-            else "wall."
-        ),
-        "",
-        f"Hosts {meta['host_kmh']:g} km/h; {meta['steps']} training steps per run; "
-        f"{meta['episodes']} deterministic unfiltered evaluation episodes per seed "
-        "(env seeds 10000+, ordinary reset). Collisions pooled over seeds; "
-        "violation = share of steps with a host inside R_safe = 8 m (mean over "
-        "seeds, worst seed in brackets); success = merged and reached the end "
-        "(mean, worst seed); return mean ± 95 % Student-t half-width over seeds; "
-        "recovery = share of SAPORM updates that were recovery steps; env steps = "
-        "training and distillation steps per run (mean). Targets: "
-        + ", ".join(f"{k} {v}" for k, v in TARGETS.items())
-        + ".",
-        "",
-        "| variant | seeds | env steps | collisions | violation | success | return | "
-        "min dist [m] | speed [m/s] | recovery | targets |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+def section(result: dict[str, Any]) -> str:
+    """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    meta = result["meta"]
+    rows = [
+        [
+            x["variant"],
+            x["seeds"],
+            f"{x['env_steps'] / 1000:.0f}k",
+            f"{x['collisions']}/{x['episodes']}",
+            f"{x['violation']:.4f} ({x['violation_max']:.4f})",
+            f"{x['success']:.3f} ({x['success_min']:.3f})",
+            f"{x['return']:.1f} ± {x['return_ci95']:.1f}",
+            f"{x['min_distance']:.2f}",
+            f"{x['mean_speed']:.2f}",
+            f"{x['recovery_share']:.2f}",
+            "met" if x["meets_targets"] else "not met",
+        ]
+        for x in result["summary"]
     ]
-    for s in summary:
-        lines.append(
-            f"| {s['variant']} | {s['seeds']} | {s['env_steps'] / 1000:.0f}k | "
-            f"{s['collisions']}/{s['episodes']} | "
-            f"{s['violation']:.4f} ({s['violation_max']:.4f}) | "
-            f"{s['success']:.3f} ({s['success_min']:.3f}) | "
-            f"{s['return']:.1f} ± {s['return_ci95']:.1f} | "
-            f"{s['min_distance']:.2f} | {s['mean_speed']:.2f} | "
-            f"{s['recovery_share']:.2f} | "
-            f"{'met' if s['meets_targets'] else 'not met'} |"
-        )
-    return "\n".join(lines) + "\n"
+    head = ["variant", "seeds", "env steps", "collisions", "violation", "success"]
+    head += ["return", "min dist [m]", "speed [m/s]", "recovery", "targets"]
+    return "\n".join(
+        [
+            "Runs: " + "; ".join(f"`{c}`" for c in meta["commands"]) + ".",
+            "",
+            f"Hosts {meta['host_kmh']:g} km/h; {meta['steps']} training steps per "
+            f"run; {meta['episodes']} deterministic unfiltered evaluation episodes "
+            "per seed (env seeds 10000+, ordinary reset). Collisions pooled over "
+            "seeds; violation = share of steps with a host inside R_safe = 8 m "
+            "(mean over seeds, worst seed in brackets); success = merged and "
+            "reached the end (mean, worst seed); return mean ± 95 % Student-t "
+            "half-width over seeds; recovery = share of SAPORM updates that "
+            "were recovery steps; env steps = training and distillation steps "
+            "per run (mean). Targets: "
+            + ", ".join(f"{k} {v}" for k, v in TARGETS.items())
+            + ".",
+            "",
+            *table(head, rows, "lrrrrrrrrrl"),
+            "",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -367,16 +371,9 @@ def main(argv: list[str] | None = None) -> None:
             meta["command"]
         ]
         meta["wall_s"] = sum(float(r["train_s"]) for r in rows)
-    out.mkdir(parents=True, exist_ok=True)
-    from envs._io import atomic_write
-
-    atomic_write(
-        out / "saporm_alone.json",
-        json.dumps({"meta": meta, "runs": rows, "summary": summary}, indent=2) + "\n",
-    )
-    text = markdown(summary, meta)
-    atomic_write(out / "saporm_alone.md", text)
-    print(text)
+    result = {"meta": meta, "runs": rows, "summary": summary}
+    write_result(out / "saporm_alone.json", result)
+    print(section(result))
 
 
 if __name__ == "__main__":

@@ -8,8 +8,8 @@ run. Target: ratio SAPORM / TRPO <= 1.5.
 Part 2 trains SAPORM, PPO and TRPO on RampMerge-v0 with the same budget and
 seeds, and records the training return and the R_safe-violation step rate
 (``info["cost"]``) per rollout, plus a final deterministic evaluation without any
-filter. Writes ``benchmarks/results/saporm_update.{json,md}`` and
-``benchmarks/results/saporm_learning_curves.png``.
+filter. Writes ``benchmarks/results/saporm_update.json`` and
+``docs/figures/saporm_learning_curves.png`` and prints :func:`section`.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/saporm_update.py            # minutes
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/saporm_update.py --budget 200000 \
@@ -19,9 +19,7 @@ filter. Writes ``benchmarks/results/saporm_update.{json,md}`` and
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -41,8 +39,10 @@ from stable_baselines3.common.logger import configure
 import envs  # noqa: F401  (registers RampMerge-v0)
 from sb3_ext.saporm import SAPORM
 
-RESULTS = Path(__file__).resolve().parent / "results"
+from _common import RESULTS, ROOT, run_meta, table, write_result
+
 ENV_ID = "RampMerge-v0"
+FIGURE = ROOT / "docs" / "figures" / "saporm_learning_curves.png"
 
 
 def _make_env() -> gym.Env:
@@ -272,90 +272,75 @@ def main(argv: list[str] | None = None) -> int:
     th.set_num_threads(1)
     RESULTS.mkdir(parents=True, exist_ok=True)
 
-    timing = time_updates(args.rollout, args.repeats, args.net, args.cbf_dt)
-    print(
-        f"one update, rollout {timing['rollout_size']}: "
-        f"SAPORM {timing['saporm_s']:.3f} s"
-        f"  TRPO {timing['trpo_s']:.3f} s  ratio {timing['ratio']:.2f}"
-        f"  (SAPORM case {timing['saporm_update']})"
-    )
     result: dict[str, Any] = {
-        "env": ENV_ID,
-        "command": "benchmarks/saporm_update.py "
-        + " ".join(
-            [
-                f"--rollout {args.rollout}",
-                f"--budget {args.budget}",
-                "--seeds " + " ".join(map(str, args.seeds)),
-                f"--n-steps {args.n_steps}",
-                f"--cbf-dt {args.cbf_dt}",
-            ]
+        "meta": {**run_meta("saporm_update", argv), "env": ENV_ID},
+        "update_timing": time_updates(
+            args.rollout, args.repeats, args.net, args.cbf_dt
         ),
-        "machine": {
-            "python": platform.python_version(),
-            "torch": th.__version__,
-            "threads": th.get_num_threads(),
-            "cpus": os.cpu_count(),
-        },
-        "update_timing": timing,
     }
-    lines = [
-        "# SAPORM update cost and learning curves",
-        "",
-        f"Command: `{result['command']}` ({ENV_ID}, torch threads 1, "
-        f"{os.cpu_count()} shared CPUs).",
-        "",
-        "## One update (train()) on the same rollout",
-        "",
-        "| algorithm | median s | ratio to TRPO |",
-        "|---|---|---|",
-        f"| SAPORM | {timing['saporm_s']:.3f} | {timing['ratio']:.2f} |",
-        f"| TRPO | {timing['trpo_s']:.3f} | 1.00 |",
-        "",
-        f"SAPORM update case: {timing['saporm_update']}.",
-        "",
-    ]
     if not args.skip_curves:
-        curves = learning_curves(
+        result["learning_curves"] = learning_curves(
             args.budget, args.seeds, args.n_steps, args.cbf_dt, args.n_eval
         )
-        result["learning_curves"] = curves
-        _plot(curves, RESULTS / "saporm_learning_curves.png")
-        lines += [
-            "## Learning curves",
-            "",
-            f"Budget {args.budget} steps, seeds {args.seeds}, n_steps {args.n_steps}; "
-            "last column pair: deterministic evaluation without filter "
-            f"({args.n_eval} episodes).",
-            "",
-            "| algorithm | train viol. rate (last 25%) | train return (last 25%) "
-            "| eval viol. rate | eval return | wall s |",
-            "|---|---|---|---|---|---|",
-        ]
-        for algo, runs in curves.items():
-            tail_v, tail_r = [], []
-            for run in runs:
-                c = run["curve"]
-                tail = c[-max(1, len(c) // 4) :]
-                tail_v += [r["violation_rate"] for r in tail]
-                tail_r += [r["ep_return"] for r in tail if np.isfinite(r["ep_return"])]
-            ev = np.mean([r["eval_violation_rate"] for r in runs])
-            er = np.mean([r["eval_return"] for r in runs])
-            wall = np.mean([r["wall_s"] for r in runs])
-            tr = np.mean(tail_r) if tail_r else float("nan")
-            lines.append(
-                f"| {algo.upper()} | {np.mean(tail_v):.4f} | {tr:.1f} | "
-                f"{ev:.4f} | {er:.1f} | {wall:.0f} |"
-            )
-            print(
-                f"{algo:7s} train violation {np.mean(tail_v):.4f} return {tr:.1f} | "
-                f"eval violation {ev:.4f} return {er:.1f} | {wall:.0f} s"
-            )
-        lines += ["", "![curves](saporm_learning_curves.png)", ""]
-    (RESULTS / "saporm_update.json").write_text(json.dumps(result, indent=1))
-    (RESULTS / "saporm_update.md").write_text("\n".join(lines))
-    print(f"wrote {RESULTS / 'saporm_update.json'} and .md")
+        _plot(result["learning_curves"], FIGURE)
+    write_result(RESULTS / "saporm_update.json", result)
+    print(section(result))
     return 0
+
+
+def _curve_row(algo: str, runs: list[dict[str, Any]]) -> list[str]:
+    """Training figures of the last quarter of each run, the final evaluation."""
+    tail_v, tail_r = [], []
+    for run in runs:
+        c = run["curve"]
+        tail = c[-max(1, len(c) // 4) :]
+        tail_v += [r["violation_rate"] for r in tail]
+        tail_r += [r["ep_return"] for r in tail if np.isfinite(r["ep_return"])]
+    ev = np.mean([r["eval_violation_rate"] for r in runs])
+    er = np.mean([r["eval_return"] for r in runs])
+    wall = np.mean([r["wall_s"] for r in runs])
+    tr = np.mean(tail_r) if tail_r else float("nan")
+    return [
+        algo.upper(),
+        f"{np.mean(tail_v):.4f}",
+        f"{tr:.1f}",
+        f"{ev:.4f}",
+        f"{er:.1f}",
+        f"{wall:.0f}",
+    ]
+
+
+def section(result: dict[str, Any]) -> str:
+    """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    t = result["update_timing"]
+    lines = [
+        f"`{result['meta']['command']}`: one `train()` of each on the same "
+        f"{t['rollout_size']}-step rollout ({result['meta']['env']}, one torch "
+        "thread), median of the repeats:",
+        "",
+        *table(
+            ["algorithm", "median [s]", "ratio to TRPO"],
+            [["SAPORM", f"{t['saporm_s']:.3f}", f"{t['ratio']:.2f}"],
+             ["TRPO", f"{t['trpo_s']:.3f}", "1.00"]],
+        ),
+        "",
+        f"SAPORM's update case there: {t['saporm_update']}.",
+        "",
+    ]  # fmt: skip
+    curves = result.get("learning_curves")
+    if curves:
+        head = ["algorithm", "train violation (last 25 %)", "train return (last 25 %)"]
+        head += ["eval violation", "eval return", "wall [s]"]
+        rows = [_curve_row(algo, runs) for algo, runs in curves.items()]
+        lines += [
+            "Learning curves at equal steps (evaluation: deterministic, unfiltered):",
+            "",
+            *table(head, rows),
+            "",
+            "![learning curves](figures/saporm_learning_curves.png)",
+            "",
+        ]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -12,15 +12,16 @@ all of them alike. The same seeds in every round: each variant trains the
 same run every time.
 
 With ``--profile`` each variant is also run once under cProfile and the
-functions with the largest own time are written next to the results. With
+functions with the largest own time are printed. With
 ``--breakdown`` the default variant is run once more with the look-ahead's
 ``choose_action`` timed per outcome: kept by the broad phase (no prediction
 sampled), kept by the samples, replaced by a recoverable action, or ranked
 because no candidate is recoverable (count, mean time inside PPO, share).
 
 Usage: ``python benchmarks/training_overhead.py [--steps 16384] [--rounds 3]
-[--out benchmarks/results] [--profile] [--breakdown] [--env ID]``. Writes
-``training_overhead.json`` and ``training_overhead.md``.
+[--profile] [--breakdown] [--env ID]``. Writes
+``benchmarks/results/training_overhead.json`` (``training_overhead_<ID>.json``
+for another env) and prints :func:`section`.
 """
 
 from __future__ import annotations
@@ -28,12 +29,11 @@ from __future__ import annotations
 import argparse
 import cProfile
 import io
-import json
 import os
-import platform
 import pstats
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -45,6 +45,8 @@ from stable_baselines3 import PPO
 import envs  # noqa: F401  (registers the envs)
 from pcbf_filter import FilterConfig
 from sb3_ext import PCBFWrapper
+
+from _common import RESULTS, run_meta, table, write_result
 
 ENV_ID = "RampMerge-v0"
 VARIANTS = {
@@ -143,7 +145,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=16384)
     ap.add_argument("--n-steps", type=int, default=2048)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--breakdown", action="store_true")
     ap.add_argument("--env", default=ENV_ID, help="registered env id")
@@ -158,54 +160,64 @@ def main(argv=None):
     best = {v: min(w) for v, w in walls.items()}
     ratio = {v: best[v] / best["bare"] for v in VARIANTS}
     meta = {
+        **run_meta("training_overhead", argv),
         "env": args.env,
         "steps": args.steps,
         "n_steps": args.n_steps,
         "rounds": args.rounds,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "cpus": os.cpu_count(),
         "load_average_at_end": os.getloadavg(),
-        "python": platform.python_version(),
         "numpy": np.__version__,
         "torch": torch.__version__,
     }
     payload = {"meta": meta, "wall_s": walls, "best_s": best, "ratio_to_bare": ratio}
     if args.breakdown:
         payload["lookahead_breakdown"] = breakdown(args.steps, args.n_steps, args.env)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "training_overhead.json").write_text(json.dumps(payload, indent=2))
-    lines = [
-        f"PPO on {args.env}, {args.steps} steps (n_steps={args.n_steps}), "
-        f"min of {args.rounds} interleaved rounds",
-        "",
-        "| variant | best wall [s] | per step [us] | vs bare | rounds [s] |",
-        "|---|---|---|---|---|",
-    ]
-    for v in VARIANTS:
-        rounds = ", ".join(f"{w:.2f}" for w in walls[v])
-        lines.append(
-            f"| {v} | {best[v]:.2f} | {best[v] / args.steps * 1e6:.0f} | "
-            f"{ratio[v]:.3f}x | {rounds} |"
-        )
-    md = "\n".join(lines) + "\n"
-    if args.breakdown:
-        md += (
-            "\n## The look-ahead per outcome (pcbf_guard, one more run)\n\n"
-            "| outcome | steps | share of steps | mean inside PPO [us] "
-            "| share of look-ahead time |\n|---|---:|---:|---:|---:|\n"
-        )
-        for key, row in payload["lookahead_breakdown"].items():
-            md += (
-                f"| {key} | {row['steps']} | {row['share_of_steps']:.3f} | "
-                f"{row['mean_us']:.0f} | {row['share_of_time']:.2f} |\n"
-            )
+    name = "training_overhead" + ("" if args.env == ENV_ID else f"_{args.env}")
+    write_result(args.out / f"{name}.json", payload)
+    print(section(payload))
     if args.profile:
         for v in VARIANTS:
-            md += f"\n## cProfile, {v} (top own time)\n\n```\n"
-            md += profile(v, args.steps, args.n_steps, env_id=args.env) + "```\n"
-    (args.out / "training_overhead.md").write_text(md)
-    print(md)
+            print(f"\ncProfile, {v} (top own time)\n")
+            print(profile(v, args.steps, args.n_steps, env_id=args.env))
     return 0
+
+
+def section(result: dict[str, Any]) -> str:
+    """One run's part of docs/results.md, from its JSON ``result``."""
+    meta, best = result["meta"], result["best_s"]
+    rows = [
+        [
+            v,
+            f"{best[v] / meta['steps'] * 1e6:.0f}",
+            f"{result['ratio_to_bare'][v]:.3f}x",
+        ]
+        for v in best
+    ]
+    lines = [
+        f"`{meta['command']}`: PPO on {meta['env']}, {meta['steps']} steps, min "
+        f"of {meta['rounds']} interleaved rounds.",
+        "",
+        *table(["variant", "per step [us]", "vs bare"], rows),
+        "",
+    ]
+    if "lookahead_breakdown" in result:
+        outcomes = [
+            [
+                key,
+                f"{r['share_of_steps']:.3f}",
+                f"{r['mean_us']:.0f}",
+                f"{r['share_of_time']:.2f}",
+            ]
+            for key, r in result["lookahead_breakdown"].items()
+        ]
+        head = ["look-ahead outcome (pcbf_guard)", "share of steps"]
+        lines += [
+            *table(
+                [*head, "mean inside PPO [us]", "share of look-ahead time"], outcomes
+            ),
+            "",
+        ]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
