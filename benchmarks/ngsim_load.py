@@ -112,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", type=int, default=1_200_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, default=None, help="keep the raw file here")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
     args = ap.parse_args(argv)
     work = (
         Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ngsim_bench_"))
@@ -154,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             r["maxrss_mb"] < 2048 for k, r in runs.items() if "naive" not in k
         ),
     }
-    write_result(RESULTS / "ngsim_load.json", result)
+    write_result(args.out / "ngsim_load.json", result)
     print(section(result))
     if not args.keep:
         for p in sorted(work.rglob("*"), reverse=True):

@@ -268,9 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--n-eval", type=int, default=5)
     ap.add_argument("--skip-curves", action="store_true")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
     args = ap.parse_args(argv)
     th.set_num_threads(1)
-    RESULTS.mkdir(parents=True, exist_ok=True)
 
     result: dict[str, Any] = {
         "meta": {**run_meta("saporm_update", argv), "env": ENV_ID},
@@ -282,8 +282,10 @@ def main(argv: list[str] | None = None) -> int:
         result["learning_curves"] = learning_curves(
             args.budget, args.seeds, args.n_steps, args.cbf_dt, args.n_eval
         )
-        _plot(result["learning_curves"], FIGURE)
-    write_result(RESULTS / "saporm_update.json", result)
+        # The docs' figure, unless the results go elsewhere (then beside them).
+        figure = FIGURE if args.out == RESULTS else args.out / FIGURE.name
+        _plot(result["learning_curves"], figure)
+    write_result(args.out / "saporm_update.json", result)
     print(section(result))
     return 0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -13,6 +14,9 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+# The scripts import their shared helpers (benchmarks/_common.py) as a
+# sibling module, as when run as ``python benchmarks/<name>.py``.
+sys.path.insert(0, str(BENCHMARKS))
 
 
 @pytest.fixture(scope="session")

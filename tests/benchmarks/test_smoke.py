@@ -1,0 +1,58 @@
+"""Each kept benchmark runs end to end at a tiny size and writes its JSON,
+which its ``section`` renders (the benchmarks with a dedicated test file are
+exercised there: filter_safety, filter_speed, training_overhead)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+
+def _result(path):
+    data = json.loads(path.read_text())
+    assert data["meta"]["command"].startswith("python benchmarks/")
+    return data
+
+
+def test_env_speed(load_benchmark, tmp_path, capsys):
+    bench = load_benchmark("env_speed")
+    args = ["--steps", "32", "--highway-steps", "2", "--sumo-steps", "0"]
+    assert bench.main([*args, "--out", str(tmp_path)]) == 0
+    data = _result(tmp_path / "env_speed.json")
+    assert data["results"]["RampMerge-v0 PCBFWrapper"]["steps"] >= 16
+    ratio = data["ratios"]["PCBFWrapper / gym.make (RampMerge-v0)"]
+    assert ratio > 0
+    text = bench.section(data)
+    assert "| RampMerge-v0 PCBFWrapper |" in text and f"{ratio:.2f}x" in text
+    assert text in capsys.readouterr().out
+
+
+def test_saporm_update(load_benchmark, tmp_path):
+    bench = load_benchmark("saporm_update")
+    args = ["--rollout", "64", "--repeats", "1", "--skip-curves"]
+    assert bench.main([*args, "--out", str(tmp_path)]) == 0
+    data = _result(tmp_path / "saporm_update.json")
+    timing = data["update_timing"]
+    assert timing["rollout_size"] == 64
+    assert timing["ratio"] == pytest.approx(timing["saporm_s"] / timing["trpo_s"])
+    assert f"| SAPORM | {timing['saporm_s']:.3f} |" in bench.section(data)
+
+
+def test_saporm_alone(load_benchmark, tmp_path):
+    bench = load_benchmark("saporm_alone")
+    args = ["--steps", "64", "--seeds", "0", "--episodes", "1", "--jobs", "1"]
+    bench.main([*args, "--variants", "ppo", "--out", str(tmp_path)])
+    data = _result(tmp_path / "saporm_alone.json")
+    (row,) = data["summary"]
+    assert row["variant"] == "ppo" and row["episodes"] == 1
+    assert "| ppo | 1 |" in bench.section(data)
+    assert len((tmp_path / "saporm_alone_runs.jsonl").read_text().splitlines()) == 1
+
+
+def test_ngsim_load(load_benchmark, tmp_path):
+    bench = load_benchmark("ngsim_load")
+    assert bench.main(["--rows", "3000", "--out", str(tmp_path)]) == 0
+    data = _result(tmp_path / "ngsim_load.json")
+    assert data["rows"] >= 3000 and data["within_limit"]
+    assert "load_raw from cache" in bench.section(data)
