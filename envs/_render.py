@@ -20,12 +20,15 @@ _DEST = (250, 250, 250)
 _GHOST = (150, 185, 240)
 _TRACK = (170, 200, 245)
 
+Color = tuple[int, int, int]
+
 
 class _Raster:
     """World-to-pixel mapping (x right, y up) and shape drawing.
 
     ``x_min`` and ``y_max`` [m] are the world coordinates of the top-left
-    corner, ``scale`` [px/m].
+    corner, ``scale`` [px/m]; every vehicle is a ``footprint = (length,
+    width)`` [m] rectangle, the ego has a ring of radius ``r_safe`` [m].
     """
 
     x_min: float
@@ -33,6 +36,39 @@ class _Raster:
     scale: float
     width: int
     height: int
+
+    def __init__(self, footprint: tuple[float, float], r_safe: float) -> None:
+        self.footprint = footprint
+        self.r_safe = r_safe
+
+    def _vehicles(
+        self,
+        img: np.ndarray,
+        ego: tuple[float, float, float, float],
+        others: list[tuple[float, float, float, float]],
+    ) -> np.ndarray:
+        """Draw ``others`` (x, y, cos, sin), then ``ego`` with its safety ring."""
+        length, width = self.footprint
+        for other in others:
+            self._rect(img, *other, length, width, _HOST)
+        x, y, c, s = ego
+        self._rect(img, x, y, c, s, length, width, _EGO)
+        self._ring(img, x, y, self.r_safe, _RING)
+        return img
+
+    def _grass(
+        self, window: tuple[float, float, float, float], width: int
+    ) -> np.ndarray:
+        """Set the pixel grid: ``window = (x_min, x_max, y_min, y_max)`` [m]
+        drawn ``width`` px wide (the height follows, at least 16 px); an image
+        of grass on that grid."""
+        self.x_min, self.x_max, self.y_min, self.y_max = window
+        self.scale = width / (self.x_max - self.x_min)  # [px/m]
+        self.width = width
+        self.height = max(16, math.ceil((self.y_max - self.y_min) * self.scale))
+        img = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        img[:] = _GRASS
+        return img
 
     def _col(self, x: float) -> int:
         return int(np.clip(round((x - self.x_min) * self.scale), 0, self.width - 1))
@@ -49,30 +85,16 @@ class _Raster:
         wy = self.y_max - (np.arange(r0, r1) + 0.5) / self.scale
         return slice(r0, r1), slice(c0, c1), wx[None, :], wy[:, None]
 
-    def _disc(
-        self,
-        img: np.ndarray,
-        x: float,
-        y: float,
-        r: float,
-        color: tuple[int, int, int],
-    ) -> None:
+    def _disc(self, img: np.ndarray, x: float, y: float, r: float, c: Color) -> None:
         rs, cs, wx, wy = self._box(x, y, r)
         mask = (wx - x) ** 2 + (wy - y) ** 2 <= r * r
-        img[rs, cs][mask] = color
+        img[rs, cs][mask] = c
 
-    def _ring(
-        self,
-        img: np.ndarray,
-        x: float,
-        y: float,
-        r: float,
-        color: tuple[int, int, int],
-    ) -> None:
+    def _ring(self, img: np.ndarray, x: float, y: float, r: float, c: Color) -> None:
         rs, cs, wx, wy = self._box(x, y, r + 0.5)
         d = np.sqrt((wx - x) ** 2 + (wy - y) ** 2)
         ring = np.abs(d - r) <= max(0.25, 0.6 / self.scale)
-        img[rs, cs][ring] = color
+        img[rs, cs][ring] = c
 
     def _rect(
         self,
@@ -83,7 +105,7 @@ class _Raster:
         s: float,
         length: float,
         width: float,
-        color: tuple[int, int, int],
+        color: Color,
     ) -> None:
         rs, cs, wx, wy = self._box(x, y, 0.5 * math.hypot(length, width))
         dx, dy = wx - x, wy - y
@@ -100,22 +122,26 @@ class Canvas(_Raster):
     ----------
     geometry : RampGeometry
     lane_width : float, [m]
+    footprint : (float, float), [m]
+        Vehicle length and width.
+    r_safe : float, [m]
+        Radius of the safety ring drawn around the ego.
     width : int, [px]
         Image width; the height follows from the road's aspect ratio.
     """
 
-    def __init__(self, geometry: RampGeometry, lane_width: float, width: int = 640):
+    def __init__(
+        self,
+        geometry: RampGeometry,
+        lane_width: float,
+        footprint: tuple[float, float],
+        r_safe: float,
+        width: int = 640,
+    ) -> None:
+        super().__init__(footprint, r_safe)
         g = geometry
         x0, y0 = g.start
-        self.x_min = x0 - 10.0
-        self.x_max = g.x_dest + 15.0
-        self.y_min = y0 - 10.0
-        self.y_max = 15.0
-        self.scale = width / (self.x_max - self.x_min)  # [px/m]
-        self.width = width
-        self.height = max(16, math.ceil((self.y_max - self.y_min) * self.scale))
-        img = np.empty((self.height, self.width, 3), dtype=np.uint8)
-        img[:] = _GRASS
+        img = self._grass((x0 - 10.0, g.x_dest + 15.0, y0 - 10.0, 15.0), width)
         half = 0.5 * lane_width
         # Main lane: a horizontal band around y = 0 over the whole image.
         r_top, r_bot = self._row(half), self._row(-half)
@@ -133,29 +159,10 @@ class Canvas(_Raster):
         self,
         ego: tuple[float, float, float, float],
         hosts: list[tuple[float, float, float, float]],
-        length: float,
-        width: float,
-        r_safe: float,
     ) -> np.ndarray:
-        """One frame, shape (H, W, 3), uint8.
-
-        Parameters
-        ----------
-        ego : (x, y, cos, sin)
-            Ego centre [m] and heading.
-        hosts : list of (x, y, cos, sin)
-        length, width : float, [m]
-            Vehicle footprint.
-        r_safe : float, [m]
-            Radius of the safety ring drawn around the ego.
-        """
-        img = self.background.copy()
-        for x, y, c, s in hosts:
-            self._rect(img, x, y, c, s, length, width, _HOST)
-        x, y, c, s = ego
-        self._rect(img, x, y, c, s, length, width, _EGO)
-        self._ring(img, x, y, r_safe, _RING)
-        return img
+        """One frame, shape (H, W, 3), uint8: ``ego`` and ``hosts``, each
+        ``(x, y, cos, sin)``: centre [m] and heading."""
+        return self._vehicles(self.background.copy(), ego, hosts)
 
 
 class FollowView(_Raster):
@@ -169,6 +176,10 @@ class FollowView(_Raster):
     y_range : (float, float), [m]
         Lateral extent of the road's lane centres.
     lane_width : float, [m]
+    footprint : (float, float), [m]
+        Vehicle length and width.
+    r_safe : float, [m]
+        Radius of the safety ring around the ego.
     width, height : int, [px]
         Frame size; the window spans ``width / scale`` metres along x.
     scale : float, [px/m]
@@ -180,11 +191,14 @@ class FollowView(_Raster):
         self,
         y_range: tuple[float, float],
         lane_width: float,
+        footprint: tuple[float, float],
+        r_safe: float,
         width: int = 600,
         height: int = 150,
         scale: float = 7.5,
         behind: float = 0.35,
     ) -> None:
+        super().__init__(footprint, r_safe)
         self.width, self.height, self.scale = width, height, scale
         self._behind = behind * width / scale
         lo, hi = y_range
@@ -198,9 +212,6 @@ class FollowView(_Raster):
         others: list[tuple[float, float, float, float]],
         ghost: tuple[float, float, float, float] | None,
         track: np.ndarray,
-        length: float,
-        width: float,
-        r_safe: float,
     ) -> np.ndarray:
         """One frame, shape (height, width, 3), uint8.
 
@@ -214,13 +225,8 @@ class FollowView(_Raster):
             The recorded ego now (drawn pale, under the others).
         track : ndarray, shape (T, 2), [m]
             The recorded ego path (drawn as dots).
-        length, width : float, [m]
-            Vehicle footprint.
-        r_safe : float, [m]
-            Radius of the safety ring around the ego.
         """
-        x, y, c, s = ego
-        self.x_min = x - self._behind
+        self.x_min = ego[0] - self._behind
         x_max = self.x_min + self.width / self.scale
         img = np.empty((self.height, self.width, 3), dtype=np.uint8)
         img[:] = _GRASS
@@ -232,9 +238,5 @@ class FollowView(_Raster):
         for px, py in track[inside]:
             self._disc(img, float(px), float(py), 0.3, _TRACK)
         if ghost is not None:
-            self._rect(img, *ghost, length, width, _GHOST)
-        for other in others:
-            self._rect(img, *other, length, width, _HOST)
-        self._rect(img, x, y, c, s, length, width, _EGO)
-        self._ring(img, x, y, r_safe, _RING)
-        return img
+            self._rect(img, *ghost, *self.footprint, _GHOST)
+        return self._vehicles(img, ego, others)

@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.lookahead import tangential_action, tangential_range
 from pcbf_filter.state import SafetyState
+from pcbf_filter.validation import choice
 
 __all__ = ["DRIVERS", "Driver", "make_driver"]
 
@@ -140,8 +140,4 @@ DRIVERS: dict[str, Callable[[Driver, SafetyState], Any]] = {
 
 def make_driver(name: str) -> Driver:
     """A fresh driver by name (one of :data:`DRIVERS`)."""
-    if name not in DRIVERS:
-        raise InvalidArgumentError(
-            "name", f"unknown driver {name!r}; one of {sorted(DRIVERS)}"
-        )
-    return Driver(name, DRIVERS[name])
+    return Driver(name, DRIVERS[choice("name", name, sorted(DRIVERS))])

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from pcbf_filter.noise import NoiseModel
+from pcbf_filter.validation import choice, instance, real
 
 __all__ = ["PRESETS", "resolve_noise"]
 
@@ -64,24 +65,19 @@ def resolve_noise(spec: Any, default: NoiseModel) -> NoiseModel:
 
     Raises
     ------
-    ValueError
-        For an unknown preset name or a negative sigma.
-    TypeError
-        For anything else.
+    pcbf_filter.errors.InvalidArgumentError
+        (a ``ValueError``) for an unknown preset name or a negative sigma.
+    pcbf_filter.errors.InvalidTypeError
+        (a ``TypeError``) for anything else.
     """
     if spec is None:
         return default
     if isinstance(spec, NoiseModel):
         return spec
     if isinstance(spec, str):
-        if spec not in PRESETS:
-            raise ValueError(
-                f"host_noise: unknown preset {spec!r}; known: {sorted(PRESETS)}"
-            )
-        return _load_preset(spec)
-    if isinstance(spec, (int, float)) and not isinstance(spec, bool):
-        return NoiseModel.isotropic(float(spec))
-    raise TypeError(
-        "host_noise: expected a NoiseModel, a preset name, a sigma or None, "
-        f"got {type(spec).__name__}"
+        return _load_preset(choice("host_noise", spec, tuple(PRESETS)))
+    what = "a NoiseModel, a preset name, a sigma or None"
+    sigma = real(
+        "host_noise", instance("host_noise", spec, (int, float), what), low=0.0
     )
+    return NoiseModel.isotropic(sigma)

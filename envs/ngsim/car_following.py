@@ -29,13 +29,15 @@ import hashlib
 import itertools
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.validation import choice, integer, real
 
-from .loader import FRAME_DT, NGSIMFormatError, find_sample, sample_path  # noqa: F401  (find_sample: the one lookup, re-exported)
+from .raw import FRAME_DT, NGSIMFormatError
+from .sample import find_sample, sample_path  # noqa: F401  (find_sample: the one lookup, re-exported)
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -169,44 +171,22 @@ def load_car_following(
     ------
     FileNotFoundError
         If the file (or, without ``path``, the sample) is absent.
-    InvalidArgumentError
+    pcbf_filter.errors.InvalidArgumentError
         For ``fit_fraction``, ``velocity`` or ``smooth_window`` out of range.
     NGSIMFormatError
         If the file is unreadable, lacks a column or has no complete row.
     """
-    import pandas as pd
-
     path = sample_path(path)
-    if not 0.0 < fit_fraction < 1.0:
-        raise InvalidArgumentError(
-            "fit_fraction", f"must lie in (0, 1), got {fit_fraction}"
-        )
-    if velocity not in ("speed", "smoothed"):
-        raise InvalidArgumentError(
-            "velocity", f"must be 'speed' or 'smoothed', got {velocity!r}"
-        )
-    if smooth_window < 1:
-        raise InvalidArgumentError(
-            "smooth_window", f"must be >= 1, got {smooth_window}"
-        )
-    try:
-        df = pd.read_csv(path)
-    except (OSError, ValueError, pd.errors.ParserError) as exc:
-        raise NGSIMFormatError(path, None, f"cannot read: {exc}") from None
-    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
-    if missing:
-        raise NGSIMFormatError(path, missing[0], f"missing columns {missing}")
-    df = df.dropna(subset=list(REQUIRED_COLUMNS))
-    if df.empty:
-        raise NGSIMFormatError(path, None, "no complete rows")
-    df = df.sort_values(["pair_id", "frame_id"], kind="stable")
+    real("fit_fraction", fit_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
+    choice("velocity", velocity, ("speed", "smoothed"))
+    integer("smooth_window", smooth_window, low=1)
+    df = _read_tidy(path)
     cut = int(np.quantile(df["frame_id"].to_numpy(), fit_fraction))
     parts = (df[df["frame_id"] < cut], df[df["frame_id"] >= cut])
     out = [_part(part, velocity, smooth_window, dt) for part in parts]
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
     info = {
         "file": path.name,
-        "sha256": digest,
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         "rows": len(df),
         "pairs": int(df["pair_id"].nunique()),
         "followers": int(df["vehicle_id"].nunique()),
@@ -217,6 +197,23 @@ def load_car_following(
         "test_rows": out[1].n_rows,
     }
     return out[0], out[1], info
+
+
+def _read_tidy(path: Path) -> pd.DataFrame:
+    """The complete rows of the tidy CSV, sorted by pair and frame."""
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(path)
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise NGSIMFormatError(path, None, f"cannot read: {exc}") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise NGSIMFormatError(path, missing[0], f"missing columns {missing}")
+    df = df.dropna(subset=list(REQUIRED_COLUMNS))
+    if df.empty:
+        raise NGSIMFormatError(path, None, "no complete rows")
+    return df.sort_values(["pair_id", "frame_id"], kind="stable")
 
 
 def _part(df: pd.DataFrame, velocity: str, w: int, dt: float) -> CarFollowingData:

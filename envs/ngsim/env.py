@@ -21,157 +21,30 @@ code (the real raw I-80 files are not redistributable here). Its manifest says s
 from __future__ import annotations
 
 import math
-import os
-from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from envs._config import (
-    ConfigMixin,
-    finite,
-    make_config,
-    positive,
-    vehicle_noises,
-)
 from pcbf_filter import SafetyState
 from pcbf_filter.errors import InvalidArgumentError
-from pcbf_filter.noise import NoiseModel
+from pcbf_filter.validation import integer
 
-from .extract import SPLITS, MergeDataset, MergeEpisode, load_dataset
+from .._base import MergeEnv, checked_action, no_reverse_action
+from .config import DATA_ENV_VAR, NGSIMMergeConfig, default_data_dir
+from .episodes import MergeDataset, MergeEpisode
 from .loader import FRAME_DT
+from .storage import load_dataset
 
 __all__ = ["DATA_ENV_VAR", "NGSIMMergeConfig", "NGSIMMergeEnv", "default_data_dir"]
 
-DATA_ENV_VAR = "PCBF_NGSIM_DATA"
 _POS_BOUND = 500.0
 _VEL_BOUND = 60.0
 # Drawing only: I-80's 12 ft lanes and a typical car footprint [m] (the
 # extracted episodes keep positions, not vehicle sizes).
 _LANE_WIDTH = 3.66
 _CAR_LENGTH, _CAR_WIDTH = 4.5, 1.8
-
-
-def default_data_dir() -> Path:
-    """The shipped (synthetic) dataset directory ``envs/ngsim/data``."""
-    return Path(str(resources.files("envs.ngsim").joinpath("data")))
-
-
-@dataclass(frozen=True, eq=False)
-class NGSIMMergeConfig(ConfigMixin):
-    """Parameters of :class:`NGSIMMergeEnv` (SI units).
-
-    Parameters
-    ----------
-    data_dir : str or None, default None
-        Dataset directory (``pcbf ngsim extract --out``); ``None`` uses
-        ``$PCBF_NGSIM_DATA`` or else the shipped synthetic dataset.
-    split : {"train", "val", "test"}, default "train"
-    rollout_length : int or None, default 4
-        Steps before ``truncated=True`` (paper: 4); ``None`` runs to the end of
-        the dataset episode. A rollout also truncates when the data ends.
-    u_min, u_max : float, default -6.0, 3.0, [m/s^2]
-        Acceleration along the dataset heading for actions -1 and +1.
-    host_noise : NoiseModel, str, float or None, default None
-        Host velocity-noise model reported to the filter (the host itself is
-        replayed), see :func:`envs.noise_presets.resolve_noise`; ``None`` is
-        isotropic with sigma 0.25 m/s; ``"ngsim-i80"`` is the fitted preset.
-    ego_noise : NoiseModel, float or None, default None
-        The ego's ``eps`` in ``p' = v + eps``; ``None`` is isotropic 0.05 m/s,
-        ``0.0`` makes the ego deterministic.
-    w_position, w_velocity : float, default 1.0, 0.1
-        Reward ``-(w_position |p - p_data| + w_velocity |v - v_data|)``.
-    collision_penalty : float, default 100.0
-        Subtracted once on a collision; it must outweigh the tracking error a
-        rollout would still accumulate, or crashing early would pay off.
-    r_safe : float, default 8.0, [m]
-        Safety radius of ``info["cost"]``.
-    collision_distance : float, default 4.5, [m]
-        Centre distance below which ego and host collide (terminates).
-    heading_alignment : float, default 0.0, [1/s]
-        Gain ``g`` of an optional lateral term ``-g (v . n) n`` in ``u0`` (``n``
-        the normal of the dataset heading) that turns the ego velocity onto the
-        dataset heading. ``0`` is the paper's model (the action only accelerates
-        along the heading, so the velocity direction is kept); ``1 / dt = 10``
-        aligns it within one step, letting long rollouts follow the lane change.
-    """
-
-    data_dir: str | None = None
-    split: str = "train"
-    rollout_length: int | None = 4
-    u_min: float = -6.0
-    u_max: float = 3.0
-    host_noise: Any = None
-    ego_noise: Any = None
-    w_position: float = 1.0
-    w_velocity: float = 0.1
-    collision_penalty: float = 100.0
-    r_safe: float = 8.0
-    collision_distance: float = 4.5
-    heading_alignment: float = 0.0
-    host_noise_model: NoiseModel = field(init=False, repr=False)
-    ego_noise_model: NoiseModel = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        if self.data_dir is not None:
-            if not isinstance(self.data_dir, (str, os.PathLike)):
-                raise TypeError(
-                    f"data_dir: expected a path, got {type(self.data_dir).__name__}"
-                )
-            self._put("data_dir", str(self.data_dir))
-        if self.split not in SPLITS:
-            raise InvalidArgumentError(
-                "split", f"must be one of {SPLITS}, got {self.split!r}"
-            )
-        if self.rollout_length is not None:
-            if isinstance(self.rollout_length, bool) or not isinstance(
-                self.rollout_length, (int, np.integer)
-            ):
-                raise TypeError(
-                    "rollout_length: expected an int or None, got "
-                    f"{type(self.rollout_length).__name__}"
-                )
-            if self.rollout_length < 1:
-                raise InvalidArgumentError(
-                    "rollout_length", f"must be >= 1, got {self.rollout_length}"
-                )
-            self._put("rollout_length", int(self.rollout_length))
-        u_min = finite("u_min", self.u_min)
-        u_max = finite("u_max", self.u_max)
-        if not u_min < u_max:
-            raise InvalidArgumentError(
-                "u_min", f"must be < u_max ({u_max}), got {u_min}"
-            )
-        self._put("u_min", u_min)
-        self._put("u_max", u_max)
-        for name in (
-            "w_position",
-            "w_velocity",
-            "collision_penalty",
-            "r_safe",
-            "heading_alignment",
-        ):
-            self._put(name, positive(name, getattr(self, name), allow_zero=True))
-        self._put(
-            "collision_distance",
-            positive("collision_distance", self.collision_distance),
-        )
-        host_model, ego_model = vehicle_noises(self.host_noise, self.ego_noise)
-        self._put("host_noise_model", host_model)
-        self._put("ego_noise_model", ego_model)
-
-    def resolved_data_dir(self) -> Path:
-        """``data_dir``, else ``$PCBF_NGSIM_DATA``, else the shipped dataset."""
-        if self.data_dir is not None:
-            return Path(self.data_dir)
-        env = os.environ.get(DATA_ENV_VAR)
-        if env:
-            return Path(env)
-        return default_data_dir()
 
 
 def _sqrt_psd(cov: np.ndarray) -> np.ndarray:
@@ -199,7 +72,7 @@ def _dataset(path: Path) -> MergeDataset:
     return _DATASETS[key]
 
 
-class NGSIMMergeEnv(gym.Env):
+class NGSIMMergeEnv(MergeEnv):
     """Offline one-on-one ramp merge replayed from NGSIM episodes.
 
     Parameters
@@ -211,7 +84,8 @@ class NGSIMMergeEnv(gym.Env):
         ``r_safe`` ring, the recorded ego now (pale) and its path (dots), the
         replayed host (orange). Trajectory plots: :mod:`envs.ngsim.plot`.
     **overrides
-        Any :class:`NGSIMMergeConfig` field. A misspelt name raises ``TypeError``.
+        Any :class:`NGSIMMergeConfig` field. A misspelt name raises
+        :class:`pcbf_filter.UnknownKeyError` (a ``TypeError``).
 
     Notes
     -----
@@ -230,30 +104,22 @@ class NGSIMMergeEnv(gym.Env):
     """
 
     metadata: ClassVar[dict[str, Any]] = {
-        "render_modes": ["rgb_array"],
+        **MergeEnv.metadata,
         "render_fps": round(1.0 / FRAME_DT),
     }
+    config_class = NGSIMMergeConfig
+    config: NGSIMMergeConfig
 
-    def __init__(
-        self,
-        config: NGSIMMergeConfig | None = None,
-        render_mode: str | None = None,
-        **overrides: Any,
-    ) -> None:
-        super().__init__()
-        config = make_config(NGSIMMergeConfig, config, overrides)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise InvalidArgumentError(
-                "render_mode", f"must be None or 'rgb_array', got {render_mode!r}"
-            )
-        self.config = c = config
-        self.render_mode = render_mode
+    def _build(self) -> None:
+        c = self.config
         self._view: tuple[int, Any] | None = None
         self.data_dir = c.resolved_data_dir()
         self.dataset = _dataset(self.data_dir)
         self.episodes: tuple[MergeEpisode, ...] = self.dataset.split(c.split)
         if not self.episodes:
-            raise ValueError(f"data_dir: {self.data_dir} has no {c.split!r} episodes")
+            raise InvalidArgumentError(
+                "data_dir", f"{self.data_dir} has no {c.split!r} episodes"
+            )
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         b = np.array(
             [_POS_BOUND] * 2
@@ -302,16 +168,9 @@ class NGSIMMergeEnv(gym.Env):
         self._ep = ep = self.episodes[self._ep_index]
         last_start = ep.n_steps - 2  # at least one transition must remain
         if "start" in options:
-            start = options["start"]
-            if isinstance(start, bool) or not isinstance(start, (int, np.integer)):
-                raise TypeError(
-                    f"options['start']: expected an int, got {type(start).__name__}"
-                )
-            if not 0 <= start <= last_start:
-                raise InvalidArgumentError(
-                    "options['start']", f"must be in [0, {last_start}], got {start}"
-                )
-            self._k = int(start)
+            self._k = integer(
+                "options['start']", options["start"], low=0, high=last_start
+            )
         else:
             # A random recorded state that is not already a collision (two
             # recorded cars side by side can be closer than collision_distance:
@@ -336,17 +195,7 @@ class NGSIMMergeEnv(gym.Env):
             raise InvalidArgumentError(
                 "options['episode']", f"no {self.config.split!r} episode {which!r}"
             )
-        if isinstance(which, bool) or not isinstance(which, (int, np.integer)):
-            raise TypeError(
-                "options['episode']: expected an int or an episode id, got "
-                f"{type(which).__name__}"
-            )
-        if not 0 <= which < len(self.episodes):
-            raise InvalidArgumentError(
-                "options['episode']",
-                f"must be in [0, {len(self.episodes) - 1}], got {which}",
-            )
-        return int(which)
+        return integer("options['episode']", which, low=0, high=len(self.episodes) - 1)
 
     def ego_acceleration(self, action: Any) -> np.ndarray:
         """``u = M a + u0``, shape (2,), [m/s^2], for action ``a`` now."""
@@ -355,13 +204,7 @@ class NGSIMMergeEnv(gym.Env):
         return M @ a + u0
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (1,):
-            raise InvalidArgumentError(
-                "action", f"expected shape (1,), got {np.shape(action)}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise InvalidArgumentError("action", "must be finite")
+        a = checked_action(action, 1)
         # Brakes stop the ego, they do not reverse it.
         a = np.maximum(np.clip(a, -1.0, 1.0), self._brake_limit())
         u = self.ego_acceleration(a)
@@ -398,8 +241,7 @@ class NGSIMMergeEnv(gym.Env):
         """Smallest action this step: braking may bring the speed along the
         dataset heading to zero within the frame, not below (no reversing)."""
         v_t = max(float(self._v @ self._heading()), 0.0)
-        low = (-v_t / FRAME_DT - self._mid) / self._half
-        return min(max(low, -1.0), 1.0)
+        return no_reverse_action(v_t, FRAME_DT, self._mid, self._half)
 
     def _host_acceleration(self) -> np.ndarray:
         """The host's acceleration [m/s^2] as seen so far: the backward
@@ -434,11 +276,8 @@ class NGSIMMergeEnv(gym.Env):
         return obs.astype(np.float32)
 
     def _info(self, truncated: bool) -> dict[str, Any]:
-        d = self._distance()
         return {
-            "cost": 1.0 if d < self.config.r_safe else 0.0,
-            "min_distance": d,
-            "collision": self._collided,
+            **self._safety_info(self._distance(), self._collided),
             "merged": bool(self._ep.t[self._k] >= 0.0),
             "is_success": bool(truncated and not self._collided),
             "tracking_error": float(np.linalg.norm(self._p - self._ep.ego_p[self._k])),
@@ -446,14 +285,8 @@ class NGSIMMergeEnv(gym.Env):
             "data_index": self._k,
         }
 
-    def render(self) -> np.ndarray | None:
-        """The current frame, shape (150, 600, 3), uint8 (``render_mode=
-        "rgb_array"``); ``None`` with a warning without a render mode."""
-        if self.render_mode is None:
-            gym.logger.warn(
-                "render() called without render_mode; pass render_mode='rgb_array'"
-            )
-            return None
+    def _frame(self) -> np.ndarray:
+        """The current frame, shape (150, 600, 3), uint8."""
         from envs._render import FollowView
 
         ep, k = self._ep, self._k
@@ -461,7 +294,12 @@ class NGSIMMergeEnv(gym.Env):
             # Image rows grow downwards and NGSIM's Local_X to the right of the
             # travel direction: draw y = -Local_X so the view is not mirrored.
             lat = -np.concatenate([ep.ego_p[:, 1], ep.host_p[:, 1]])
-            view = FollowView((float(lat.min()), float(lat.max())), _LANE_WIDTH)
+            view = FollowView(
+                (float(lat.min()), float(lat.max())),
+                _LANE_WIDTH,
+                (_CAR_LENGTH, _CAR_WIDTH),
+                self.config.r_safe,
+            )
             self._view = (self._ep_index, view)
         view = self._view[1]
         speed = float(np.linalg.norm(self._v))
@@ -479,9 +317,6 @@ class NGSIMMergeEnv(gym.Env):
             [pose(ep.host_p[k], float(ep.host_psi[k]))],
             pose(ep.ego_p[k], float(ep.ego_psi[k])),
             track,
-            _CAR_LENGTH,
-            _CAR_WIDTH,
-            self.config.r_safe,
         )
         return frame
 

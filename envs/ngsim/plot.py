@@ -14,6 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.validation import as_finite_array, check_shape, integer
+
 from .._io import atomic_write
 from .extract import MergeEpisode
 
@@ -37,7 +40,7 @@ def _figure(figsize: tuple[float, float] = (8.0, 4.0)) -> tuple[Any, Any]:
 def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
     out = Path(path)
     if out.suffix.lower() != ".png":
-        raise ValueError(f"path: must end in .png, got {str(out)!r}")
+        raise InvalidArgumentError("path", f"must end in .png, got {str(out)!r}")
     out.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write(
         out, lambda p: fig.savefig(p, format="png", bbox_inches="tight")
@@ -82,35 +85,23 @@ def plot_dataset(
     """
     eps = list(episodes)
     if not eps:
-        raise ValueError("episodes: nothing to plot")
+        raise InvalidArgumentError("episodes", "nothing to plot")
     if max_episodes is not None:
-        if (
-            isinstance(max_episodes, bool)
-            or not isinstance(max_episodes, int)
-            or max_episodes < 1
-        ):
-            raise ValueError(
-                f"max_episodes: must be a positive int, got {max_episodes!r}"
-            )
-        eps = eps[:max_episodes]
+        eps = eps[: integer("max_episodes", max_episodes, low=1)]
     fig, ax = _figure()
     for i, e in enumerate(eps):
-        ax.plot(
-            e.host_p[:, 0],
-            e.host_p[:, 1],
-            color=HOST_COLOR,
-            lw=0.8,
-            alpha=0.7,
-            label="host (data)" if i == 0 else None,
-        )
-        ax.plot(
-            e.ego_p[:, 0],
-            e.ego_p[:, 1],
-            color=EGO_COLOR,
-            lw=0.8,
-            alpha=0.8,
-            label="ego (data)" if i == 0 else None,
-        )
+        for p, color, alpha, label in (
+            (e.host_p, HOST_COLOR, 0.7, "host (data)"),
+            (e.ego_p, EGO_COLOR, 0.8, "ego (data)"),
+        ):
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                color=color,
+                lw=0.8,
+                alpha=alpha,
+                label=label if i == 0 else None,
+            )
         m = e.merge_index
         ax.plot(
             e.ego_p[m, 0],
@@ -144,13 +135,11 @@ def plot_policy(
     start : int
         Dataset index where the rollout began.
     """
-    p = np.asarray(policy_p, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 2 or len(p) < 1:
-        raise ValueError(f"policy_p: expected shape (n, 2), got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ValueError("policy_p: must be finite")
-    if not 0 <= start < episode.n_steps:
-        raise ValueError(f"start: must be in [0, {episode.n_steps - 1}], got {start}")
+    p = as_finite_array("policy_p", policy_p)
+    check_shape("policy_p", p, (None, 2))
+    if len(p) < 1:
+        raise InvalidArgumentError("policy_p", "needs at least one position")
+    integer("start", start, low=0, high=episode.n_steps - 1)
     end = min(start + len(p), episode.n_steps)
     fig, ax = _figure()
     ax.plot(

@@ -34,13 +34,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.validation import choice
+
 from .._io import atomic_write
-from .loader import (
-    COMBINED_EXTRA,
-    FEET_COLUMNS,
-    FT_TO_M,
-    INT_COLUMNS,
-    RAW_COLUMNS,
+from .raw import COMBINED_EXTRA, RAW_COLUMNS
+from .scenarios import (
+    EXCLUDED,
+    PERIOD_START_MS,
+    Builder,
+    PlantedMerge,
+    plant,
+    schedule,
 )
 
 __all__ = [
@@ -52,34 +57,6 @@ __all__ = [
     "write_combined_csv",
     "write_txt",
 ]
-
-# 2005-04-13 16:00 / 17:00 / 17:15 PDT as ms since the epoch (UTC).
-PERIOD_START_MS: dict[str, int] = {
-    "0400-0415": 1113433200000,
-    "0500-0515": 1113436800000,
-    "0515-0530": 1113437700000,
-}
-_LANE_WIDTH_FT = 12.0
-_SLOT = 200  # frames per scenario slot
-_HALF = 70  # frames recorded either side of the lane change
-_LC_FRAMES = 30  # duration of a lateral lane change (3 s)
-_M = 1.0 / FT_TO_M  # metres -> feet
-
-
-def _lane_centre(lane: int) -> float:
-    return (lane - 0.5) * _LANE_WIDTH_FT
-
-
-@dataclass(frozen=True)
-class PlantedMerge:
-    """One merge the extractor must find (ids are per period)."""
-
-    period: str
-    ego_id: int
-    host_id: int
-    merge_frame: int
-    kind: str
-    n_steps: int  # episode length with before = after = 5 s
 
 
 @dataclass(frozen=True)
@@ -111,79 +88,6 @@ class SyntheticTruth:
     rows: dict[str, int] = field(default_factory=dict)
 
 
-class _Builder:
-    """Accumulates vehicles of one period, in feet."""
-
-    def __init__(self, period: str, rng: np.random.Generator) -> None:
-        self.period = period
-        self.rng = rng
-        self.rows: list[np.ndarray] = []
-        self.next_id = 1
-
-    def vehicle(
-        self,
-        frames: np.ndarray,
-        y_ft: np.ndarray,
-        lanes: np.ndarray,
-        changes: Sequence[tuple[int, int, int]] = (),
-    ) -> int:
-        """Add one vehicle; ``changes`` are (frame, from_lane, to_lane)."""
-        vid = self.next_id
-        self.next_id += 1
-        x = np.full(len(frames), _lane_centre(int(lanes[0])), dtype=float)
-        for fc, a, b in changes:
-            # cosine lateral profile centred on the Lane_ID switch frame
-            s = np.clip((frames - (fc - _LC_FRAMES / 2)) / _LC_FRAMES, 0.0, 1.0)
-            x += (_lane_centre(b) - _lane_centre(a)) * 0.5 * (1 - np.cos(np.pi * s))
-        vel = np.gradient(y_ft, 0.1) if len(frames) > 1 else np.zeros(1)
-        acc = np.gradient(vel, 0.1) if len(frames) > 1 else np.zeros(1)
-        n = len(frames)
-        start = PERIOD_START_MS[self.period]
-        length = float(self.rng.uniform(13.0, 17.0))
-        block = np.column_stack(
-            [
-                np.full(n, vid),
-                frames,
-                np.full(n, n),
-                start + 100 * frames.astype(np.int64),
-                x,
-                y_ft,
-                6042000.0 + x,
-                2133000.0 + y_ft,
-                np.full(n, length),
-                np.full(n, 6.0),
-                np.full(n, 2),
-                vel,
-                acc,
-                lanes,
-                np.zeros(n),
-                np.zeros(n),
-                np.zeros(n),
-                np.zeros(n),
-            ]
-        )
-        self.rows.append(block)
-        return vid
-
-    def frame(self) -> pd.DataFrame:
-        arr = np.concatenate(self.rows)
-        df = pd.DataFrame(arr, columns=list(RAW_COLUMNS))
-        for col in INT_COLUMNS:
-            df[col] = df[col].astype(np.int64)
-        for col in (*FEET_COLUMNS, "Time_Headway"):
-            df[col] = df[col].round(3)
-        return df
-
-
-def _lanes(
-    frames: np.ndarray, first: int, changes: Sequence[tuple[int, int, int]]
-) -> np.ndarray:
-    lanes = np.full(len(frames), first, dtype=np.int64)
-    for fc, _a, b in changes:
-        lanes[frames >= fc] = b
-    return lanes
-
-
 def generate_period(
     period: str,
     rng: np.random.Generator,
@@ -196,6 +100,13 @@ def generate_period(
     special: bool = True,
 ) -> tuple[pd.DataFrame, list[PlantedMerge], dict[str, list[int]]]:
     """Generate one 15-minute period in raw NGSIM columns (feet).
+
+    1. The scenarios (module docstring) in a random order, one per
+       200-frame slot.
+    2. Background vehicles at random times, lanes and speeds
+       (:func:`.scenarios.schedule`).
+    3. Every vehicle in order of its first frame, so the Vehicle_IDs
+       interleave as in real data (:func:`.scenarios.plant`).
 
     Parameters
     ----------
@@ -218,88 +129,25 @@ def generate_period(
     excluded : dict
         ``{"near_miss": [...], "direct_to_5": [...], "ramp_only": [...]}`` ids.
     """
-    if period not in PERIOD_START_MS:
-        raise ValueError(
-            f"period: must be one of {sorted(PERIOD_START_MS)}, got {period!r}"
-        )
+    choice("period", period, tuple(sorted(PERIOD_START_MS)))
     kinds = ["merge"] * n_merges
     if special:
         kinds += ["two_hosts", "late", "merge_then_5", "short_host", "lane6_through"]
     kinds += ["near_miss"] * n_near_miss + ["direct_to_5"] * n_direct_to_5
     kinds += ["ramp_only"] * n_ramp_only
-    order = rng.permutation(len(kinds))
-    kinds = [kinds[i] for i in order]
-    b = _Builder(period, rng)
+    kinds = [kinds[i] for i in rng.permutation(len(kinds))]
+    b = Builder(period, rng)
     merges: list[PlantedMerge] = []
-    excluded: dict[str, list[int]] = {
-        "near_miss": [],
-        "direct_to_5": [],
-        "ramp_only": [],
-    }
-    n_frames_total = (len(kinds) + 1) * _SLOT
-    # Background first so that IDs interleave with the scenarios as in real data.
-    bg_specs = []
-    for _ in range(n_background):
-        dur = int(rng.integers(100, 300))
-        f0 = int(rng.integers(1, max(2, n_frames_total - dur)))
-        bg_specs.append((f0, dur, int(rng.integers(1, 6)), float(rng.uniform(20, 50))))
-    events = [(k * _SLOT + _SLOT // 2 + _HALF, kind) for k, kind in enumerate(kinds)]
-    items = [(f0, "bg", spec) for spec in bg_specs for f0 in [spec[0]]]
-    items += [(fc - _HALF, "ev", (fc, kind)) for fc, kind in events]
-    items.sort(key=lambda it: (it[0], it[1]))
+    excluded: dict[str, list[int]] = {key: [] for key in EXCLUDED}
+    items = schedule(rng, kinds, n_background)
     for _, what, spec in items:
         if what == "bg":
             f0, dur, lane, v = spec
             frames = np.arange(f0, f0 + dur)
             y = float(rng.uniform(0, 300)) + v * 0.1 * (frames - f0)
             b.vehicle(frames, y, np.full(dur, lane))
-            continue
-        fc, kind = spec
-        frames = np.arange(fc - _HALF, fc + _HALF + 1)
-        k = frames - fc
-        v_e = float(rng.uniform(25.0, 45.0))  # ft/s
-        y_e = float(rng.uniform(300.0, 900.0)) + v_e * 0.1 * k
-        if kind == "direct_to_5":
-            changes = [(fc, 7, 5)]
-        elif kind == "ramp_only":
-            changes = []
-        elif kind == "lane6_through":
-            lanes6 = _lanes(frames, 6, [(fc, 6, 5)])
-            b.vehicle(frames, y_e, lanes6, [(fc, 6, 5)])
-            continue
-        elif kind == "merge_then_5":
-            changes = [(fc, 7, 6), (fc + 40, 6, 5)]
         else:
-            changes = [(fc, 7, 6)]
-        ego = b.vehicle(frames, y_e, _lanes(frames, 7, changes), changes)
-        lane6 = np.full(len(frames), 6)
-        if kind in ("merge", "merge_then_5"):
-            gap = float(rng.uniform(3.0, 11.5)) * float(rng.choice([-1.0, 1.0]))
-            host = b.vehicle(frames, y_e + gap * _M, lane6)
-            merges.append(PlantedMerge(period, ego, host, fc, kind, 101))
-        elif kind == "two_hosts":
-            b.vehicle(frames, y_e + 9.0 * _M, lane6)
-            host = b.vehicle(frames, y_e - 5.0 * _M, lane6)
-            merges.append(PlantedMerge(period, ego, host, fc, kind, 101))
-        elif kind == "late":
-            gap_m = np.maximum(20.25 - 0.5 * k, 6.0)
-            host = b.vehicle(frames, y_e - gap_m * _M, lane6)
-            # window [fc+17-50, fc+17+50] lies inside the recorded [fc-70, fc+70]
-            merges.append(PlantedMerge(period, ego, host, fc + 17, kind, 101))
-        elif kind == "short_host":
-            sel = frames >= fc - 20
-            host = b.vehicle(frames[sel], (y_e + 7.0 * _M)[sel], lane6[sel])
-            merges.append(PlantedMerge(period, ego, host, fc, kind, 71))
-        elif kind == "near_miss":
-            b.vehicle(frames, y_e + 12.5 * _M, lane6)
-            b.vehicle(frames, y_e - 5.0 * _M, np.full(len(frames), 5))
-            excluded["near_miss"].append(ego)
-        elif kind == "direct_to_5":
-            b.vehicle(frames, y_e + 5.0 * _M, lane6)
-            excluded["direct_to_5"].append(ego)
-        elif kind == "ramp_only":
-            b.vehicle(frames, y_e + 5.0 * _M, lane6)
-            excluded["ramp_only"].append(ego)
+            plant(b, *spec, merges, excluded)
     df = b.frame().sort_values(["Vehicle_ID", "Frame_ID"], ignore_index=True)
     return df, merges, excluded
 
@@ -340,14 +188,7 @@ def write_combined_csv(
     frames = []
     for df, location in parts:
         out = df[list(RAW_COLUMNS)].copy()
-        for col in (
-            "O_Zone",
-            "D_Zone",
-            "Int_ID",
-            "Section_ID",
-            "Direction",
-            "Movement",
-        ):
+        for col in COMBINED_EXTRA[:-1]:  # the zone/section columns, not Location
             out[col] = np.nan
         out["Location"] = location
         frames.append(out)
@@ -386,24 +227,14 @@ def generate_raw(
     **period_kwargs
         Passed to :func:`generate_period`.
     """
-    bad = sorted(set(formats) - {"txt", "csv"})
-    if bad or not formats:
-        raise ValueError(
-            f"formats: must be a non-empty subset of ['csv', 'txt'], got {formats!r}"
-        )
-    if len(set(periods)) != len(periods) or not periods:
-        raise ValueError(f"periods: must be distinct and non-empty, got {periods!r}")
+    _check_outputs(periods, formats)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     files: list[str] = []
     merges: list[PlantedMerge] = []
-    excl: dict[str, list[tuple[str, int]]] = {
-        "near_miss": [],
-        "direct_to_5": [],
-        "ramp_only": [],
-    }
-    csv_parts: list[tuple[pd.DataFrame, str]] = []
+    excl: dict[str, list[tuple[str, int]]] = {key: [] for key in EXCLUDED}
+    csv_parts: list[tuple[pd.DataFrame, str]] = []  # (rows, location)
     rows: dict[str, int] = {}
     for period in periods:
         df, m, ex = generate_period(period, rng, **period_kwargs)  # type: ignore[arg-type]
@@ -413,17 +244,14 @@ def generate_raw(
         df = _with_duplicates(df, n_duplicates, rng)
         rows[period] = len(df)
         if "txt" in formats:
-            path = out / f"trajectories-{period}.txt"
-            write_txt(df, path)
-            files.append(str(path))
+            files.append(str(out / f"trajectories-{period}.txt"))
+            write_txt(df, files[-1])
         csv_parts.append((df, "i-80"))
     if "csv" in formats:
         # Another location recorded at the same time, with its own ids and merges.
         other, _, _ = generate_period(periods[0], rng, **period_kwargs)  # type: ignore[arg-type]
-        csv_parts.append((other, "us-101"))
-        path = out / "ngsim_combined.csv"
-        write_combined_csv(csv_parts, path)
-        files.append(str(path))
+        files.append(str(out / "ngsim_combined.csv"))
+        write_combined_csv([*csv_parts, (other, "us-101")], files[-1])
     return SyntheticTruth(
         files=tuple(files),
         merges=tuple(merges),
@@ -434,3 +262,15 @@ def generate_raw(
         periods=tuple(periods),
         rows=rows,
     )
+
+
+def _check_outputs(periods: Sequence[str], formats: Sequence[str]) -> None:
+    """``formats`` a non-empty subset of txt/csv, ``periods`` distinct."""
+    if not formats or set(formats) - {"txt", "csv"}:
+        raise InvalidArgumentError(
+            "formats", f"must be a non-empty subset of ['csv', 'txt'], got {formats!r}"
+        )
+    if len(set(periods)) != len(periods) or not periods:
+        raise InvalidArgumentError(
+            "periods", f"must be distinct and non-empty, got {periods!r}"
+        )

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import itertools
-import math
 
 import numpy as np
 
-from envs._render import _DEST, _GRASS, _ROAD, Canvas
+from envs._render import _DEST, _ROAD, Canvas, _Raster
 
 __all__ = ["SumoCanvas"]
 
@@ -22,6 +21,10 @@ class SumoCanvas(Canvas):
     widths : dict of str to float, [m]
     dest : (float, float), [m]
         Destination, marked across the road.
+    footprint : (float, float), [m]
+        Vehicle length and width.
+    r_safe : float, [m]
+        Radius of the safety ring drawn around the ego.
     width : int, [px]
     window : (x_min, x_max, y_min, y_max), [m]
         The drawn part of the network.
@@ -32,15 +35,13 @@ class SumoCanvas(Canvas):
         shapes: dict[str, np.ndarray],
         widths: dict[str, float],
         dest: tuple[float, float],
+        footprint: tuple[float, float],
+        r_safe: float,
         width: int = 640,
         window: tuple[float, float, float, float] = (-125.0, 160.0, -30.0, 4.0),
     ) -> None:
-        self.x_min, self.x_max, self.y_min, self.y_max = window
-        self.scale = width / (self.x_max - self.x_min)  # [px/m]
-        self.width = width
-        self.height = max(16, math.ceil((self.y_max - self.y_min) * self.scale))
-        img = np.empty((self.height, self.width, 3), dtype=np.uint8)
-        img[:] = _GRASS
+        _Raster.__init__(self, footprint, r_safe)
+        img = self._grass(window, width)
         # Each lane segment: the pixels within half a lane width of it.
         xs = self.x_min + (np.arange(self.width) + 0.5) / self.scale
         ys = self.y_max - (np.arange(self.height) + 0.5) / self.scale

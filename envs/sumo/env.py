@@ -37,312 +37,29 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import tempfile
 import weakref
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from envs._config import ConfigMixin, make_config, pair, positive
-from envs.noise_presets import resolve_noise
 from pcbf_filter.errors import InvalidArgumentError
-from pcbf_filter.noise import NoiseModel
-from pcbf_filter.state import SafetyState
 
-from .runtime import Simulation, build_network, sumo_home
+from .._base import MergeEnv, checked_action, host_block_names
+from .config import KMH, SumoRampMergeConfig, routes_xml, sumo_options
+from .road import ACC_LANE, RAMP_LANE, SumoRoad, rectangles_overlap
+from .runtime import Simulation, build_network, close_simulations, sumo_home
+from .safety import SafetyInterface
 
 __all__ = ["SumoRampMergeConfig", "SumoRampMergeEnv"]
 
-KMH = 1.0 / 3.6
-
 EGO = "ego"
-_RAMP, _JUNCTION, _ACC, _TARGET = "ramp_0", ":acc_start_2_0", "merge_0", "merge_1"
-_LANE_LIMIT = 16.67  # [m/s] speed limit of every lane (ramp.edg.xml)
-_X_END = 250.0  # [m] end of the main road (ramp.nod.xml)
 _EGO_OBS = 8
 _HOST_OBS = 6
-_FAR = 1.0e4  # [m] path end, beyond any episode
 
 
-@dataclass(frozen=True, eq=False)
-class SumoRampMergeConfig(ConfigMixin):
-    """Parameters of :class:`SumoRampMergeEnv` (SI units unless the name says).
-
-    Parameters
-    ----------
-    dt : float, default 0.1, [s]
-        Control step = SUMO's ``--step-length``.
-    u_min, u_max : float, default -6.0, 3.0, [m/s^2]
-        Ego acceleration for actions -1 and +1 (RampMerge-v0's).
-    desired_speed_kmh : float, default 50.0, [km/h]
-        Ego speed the reward asks for.
-    ego_max_speed : float, default 30.0, [m/s]
-        Cap on the ego's speed (``SafetyState.speed_max``).
-    ego_start_range : (float, float), default (0.0, 10.0), [m]
-        Ego centre's initial arc length on the ramp.
-    ego_speed_range : (float, float), default (8.0, 12.0), [m/s]
-        Ego's initial speed.
-    host_speed_kmh : float, default 50.0, [km/h]
-        Mean desired speed of the hosts (their speed factor's mean times the
-        60 km/h limit).
-    host_speed_dev : float, default 0.1
-        Standard deviation of the hosts' speed factor (relative; cut at
-        +-2 sd).
-    host_flow_vph : (float, float), default (900.0, 450.0), [veh/h]
-        Poisson inflow on the right and on the left main lane.
-    host_flow_scale : (float, float), default (0.75, 1.25)
-        Each episode scales both flows by a factor uniform in this range
-        (SUMO's ``--scale``).
-    car_follow_model : {"Krauss", "IDM"}, default "Krauss"
-        Hosts' SUMO car-following model.
-    host_sigma : float, default 0.5
-        Krauss driver imperfection (random braking) in [0, 1]; unused by IDM.
-    host_noise : NoiseModel, str, float or None, default None
-        The hosts' velocity noise ``safety_state()`` reports, see
-        :func:`envs.noise_presets.resolve_noise`; ``None`` is isotropic 0.25 m/s
-        (it covers the one-step prediction error of the Krauss hosts, see
-        docs/sumo.md). SUMO's hosts are random by their own models; this
-        model is what the filter assumes.
-    merge_offset : float, default 30.0, [m]
-        Distance into the acceleration lane where the ego's lane change starts.
-    lane_change_duration : float, default 2.0, [s]
-        Duration of every lane change (SUMO's ``--lanechange.duration``).
-    dest_after_merge : float, default 90.0, [m]
-        Destination distance after the lane change's start, along the road.
-    r_safe : float, default 8.0, [m]
-        Radius of ``info["cost"]``.
-    safety_hosts : {"target_lane", "all"}, default "target_lane"
-        Hosts that ``info["cost"]``, ``info["min_distance"]`` and
-        ``safety_state()`` count: those within one lane width of the right main
-        lane's centre (in it, or changing into or out of it), or every host.
-        A host driving in the left lane is 3.5 m beside the right lane and
-        7 m beside the acceleration lane, inside ``r_safe`` whenever it passes,
-        which no longitudinal control can prevent.
-    sensor_range : float, default 100.0, [m]
-        Hosts farther from the ego (centre distance) are not seen.
-    n_obs_hosts : int, default 4
-        Host blocks in the observation (nearest first, any lane).
-    warmup_range : (float, float), default (25.0, 35.0), [s]
-        SUMO runs this long (uniform) before the ego enters, so the main road
-        holds traffic.
-    w_distance, w_speed : float, default 1.0, 1.0
-        Reward weights (RampMerge-v0's reward).
-    collision_penalty : float, default 100.0
-        Subtracted once on a collision.
-    vehicle_length, vehicle_width : float, default 4.5, 1.8, [m]
-        Footprint of every vehicle.
-    backend : {"auto", "libsumo", "traci"}, default "auto"
-        ``libsumo`` (in-process, one per process), ``traci`` (a SUMO process
-        per env), or ``auto``: libsumo if free in this process, else TraCI.
-    """
-
-    dt: float = 0.1
-    u_min: float = -6.0
-    u_max: float = 3.0
-    desired_speed_kmh: float = 50.0
-    ego_max_speed: float = 30.0
-    ego_start_range: tuple[float, float] = (0.0, 10.0)
-    ego_speed_range: tuple[float, float] = (8.0, 12.0)
-    host_speed_kmh: float = 50.0
-    host_speed_dev: float = 0.1
-    host_flow_vph: tuple[float, float] = (900.0, 450.0)
-    host_flow_scale: tuple[float, float] = (0.75, 1.25)
-    car_follow_model: Literal["Krauss", "IDM"] = "Krauss"
-    host_sigma: float = 0.5
-    host_noise: Any = None
-    merge_offset: float = 30.0
-    lane_change_duration: float = 2.0
-    dest_after_merge: float = 90.0
-    r_safe: float = 8.0
-    safety_hosts: Literal["target_lane", "all"] = "target_lane"
-    sensor_range: float = 100.0
-    n_obs_hosts: int = 4
-    warmup_range: tuple[float, float] = (25.0, 35.0)
-    w_distance: float = 1.0
-    w_speed: float = 1.0
-    collision_penalty: float = 100.0
-    vehicle_length: float = 4.5
-    vehicle_width: float = 1.8
-    backend: Literal["auto", "libsumo", "traci"] = "auto"
-    host_noise_model: NoiseModel = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        for name in (
-            "dt",
-            "u_max",
-            "desired_speed_kmh",
-            "ego_max_speed",
-            "host_speed_kmh",
-            "lane_change_duration",
-            "dest_after_merge",
-            "sensor_range",
-            "vehicle_length",
-            "vehicle_width",
-        ):
-            self._put(name, positive(name, getattr(self, name)))
-        for name in (
-            "host_speed_dev",
-            "host_sigma",
-            "merge_offset",
-            "r_safe",
-            "w_distance",
-            "w_speed",
-            "collision_penalty",
-        ):
-            self._put(name, positive(name, getattr(self, name), allow_zero=True))
-        u_min = float(self.u_min)
-        if not (math.isfinite(u_min) and u_min < 0.0):
-            raise InvalidArgumentError("u_min", f"must be finite and < 0, got {u_min}")
-        self._put("u_min", u_min)
-        if round(self.dt, 3) != self.dt or self.dt > 1.0:
-            raise InvalidArgumentError(
-                "dt", f"must be a multiple of 1 ms and <= 1 s, got {self.dt}"
-            )
-        if self.host_sigma > 1.0:
-            raise InvalidArgumentError("host_sigma", "must be in [0, 1]")
-        if self.merge_offset > 70.0:
-            raise InvalidArgumentError(
-                "merge_offset",
-                f"must be <= 70 m (the lane is 115 m), got {self.merge_offset}",
-            )
-        if self.dest_after_merge > _X_END - 60.0 - self.merge_offset:
-            raise InvalidArgumentError(
-                "dest_after_merge", "must end at least 60 m before the main road's end"
-            )
-        for name, low in (
-            ("ego_start_range", 0.0),
-            ("ego_speed_range", 0.0),
-            ("host_flow_scale", 0.0),
-            ("warmup_range", 0.0),
-        ):
-            self._put(name, pair(name, getattr(self, name), low))
-        try:
-            flows = tuple(
-                positive("host_flow_vph", f, allow_zero=True)
-                for f in self.host_flow_vph
-            )
-        except TypeError:
-            raise TypeError(
-                f"host_flow_vph: expected (right, left), got {self.host_flow_vph!r}"
-            ) from None
-        if len(flows) != 2:
-            raise InvalidArgumentError(
-                "host_flow_vph",
-                f"expected (right, left) flows, got {self.host_flow_vph!r}",
-            )
-        self._put("host_flow_vph", flows)
-        if self.ego_start_range[1] > 100.0:
-            raise InvalidArgumentError(
-                "ego_start_range", "must lie on the first 100 m of the 120 m ramp"
-            )
-        if self.ego_speed_range[1] > self.ego_max_speed:
-            raise InvalidArgumentError("ego_speed_range", "must be <= ego_max_speed")
-        if self.car_follow_model not in ("Krauss", "IDM"):
-            raise InvalidArgumentError(
-                "car_follow_model",
-                f"must be 'Krauss' or 'IDM', got {self.car_follow_model!r}",
-            )
-        if self.safety_hosts not in ("target_lane", "all"):
-            raise InvalidArgumentError(
-                "safety_hosts",
-                f"must be 'target_lane' or 'all', got {self.safety_hosts!r}",
-            )
-        if self.backend not in ("auto", "libsumo", "traci"):
-            raise InvalidArgumentError(
-                "backend", f"must be 'auto', 'libsumo' or 'traci', got {self.backend!r}"
-            )
-        n = self.n_obs_hosts
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise InvalidArgumentError("n_obs_hosts", f"must be an int >= 1, got {n!r}")
-        self._put("n_obs_hosts", int(n))
-        self._put(
-            "host_noise_model",
-            resolve_noise(self.host_noise, NoiseModel.isotropic(0.25)),
-        )
-
-
-def _routes_xml(c: SumoRampMergeConfig) -> str:
-    """The demand: host and ego vehicle types, the two routes, the flows."""
-    mean = c.host_speed_kmh * KMH / _LANE_LIMIT
-    dev = c.host_speed_dev
-    lo, hi = max(mean - 2 * dev, 0.1), mean + 2 * dev
-    factor = f"normc({mean:.6g},{dev:.6g},{lo:.6g},{hi:.6g})"
-    sigma = f' sigma="{c.host_sigma:.6g}"' if c.car_follow_model == "Krauss" else ""
-    size = f'length="{c.vehicle_length:.6g}" width="{c.vehicle_width:.6g}"'
-    u_brake = -c.u_min
-    flows = "".join(
-        f'    <flow id="host{lane}" type="host" route="main" begin="0" end="1e6" '
-        f'period="exp({rate / 3600.0:.9g})" departLane="{lane}" '
-        f'departSpeed="desired"/>\n'
-        for lane, rate in enumerate(c.host_flow_vph)
-        if rate > 0.0
-    )
-    return (
-        "<routes>\n"
-        f'    <vType id="host" vClass="passenger" {size} minGap="2.5" accel="2.6" '
-        f'decel="4.5" emergencyDecel="9" speedFactor="{factor}" '
-        f'carFollowModel="{c.car_follow_model}"{sigma} laneChangeModel="LC2013"/>\n'
-        # The ego declares the braking it can do: hosts behind it keep the gap
-        # that braking needs.
-        f'    <vType id="ego" vClass="custom1" {size} minGap="2.5" '
-        f'accel="{c.u_max:.6g}" decel="{u_brake:.6g}" emergencyDecel="{u_brake:.6g}" '
-        f'maxSpeed="{c.ego_max_speed:.6g}" sigma="0" color="0,0,255"/>\n'
-        '    <route id="main" edges="main_in merge main_out"/>\n'
-        '    <route id="ego_route" edges="ramp merge main_out"/>\n'
-        f"{flows}"
-        "</routes>\n"
-    )
-
-
-def _rectangles_overlap(
-    p: np.ndarray,
-    h: np.ndarray,
-    q: np.ndarray,
-    g: np.ndarray,
-    length: float,
-    width: float,
-) -> np.ndarray:
-    """Separating-axis test of one rectangle against many, all ``length x width``.
-
-    Parameters
-    ----------
-    p, h : ndarray, shape (2,)
-        Centre [m] and unit heading of the first rectangle.
-    q, g : ndarray, shape (k, 2)
-        Centres and unit headings of the others.
-
-    Returns
-    -------
-    ndarray of bool, shape (k,)
-    """
-    hl, hw = 0.5 * length, 0.5 * width
-    d = q - p
-    axes = np.stack(
-        [
-            np.broadcast_to(h, g.shape),
-            np.broadcast_to([-h[1], h[0]], g.shape),
-            g,
-            np.stack([-g[:, 1], g[:, 0]], axis=1),
-        ],
-        axis=1,
-    )  # (k, 4, 2)
-    n = np.array([-h[1], h[0]])
-    gn = np.stack([-g[:, 1], g[:, 0]], axis=1)
-    reach = (
-        hl * np.abs(axes @ h)
-        + hw * np.abs(axes @ n)
-        + hl * np.abs(np.einsum("kaj,kj->ka", axes, g))
-        + hw * np.abs(np.einsum("kaj,kj->ka", axes, gn))
-    )
-    sep = np.abs(np.einsum("kaj,kj->ka", axes, d)) > reach
-    return np.asarray(~sep.any(axis=1))
-
-
-class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
+class SumoRampMergeEnv(SafetyInterface, MergeEnv):
     """Ramp merge in Eclipse SUMO (see the module docstring and docs/sumo.md).
 
     Parameters
@@ -351,7 +68,7 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
     render_mode : {"rgb_array"} or None
     **overrides
         Any :class:`SumoRampMergeConfig` field; a misspelt name raises
-        ``TypeError``.
+        :class:`pcbf_filter.UnknownKeyError` (a ``TypeError``).
 
     Raises
     ------
@@ -368,31 +85,17 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
     env's generator, so one seed gives one episode. ``close()`` ends SUMO.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {
-        "render_modes": ["rgb_array"],
-        "render_fps": 10,
-    }
+    config_class = SumoRampMergeConfig
+    config: SumoRampMergeConfig
 
-    def __init__(
-        self,
-        config: SumoRampMergeConfig | None = None,
-        render_mode: str | None = None,
-        **overrides: Any,
-    ) -> None:
-        super().__init__()
-        c = make_config(SumoRampMergeConfig, config, overrides)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise InvalidArgumentError(
-                "render_mode", f"must be None or 'rgb_array', got {render_mode!r}"
-            )
+    def _build(self) -> None:
         sumo_home()  # the clear error without the extra, before anything else
-        self.config = c
-        self.render_mode = render_mode
+        c = self.config
         self._net = build_network()
         self._workdir = ""
         self._routes = ""
         self._sim: Simulation | None = None
-        self._finalizer = weakref.finalize(self, _cleanup, [None], "")
+        self._finalizer = weakref.finalize(self, close_simulations, [None], "")
         self._half = 0.5 * (c.u_max - c.u_min)
         self._mid = 0.5 * (c.u_max + c.u_min)
         self._v_des = c.desired_speed_kmh * KMH
@@ -403,36 +106,9 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         hn = c.host_noise_model
         self._host_mean, self._host_cov = hn.mean, hn.cov
         self._zero2, self._zero22 = np.zeros(2), np.zeros((2, 2))
-        self._geometry_ready = False
+        self._road: SumoRoad | None = None
         self._canvas: Any = None
         self._clear()
-
-    # ------------------------------------------------------------- geometry
-    def _read_geometry(self, api: Any) -> None:
-        """Lane shapes and the landmarks of the ego's path (once per env)."""
-        c = self.config
-        ramp = np.array(api.lane.getShape(_RAMP) + api.lane.getShape(_JUNCTION)[1:])
-        acc = np.array(api.lane.getShape(_ACC))
-        self._y_acc = float(acc[0, 1])
-        self._y_target = float(api.lane.getShape(_TARGET)[0][1])
-        self._lane_width = float(api.lane.getWidth(_TARGET))
-        # Arc length along the ramp (lane lengths: SUMO's odometer agrees).
-        seg = np.hypot(*np.diff(ramp, axis=0).T)
-        cum = np.concatenate([[0.0], np.cumsum(seg)])
-        self._s_acc = float(api.lane.getLength(_RAMP) + api.lane.getLength(_JUNCTION))
-        cum *= self._s_acc / cum[-1]
-        self._x_acc = float(acc[0, 0])
-        self._x_switch = self._x_acc + c.merge_offset
-        self._ramp_pts, self._ramp_s = ramp, cum
-        self._s_merge = self._s_acc + c.merge_offset
-        self._s_dest = self._s_merge + c.dest_after_merge
-        self._x_dest = self._x_switch + c.dest_after_merge
-        self._p_dest = np.array([self._x_dest, self._y_target])
-        self._shapes = {
-            lane: np.array(api.lane.getShape(lane)) for lane in api.lane.getIDList()
-        }
-        self._widths = {lane: float(api.lane.getWidth(lane)) for lane in self._shapes}
-        self._geometry_ready = True
 
     def _obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         r = self.config.sensor_range
@@ -460,14 +136,10 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
             "merged [0/1] ego in the right main lane",
         ]
         for j in range(self.config.n_obs_hosts):
-            names += [
-                f"host{j} present [0/1] (nearest first; absent: zeros, d = range)",
-                f"host{j} dx [m] host x - ego x",
-                f"host{j} dy [m] host y - ego y",
-                f"host{j} dvx [m/s] host vx - ego vx",
-                f"host{j} dvy [m/s] host vy - ego vy",
-                f"host{j} d [m] centre distance",
-            ]
+            names.append(
+                f"host{j} present [0/1] (nearest first; absent: zeros, d = range)"
+            )
+            names += host_block_names(j)
         return names
 
     # ---------------------------------------------------------------- state
@@ -477,7 +149,7 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         self._v = 0.0
         self._v_lat = 0.0
         self._s = 0.0
-        self._lane = _RAMP
+        self._lane = RAMP_LANE
         self._lane_pos = 0.0
         self._hp = np.zeros((0, 2))
         self._hh = np.zeros((0, 2))
@@ -490,25 +162,6 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         self._merged = False
         self._depart_front = 0.0
 
-    def _args(self, seed: int, scale: float) -> list[str]:
-        c = self.config
-        return [
-            "--net-file", str(self._net),
-            "--route-files", self._routes,
-            "--step-length", f"{c.dt:.3f}",
-            "--step-method.ballistic", "true",
-            "--seed", str(seed),
-            "--scale", f"{scale:.9g}",
-            "--lanechange.duration", f"{c.lane_change_duration:.6g}",
-            "--collision.action", "warn",
-            "--collision.check-junctions", "true",
-            "--collision.mingap-factor", "0",
-            "--time-to-teleport", "-1",
-            "--no-step-log", "true",
-            "--no-warnings", "true",
-            "--duration-log.disable", "true",
-        ]  # fmt: skip
-
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
@@ -520,29 +173,15 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
                 f"SumoRampMergeEnv takes no reset options, got {sorted(options)}",
             )
         super().reset(seed=seed)
-        import traci.constants as tc
-
         c, rng = self.config, self.np_random
         sumo_seed = int(rng.integers(0, 2**31 - 1))
         scale = float(rng.uniform(*c.host_flow_scale))
         warmup = round(float(rng.uniform(*c.warmup_range)) / c.dt) * c.dt
         s0 = float(rng.uniform(*c.ego_start_range))
         v0 = float(rng.uniform(*c.ego_speed_range))
-        if self._sim is None or not self._sim.is_open:
-            self._workdir = tempfile.mkdtemp(prefix="pcbf-sumo-")
-            self._routes = os.path.join(self._workdir, "routes.rou.xml")
-            with open(self._routes, "w") as fh:
-                fh.write(_routes_xml(c))
-            self._sim = Simulation(self._args(sumo_seed, scale), c.backend)
-            self._finalizer.detach()
-            self._finalizer = weakref.finalize(
-                self, _cleanup, [self._sim], self._workdir
-            )
-        else:
-            self._sim.load(self._args(sumo_seed, scale))
-        api = self._sim.api
-        if not self._geometry_ready:
-            self._read_geometry(api)
+        api = self._start(sumo_seed, scale)
+        if self._road is None:
+            self._road = SumoRoad.read(api, c.merge_offset, c.dest_after_merge)
         self._clear()
         api.simulationStep(warmup)
         self._depart_front = s0 + 0.5 * c.vehicle_length
@@ -558,6 +197,35 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         api.simulationStep()
         api.vehicle.setSpeedMode(EGO, 0)
         api.vehicle.setLaneChangeMode(EGO, 0)
+        self._subscribe(api)
+        self._read()
+        return self._observation(), self._info()
+
+    def _start(self, sumo_seed: int, scale: float) -> Any:
+        """SUMO with this episode's options: started (with the demand written
+        to a fresh work directory) on the first reset, else reloaded."""
+        fresh = self._sim is None or not self._sim.is_open
+        if fresh:
+            self._workdir = tempfile.mkdtemp(prefix="pcbf-sumo-")
+            self._routes = os.path.join(self._workdir, "routes.rou.xml")
+            with open(self._routes, "w") as fh:
+                fh.write(routes_xml(self.config))
+        args = sumo_options(self.config, self._net, self._routes, sumo_seed, scale)
+        if fresh:
+            self._sim = Simulation(args, self.config.backend)
+            self._finalizer.detach()
+            self._finalizer = weakref.finalize(
+                self, close_simulations, [self._sim], self._workdir
+            )
+        else:
+            self._sim.load(args)
+        return self._sim.api
+
+    def _subscribe(self, api: Any) -> None:
+        """Subscribe to the ego's surroundings and to the collisions."""
+        import traci.constants as tc
+
+        c = self.config
         self._vars = (
             tc.VAR_POSITION,
             tc.VAR_ANGLE,
@@ -574,8 +242,6 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         )  # fmt: skip
         self._tc_colliding = tc.VAR_COLLIDING_VEHICLES_IDS
         api.simulation.subscribe([self._tc_colliding])
-        self._read()
-        return self._observation(), self._info()
 
     def _read(self) -> None:
         """Ego and hosts from SUMO's subscription results (centres, headings)."""
@@ -583,7 +249,7 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         res = api.vehicle.getContextSubscriptionResults(EGO)
         if not res or EGO not in res:
             raise RuntimeError("SUMO lost the ego (it left the network)")
-        c = self.config
+        c, road = self.config, self._geometry()
         hl = 0.5 * c.vehicle_length
         POS, ANG, SPD, ACC, LANE, LPOS, VLAT, DIST = self._vars
         e = res[EGO]
@@ -614,38 +280,27 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         self._hd = d
         seen = d <= c.sensor_range
         if c.safety_hosts == "target_lane":
-            seen &= np.abs(self._hp[:, 1] - self._y_target) < self._lane_width
+            seen &= np.abs(self._hp[:, 1] - road.y_target) < road.lane_width
         self._safe_idx = np.flatnonzero(seen)[np.argsort(d[seen], kind="stable")]
         colliding = api.simulation.getSubscriptionResults()[self._tc_colliding]
         self._sumo_collision = EGO in colliding
         geometric = bool(
-            k and _rectangles_overlap(
+            k and rectangles_overlap(
                 self._p, h, self._hp, self._hh, c.vehicle_length, c.vehicle_width
             ).any()
         )  # fmt: skip
         self._collided = self._sumo_collision or geometric
         if (
             self._lc_requested
-            and abs(self._p[1] - self._y_target) < 0.5 * self._lane_width
+            and abs(self._p[1] - road.y_target) < 0.5 * road.lane_width
         ):
             self._merged = True
-
-    def _brake_limit(self) -> float:
-        """Smallest action this step: brakes stop the ego, never reverse it."""
-        low = (-self._v / self.config.dt - self._mid) / self._half
-        return min(max(low, -1.0), 1.0)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._sim is None or not self._sim.is_open:
             raise RuntimeError("step() before reset() (or after close())")
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (1,):
-            raise InvalidArgumentError(
-                "action", f"expected shape (1,), got {np.shape(action)}"
-            )
-        if not math.isfinite(a[0]):
-            raise InvalidArgumentError("action", f"must be finite, got {a[0]}")
-        c = self.config
+        a = checked_action(action, 1)
+        c, road = self.config, self._geometry()
         a0 = max(min(float(a[0]), 1.0), -1.0)  # clipped to the Box, as SB3 does
         a0 = max(a0, self._brake_limit())
         u = self._mid + self._half * a0
@@ -656,15 +311,15 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         self._read()
         if (
             not self._lc_requested
-            and self._lane == _ACC
+            and self._lane == ACC_LANE
             and self._lane_pos - 0.5 * c.vehicle_length >= c.merge_offset
         ):
             # The lane change starts with the next step, without a gap check.
             api.vehicle.changeLane(EGO, 1, 1.0e6)
             self._lc_requested = True
         collision = self._collided
-        reached = self._s >= self._s_dest
-        dist = float(np.hypot(*(self._p_dest - self._p))) / self._s_dest
+        reached = self._s >= road.s_dest
+        dist = float(np.hypot(*(road.p_dest - self._p))) / road.s_dest
         speed_err = abs(self._v - self._v_des) / self._v_des
         reward = -(c.w_distance * dist + c.w_speed * speed_err)
         if collision:
@@ -685,11 +340,8 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         return float(self._hd[idx[0]]) if idx.size else self.config.sensor_range
 
     def _info(self) -> dict[str, Any]:
-        d = self._min_distance()
         return {
-            "cost": 1.0 if d < self.config.r_safe else 0.0,
-            "min_distance": d,
-            "collision": self._collided,
+            **self._safety_info(self._min_distance(), self._collided),
             "sumo_collision": self._sumo_collision,
             "merged": self._merged,
             "is_success": False,
@@ -697,15 +349,15 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         }
 
     def _observation(self) -> np.ndarray:
-        c = self.config
+        c, road = self.config, self._geometry()
         psi = math.atan2(self._h[1], self._h[0])
         vals = [
             self._s,
-            self._p[1] - self._y_target,
+            self._p[1] - road.y_target,
             self._v,
             self._v_lat,
-            self._s_merge - self._s,
-            self._s_dest - self._s,
+            road.s_merge - self._s,
+            road.s_dest - self._s,
             psi,
             float(self._merged),
         ]
@@ -723,95 +375,36 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         np.clip(obs, self._obs_low, self._obs_high, out=obs)
         return obs.astype(np.float32)
 
-    def _path(self) -> np.ndarray:
-        """The polyline SUMO makes the ego follow, from behind it on, (P, 2) [m]:
-        ramp, acceleration lane, the lane change (as long as it lasts at the
-        current speed), the right main lane."""
-        c = self.config
-        y_t = self._y_target
-        lc_len = max(self._v, 1.0) * c.lane_change_duration
-        x, y = float(self._p[0]), float(self._p[1])
-        if self._s < self._s_acc:  # on the ramp
-            i0 = max(int(np.searchsorted(self._ramp_s, self._s)) - 1, 0)
-            pts = [*self._ramp_pts[i0:], (self._x_switch, self._y_acc)]
-            pts += [(self._x_switch + lc_len, y_t)]
-        elif not self._lc_requested and x < self._x_switch:  # acceleration lane
-            pts = [(x - 1.0, self._y_acc), (self._x_switch, self._y_acc)]
-            pts += [(self._x_switch + lc_len, y_t)]
-        elif abs(y - y_t) > 0.05:  # changing lanes
-            left = abs(y - y_t) / self._lane_width
-            pts = [(x - 0.1, y - 0.1 * (y_t - y) / max(left * lc_len, 0.1)), (x, y)]
-            pts += [(x + left * lc_len, y_t)]
-        else:
-            pts = [(x - 1.0, y_t)]
-        pts.append((_FAR, y_t))
-        return np.array(pts, dtype=np.float64)
-
-    def safety_state(self) -> SafetyState:
-        """The filter's view of the current state.
-
-        Ego and hosts are SUMO's (centres, velocity ``speed * heading``, host
-        accelerations ``getAcceleration * heading``); the hosts are those of
-        ``safety_hosts`` within ``sensor_range``, nearest first (their number
-        changes as traffic moves). The action map is longitudinal along the
-        ego's heading, ``M = t (u_max - u_min)/2``, ``u0 = t (u_max + u_min)/2``;
-        ``action_low`` carries the no-reverse limit; ``path`` is the ego's
-        route (:meth:`_path`); ``speed_max`` is ``ego_max_speed``; every host
-        yields (SUMO drivers brake for a vehicle ahead in their lane).
-        """
-        c, idx = self.config, self._safe_idx
-        k = int(idx.size)
-        t = self._h
-        return SafetyState(
-            p_ego=self._p,
-            v_ego=self._v * t,
-            p_others=self._hp[idx],
-            v_others=self._hv[idx],
-            action_matrix=(t * self._half)[:, None],
-            action_offset=t * self._mid,
-            action_low=np.array([self._brake_limit()]),
-            action_high=np.array([1.0]),
-            dt=c.dt,
-            mean_ego=self._zero2,
-            cov_ego=self._zero22,
-            mean_others=np.tile(self._host_mean, (k, 1)),
-            cov_others=np.tile(self._host_cov, (k, 1, 1)),
-            accel_others=self._ha[idx],
-            path=self._path(),
-            speed_max=c.ego_max_speed,
-            others_yield=np.ones(k, dtype=bool),
-            footprint=(c.vehicle_length, c.vehicle_width),
-        )
+    def _geometry(self) -> SumoRoad:
+        """The road (read at the first reset)."""
+        if self._road is None:
+            raise RuntimeError("reset() first: the road is read from SUMO then")
+        return self._road
 
     @property
     def backend(self) -> str | None:
         """The running backend (``"libsumo"`` or ``"traci"``), None before reset."""
         return None if self._sim is None else self._sim.backend
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn(
-                "render() called without render_mode; pass render_mode='rgb_array'"
-            )
-            return None
-        if not self._geometry_ready:
+    def _frame(self) -> np.ndarray:
+        if self._road is None:
             raise RuntimeError("render() before reset()")
-        c = self.config
+        c, road = self.config, self._road
         if self._canvas is None:
             from ._render import SumoCanvas
 
             self._canvas = SumoCanvas(
-                self._shapes, self._widths, (self._x_dest, self._y_target)
+                road.shapes,
+                road.widths,
+                (road.x_dest, road.y_target),
+                (c.vehicle_length, c.vehicle_width),
+                c.r_safe,
             )
         hosts = [
             (*p, *h) for p, h in zip(self._hp.tolist(), self._hh.tolist(), strict=True)
         ]
         frame: np.ndarray = self._canvas.draw(
-            (*self._p.tolist(), *self._h.tolist()),
-            hosts,
-            c.vehicle_length,
-            c.vehicle_width,
-            c.r_safe,
+            (*self._p.tolist(), *self._h.tolist()), hosts
         )
         return frame
 
@@ -820,14 +413,3 @@ class SumoRampMergeEnv(gym.Env):  # type: ignore[type-arg]
         self._finalizer()
         self._sim = None
         super().close()
-
-
-def _cleanup(sims: list[Simulation | None], workdir: str) -> None:
-    for sim in sims:
-        if sim is not None:
-            try:
-                sim.close()
-            except Exception:  # the SUMO process may already be gone
-                pass
-    if workdir:
-        shutil.rmtree(workdir, ignore_errors=True)

@@ -26,11 +26,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
+from pcbf_filter.validation import choice
+
 __all__ = [
     "NETCONVERT_OPTIONS",
     "Simulation",
     "SumoNotInstalledError",
     "build_network",
+    "close_simulations",
     "libsumo_available",
     "sumo_home",
 ]
@@ -243,10 +246,7 @@ class Simulation:
     """
 
     def __init__(self, args: list[str], backend: str = "auto") -> None:
-        if backend not in ("auto", "libsumo", "traci"):
-            raise ValueError(
-                f"backend: expected 'auto', 'libsumo' or 'traci', got {backend!r}"
-            )
+        choice("backend", backend, ("auto", "libsumo", "traci"))
         binary = _binary("sumo")
         if backend == "auto":
             free = _libsumo_owner[0] is None
@@ -284,3 +284,16 @@ class Simulation:
     @property
     def is_open(self) -> bool:
         return self._open
+
+
+def close_simulations(sims: list[Simulation | None], workdir: str) -> None:
+    """Close ``sims`` (errors of a SUMO process that is already gone are
+    ignored) and remove ``workdir``: an env's finalizer."""
+    for sim in sims:
+        if sim is not None:
+            try:
+                sim.close()
+            except Exception:  # the SUMO process may already be gone
+                pass
+    if workdir:
+        shutil.rmtree(workdir, ignore_errors=True)

@@ -1,4 +1,4 @@
-"""Tests of HighwayRampMerge-v0 (envs/highway_merge.py)."""
+"""Tests of HighwayRampMerge-v0 (envs/highway_merge/)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of the RampMerge environments (envs/ramp_merge.py)."""
+"""Tests of the RampMerge environments (envs/ramp_merge/)."""
 
 from __future__ import annotations
 
@@ -133,7 +133,7 @@ def test_keywords_override_config_fields():
         ({"action_mode": "lateral"}, "action_mode"),
         ({"ego_speed_range": (5.0, 1.0)}, "ego_speed_range"),
         ({"r_safe": -1.0}, "r_safe"),
-        ({"host_noise": -0.5}, "sigma"),
+        ({"host_noise": -0.5}, "host_noise"),
         ({"host_noise": "no-such-preset"}, "host_noise"),
     ],
 )

@@ -14,7 +14,7 @@ import pytest
 
 import envs  # noqa: F401
 from envs.sumo import SumoNotInstalledError, SumoRampMergeConfig, build_network
-from envs.sumo.env import _rectangles_overlap
+from envs.sumo.road import rectangles_overlap
 from pcbf_filter import SafetyState
 
 ENV_ID = "SumoRampMerge-v0"
@@ -237,7 +237,7 @@ def test_safety_state_is_sumos_view_with_path_and_reactive_hosts(sumo) -> None:
         d = seg_b - seg_a
         tau = np.clip(np.einsum("ij,ij->i", s.p_ego - seg_a, d) / (d * d).sum(1), 0, 1)
         assert np.min(np.hypot(*(seg_a + tau[:, None] * d - s.p_ego).T)) < 0.5
-        assert s.path[-1, 1] == pytest.approx(u._y_target)
+        assert s.path[-1, 1] == pytest.approx(u._road.y_target)
         if k:
             dist = np.hypot(*(s.p_others - s.p_ego).T)
             assert np.all(np.diff(dist) >= 0) and dist.max() <= u.config.sensor_range
@@ -251,10 +251,10 @@ def test_ego_lane_change_merges_into_the_right_lane(sumo) -> None:
     u = env.unwrapped
     last = steps[-1][2]
     assert last["is_success"] and last["merged"] and not last["collision"]
-    assert u._p[1] == pytest.approx(u._y_target, abs=1e-6)
+    assert u._p[1] == pytest.approx(u._road.y_target, abs=1e-6)
     assert u._lane in ("merge_1", ":acc_end_0_0", "main_out_0")
     # Reward of RampMerge-v0: distance and speed terms, no collision.
-    dist = np.hypot(*(u._p_dest - u._p)) / u._s_dest
+    dist = np.hypot(*(u._road.p_dest - u._p)) / u._road.s_dest
     want = -(dist + abs(u._v - u._v_des) / u._v_des)
     assert steps[-1][1] == pytest.approx(want)
     env.close()
@@ -283,7 +283,7 @@ def test_rectangle_overlap() -> None:
     h = np.array([1.0, 0.0])
     q = np.array([[4.4, 0.0], [4.6, 0.0], [0.0, 1.7], [0.0, 1.9], [3.0, 2.5]])
     g = np.array([[1.0, 0.0]] * 4 + [[math.cos(1.0), math.sin(1.0)]])
-    got = _rectangles_overlap(np.zeros(2), h, q, g, 4.5, 1.8)
+    got = rectangles_overlap(np.zeros(2), h, q, g, 4.5, 1.8)
     assert got.tolist() == [True, False, True, False, True]
 
 

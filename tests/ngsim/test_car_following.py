@@ -8,6 +8,7 @@ import pytest
 
 from envs.ngsim import car_following, loader
 from envs.ngsim.car_following import REQUIRED_COLUMNS, load_car_following
+from envs.ngsim.sample import SAMPLE_NAME
 from pcbf_filter.errors import InvalidArgumentError
 
 
@@ -63,11 +64,11 @@ def test_bad_input_raises_typed_errors_naming_it(tmp_path):
 
 def test_default_path_is_the_loaders_sample_lookup(tmp_path, monkeypatch):
     # The one lookup: $PCBF_NGSIM_SAMPLE may name the file or its directory.
-    sample = _tidy(tmp_path / loader.SAMPLE_NAME)
+    sample = _tidy(tmp_path / SAMPLE_NAME)
     monkeypatch.setenv("PCBF_NGSIM_SAMPLE", str(tmp_path))
     assert loader.find_sample() == sample
     assert car_following.find_sample is loader.find_sample
-    assert load_car_following()[2]["file"] == loader.SAMPLE_NAME
+    assert load_car_following()[2]["file"] == SAMPLE_NAME
     monkeypatch.setenv("PCBF_NGSIM_SAMPLE", str(tmp_path / "none"))
     with pytest.raises(FileNotFoundError, match="PCBF_NGSIM_SAMPLE"):
         load_car_following()

@@ -13,13 +13,13 @@ from hypothesis import strategies as st
 from envs.ngsim.extract import (
     ExtractConfig,
     MergeEpisode,
-    _kinematics,
     extract_merges,
     load_dataset,
     save_dataset,
     split_episodes,
 )
 from envs.ngsim.loader import load_raw, load_raw_many
+from envs.ngsim.tracks import kinematics
 
 
 @pytest.fixture(scope="module")
@@ -275,7 +275,7 @@ def test_kinematics_exact_for_straight_constant_speed(n, w, p0, vel):
     """Smoothing never biases constant-velocity motion, even at the ends."""
     t = np.arange(n) * 0.1
     p = np.asarray(p0) + t[:, None] * np.asarray(vel)
-    v, psi = _kinematics(p, w)
+    v, psi = kinematics(p, w)
     np.testing.assert_allclose(v, np.broadcast_to(vel, v.shape), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(psi, np.arctan2(vel[1], vel[0]), atol=1e-6)
 
@@ -373,9 +373,9 @@ def test_no_ramp_lanes_never_replaces_a_dataset(txt_files, dataset_dir, tmp_path
 def test_replace_without_renameat2_falls_back_to_two_renames(
     extracted, tmp_path, monkeypatch
 ):
-    from envs.ngsim import extract
+    from envs.ngsim import storage
 
-    monkeypatch.setattr(extract, "_exchange", lambda a, b: False)
+    monkeypatch.setattr(storage, "_exchange", lambda a, b: False)
     eps = split_episodes(extracted[0], seed=0)
     save_dataset(eps[:2], tmp_path / "ds", manifest={})
     save_dataset(eps[:3], tmp_path / "ds", manifest={})

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from envs.ngsim import loader
+from envs.ngsim import loader, raw
 from envs.ngsim.loader import (
     FT_TO_M,
     RAW_COLUMNS,
@@ -36,17 +36,8 @@ def test_txt_units_are_exact_feet_to_metres(txt_files, cache_dir):
     df = load_raw(txt_files[0], cache_dir=cache_dir)
     assert FT_TO_M == 0.3048
     assert len(df) == len(raw)
-    for col in (
-        "Local_X",
-        "Local_Y",
-        "Global_X",
-        "Global_Y",
-        "v_Length",
-        "v_Width",
-        "Space_Headway",
-        "v_Vel",
-        "v_Acc",
-    ):
+    lengths = ("Local_X", "Local_Y", "Global_X", "Global_Y", "v_Length", "v_Width")
+    for col in (*lengths, "Space_Headway", "v_Vel", "v_Acc"):
         np.testing.assert_array_equal(
             df[col.lower()].to_numpy(), raw[col].to_numpy() * 0.3048
         )
@@ -109,14 +100,10 @@ def test_period_label_from_global_time():
             t0 + 900_200,
         ]
     )
-    labels = loader._periods_from_time(vid, gt)
+    labels = raw.periods_from_time(vid, gt)
     assert list(labels) == ["0500-0515"] * 2 + ["0515-0530"] * 2 + ["0500-0515"] * 4
-    assert (
-        loader._periods_from_time(
-            np.array([7]), np.array([PERIOD_START_MS["0400-0415"]])
-        )[0]
-        == "0400-0415"
-    )
+    start = np.array([PERIOD_START_MS["0400-0415"]])
+    assert raw.periods_from_time(np.array([7]), start)[0] == "0400-0415"
 
 
 def test_chunked_load_equals_single_chunk_and_is_bounded(tmp_path):
@@ -552,7 +539,7 @@ def _scaled(tmp_path: Path, cols: dict[str, float]) -> Path:
             "feet",
         ),
         # already metric: the lengths are 0.3048 of what feet would give
-        ({c: FT_TO_M for c in loader.FEET_COLUMNS}, "v_Length", "already metric"),
+        ({c: FT_TO_M for c in raw.FEET_COLUMNS}, "v_Length", "already metric"),
     ],
 )
 def test_implausible_units_are_rejected(tmp_path, scale, column, needle):
