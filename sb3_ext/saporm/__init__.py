@@ -10,13 +10,12 @@ from .dual import (
     solve_feasibility_dual,
     solve_trust_region_dual,
 )
+from .results import LineSearchResult, PolicyTerms, StepProposal
 from .saporm import (
     PAPER_DEFAULTS,
     PAPER_N_TRAJECTORIES,
     PAPER_TRAJECTORY_LENGTH,
     SAPORM,
-    LineSearchResult,
-    StepProposal,
 )
 
 __all__ = [
@@ -27,6 +26,7 @@ __all__ = [
     "FeasibilityDual",
     "LineSearchResult",
     "OptimCase",
+    "PolicyTerms",
     "SAPORMRolloutBuffer",
     "SAPORMRolloutBufferSamples",
     "StepProposal",

@@ -36,6 +36,7 @@ from enum import IntEnum
 import numpy as np
 
 from pcbf_filter.errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
+from pcbf_filter.validation import real
 
 __all__ = [
     "FeasibilityDual",
@@ -101,9 +102,8 @@ class TrustRegionDual:
     kkt_exact: bool
 
 
-def _check_inputs(
-    S: np.ndarray, z: np.ndarray, r: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _check_inputs(S: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``S`` (symmetrised) and ``z`` as float arrays, checked."""
     S = np.asarray(S, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
     if z.ndim != 1:
@@ -120,13 +120,17 @@ def _check_inputs(
     S = 0.5 * (S + S.T)
     if m and np.min(np.linalg.eigvalsh(S)) < -1e-8 * max(1.0, float(np.max(np.abs(S)))):
         raise InvalidArgumentError("S", "must be positive semi-definite")
-    if r is not None:
-        r = np.asarray(r, dtype=np.float64)
-        if r.shape != (m,):
-            raise InvalidShapeError("r", f"expected shape ({m},), got {r.shape}")
-        if not np.all(np.isfinite(r)):
-            raise NonFiniteError("r", "must be finite")
-    return S, z, r
+    return S, z
+
+
+def _check_r(r: np.ndarray, m: int) -> np.ndarray:
+    """``r`` as a finite float array of shape (m,)."""
+    r = np.asarray(r, dtype=np.float64)
+    if r.shape != (m,):
+        raise InvalidShapeError("r", f"expected shape ({m},), got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise NonFiniteError("r", "must be finite")
+    return r
 
 
 def _solve_face(S_ii: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
@@ -157,7 +161,7 @@ def solve_feasibility_dual(S: np.ndarray, z: np.ndarray) -> FeasibilityDual:
     -------
     FeasibilityDual
     """
-    S, z, _ = _check_inputs(S, z)
+    S, z = _check_inputs(S, z)
     m = z.shape[0]
     if m == 0 or np.all(z <= 0.0):
         return FeasibilityDual(nu=np.zeros(m), delta_min=0.0, bounded=True)
@@ -235,14 +239,10 @@ def solve_trust_region_dual(
         If ``delta <= 0`` or ``q < 0``, or if (P) is infeasible (check with
         :func:`solve_feasibility_dual` first).
     """
-    S, z, r = _check_inputs(S, z, r)
-    assert r is not None  # narrowed by _check_inputs
-    q = float(q)
-    delta = float(delta)
-    if not np.isfinite(q) or q < 0.0:
-        raise InvalidArgumentError("q", f"must be finite and >= 0, got {q}")
-    if not np.isfinite(delta) or delta <= 0.0:
-        raise InvalidArgumentError("delta", f"must be finite and > 0, got {delta}")
+    S, z = _check_inputs(S, z)
+    r = _check_r(r, z.shape[0])
+    q = real("q", q, low=0.0)
+    delta = real("delta", delta, low=0.0, low_open=True)
     m = z.shape[0]
     if not solve_feasibility_dual(S, z).feasible(delta):
         raise InvalidArgumentError(
@@ -259,21 +259,10 @@ def solve_trust_region_dual(
     fallback: list[tuple[float, float, np.ndarray]] = []
     for face in _subsets(m):
         idx = list(face)
-        nu = np.zeros(m)
-        if idx:
-            S_ii = S[np.ix_(idx, idx)]
-            inv_z = _solve_face(S_ii, z[idx])
-            inv_r = _solve_face(S_ii, r[idx])
-            if inv_z is None or inv_r is None:
-                continue
-            num = q - float(r[idx] @ inv_r)
-            den = 2.0 * delta - float(z[idx] @ inv_z)
-            if den <= 0.0:
-                continue
-            lam = float(np.sqrt(max(num, q_floor) / den))
-            nu[idx] = lam * inv_z + inv_r
-        else:
-            lam = float(np.sqrt(max(q, q_floor) / (2.0 * delta)))
+        candidate = _face_multipliers(idx, q, r, S, z, delta, q_floor)
+        if candidate is None:
+            continue
+        lam, nu = candidate
         if idx and np.any(nu[idx] < -tol):
             continue
         nu = np.maximum(nu, 0.0)
@@ -297,6 +286,34 @@ def solve_trust_region_dual(
     raise InvalidArgumentError(
         "delta", "the feasible set only touches the trust region; use the recovery step"
     )
+
+
+def _face_multipliers(
+    idx: list[int],
+    q: float,
+    r: np.ndarray,
+    S: np.ndarray,
+    z: np.ndarray,
+    delta: float,
+    q_floor: float,
+) -> tuple[float, np.ndarray] | None:
+    """The closed-form stationary ``(lam, nu)`` of active set ``idx`` (see
+    :func:`solve_trust_region_dual`); None if the set has none."""
+    nu = np.zeros(z.shape[0])
+    if not idx:
+        return float(np.sqrt(max(q, q_floor) / (2.0 * delta))), nu
+    S_ii = S[np.ix_(idx, idx)]
+    inv_z = _solve_face(S_ii, z[idx])
+    inv_r = _solve_face(S_ii, r[idx])
+    if inv_z is None or inv_r is None:
+        return None
+    num = q - float(r[idx] @ inv_r)
+    den = 2.0 * delta - float(z[idx] @ inv_z)
+    if den <= 0.0:
+        return None
+    lam = float(np.sqrt(max(num, q_floor) / den))
+    nu[idx] = lam * inv_z + inv_r
+    return lam, nu
 
 
 class OptimCase(IntEnum):
@@ -333,8 +350,6 @@ class SubspaceStep:
         Optimal value of the feasibility problem.
     expected_improvement : float
         ``g^T D`` (linearized surrogate gain).
-    linearized : ndarray, shape (m_all,)
-        ``z + C^T D`` for the used constraints (nan for the others).
     """
 
     basis: np.ndarray
@@ -345,7 +360,6 @@ class SubspaceStep:
     used: np.ndarray
     delta_min: float
     expected_improvement: float
-    linearized: np.ndarray
 
 
 def select_step(
@@ -385,14 +399,7 @@ def select_step(
     used = np.array(used, dtype=bool)
     m_all = used.shape[0]
     idx = [k for k in range(m_all) if used[k]]
-    gram = 0.5 * (gram + gram.T)
-    # H-orthonormal basis of span(X): drop directions CG made (nearly)
-    # collinear; the cut-off sits above float32 round-off of the products.
-    evals, evecs = np.linalg.eigh(gram)
-    keep = evals > 1e-6 * max(float(evals.max()), 1e-30)
-    T = evecs[:, keep] / np.sqrt(evals[keep])  # X T is H-orthonormal
-    g_t = T.T @ g_hat  # coordinates: <g, .> in the orthonormal basis
-    C_t = T.T @ C_hat  # (p', m)
+    T, g_t, C_t = _orthonormal_coordinates(gram, g_hat, C_hat)
     q = float(g_t @ g_t)
     r = C_t.T @ g_t
     S = C_t.T @ C_t
@@ -407,43 +414,10 @@ def select_step(
         sel = np.flatnonzero(diag_ok)
         idx = [idx[j] for j in sel]
         C_t, r, S, z = C_t[:, sel], r[sel], S[np.ix_(sel, sel)], z[sel]
-
-    nu_full = np.zeros(m_all)
-    lin_full = np.full(m_all, np.nan)
     feas = solve_feasibility_dual(S, z)
-    sol = None
-    if idx and feas.feasible(delta):
-        try:
-            sol = solve_trust_region_dual(q, r, S, z, delta)
-        except InvalidArgumentError:
-            # delta_min == delta to round-off: only the recovery point is feasible.
-            sol = None
-    if not idx:
-        case = OptimCase.UNCONSTRAINED
-        lam = float(np.sqrt(max(q, 1e-30) / (2.0 * delta)))
-        w = g_t / lam
-    elif sol is not None:
-        lam = sol.lam
-        w = (g_t - C_t @ sol.nu) / lam
-        nu_full[idx] = sol.nu
-        case = (
-            OptimCase.FEASIBLE_ACTIVE
-            if np.any(sol.nu > 0.0)
-            else OptimCase.FEASIBLE_INACTIVE
-        )
-    else:
-        case = OptimCase.RECOVERY
-        lam = 0.0
-        if feas.bounded and np.any(feas.nu > 0.0):
-            v = -C_t @ feas.nu
-        else:
-            # Contradicting constraints: descend on the total violation.
-            v = -C_t @ (z > 0).astype(np.float64)
-        norm2 = float(v @ v)
-        w = v * np.sqrt(2.0 * delta / max(norm2, 1e-30))
-        nu_full[idx] = feas.nu
-    if idx:
-        lin_full[idx] = z + C_t.T @ w
+    case, lam, w, nu = _case_step(g_t, C_t, q, r, S, z, delta, feas)
+    nu_full = np.zeros(m_all)
+    nu_full[idx] = nu
     return SubspaceStep(
         basis=T,
         w=w,
@@ -453,5 +427,63 @@ def select_step(
         used=used,
         delta_min=float(feas.delta_min),
         expected_improvement=float(g_t @ w),
-        linearized=lin_full,
     )
+
+
+def _orthonormal_coordinates(
+    gram: np.ndarray, g_hat: np.ndarray, C_hat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``T`` with ``X T`` H-orthonormal, and ``g``, ``C`` in those coordinates.
+
+    Directions CG made (nearly) collinear are dropped; the cut-off sits above
+    float32 round-off of the products.
+    """
+    gram = 0.5 * (gram + gram.T)
+    evals, evecs = np.linalg.eigh(gram)
+    keep = evals > 1e-6 * max(float(evals.max()), 1e-30)
+    T = evecs[:, keep] / np.sqrt(evals[keep])  # X T is H-orthonormal
+    g_t = T.T @ g_hat  # coordinates: <g, .> in the orthonormal basis
+    C_t = T.T @ C_hat  # (p', m)
+    return T, g_t, C_t
+
+
+def _case_step(
+    g_t: np.ndarray,
+    C_t: np.ndarray,
+    q: float,
+    r: np.ndarray,
+    S: np.ndarray,
+    z: np.ndarray,
+    delta: float,
+    feas: FeasibilityDual,
+) -> tuple[OptimCase, float, np.ndarray, np.ndarray]:
+    """Case, ``lam``, step coordinates ``w`` and multipliers of the (used)
+    constraints, in the orthonormal coordinates of :func:`select_step`.
+
+    1. No constraint: TRPO's step ``g / lam``, ``lam = sqrt(q / (2 delta))``;
+    2. feasible: the trust-region dual's ``(g - C nu) / lam``;
+    3. else (or when only the recovery point is feasible) the recovery step
+       ``-C nu_f`` of the feasibility dual (``-C [z > 0]`` for contradicting
+       constraints: descent on the total violation), scaled to the boundary.
+    """
+    if z.shape[0] == 0:
+        lam = float(np.sqrt(max(q, 1e-30) / (2.0 * delta)))
+        return OptimCase.UNCONSTRAINED, lam, g_t / lam, np.zeros(0)
+    sol = None
+    if feas.feasible(delta):
+        try:
+            sol = solve_trust_region_dual(q, r, S, z, delta)
+        except InvalidArgumentError:
+            # delta_min == delta to round-off: only the recovery point is feasible.
+            sol = None
+    if sol is not None:
+        active = np.any(sol.nu > 0.0)
+        case = OptimCase.FEASIBLE_ACTIVE if active else OptimCase.FEASIBLE_INACTIVE
+        return case, sol.lam, (g_t - C_t @ sol.nu) / sol.lam, sol.nu
+    if feas.bounded and np.any(feas.nu > 0.0):
+        v = -C_t @ feas.nu
+    else:
+        v = -C_t @ (z > 0).astype(np.float64)
+    norm2 = float(v @ v)
+    w = v * np.sqrt(2.0 * delta / max(norm2, 1e-30))
+    return OptimCase.RECOVERY, 0.0, w, feas.nu

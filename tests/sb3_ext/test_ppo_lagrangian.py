@@ -9,7 +9,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import configure
 
-from sb3_ext.ppo_lagrangian import CostRolloutBuffer, PPOLagrangian
+from sb3_ext.ppo_lagrangian import PPOLagrangian
+from sb3_ext.rollouts import CostRolloutBuffer
 
 th.set_num_threads(1)
 

@@ -18,8 +18,10 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from envs.toy import LeaderFollowEnv, NoSafetyEnv
+from pcbf_filter.errors import InvalidArgumentError
 from sb3_ext.saporm import SAPORM, OptimCase
 from sb3_ext.saporm.buffers import SAPORMRolloutBuffer
+from sb3_ext.saporm.constraints import action_mean, axis_mask, constraint_values
 
 th.set_num_threads(1)
 
@@ -170,8 +172,12 @@ def _kl_and_J(model, data, params, direction, coef=1.0):
         model._set_params(params, original, coef * direction)
         new = model.policy.get_distribution(data.observations)
         kl = float(kl_divergence(new, old).mean())
-        J = model.constraint_values(
-            model._action_mean(new), data.cbf_A, data.cbf_b, data.cbf_valid
+        J = constraint_values(
+            action_mean(new, None),
+            data.cbf_A,
+            data.cbf_b,
+            data.cbf_valid,
+            model.constraint_aggregation,
         ).numpy()
         model._set_params(params, original, None)
     return kl, J
@@ -254,13 +260,6 @@ def test_mean_aggregation_is_the_papers_literal_form():
     _fill(pos, _rows(lambda n: off))
     _, _, t2 = _terms(pos)
     assert t2.J[0] == pytest.approx(np.maximum(off, 0).mean(), abs=1e-5)
-    worst = _model(constraint_aggregation="worst_state")
-    _fill(worst, _rows(lambda n: off))
-    _, _, t3 = _terms(worst)
-    assert t3.J[0] == pytest.approx(0.5, abs=1e-5)  # the worst state's violation
-    _fill(worst, _rows(lambda n: off - 1.0))
-    _, _, t4 = _terms(worst)
-    assert t4.J[0] == 0.0  # every state meets its rows
 
 
 def test_rows_align_with_observations_including_resets():
@@ -308,6 +307,10 @@ def test_env_without_safety_state_raises_type_error():
         ({"r_safe": -1.0}, "r_safe"),
         ({"eta": 1.5}, "eta"),
         ({"constraint_aggregation": "avg"}, "constraint_aggregation"),
+        ({"constraint_aggregation": "worst_state"}, "constraint_aggregation"),
+        ({"constraint_limit": (0.1, 0.2, 0.3)}, "constraint_limit"),
+        ({"line_search_shrinking_factor": 1.0}, "line_search_shrinking_factor"),
+        ({"relax_unattainable": 1}, "relax_unattainable"),
         ({"target_kl": 0.0}, "target_kl"),
         ({"kl_tolerance": -0.1}, "kl_tolerance"),
         ({"constraint_cg_max_steps": 0}, "constraint_cg_max_steps"),
@@ -315,8 +318,15 @@ def test_env_without_safety_state_raises_type_error():
     ],
 )
 def test_bad_settings_name_the_argument(kw, arg):
-    with pytest.raises((ValueError, TypeError), match=arg):
+    with pytest.raises(InvalidArgumentError, match=arg) as err:
         SAPORM("MlpPolicy", LeaderFollowEnv(), **kw)
+    assert err.value.argument == arg
+
+
+@pytest.mark.parametrize("removed", ["deterministic_episodes", "log_std_final"])
+def test_removed_keywords_are_rejected(removed):
+    with pytest.raises(TypeError, match=removed):
+        SAPORM("MlpPolicy", LeaderFollowEnv(), **{removed: 0.5})
 
 
 @pytest.mark.parametrize(
@@ -540,7 +550,7 @@ def test_paper_defaults_settings():
 def test_axis_mask_union_keeps_rows_of_the_axes_without_clearance(dp, x_row, y_row):
     # Both sign conventions of dp give the same mask (|dx|, |dy| only).
     for sign in (1.0, -1.0):
-        mask = SAPORM.axis_mask(sign * np.array([[dp]]), 8.0)
+        mask = axis_mask(sign * np.array([[dp]]), 8.0)
         assert mask.shape == (1, 2, 1)
         assert (bool(mask[0, 0, 0]), bool(mask[0, 1, 0])) == (x_row, y_row)
 
@@ -559,7 +569,8 @@ def _rows_on_ramp_arc(axis_selection, relax_unattainable=False, speed=0.0):
         np.array([[40.0, 0.0]]),
         np.array([[11.0, 0.0]]),
     )
-    A, b, valid = model._cbf_rows(env)
+    rows = model._step_extras(env)
+    A, b, valid = rows["cbf_A"], rows["cbf_b"], rows["cbf_valid"]
     return model, A[0, :, 0, 0], b[0, :, 0], valid[0, :, 0]
 
 
@@ -576,11 +587,12 @@ def test_far_host_does_not_make_the_ramp_arc_unsafe():
     np.testing.assert_allclose(b, b_all)
     assert A[0] * 1.0 <= b[0]  # x row holds even at full throttle
     mean = th.ones(1, 1)
-    J = model.constraint_values(
+    J = constraint_values(
         mean,
         th.as_tensor(A, dtype=th.float32).reshape(1, 2, 1, 1),
         th.as_tensor(b, dtype=th.float32).reshape(1, 2, 1),
         th.as_tensor(valid, dtype=th.float32).reshape(1, 2, 1),
+        model.constraint_aggregation,
     )
     assert J.tolist() == [0.0, 0.0]
 
@@ -638,7 +650,8 @@ def test_cbf_rows_with_different_vehicle_counts_per_env():
             return states
 
     model = _model(relax_unattainable=False)
-    A, b, valid = model._cbf_rows(_Venv())
+    rows = model._step_extras(_Venv())
+    A, b, valid = rows["cbf_A"], rows["cbf_b"], rows["cbf_valid"]
     A0, b0, v0 = constraints_from_states(states, model.filter_config)
     assert A.shape == (2, 2, 2, 1)
     np.testing.assert_array_equal(A.reshape(A0.shape), A0)
@@ -737,14 +750,25 @@ def test_paper_defaults_yield_to_filter_kwargs():
     assert model.filter_config.dt == 0.2 and model.filter_config.r_safe == 8.0
 
 
-def test_model_saved_with_the_old_duplicate_attributes_still_loads(tmp_path):
+def test_model_saved_with_the_old_attributes_loads_and_trains_as_a_new_one(tmp_path):
     model = _model(n_steps=64)
-    # Models saved before filter_config was the one store also carried these.
+    model.save(tmp_path / "new.zip")
+    # Models saved before filter_config was the one store also carried these,
+    # and before their removal deterministic_episodes and log_std_final
+    # (models/saporm_distilled_*.zip hold 0.0 and None).
     model.r_safe, model.alpha, model.cbf_dt = 8.0, 0.75, 0.2
     model.eta, model.noise_form = 0.99, "exact"
+    model.deterministic_episodes, model.log_std_final = 0.5, -1.0
     model.save(tmp_path / "old.zip")
-    loaded = SAPORM.load(tmp_path / "old.zip", env=LeaderFollowEnv(), device="cpu")
-    assert loaded.filter_config == model.filter_config
-    loaded.set_logger(configure(None, []))
-    loaded.learn(64)
-    assert loaded.num_timesteps >= 64
+    params = []
+    for name in ("old", "new"):
+        loaded = SAPORM.load(
+            tmp_path / f"{name}.zip", env=LeaderFollowEnv(), device="cpu", seed=3
+        )
+        assert loaded.filter_config == model.filter_config
+        loaded.set_logger(configure(None, []))
+        loaded.learn(128)
+        assert loaded.num_timesteps >= 128
+        params.append(th.nn.utils.parameters_to_vector(loaded.policy.parameters()))
+    # The stale attributes are read by nothing: the same training.
+    assert th.equal(params[0], params[1])

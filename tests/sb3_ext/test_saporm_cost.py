@@ -184,7 +184,8 @@ def test_coupled_rows_fill_the_first_group_and_leave_the_second_empty():
     env = gym.make("RampMergeMulti-v0")
     model = _model(env=env, cbf_dt=None, filter_kwargs={"order": 2, "mode": "coupled"})
     env.reset(seed=3)
-    A, b, valid = model._cbf_rows(model.env)
+    rows = model._step_extras(model.env)
+    A, b, valid = rows["cbf_A"], rows["cbf_b"], rows["cbf_valid"]
     state = model.env.env_method("safety_state")
     A_ref, b_ref, valid_ref = constraints_from_states(
         state, FilterConfig(order=2, mode="coupled")
@@ -201,185 +202,29 @@ def test_coupled_rows_fill_the_first_group_and_leave_the_second_empty():
     assert model.logger.name_to_value["train/constraint_y_dropped"] == 1.0
 
 
-# ------------------------------------------------- mean-action (deterministic) episodes
+# ------------------------------------------------------------ episode costs
 
 
-def _episode_ids(starts: np.ndarray) -> np.ndarray:
-    """Episode index of each step of one env's column of episode starts."""
-    return np.cumsum(starts) - starts[0]
-
-
-def test_deterministic_episodes_drive_the_mean_for_whole_episodes() -> None:
-    """With ``deterministic_episodes`` some episodes act with the policy's mean
-    (the stored action is the distribution's mode), the others sample; the
-    choice holds for a whole episode and is reproducible from the seed."""
-    model = _model(
-        LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5, n_steps=120
-    )
-    _collect(model)
-    buf = model.rollout_buffer
-    on = buf.on_policy[:, 0] > 0.5
-    assert on.any() and (~on).any()
-    episode = _episode_ids(buf.episode_starts[:, 0])
-    for e in np.unique(episode):
-        assert np.unique(on[episode == e]).size == 1
-    with th.no_grad():
-        obs = th.as_tensor(buf.observations[:, 0])
-        mode = model.policy.get_distribution(obs).mode().numpy()
-    acts = buf.actions[:, 0]
-    np.testing.assert_allclose(acts[~on], mode[~on], atol=1e-6)
-    assert np.all(np.abs(acts[on] - mode[on]) > 1e-6)
-    again = _model(
-        LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5, n_steps=120
-    )
-    _collect(again)
-    np.testing.assert_array_equal(again.rollout_buffer.on_policy, buf.on_policy)
-    np.testing.assert_array_equal(again.rollout_buffer.actions, buf.actions)
-    share = float(on.mean())
-    model.train()
-    assert model.logger.name_to_value["train/sampled_share"] == pytest.approx(share)
-
-
-def test_mean_action_samples_enter_J_but_not_the_surrogate_or_critics() -> None:
-    """The surrogate's gradient and the cost advantages do not depend on what
-    the mean-action samples' advantages are; J does count their rows."""
-    model = _model(
-        LeaderFollowEnv(max_steps=12),
-        deterministic_episodes=0.5,
-        n_steps=120,
-        cost_limit=0.5,
-    )
-    _collect(model)
-    data, params, terms = _terms(model)
-    off = data.on_policy < 0.5
-    assert off.any()
-    changed = data._replace(
-        advantages=th.where(off, data.advantages + 100.0, data.advantages),
-        cost_advantages=th.where(
-            off, data.cost_advantages - 50.0, data.cost_advantages
-        ),
-    )
-    other = model.policy_terms(changed, params)
-    th.testing.assert_close(other.g, terms.g)
-    th.testing.assert_close(other.C[-1], terms.C[-1])
-    # J: the same rows, with the mean-action states' rows left out, differ.
-    mean = model._action_mean(model.policy.get_distribution(data.observations))
-    keep = ~off
-    J_on = model.constraint_values(
-        mean[keep], data.cbf_A[keep], data.cbf_b[keep], data.cbf_valid[keep]
-    )
-    J_all = model.constraint_values(mean, data.cbf_A, data.cbf_b, data.cbf_valid)
-    np.testing.assert_allclose(terms.J[:2], J_all.detach().numpy(), rtol=1e-6)
-    assert not np.allclose(J_on.detach().numpy(), J_all.detach().numpy())
-
-
-def test_critics_fit_only_the_sampled_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The critic regression draws its minibatches from sampled steps only."""
-    model = _model(
-        LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5, n_steps=120
-    )
-    _collect(model)
-    next(iter(model.rollout_buffer.get(None)))  # flattens the buffer
-    seen: list[np.ndarray] = []
-    real = model.policy.predict_values
-
-    def spy(obs: th.Tensor) -> th.Tensor:
-        seen.append(obs.numpy().copy())
-        return real(obs)
-
-    monkeypatch.setattr(model.policy, "predict_values", spy)
-    model._update_critic(
-        model.actor_parameters(th.as_tensor(model.rollout_buffer.observations))
-    )
-    buf = model.rollout_buffer
-    sampled = buf.observations[buf.on_policy.flatten() > 0.5]
-    used = np.concatenate(seen)
-    assert len(used) == model.n_critic_updates * len(sampled)
-    assert {tuple(r) for r in used} <= {tuple(r) for r in sampled}
-
-
-def test_cost_level_is_the_larger_of_sampled_and_mean_action_episodes() -> None:
-    """``J_c``'s measured value counts the deployed (mean-action) policy's
-    episode cost when it is the larger; its episodes alone never set it."""
-    model = _model(LeaderFollowEnv(max_steps=12), deterministic_episodes=0.5)
-    model._rollout_ep_costs, model._rollout_mean_costs = [1.0, 3.0], [5.0]
-    assert model.episode_cost() == 5.0
-    model._rollout_mean_costs = [0.5]
+def test_episode_cost_is_the_rollouts_mean_else_the_window_else_none() -> None:
+    """``J_c``'s measured value: the mean cost of the episodes that ended in
+    the last rollout, the recent-episode window if none did, None before any."""
+    model = _model(LeaderFollowEnv(max_steps=12), cost_limit=0.5)
+    assert model.episode_cost() is None
+    model._rollout_ep_costs = [1.0, 3.0]
+    model._cost_window.extend([5.0, 7.0])
     assert model.episode_cost() == 2.0
     model._rollout_ep_costs = []
-    model._cost_window.clear()
-    assert model.episode_cost() is None
+    assert model.episode_cost() == 6.0
     _collect(model)
-    costs = model._rollout_ep_costs + model._rollout_mean_costs
-    assert model._rollout_ep_costs and model._rollout_mean_costs
     ended = model.rollout_buffer.episode_starts[1:].sum() + model._last_episode_starts
-    assert len(costs) == int(ended.sum())
+    assert len(model._rollout_ep_costs) == int(ended.sum()) > 0
+    assert model.episode_cost() == pytest.approx(np.mean(model._rollout_ep_costs))
 
 
-@pytest.mark.parametrize(
-    ("value", "error"),
-    [(1.0, InvalidArgumentError), (-0.1, InvalidArgumentError), ("0.5", TypeError)],
-)
-def test_deterministic_episodes_is_validated(value: object, error: type) -> None:
-    with pytest.raises(error, match="deterministic_episodes"):
-        _model(deterministic_episodes=value)
-
-
-def test_log_std_follows_its_schedule_and_is_not_learnt() -> None:
-    """``log_std_final``: at each rollout ``log_std`` is the linear schedule's
-    value for SB3's progress (from ``log_std_init``), and the trust-region
-    step leaves it out, so it is exactly that value after the last update."""
-    kw = {"net_arch": {"pi": [16, 16], "vf": [16]}, "log_std_init": -0.2}
-    model = _model(LeaderFollowEnv(max_steps=12), log_std_final=-1.4, policy_kwargs=kw)
-    _collect(model)
-    data = next(iter(model.rollout_buffer.get(None)))
-    assert all(
-        p is not model.policy.log_std for p in model.actor_parameters(data.observations)
-    )
-    seen = []
-
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class _Record(BaseCallback):
-        def _on_rollout_start(self) -> None:
-            seen.append(None)
-
-        def _on_step(self) -> bool:
-            if len(seen) and seen[-1] is None:
-                seen[-1] = (
-                    self.model._current_progress_remaining,
-                    float(self.model.policy.log_std.detach().mean()),
-                )
-            return True
-
-    model.learn(total_timesteps=4 * model.n_steps, callback=_Record())
-    assert len(seen) == 4
-    for progress, value in seen:
-        assert value == pytest.approx(-0.2 + (1.0 - progress) * (-1.4 + 0.2), abs=1e-6)
-    # The first rollout explores at the initial std, later ones less.
-    assert seen[0][1] == pytest.approx(-0.2, abs=1e-6)
-    assert seen[-1][1] < seen[1][1] < seen[0][1]
-    # The update does not move it (no gradient step on a scheduled parameter).
-    assert float(model.policy.log_std.detach().mean()) == pytest.approx(
-        seen[-1][1], abs=1e-6
-    )
-
-
-def test_without_log_std_final_the_std_is_learnt() -> None:
+def test_the_std_is_learnt() -> None:
     model = _model(LeaderFollowEnv(max_steps=12))
     _collect(model)
     data = next(iter(model.rollout_buffer.get(None)))
     assert any(
         p is model.policy.log_std for p in model.actor_parameters(data.observations)
     )
-
-
-@pytest.mark.parametrize(
-    ("value", "error"),
-    [(float("nan"), InvalidArgumentError), ("-1", TypeError), (True, TypeError)],
-)
-def test_log_std_final_is_validated(value: object, error: type) -> None:
-    with pytest.raises(error, match="log_std_final"):
-        _model(log_std_final=value)
-    with pytest.raises(InvalidArgumentError, match="log_std_final"):
-        _model(log_std_final=-1.0, use_sde=True)

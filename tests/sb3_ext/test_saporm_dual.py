@@ -217,7 +217,7 @@ def test_select_step_without_constraints_is_the_trpo_step():
     assert step.case is OptimCase.UNCONSTRAINED
     # TRPO: sqrt(2 delta / g^T H^-1 g) H^-1 g, so 1/2 w^T w = delta.
     np.testing.assert_allclose(step.basis @ step.w, np.sqrt(0.02 / (g @ g)) * g)
-    assert np.isnan(step.linearized).all() and not step.used.any()
+    assert not step.used.any() and not step.nu.any()
 
 
 def test_select_step_feasible_active_meets_the_linearized_constraint():
@@ -229,8 +229,8 @@ def test_select_step_feasible_active_meets_the_linearized_constraint():
     step = select_step(np.eye(2), g, c[:, None], np.array([0.0, 5.0]), used, 0.5)
     D = step.basis @ step.w
     assert step.case is OptimCase.FEASIBLE_ACTIVE and step.nu[0] > 0
-    assert step.nu[1] == 0.0 and np.isnan(step.linearized[1])
-    assert c @ D == pytest.approx(0.0, abs=1e-9) == step.linearized[0]
+    assert step.nu[1] == 0.0
+    assert c @ D == pytest.approx(0.0, abs=1e-9)  # z + c^T D with z = 0: active
     assert 0.5 * D @ D == pytest.approx(0.5)
     assert step.expected_improvement == pytest.approx(g @ D)
     assert used.tolist() == [True, False]  # the caller's array is not modified
