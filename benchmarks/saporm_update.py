@@ -42,6 +42,8 @@ from sb3_ext.saporm import SAPORM
 from _common import RESULTS, ROOT, run_meta, table, write_result
 
 ENV_ID = "RampMerge-v0"
+#: The arrays of SB3's RolloutBuffer that get() flattens.
+SB3_FIELDS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
 FIGURE = ROOT / "docs" / "figures" / "saporm_learning_curves.png"
 
 
@@ -71,24 +73,14 @@ def time_updates(
     callback.on_training_start(locals(), globals())
     sap.collect_rollouts(sap.env, callback, sap.rollout_buffer, n_steps)
     src, dst = sap.rollout_buffer, trpo.rollout_buffer
-    for name in (
-        "observations",
-        "actions",
-        "rewards",
-        "returns",
-        "episode_starts",
-        "values",
-        "log_probs",
-        "advantages",
-    ):
+    for name in (*SB3_FIELDS, "rewards", "episode_starts"):
         setattr(dst, name, getattr(src, name).copy())
     dst.full, dst.generator_ready, dst.pos = True, False, src.pos
     snapshot = {k: v.clone() for k, v in sap.policy.state_dict().items()}
-    src_arrays = {n: getattr(src, n).copy() for n in src.ARRAY_FIELDS}
-    # TRPO's plain RolloutBuffer holds SAPORM's fields without the CBF rows.
-    dst_arrays = {
-        n: getattr(dst, n).copy() for n in src.ARRAY_FIELDS if not n.startswith("cbf_")
-    }
+    # Each update starts from the same arrays (get() flattens them in place);
+    # TRPO's plain RolloutBuffer has SB3's fields only.
+    src_arrays = {n: getattr(src, n).copy() for n in (*SB3_FIELDS, *src.EXTRA_FIELDS)}
+    dst_arrays = {n: getattr(dst, n).copy() for n in SB3_FIELDS}
 
     def restore(model, buf, arrays):
         model.policy.load_state_dict(snapshot)

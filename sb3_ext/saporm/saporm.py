@@ -5,17 +5,18 @@ sb3-contrib's TRPO (``trpo.py``) with constraints. Rollouts are collected by
 visited state (:func:`.constraints.cbf_rows`). Each update (paper Algorithm 1,
 app. B), :meth:`SAPORM.train`:
 
-1. critic regression ``1/2 (G - V(s))^2`` (and the cost critic's);
-2. on the whole rollout: the advantage surrogate (maximised) and its gradient
+1. on the whole rollout: the advantage surrogate (maximised) and its gradient
    ``g``, the constraints ``J = (J_x, J_y[, J_c])`` and their gradients ``C``,
    the KL and its Fisher-vector product ``H v``;
-3. step directions by conjugate gradients, ``H^-1 g`` and ``H^-1 c_k``;
-4. in their span, the feasibility check through the dual ``max_{nu>=0}
+2. step directions by conjugate gradients, ``H^-1 g`` and ``H^-1 c_k``;
+3. in their span, the feasibility check through the dual ``max_{nu>=0}
    -nu^T S nu / 2 + nu^T z`` and the step (:func:`.dual.select_step`):
    feasible, ``D = H^-1 (g - C nu*) / lam*``; infeasible, the recovery step
    ``-sqrt(2 delta / nu^T S nu) H^-1 C nu`` (``-sqrt(2 delta / c^T H^-1 c)
    H^-1 c`` with one constraint);
-5. backtracking line search on the KL, the constraints and progress;
+4. backtracking line search on the KL, the constraints and progress;
+5. critic regression ``1/2 (G - V(s))^2`` (and the cost critic's), after the
+   actor's step as in TRPO;
 6. logging, with TRPO's keys for what TRPO also computes.
 
 Sign conventions, the dual and the settings are derived in docs/saporm.md.
@@ -372,14 +373,15 @@ class SAPORM(CostRollouts):
             iter(self.rollout_buffer.get(batch_size=None))
         )
         actor_params = self.actor_parameters(data.observations)
-        # 1. Critic regression (advantages were fixed at collection time).
-        value_losses = self._update_critic(actor_params)
-        # 2. Surrogate, KL, constraints and their gradients on the whole batch.
+        # 1. Surrogate, KL, constraints and their gradients on the whole batch.
         terms = self.policy_terms(data, actor_params)
-        # 3-4. CG directions and the constrained step (or recovery) in their span.
+        # 2-3. CG directions and the constrained step (or recovery) in their span.
         proposal = self.propose_step(terms.g, terms.C, terms.J, terms.hvp)
-        # 5. Backtracking line search.
+        # 4. Backtracking line search.
         search = self._line_search(data, actor_params, terms, proposal)
+        # 5. Critic regression, as TRPO after the actor's step (the advantages
+        # were fixed at collection time; the actor does not read the critics).
+        value_losses = self._update_critic(actor_params)
         # 6. Logs.
         self._n_updates += 1
         explained_var = explained_variance(
