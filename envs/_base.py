@@ -10,13 +10,16 @@ and :func:`checked_action`.
 
 from __future__ import annotations
 
+import abc
+import math
 from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from pcbf_filter.validation import as_finite_array, check_shape, choice
+from pcbf_filter.errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
+from pcbf_filter.validation import choice
 
 from ._config import make_config
 
@@ -39,9 +42,21 @@ def check_render_mode(render_mode: Any, metadata: dict[str, Any]) -> str | None:
 def checked_action(action: Any, n: int) -> NDArray[np.float64]:
     """``action`` as a float64 vector of ``n`` finite entries (any shape of ``n``
     elements), else :class:`pcbf_filter.errors.InvalidArgumentError` naming
-    ``action``."""
-    a = as_finite_array("action", action).reshape(-1)
-    check_shape("action", a, (n,))
+    ``action``.
+
+    Runs every env step, so it checks the few entries as plain floats instead of
+    through :func:`pcbf_filter.validation.as_finite_array` (half the time of a
+    bare RampMerge-v0 step went to that generic check).
+    """
+    try:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError("action", f"not a numeric array ({exc})") from None
+    if a.shape[0] != n:
+        raise InvalidShapeError("action", f"expected {n} entries, got {a.shape[0]}")
+    for x in a.tolist():
+        if not math.isfinite(x):
+            raise NonFiniteError("action", "contains NaN or infinity")
     return a
 
 
@@ -65,7 +80,7 @@ def host_block_names(j: int) -> list[str]:
     ]
 
 
-class MergeEnv(gym.Env):  # type: ignore[type-arg]
+class MergeEnv(gym.Env, metaclass=abc.ABCMeta):  # type: ignore[type-arg]
     """Base of the ``gym.Env`` merge envs: ``config`` and ``render_mode``.
 
     Parameters
@@ -96,9 +111,9 @@ class MergeEnv(gym.Env):  # type: ignore[type-arg]
         self.config = config
         self._build()
 
+    @abc.abstractmethod
     def _build(self) -> None:
         """Spaces and initial state from ``self.config``."""
-        raise NotImplementedError
 
     def _safety_info(self, distance: float, collided: bool) -> dict[str, Any]:
         """The info keys every env reports first: ``cost`` (1.0 inside
@@ -119,6 +134,6 @@ class MergeEnv(gym.Env):  # type: ignore[type-arg]
             return None
         return self._frame()
 
+    @abc.abstractmethod
     def _frame(self) -> np.ndarray:
         """The current frame (``render_mode="rgb_array"``)."""
-        raise NotImplementedError

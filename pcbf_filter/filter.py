@@ -26,17 +26,16 @@ from numpy.typing import NDArray
 from .errors import InvalidArgumentError
 from .lookahead import choose_action
 from .qp import CBFQP, BatchFilterResult, FilterResult
+from .qp._common import _INTERVENTION_TOL
 from .state import (
     FilterConfig,
     SafetyState,
     constraints_from_state,
     constraints_from_states,
 )
-from .validation import FloatArray, as_finite_array, check_shape
+from .validation import FloatArray, as_finite_array, check_shape, instance
 
 __all__ = ["SafetyFilter"]
-
-_INTERVENTION_TOL = 1e-9
 
 
 class SafetyFilter:
@@ -54,22 +53,20 @@ class SafetyFilter:
     >>> import numpy as np
     >>> from pcbf_filter import CBFQP, FilterConfig, SafetyFilter, SafetyState
     >>> state = SafetyState(
-    ...     p_ego=[0.0, 0.0], v_ego=[10.0, 0.0], p_others=[[20.0, 0.0]],
+    ...     p_ego=[0.0, 0.0], v_ego=[10.0, 0.0], p_others=[[14.0, 0.0]],
     ...     v_others=[[2.0, 0.0]], action_matrix=[[4.5], [0.0]],
     ...     action_offset=[-1.5, 0.0], action_low=[-1.0], action_high=[1.0], dt=0.1)
     >>> f = SafetyFilter(FilterConfig(), CBFQP(1, -1.0, 1.0))
-    >>> res = f.filter(state, [1.0])   # full throttle at a slow car 20 m ahead
+    >>> res = f.filter(state, [1.0])   # full throttle at a slow car 14 m ahead
     >>> bool(res.action[0] < 0.0), res.fallback in ("", "brake")
     (True, True)
     """
 
     def __init__(self, config: FilterConfig, qp: CBFQP) -> None:
-        if not isinstance(config, FilterConfig):
-            raise TypeError(f"config: expected a FilterConfig, got {config!r}")
-        if not isinstance(qp, CBFQP):
-            raise TypeError(f"qp: expected a CBFQP, got {qp!r}")
-        self.config = config
-        self.qp = qp
+        self.config: FilterConfig = instance(
+            "config", config, FilterConfig, "a FilterConfig"
+        )
+        self.qp: CBFQP = instance("qp", qp, CBFQP, "a CBFQP")
         c = config
         self._look: dict[str, Any] = dict(
             r_safe=c.r_safe,
@@ -96,10 +93,10 @@ class SafetyFilter:
         """
         try:
             nominal = np.asarray(action, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise InvalidArgumentError(
-                "action", f"not a numeric array ({exc})"
-            ) from None
+        except (TypeError, ValueError):
+            # The same conversion raises there, naming the argument (the QP
+            # checks the values: no second pass over them here).
+            nominal = as_finite_array("action", action)
         A, b = constraints_from_state(state, self.config)
         try:
             res = self.qp.solve(nominal, A, b)
@@ -112,6 +109,14 @@ class SafetyFilter:
     ) -> BatchFilterResult:
         """Filter ``N`` actions at ``N`` states: one batched QP, then the
         look-ahead per state where the configuration asks for it.
+
+        1. The rows of all states (:func:`constraints_from_states`), the
+           nominal actions checked.
+        2. One batched QP.
+        3. The look-ahead for every state (``"guard"``) or the infeasible
+           ones (``"fallback"``): :meth:`_lookahead_batch`.
+        4. Where it replaced an action, the rows' slack, activity and
+           violation at the new one: :func:`_replaced`.
 
         Parameters
         ----------
@@ -139,6 +144,18 @@ class SafetyFilter:
             if mode == "guard"
             else np.flatnonzero(batch.infeasible).tolist()
         )
+        fallback, margin, action, replaced = self._lookahead_batch(states, batch, todo)
+        if not replaced:
+            return _with_lookahead(batch, fallback, margin)
+        idx = np.array(replaced)
+        return _replaced(batch, A[idx], b[idx], nominal, action, idx, fallback, margin)
+
+    def _lookahead_batch(
+        self, states: Sequence[SafetyState], batch: BatchFilterResult, todo: list[int]
+    ) -> tuple[Any, FloatArray, FloatArray, list[int]]:
+        """The look-ahead of the problems ``todo`` of ``batch``: per problem
+        the backup that replaced its action (``""``: kept) and the margin (NaN
+        where it did not run), the actions, and which were replaced."""
         fallback = np.full(len(states), "", dtype="<U16")
         margin = np.full(len(states), np.nan)
         action = batch.action.copy()
@@ -153,29 +170,7 @@ class SafetyFilter:
                 fallback[i] = choice.backup
                 action[i] = choice.action
                 replaced.append(i)
-        if not replaced:
-            return _with_lookahead(batch, fallback, margin)
-        idx = np.array(replaced)
-        slack = batch.slack.copy()
-        active = batch.active.copy()
-        violation = batch.violation.copy()
-        intervened = batch.intervened.copy()
-        slack[idx], active[idx], violation[idx] = _rows_at(A[idx], b[idx], action[idx])
-        intervened[idx] = np.any(
-            np.abs(action[idx] - nominal[idx]) > _INTERVENTION_TOL, axis=1
-        )
-        return BatchFilterResult(
-            action=action,
-            nominal=batch.nominal,
-            intervened=intervened,
-            status=batch.status,
-            violation=violation,
-            slack=slack,
-            active=active,
-            backend=batch.backend,
-            fallback=fallback,
-            backup_margin=margin,
-        )
+        return fallback, margin, action, replaced
 
     def _check(
         self, state: SafetyState, res: FilterResult, A: FloatArray, b: FloatArray
@@ -223,6 +218,41 @@ def _rows_at(
     active = (resid > 0.0) | ((norms > 1e-12) & (resid >= -1e-7 * norms))
     violation = slack.max(axis=1) if A.shape[1] else np.zeros(len(x))
     return slack, active, violation
+
+
+def _replaced(
+    batch: BatchFilterResult,
+    A: FloatArray,
+    b: FloatArray,
+    nominal: FloatArray,
+    action: FloatArray,
+    idx: NDArray[np.intp],
+    fallback: Any,
+    margin: FloatArray,
+) -> BatchFilterResult:
+    """``batch`` with the look-ahead's ``action`` (N, n): the problems ``idx``
+    (rows ``A``, ``b`` of theirs) replaced, their slack, activity, violation
+    and intervention taken at the new action."""
+    slack = batch.slack.copy()
+    active = batch.active.copy()
+    violation = batch.violation.copy()
+    intervened = batch.intervened.copy()
+    slack[idx], active[idx], violation[idx] = _rows_at(A, b, action[idx])
+    intervened[idx] = np.any(
+        np.abs(action[idx] - nominal[idx]) > _INTERVENTION_TOL, axis=1
+    )
+    return BatchFilterResult(
+        action=action,
+        nominal=batch.nominal,
+        intervened=intervened,
+        status=batch.status,
+        violation=violation,
+        slack=slack,
+        active=active,
+        backend=batch.backend,
+        fallback=fallback,
+        backup_margin=margin,
+    )
 
 
 def _with_lookahead(

@@ -89,11 +89,16 @@ def real(
     3. It lies within ``[low, high]`` (either end open with ``low_open`` /
        ``high_open``; ``None``: unbounded): else :class:`InvalidArgumentError`.
     """
-    if isinstance(value, np.ndarray) and value.ndim == 0:
-        value = value.item()
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise InvalidTypeError(name, f"expected a real number, got {_type_name(value)}")
-    x = float(value)
+    if type(value) is float:  # the common case, without the ABC check below
+        x = value
+    else:
+        if isinstance(value, np.ndarray) and value.ndim == 0:
+            value = value.item()
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            raise InvalidTypeError(
+                name, f"expected a real number, got {_type_name(value)}"
+            )
+        x = float(value)
     if math.isnan(x) or (math.isinf(x) and not allow_inf):
         raise NonFiniteError(name, f"must be finite, got {x}")
     if (low is not None and (x < low or (low_open and x == low))) or (
@@ -111,11 +116,16 @@ def integer(
     """``value`` as an int: an integral type (Python or numpy, not ``bool``;
     else :class:`InvalidTypeError`) within ``[low, high]`` (else
     :class:`InvalidArgumentError`)."""
-    if isinstance(value, np.ndarray) and value.ndim == 0:
-        value = value.item()
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise InvalidTypeError(name, f"expected an int, got {_type_name(value)}")
-    out = int(value)
+    if type(value) is int:  # the common case, without the ABC check below
+        out = value
+    else:
+        if isinstance(value, np.ndarray) and value.ndim == 0:
+            value = value.item()
+        if isinstance(value, (bool, np.bool_)) or not isinstance(
+            value, numbers.Integral
+        ):
+            raise InvalidTypeError(name, f"expected an int, got {_type_name(value)}")
+        out = int(value)
     if (low is not None and out < low) or (high is not None and out > high):
         raise InvalidArgumentError(
             name, f"must {_bound_text(low, high, False, False)}, got {out}"

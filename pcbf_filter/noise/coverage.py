@@ -18,6 +18,7 @@ from ..validation import (
     as_finite_array,
     check_eta,
     check_shape,
+    instance,
 )
 from .model import NoiseModel
 from .residuals import Predictor, _all_residuals, _trajectories
@@ -51,10 +52,7 @@ def _model_etas_residuals(
     """The checked inputs of :func:`residual_coverage` and
     :func:`calibrate_noise_model`: the confidence levels and the residuals as a
     non-empty finite (n, 2) array (``empty``: the message when there are none)."""
-    if not isinstance(model, NoiseModel):
-        raise InvalidArgumentError(
-            "model", f"expected a NoiseModel, got {type(model).__name__}"
-        )
+    instance("model", model, NoiseModel, "a NoiseModel")
     etas = _etas(eta)
     x = as_finite_array("residuals", residuals)
     check_shape("residuals", x, (None, 2))

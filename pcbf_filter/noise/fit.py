@@ -11,9 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InvalidArgumentError
-from ..validation import (
-    FloatArray,
-)
+from ..validation import FloatArray, choice
 from .coverage import _step_directions, calibrate_noise_model
 from .model import NoiseModel
 from .residuals import Predictor, _all_residuals
@@ -99,15 +97,11 @@ def _mcd(x: FloatArray, support: float = 0.75) -> tuple[FloatArray, FloatArray]:
 
 
 def _robust_method(robust: bool | str) -> str | None:
-    if robust is False or robust is None:
+    """The robust fit's method: ``None`` (sample fit) for ``False`` / ``None``,
+    ``"mcd"`` for ``True``, a name of :data:`_ROBUST` as given."""
+    if choice("robust", robust, (False, None, True, *_ROBUST)) in (False, None):
         return None
-    if robust is True:
-        return "mcd"
-    if isinstance(robust, str) and robust in _ROBUST:
-        return robust
-    raise InvalidArgumentError(
-        "robust", f"must be a bool or one of {_ROBUST}, got {robust!r}"
-    )
+    return "mcd" if robust is True else str(robust)
 
 
 def _fit_residuals(x: FloatArray, robust: str | None) -> tuple[FloatArray, FloatArray]:
@@ -131,7 +125,8 @@ def fit_noise_model(
     calibrate: float | Sequence[float] | None = None,
     directions: Any = None,
 ) -> NoiseModel:
-    """Fit ``eps ~ N(mean, Sigma)`` to the residual velocities of trajectories.
+    """Fit ``eps ~ N(mean, Sigma)`` to the residual velocities of trajectories
+    (:func:`noise_residuals`): a sample or robust fit, optionally calibrated.
 
     Parameters
     ----------
@@ -145,14 +140,13 @@ def fit_noise_model(
     predictor : {"constant_velocity", "constant_acceleration"}
         Velocity the residual is measured against (module docstring).
     robust : bool or "mcd", default False
-        ``False``: sample mean and unbiased sample covariance. ``True`` / ``"mcd"``:
-        reweighted minimum covariance determinant (75 % support), which ignores
-        the outliers real tracking data has, with consistency factors so it is
-        unbiased for Gaussian data.
+        ``False``: sample mean and unbiased sample covariance. ``True`` /
+        ``"mcd"``: reweighted minimum covariance determinant (75 % support,
+        consistency factors for Gaussian data), which ignores outliers.
     calibrate : float or sequence of float, optional
-        If given, inflate ``Sigma`` (never shrink) by the smallest factor with which
-        the chance constraint's in-sample coverage reaches every listed eta, see
-        :func:`calibrate_noise_model`.
+        If given, inflate ``Sigma`` (never shrink) by the smallest factor with
+        which the in-sample coverage reaches every listed eta
+        (:func:`calibrate_noise_model`).
     directions : optional
         Constraint directions for the calibration, same structure as
         ``positions`` (one direction per sample); default
@@ -168,11 +162,9 @@ def fit_noise_model(
     ------
     InvalidArgumentError
         ``dt <= 0``, unknown predictor or robust method, fewer than
-        ``MIN_FIT_SAMPLES`` (robust: ``MIN_ROBUST_SAMPLES``) residuals.
-    InvalidShapeError
-        Positions and velocities of different shapes or not (T, 2).
-    NonFiniteError
-        NaN or infinite rows.
+        ``MIN_FIT_SAMPLES`` (robust: ``MIN_ROBUST_SAMPLES``) residuals; as
+        InvalidShapeError, positions and velocities of different shapes or
+        not (T, 2); as NonFiniteError, NaN or infinite rows.
     """
     method = _robust_method(robust)
     res, idx = _all_residuals(positions, velocities, dt, predictor)

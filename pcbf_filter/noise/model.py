@@ -15,6 +15,8 @@ from ..validation import (
     as_finite_array,
     check_covariance,
     check_shape,
+    instance,
+    integer,
     positive_scalar,
 )
 
@@ -49,14 +51,7 @@ class NoiseModel:
         cov = as_finite_array("cov", self.cov)
         check_shape("cov", cov, (2, 2))
         check_covariance("cov", cov)
-        try:
-            n_samples = int(self.n_samples)
-        except (TypeError, ValueError, OverflowError):
-            n_samples = -1
-        if n_samples < 0:
-            raise InvalidArgumentError(
-                "n_samples", f"must be an int >= 0, got {self.n_samples!r}"
-            )
+        n_samples = integer("n_samples", self.n_samples, low=0)
         inflation = positive_scalar("inflation", self.inflation)
         for name, arr in (("mean", mean), ("cov", cov)):
             arr = arr.copy()
@@ -117,8 +112,7 @@ class NoiseModel:
         """
         with open(path, encoding="utf-8") as fh:
             data = json.load(fh)
-        if not isinstance(data, dict):
-            raise InvalidArgumentError("path", "JSON top level must be an object")
+        instance("path", data, dict, "a JSON object at the top level")
         for key in ("mean", "cov"):
             if key not in data:
                 raise InvalidArgumentError("path", f"missing key {key!r}")

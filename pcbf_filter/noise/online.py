@@ -14,8 +14,10 @@ from ..validation import (
     FloatArray,
     as_finite_array,
     check_shape,
+    instance,
     int_at_least,
     positive_scalar,
+    real,
 )
 from .model import NoiseModel
 from .residuals import Predictor, _check_predictor, predicted_velocity
@@ -48,6 +50,26 @@ class _Track:
         delta = eps - self.m
         self.m = self.m + delta / self.w
         self.s = lam * self.s + np.outer(delta, eps - self.m)
+
+    def observe(
+        self, p: FloatArray, v: FloatArray, dt: float, lam: float, predictor: str
+    ) -> None:
+        """Take the observation ``p``, ``v`` (2,) of this step, ``dt`` after the
+        previous one: its residual against the previous observation (under
+        ``predictor``; the constant-acceleration one needs two) updates the
+        statistics (forgetting ``lam``), and it becomes the previous one."""
+        if self.p_prev is not None and self.v_prev is not None:
+            v_pred = self.v_prev
+            ready = True
+            if predictor == "constant_acceleration":
+                ready = self.v_prev2 is not None
+                if self.v_prev2 is not None:
+                    v_pred = predicted_velocity(self.v_prev, self.v_prev2)
+            if ready:
+                self.add((p - self.p_prev) / dt - v_pred, lam)
+        self.v_prev2 = self.v_prev
+        self.p_prev = p.copy()
+        self.v_prev = v.copy()
 
     def n_eff(self) -> float:
         return float(len(self.buf)) if self.buf is not None else self.w
@@ -118,10 +140,7 @@ class OnlineNoiseEstimator:
         min_samples: int = 20,
         predictor: Predictor = "constant_velocity",
     ) -> None:
-        if not isinstance(prior, NoiseModel):
-            raise InvalidArgumentError(
-                "prior", f"expected a NoiseModel, got {type(prior).__name__}"
-            )
+        instance("prior", prior, NoiseModel, "a NoiseModel")
         if n_vehicles is not None:
             n_vehicles = int_at_least("n_vehicles", n_vehicles, 0)
         if forgetting is not None and window is not None:
@@ -135,14 +154,9 @@ class OnlineNoiseEstimator:
             self._lam = 1.0
             memory = float(window)
         else:
-            try:
-                lam = 0.99 if forgetting is None else float(forgetting)
-            except (TypeError, ValueError):
-                lam = math.nan
-            if not (0.0 < lam <= 1.0):
-                raise InvalidArgumentError(
-                    "forgetting", f"must lie in (0, 1], got {forgetting!r}"
-                )
+            lam = 0.99
+            if forgetting is not None:
+                lam = real("forgetting", forgetting, low=0.0, high=1.0, low_open=True)
             self._window = None
             self._lam = lam
             memory = math.inf if lam == 1.0 else 1.0 / (1.0 - lam)
@@ -213,45 +227,17 @@ class OnlineNoiseEstimator:
             index mode), or ``keys`` has the wrong length.
         InvalidArgumentError
             ``dt <= 0``, duplicate keys, or keys given in index mode (and vice versa).
+
+        1. The observation checked: ``dt``, positions and velocities (k, 2).
+        2. The vehicles' identities: :meth:`_identities`.
+        3. Vehicles absent from this update lose their previous observation.
+        4. Each observed vehicle's track takes the observation
+           (:meth:`_Track.observe`).
         """
         dt = positive_scalar("dt", dt)
-        p = as_finite_array("p_others", p_others)
-        if p.ndim != 2 or p.shape[1] != 2:
-            raise InvalidShapeError("p_others", f"expected shape (k, 2), got {p.shape}")
-        v = as_finite_array("v_others", v_others)
-        check_shape("v_others", v, p.shape)
-        k = p.shape[0]
-        keyed = keys is not None
-        if self._keyed is not None and keyed != self._keyed:
-            raise InvalidArgumentError(
-                "keys", "give keys on every update or on none since the last reset"
-            )
-        if keyed:
-            if self.n_vehicles is not None:
-                raise InvalidArgumentError(
-                    "keys", "not allowed with a fixed n_vehicles"
-                )
-            try:
-                order = list(keys) if keys is not None else []
-                distinct = len(set(order))
-            except TypeError:
-                raise InvalidArgumentError(
-                    "keys", f"expected a sequence of hashable keys, got {keys!r}"
-                ) from None
-            if len(order) != k:
-                raise InvalidShapeError("keys", f"{len(order)} keys for {k} vehicles")
-            if distinct != k:
-                raise InvalidArgumentError("keys", "duplicate vehicle keys")
-        else:
-            want = self.n_vehicles
-            if want is None and self._keyed is not None:
-                want = len(self._order)
-            if want is not None and k != want:
-                raise InvalidShapeError(
-                    "p_others", f"expected {want} vehicles, got {k}"
-                )
-            order = list(range(k))
-        self._keyed = keyed
+        p, v = _observation(p_others, v_others)
+        order = self._identities(keys, p.shape[0])
+        self._keyed = keys is not None
         present = set(order)
         for key, old in self._tracks.items():
             if key not in present:
@@ -259,20 +245,42 @@ class OnlineNoiseEstimator:
         for i, key in enumerate(order):
             if key not in self._tracks:
                 self._tracks[key] = _Track(self._window)
-            track = self._tracks[key]
-            if track.p_prev is not None and track.v_prev is not None:
-                v_pred = track.v_prev
-                ready = True
-                if self.predictor == "constant_acceleration":
-                    ready = track.v_prev2 is not None
-                    if track.v_prev2 is not None:
-                        v_pred = predicted_velocity(track.v_prev, track.v_prev2)
-                if ready:
-                    track.add((p[i] - track.p_prev) / dt - v_pred, self._lam)
-            track.v_prev2 = track.v_prev
-            track.p_prev = p[i].copy()
-            track.v_prev = v[i].copy()
+            self._tracks[key].observe(p[i], v[i], dt, self._lam, self.predictor)
         self._order = order
+
+    def _identities(self, keys: Sequence[Hashable] | None, k: int) -> list[Hashable]:
+        """The identities of the ``k`` observed vehicles: ``keys`` (keyed
+        mode: ``k`` distinct hashables, no fixed ``n_vehicles``) or the row
+        indices (index mode: ``k`` as fixed or as first seen); the mode may
+        not change between resets."""
+        keyed = keys is not None
+        if self._keyed is not None and keyed != self._keyed:
+            raise InvalidArgumentError(
+                "keys", "give keys on every update or on none since the last reset"
+            )
+        if keys is None:
+            want = self.n_vehicles
+            if want is None and self._keyed is not None:
+                want = len(self._order)
+            if want is not None and k != want:
+                raise InvalidShapeError(
+                    "p_others", f"expected {want} vehicles, got {k}"
+                )
+            return list(range(k))
+        if self.n_vehicles is not None:
+            raise InvalidArgumentError("keys", "not allowed with a fixed n_vehicles")
+        try:
+            order = list(keys)
+            distinct = len(set(order))
+        except TypeError:
+            raise InvalidArgumentError(
+                "keys", f"expected a sequence of hashable keys, got {keys!r}"
+            ) from None
+        if len(order) != k:
+            raise InvalidShapeError("keys", f"{len(order)} keys for {k} vehicles")
+        if distinct != k:
+            raise InvalidArgumentError("keys", "duplicate vehicle keys")
+        return order
 
     def _blend(self, key: Hashable) -> tuple[FloatArray, FloatArray, float]:
         track = self._tracks.get(key)
@@ -312,3 +320,13 @@ class OnlineNoiseEstimator:
             m, c, n = self._blend(key)
             out.append(NoiseModel(mean=m, cov=c, n_samples=round(n)))
         return out
+
+
+def _observation(p_others: Any, v_others: Any) -> tuple[FloatArray, FloatArray]:
+    """Positions and velocities of one update as finite (k, 2) arrays."""
+    p = as_finite_array("p_others", p_others)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise InvalidShapeError("p_others", f"expected shape (k, 2), got {p.shape}")
+    v = as_finite_array("v_others", v_others)
+    check_shape("v_others", v, p.shape)
+    return p, v

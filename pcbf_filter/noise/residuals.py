@@ -11,6 +11,9 @@ import numpy as np
 from ..errors import InvalidArgumentError, InvalidShapeError, NonFiniteError
 from ..validation import (
     FloatArray,
+    as_finite_array,
+    choice,
+    instance,
     positive_scalar,
 )
 
@@ -30,37 +33,30 @@ def predicted_velocity(v_now: FloatArray, v_before: FloatArray) -> FloatArray:
 
 
 def _check_predictor(predictor: str) -> str:
-    if predictor not in PREDICTORS:
-        raise InvalidArgumentError(
-            "predictor", f"must be one of {PREDICTORS}, got {predictor!r}"
-        )
-    return predictor
+    """``predictor`` if it is one of :data:`PREDICTORS`, else raise naming it."""
+    return str(choice("predictor", predictor, PREDICTORS))
 
 
 def _trajectories(name: str, value: Any) -> list[FloatArray]:
     """Accept one (T, 2) array, an (N, T, 2) array or a sequence of (T_i, 2) arrays."""
-    if isinstance(value, np.ndarray) and value.ndim != 3:
-        items: list[Any] = [value]
-    elif isinstance(value, np.ndarray):
-        items = list(value)
-    elif isinstance(value, (list, tuple)):
+    instance(name, value, (np.ndarray, list, tuple), "a (T, 2) array or a list of them")
+    if isinstance(value, np.ndarray):
+        items: list[Any] = [value] if value.ndim != 3 else list(value)
+    else:
         if len(value) == 0:
             raise InvalidArgumentError(name, "no trajectories given")
         first = np.asarray(value[0], dtype=object)
         # A list of rows [[x, y], ...] is one trajectory; a list of arrays is many.
         items = list(value) if first.ndim == 2 else [value]
-    else:
-        raise InvalidArgumentError(
-            name,
-            f"expected a (T, 2) array or a list of them, got {type(value).__name__}",
-        )
     out: list[FloatArray] = []
     for i, item in enumerate(items):
         label = name if len(items) == 1 else f"{name}[{i}]"
         try:
             arr = np.asarray(item, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidArgumentError(label, f"not a numeric array ({exc})") from None
+        except (TypeError, ValueError):
+            # The same conversion raises there, naming the argument (the rows'
+            # finiteness is checked below, naming the first bad row).
+            arr = as_finite_array(label, item)
         if arr.ndim != 2 or arr.shape[1] != 2:
             raise InvalidShapeError(label, f"expected shape (T, 2), got {arr.shape}")
         bad = ~np.all(np.isfinite(arr), axis=1)

@@ -57,6 +57,9 @@ Modules
     :class:`FilterStatus`, :class:`FilterResult`, :class:`BatchFilterResult`.
 :mod:`~pcbf_filter.qp.exact_float`
     Exact backend, one problem in plain floats (1-D pass, 2-D closed form).
+:mod:`~pcbf_filter.qp.planes`
+    The batch layout (row planes) and the batch path's backend-independent
+    steps: unit rows, which problems need a solve, slack and active rows.
 :mod:`~pcbf_filter.qp.exact_batch`
     Exact backend, ``N`` problems vectorised over row planes.
 :mod:`~pcbf_filter.qp.relaxed`

@@ -16,6 +16,9 @@ grows like 2^rows)."""
 
 Backend = Literal["auto", "osqp", "exact"]
 BoolArray = NDArray[np.bool_]
+Box = tuple[FloatArray, FloatArray, float]
+"""``(lo, hi, tol)``: the action bounds, shape (n,), and the feasibility
+tolerance [action units] of a QP."""
 
 # Feasibility tolerance on unit-normalised rows (i.e. in action units), relative
 # to the box scale ``max(1, |a_min|, |a_max|)``: the answer lies in the box, so

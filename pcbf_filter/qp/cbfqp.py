@@ -12,22 +12,31 @@ from typing import Any, Literal
 import numpy as np
 
 from ..errors import InfeasibleSafetyError, InvalidArgumentError
-from ..validation import FloatArray, as_finite_array, check_shape, positive_scalar
+from ..validation import (
+    FloatArray,
+    as_finite_array,
+    check_shape,
+    choice,
+    flag,
+    integer,
+    positive_scalar,
+)
 from ._common import (
     _FEAS_REL,
     _INTERVENTION_TOL,
     _MAGNITUDE_MAX,
-    _RHS_MAX,
     _ZERO_ROW,
     EXACT_MAX_ROWS,
     Backend,
+    BoolArray,
+    Box,
     _check_magnitude,
 )
-from .exact_batch import plane_dot
 from .exact_batch import solve_planes as solve_planes_exact
 from .exact_float import filter_1d, step_2d
 from .osqp_ import OSQPWorkspace
 from .osqp_ import solve_planes as solve_planes_osqp
+from .planes import PlaneSolver, plane_answers, plane_dot, row_report, unit_planes
 from .results import BatchFilterResult, FilterResult, FilterStatus
 
 __all__ = ["CBFQP"]
@@ -70,27 +79,17 @@ class CBFQP:
         strict: bool = False,
         slack_weight: float = 1e3,
     ) -> None:
-        if isinstance(n_actions, bool) or not isinstance(n_actions, (int, np.integer)):
-            raise InvalidArgumentError(
-                "n_actions", f"expected an int, got {n_actions!r}"
-            )
-        if n_actions < 1:
-            raise InvalidArgumentError("n_actions", f"must be >= 1, got {n_actions}")
-        self.n = int(n_actions)
+        self.n = integer("n_actions", n_actions, low=1)
         self.a_min = self._bound("a_min", a_min)
         self.a_max = self._bound("a_max", a_max)
         if np.any(self.a_min > self.a_max):
             raise InvalidArgumentError("a_min", "must be <= a_max elementwise")
-        if backend not in ("auto", "osqp", "exact"):
-            raise InvalidArgumentError(
-                "backend", f"must be 'auto', 'osqp' or 'exact', got {backend!r}"
-            )
+        self.backend: Backend = choice("backend", backend, ("auto", "osqp", "exact"))
         if backend == "exact" and self.n > 2:
             raise InvalidArgumentError(
                 "backend", f"'exact' supports n_actions <= 2, got {self.n}"
             )
-        self.backend: Backend = backend
-        self.strict = bool(strict)
+        self.strict = flag("strict", strict)
         self.slack_weight = positive_scalar("slack_weight", slack_weight)
         self._workspaces: dict[int, OSQPWorkspace] = {}
         # The single-problem solver per row count (see ``_single``).
@@ -101,6 +100,7 @@ class CBFQP:
         # Box scale and the feasibility tolerance relative to it [action units].
         self._scale = max(1.0, *map(abs, self._lo), *map(abs, self._hi))
         self._tol = _FEAS_REL * self._scale
+        self._box: Box = (self.a_min, self.a_max, self._tol)
 
     def _bound(self, name: str, value: Any) -> FloatArray:
         arr = as_finite_array(name, value)
@@ -213,15 +213,7 @@ class CBFQP:
     def _step_2d(
         self, a_nom: FloatArray, An: FloatArray, bn: FloatArray, inv: FloatArray
     ) -> tuple[list[float], bool, bool]:
-        return step_2d(
-            a_nom,
-            An * inv[:, None],
-            bn * inv,
-            self.a_min,
-            self.a_max,
-            self._tol,
-            self.slack_weight,
-        )
+        return step_2d(a_nom, An * inv[:, None], bn * inv, self._box, self.slack_weight)
 
     def _step_osqp(
         self, a_nom: FloatArray, A: FloatArray, b: FloatArray, inv: FloatArray
@@ -344,84 +336,32 @@ class CBFQP:
     def _solve_batch(
         self, a_nom: FloatArray, A: FloatArray, b: FloatArray
     ) -> BatchFilterResult:
+        """``N`` problems on row planes (:mod:`pcbf_filter.qp.planes`).
+
+        1. Planes: rows Ap (n, m, N), bp (m, N), actions (n, N).
+        2. Unit rows, action-independent ones dropped (and, violated, flagging
+           their problem infeasible): :func:`~pcbf_filter.qp.planes.unit_planes`.
+        3. The answers: :func:`~pcbf_filter.qp.planes.plane_answers` with the
+           backend's solver (:meth:`_plane_solver`).
+        4. Slack, active rows, violation and status at the answers; raises if
+           ``strict`` and a problem is infeasible.
+        """
         N, m = b.shape
-        n = self.n
         backend = self.backend_for(m)
-        # Planes (see ``exact_batch.plane_dot``): rows Ap (n, m, N), bp (m, N),
-        # actions (n, N).
         Ap = np.ascontiguousarray(A.transpose(2, 1, 0))
         bp = np.ascontiguousarray(b.T)
         ap = np.ascontiguousarray(a_nom.T)
-        lo, hi = self.a_min[:, None], self.a_max[:, None]
-        if n == 1:
-            norms = np.abs(Ap[0])
-        elif n == 2:
-            norms = np.hypot(Ap[0], Ap[1])  # no overflow of huge entries' squares
-        else:
-            peak = np.max(np.abs(Ap), axis=0)
-            with np.errstate(invalid="ignore"):
-                unit = np.where(peak > 0.0, Ap / peak, 0.0)
-            norms = peak * np.sqrt(np.sum(unit * unit, axis=0))
-        ctrl = norms > _ZERO_ROW
-        relaxed = np.zeros(N, dtype=bool)
-        all_ctrl = bool(ctrl.all())
-        # (A huge b over a tiny |A| overflows to inf, which the clip handles.)
-        with np.errstate(over="ignore"):
-            if all_ctrl:
-                An, bn = Ap / norms, bp / norms
-            else:
-                # Rows the action cannot influence are dropped from the
-                # optimisation; violated ones make the problem infeasible.
-                norms = np.where(ctrl, norms, 1.0)
-                An = np.where(ctrl, Ap / norms, 0.0)
-                bn = np.where(ctrl, bp / norms, 1.0)
-                relaxed = np.any(~ctrl & (bp < 0.0), axis=0)
-        np.clip(bn, -_RHS_MAX, _RHS_MAX, out=bn)
-        action = np.minimum(np.maximum(ap, lo), hi)
-        inaccurate = np.zeros(N, dtype=bool)
-
-        if backend == "exact":
-            # The closed forms handle safe nominal actions themselves (as
-            # cheaply as checking them first would).
-            todo = np.arange(N)
-        else:
-            # Most steps the nominal action is already safe: no solve needed.
-            unsafe = np.any(plane_dot(An, action) > bn + self._tol, axis=0)
-            todo = np.flatnonzero(unsafe)
-        if todo.size == N:  # no copies when every problem needs a solve
-            an, Ant, bnt = ap, An, bn
-        elif todo.size:
-            an = np.take(ap, todo, axis=1)
-            Ant, bnt = np.take(An, todo, axis=2), np.take(bn, todo, axis=1)
-        if todo.size:
-            if backend == "exact":
-                x, feasible = solve_planes_exact(
-                    an, Ant, bnt, self.a_min, self.a_max, self._tol, self.slack_weight
-                )
-                inacc = np.zeros(todo.size, dtype=bool)
-            else:
-                x, feasible, inacc = solve_planes_osqp(self._workspace(m), an, Ant, bnt)
-            x = np.minimum(np.maximum(x, lo), hi)
-            if todo.size == N:
-                action, inaccurate = x, inacc & feasible
-                relaxed |= ~feasible
-            else:
-                action[:, todo] = x
-                relaxed[todo] |= ~feasible
-                inaccurate[todo] = inacc & feasible
-
-        resid = plane_dot(Ap, action) - bp
-        slack = np.maximum(resid, 0.0)
+        norms, ctrl, all_ctrl, An, bn, relaxed = unit_planes(Ap, bp)
+        solve, check_first = self._plane_solver(backend, m)
+        action, relaxed, inaccurate = plane_answers(
+            ap, An, bn, relaxed, self._box, solve, check_first
+        )
+        slack, active = row_report(plane_dot(Ap, action) - bp, norms, ctrl, all_ctrl)
         violation = slack.max(axis=0) if m else np.zeros(N)
-        # Active: binding to 1e-7 in action units, or violated.
-        active = resid >= -1e-7 * norms
-        if not all_ctrl:
-            active = (active & ctrl) | (resid > 0.0)
         status = np.full(N, FilterStatus.OPTIMAL.value, dtype="<U18")
         status[inaccurate] = FilterStatus.INACCURATE.value
         status[relaxed] = FilterStatus.INFEASIBLE_RELAXED.value
         intervened = np.any(np.abs(action - ap) > _INTERVENTION_TOL, axis=0)
-
         if self.strict and np.any(relaxed):
             worst = float(violation[relaxed].max())
             raise InfeasibleSafetyError(
@@ -439,6 +379,26 @@ class CBFQP:
             active=np.ascontiguousarray(active.T),
             backend=backend,
         )
+
+    def _plane_solver(self, backend: str, m: int) -> tuple[PlaneSolver, bool]:
+        """The solver of unit row planes on ``backend`` (``m`` rows) for
+        :func:`~pcbf_filter.qp.planes.plane_answers`, and whether safe nominal
+        actions are to be found first (OSQP; the exact closed forms handle them
+        themselves, as cheaply as checking them first would)."""
+        if backend == "exact":
+            return self._planes_exact, False
+        return functools.partial(self._planes_osqp, m), True
+
+    def _planes_exact(
+        self, an: FloatArray, An: FloatArray, bn: FloatArray
+    ) -> tuple[FloatArray, BoolArray, BoolArray]:
+        x, feasible = solve_planes_exact(an, An, bn, self._box, self.slack_weight)
+        return x, feasible, np.zeros(feasible.size, dtype=bool)
+
+    def _planes_osqp(
+        self, m: int, an: FloatArray, An: FloatArray, bn: FloatArray
+    ) -> tuple[FloatArray, BoolArray, BoolArray]:
+        return solve_planes_osqp(self._workspace(m), an, An, bn)
 
     def _workspace(self, m: int) -> OSQPWorkspace:
         ws = self._workspaces.get(m)

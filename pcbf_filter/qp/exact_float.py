@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 from ..validation import FloatArray
-from ._common import _MAGNITUDE_MAX, _RHS_MAX, _ZERO_ROW, _check_magnitude
+from ._common import _MAGNITUDE_MAX, _RHS_MAX, _ZERO_ROW, Box, _check_magnitude
 from .relaxed import exact_relaxed
 
 __all__ = ["filter_1d", "solve_1d", "solve_2d", "step_2d"]
@@ -76,16 +76,11 @@ def filter_1d(
 
 
 def step_2d(
-    a_nom: FloatArray,
-    An: FloatArray,
-    bn: FloatArray,
-    lo: FloatArray,
-    hi: FloatArray,
-    tol: float,
-    rho: float,
+    a_nom: FloatArray, An: FloatArray, bn: FloatArray, box: Box, rho: float
 ) -> tuple[list[float], bool, bool]:
     """One 2-D problem on unit rows: (x, feasible, inaccurate); the relaxed
     answer where infeasible (never inaccurate)."""
+    lo, hi, tol = box
     a = a_nom.tolist()
     x0, y0, feas = solve_2d(
         a[0], a[1], An.tolist(), bn.tolist(), lo.tolist(), hi.tolist(), tol

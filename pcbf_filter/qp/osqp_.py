@@ -39,6 +39,8 @@ _OSQP_SETTINGS: dict[str, Any] = {
     "max_iter": 2000,
     "warm_starting": True,
 }
+# The relaxed QP (slack weight rho in its objective): Ruiz scaling, more iterations.
+_RELAXED_SETTINGS = {**_OSQP_SETTINGS, "max_iter": 20000, "scaling": 10}
 # OSQP status values as plain ints (the solver reports ints).
 _SOLVED = frozenset({int(osqp.SolverStatus.OSQP_SOLVED)})
 _INACCURATE = frozenset(
@@ -130,31 +132,24 @@ class OSQPWorkspace:
 
     def _setup_hard(self) -> osqp.OSQP:
         """A fresh hard-QP solver holding the current buffers."""
-        solver = osqp.OSQP()
-        solver.setup(
-            P=sp.csc_matrix(2.0 * np.eye(self.n)),
-            q=self._hard_q,
-            A=_dense_csc(self._hard_AT.T),
-            l=self._hard_l,
-            u=self._hard_u,
-            **_OSQP_SETTINGS,
-        )
-        self.n_setups += 1
-        return solver
+        data = (self._hard_q, self._hard_AT, self._hard_l, self._hard_u)
+        return self._setup(sp.csc_matrix(2.0 * np.eye(self.n)), data, _OSQP_SETTINGS)
 
     def _setup_relaxed(self) -> osqp.OSQP:
         """A fresh relaxed-QP solver holding the current buffers."""
         n, m = self.n, self.m
         weights = np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * self._rho)])
+        data = (self._relaxed_q, self._relaxed_AT, self._relaxed_l, self._relaxed_u)
+        return self._setup(sp.csc_matrix(np.diag(weights)), data, _RELAXED_SETTINGS)
+
+    def _setup(
+        self, P: sp.csc_matrix, data: tuple[FloatArray, ...], settings: dict[str, Any]
+    ) -> osqp.OSQP:
+        """A fresh solver of ``min x^T P x / 2 + q^T x`` s.t. ``l <= A x <= u``,
+        ``data = (q, A^T, l, u)`` (``A`` stored with its dense pattern)."""
+        q, AT, lower, upper = data
         solver = osqp.OSQP()
-        solver.setup(
-            P=sp.csc_matrix(np.diag(weights)),
-            q=self._relaxed_q,
-            A=_dense_csc(self._relaxed_AT.T),
-            l=self._relaxed_l,
-            u=self._relaxed_u,
-            **{**_OSQP_SETTINGS, "max_iter": 20000, "scaling": 10},
-        )
+        solver.setup(P=P, q=q, A=_dense_csc(AT.T), l=lower, u=upper, **settings)
         self.n_setups += 1
         return solver
 
@@ -163,25 +158,25 @@ class OSQPWorkspace:
     ) -> tuple[list[float], bool, bool]:
         """Solve on the unit rows ``inv_i A_i a <= inv_i b_i``.
 
+        1. The hard QP: the rows scaled into its buffers (:meth:`_load_hard`),
+           a warm solve, its answer checked (:meth:`_hard_certified`); where
+           the check fails and the exact backend does not apply, a fresh
+           set-up's answer (which holds this call's data for sure).
+        2. A certified solution is the answer.
+        3. Where the exact backend applies (and OSQP did not certify
+           infeasibility), its answer: :meth:`_exact_answer`.
+        4. An inaccurate answer that meets the rows, clipped into the box,
+           stands (flagged inaccurate).
+        5. Otherwise the least-violating action: :meth:`_relaxed_answer`.
+
         Returns (x, feasible, inaccurate).
         """
-        n, m = self.n, self.m
-        lo, hi = self._lo, self._hi
-        # Per call only vectors and matrix values change: the rows are scaled
-        # straight into the buffers handed to the solver.
-        np.multiply(A.T, inv, out=self._hard_AT_rows)
-        np.multiply(b, inv, out=self._hard_u_rows)
-        # (np.minimum / np.maximum: np.clip's dispatch costs a few microseconds.)
-        u_rows = self._hard_u_rows
-        np.maximum(np.minimum(u_rows, _RHS_MAX, out=u_rows), -_RHS_MAX, out=u_rows)
-        np.multiply(a_nom, -2.0, out=self._hard_q)
-        An, bn = self._hard_AT_rows.T, self._hard_u_rows  # views of this call's rows
+        An, bn = self._load_hard(a_nom, A, b, inv)
         status, x, y, cert = _update_and_solve(
             self._hard, self._hard_q, self._hard_l, self._hard_u, self._hard_Ax
         )
         certified = self._hard_certified(status, x, y, cert, a_nom, An, bn)
         if not certified and not self._exact_ok:
-            # A fresh set-up holds this call's data for sure; its status stands.
             self._hard = self._setup_hard()
             status, x, y, cert = _solve(self._hard)
             certified = True
@@ -191,18 +186,63 @@ class OSQPWorkspace:
             # ADMM can stall on degenerate problems (nearly parallel rows, thin
             # feasible slivers), and an answer that failed its check is not
             # used; where the exact enumeration applies it takes over.
-            xe, fe = exact_hard(
-                a_nom[:, None], An.T[..., None], bn[:, None], lo, hi, self._tol_exact
-            )
-            if fe[0]:
-                return xe[:, 0].tolist(), True, False
-            xr = exact_relaxed(a_nom[None], An[None], bn[None], lo, hi, self._rho)
-            return xr[0].tolist(), False, False
+            return self._exact_answer(a_nom, An, bn)
         if status in _INACCURATE and np.all(np.isfinite(x)):
-            xc = np.clip(x, lo, hi)
+            xc = np.clip(x, self._lo, self._hi)
             if np.all(An @ xc <= bn + self._tol_p):
                 return xc.tolist(), True, True
-        # Infeasible (or unreliable): the least-violating action.
+        return self._relaxed_answer(a_nom, An, bn, status)
+
+    def _load_hard(
+        self, a_nom: FloatArray, A: FloatArray, b: FloatArray, inv: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Write this call's unit rows and objective into the hard QP's
+        buffers; returns views of the rows ``An`` (m, n) and ``bn`` (m,)."""
+        # Per call only vectors and matrix values change: the rows are scaled
+        # straight into the buffers handed to the solver.
+        np.multiply(A.T, inv, out=self._hard_AT_rows)
+        np.multiply(b, inv, out=self._hard_u_rows)
+        # (np.minimum / np.maximum: np.clip's dispatch costs a few microseconds.)
+        u_rows = self._hard_u_rows
+        np.maximum(np.minimum(u_rows, _RHS_MAX, out=u_rows), -_RHS_MAX, out=u_rows)
+        np.multiply(a_nom, -2.0, out=self._hard_q)
+        return self._hard_AT_rows.T, self._hard_u_rows
+
+    def _exact_answer(
+        self, a_nom: FloatArray, An: FloatArray, bn: FloatArray
+    ) -> tuple[list[float], bool, bool]:
+        """The exact backend's answer: the hard QP's, or the relaxed one's
+        where it is infeasible."""
+        box = (self._lo, self._hi, self._tol_exact)
+        xe, fe = exact_hard(a_nom[:, None], An.T[..., None], bn[:, None], box)
+        if fe[0]:
+            return xe[:, 0].tolist(), True, False
+        return self._exact_relaxed(a_nom, An, bn).tolist(), False, False
+
+    def _exact_relaxed(
+        self, a_nom: FloatArray, An: FloatArray, bn: FloatArray
+    ) -> FloatArray:
+        """The least-violating action by exact enumeration."""
+        lo, hi = self._lo, self._hi
+        x = exact_relaxed(a_nom[None], An[None], bn[None], lo, hi, self._rho)
+        return np.asarray(x[0])
+
+    def _relaxed_answer(
+        self, a_nom: FloatArray, An: FloatArray, bn: FloatArray, status: int
+    ) -> tuple[list[float], bool, bool]:
+        """The least-violating action from the relaxed QP (``status``: the hard
+        QP's).
+
+        1. The relaxed QP solved warm with this call's rows.
+        2. An answer that fails its check (:meth:`_relaxed_certified`) is
+           replaced by the exact enumeration where it applies, else by a fresh
+           set-up's (and, if OSQP fails outright, by the bound-clipped nominal).
+        3. Rows that hold at the clipped answer after all (and no
+           infeasibility certificate) mean OSQP was unsure, not infeasible:
+           feasible and inaccurate.
+        """
+        n, m = self.n, self.m
+        lo, hi = self._lo, self._hi
         self._relaxed_AT[:n, :m] = An.T
         self._relaxed_u[:m] = bn
         self._relaxed_q[:n] = -2.0 * a_nom
@@ -216,9 +256,7 @@ class OSQPWorkspace:
         xr = xs[:n]
         if not self._relaxed_certified(xr, a_nom, An, bn):
             if self._exact_ok:
-                xr = exact_relaxed(a_nom[None], An[None], bn[None], lo, hi, self._rho)[
-                    0
-                ]
+                xr = self._exact_relaxed(a_nom, An, bn)
             else:
                 self._relaxed = self._setup_relaxed()
                 xr = _solve(self._relaxed)[1][:n]
@@ -228,7 +266,6 @@ class OSQPWorkspace:
                     xr = np.clip(a_nom, lo, hi)
         feasible = bool(np.all(An @ np.clip(xr, lo, hi) <= bn + 0.1 * self._tol_p))
         feasible = feasible and status not in _INFEASIBLE
-        # Reaching here with rows satisfied means OSQP was unsure, not infeasible.
         return xr.tolist(), feasible, feasible
 
     def _hard_certified(

@@ -9,6 +9,7 @@ from pcbf_filter import (
     CBFQP,
     FilterConfig,
     InvalidArgumentError,
+    InvalidTypeError,
     NonFiniteError,
     SafetyFilter,
     SafetyState,
@@ -161,3 +162,36 @@ def test_unknown_key_error_survives_one_message_reraise_and_pickle():
     back = pickle.loads(pickle.dumps(err))
     assert type(back) is UnknownKeyError and str(back) == str(err)
     assert back.argument == "alpah"
+
+
+def _rows(**kw):
+    return pairwise_constraints(
+        [0.0, 0.0], [1.0, 0.0], [[9.0, 0.0]], [[0.0, 0.0]],
+        r_safe=8.0, eta=0.99, alpha=0.75, dt=0.01, **kw,
+    )  # fmt: skip
+
+
+# Arguments of the wrong type that were coerced silently (a bool for an int,
+# a numeric string for a float) or raised an error that named nothing.
+WRONG_TYPE = [
+    ("strict", lambda: CBFQP(1, -1.0, 1.0, strict=1)),
+    ("n_actions", lambda: CBFQP(True, -1.0, 1.0)),
+    ("config", lambda: SafetyFilter(None, CBFQP(1, -1.0, 1.0))),
+    ("qp", lambda: SafetyFilter(FilterConfig(), None)),
+    ("order", lambda: FilterConfig(order=True)),
+    ("speed_max", lambda: _state(speed_max="5")),
+    ("footprint", lambda: _state(footprint=("4.5", "1.8"))),
+    ("states", lambda: constraints_from_states([_state(), "x"], FilterConfig())),
+    ("forgetting", lambda: OnlineNoiseEstimator(PRIOR, forgetting=True)),
+    ("prior", lambda: OnlineNoiseEstimator(None)),  # type: ignore[arg-type]
+    ("n_samples", lambda: NoiseModel(mean=[0, 0], cov=np.eye(2), n_samples=3.7)),
+    ("action_map", lambda: _rows(action_map=np.eye(2))),
+]
+
+
+@pytest.mark.parametrize(("argument", "call"), WRONG_TYPE)
+def test_wrong_types_raise_invalid_type_error_naming_the_argument(argument, call):
+    with pytest.raises(InvalidTypeError) as info:
+        call()
+    assert info.value.argument == argument
+    assert isinstance(info.value, TypeError) and isinstance(info.value, ValueError)
