@@ -9,6 +9,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from pcbf_filter import FilterStatus
+from pcbf_filter.validation import int_at_least
 
 __all__ = ["SafetyLoggingCallback"]
 
@@ -48,9 +49,7 @@ class SafetyLoggingCallback(BaseCallback):
 
     def __init__(self, window: int = 100, verbose: int = 0) -> None:
         super().__init__(verbose)
-        if int(window) < 1:
-            raise ValueError(f"window: must be >= 1, got {window}")
-        self.window = int(window)
+        self.window = int_at_least("window", window, 1)
         self.ep_costs: deque[float] = deque(maxlen=self.window)
         self.ep_min_distances: deque[float] = deque(maxlen=self.window)
         self.ep_collisions: deque[bool] = deque(maxlen=self.window)

@@ -37,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 
 from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.validation import instance, int_at_least, positive_scalar
 from sb3_ext.wrappers import PCBFWrapper
 
 __all__ = [
@@ -114,28 +115,149 @@ class DistillResult:
         }
 
 
-def _positive_int(name: str, value: Any, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name}: expected an int, got {value!r}")
-    if value < minimum:
-        raise InvalidArgumentError(name, f"must be >= {minimum}, got {value}")
-    return int(value)
-
-
-def _positive_float(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(
-        value, (int, float, np.integer, np.floating)
-    ):
-        raise TypeError(f"{name}: expected a float, got {value!r}")
-    if not (np.isfinite(value) and value > 0):
-        raise InvalidArgumentError(name, f"must be finite and > 0, got {value}")
-    return float(value)
-
-
 def _deterministic(policy: Any, obs: np.ndarray) -> np.ndarray:
     """The action ``policy.predict(obs, deterministic=True)`` deploys."""
     action, _ = policy.predict(obs, deterministic=True)
     return np.asarray(action, dtype=np.float64)
+
+
+def _student_policy(model: Any, env: PCBFWrapper) -> Any:
+    """``model``'s policy, checked: an ``ActorCriticPolicy`` over a Box
+    observation space and ``env``'s action space, ``env`` a teaching
+    :class:`PCBFWrapper` (not ``noise_model="online"``)."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    instance("env", env, PCBFWrapper, "a PCBFWrapper")
+    if isinstance(env.noise_model, str):  # "online"
+        # The student's steps bypass the wrapper: an online estimate would
+        # miss them.
+        raise InvalidArgumentError(
+            "env", "a PCBFWrapper with noise_model='online' cannot teach"
+        )
+    policy = instance(
+        "model",
+        getattr(model, "policy", None),
+        ActorCriticPolicy,
+        "an algorithm with an ActorCriticPolicy",
+    )
+    instance(
+        "model",
+        policy.observation_space,
+        gym.spaces.Box,
+        "a Box observation space (distill_filter)",
+    )
+    if policy.action_space != env.action_space:
+        raise InvalidArgumentError(
+            "model",
+            f"action space {policy.action_space} differs from env's {env.action_space}",
+        )
+    return policy
+
+
+def _frozen_copy(policy: Any) -> Any:
+    """The teacher: a fresh policy with ``policy``'s weights, in eval mode (a
+    gSDE policy's exploration matrix is not a leaf tensor, so it cannot be
+    deep-copied)."""
+    teacher = type(policy)(**policy._get_constructor_parameters()).to(policy.device)
+    teacher.load_state_dict(policy.state_dict())
+    teacher.set_training_mode(False)
+    return teacher
+
+
+class _DAgger:
+    """One distillation: the frozen teacher, the aggregated labels, the fit's
+    optimiser (a fresh Adam) and minibatch order (seeded by ``seed``);
+    :meth:`iteration` is one DAgger step."""
+
+    def __init__(
+        self,
+        env: PCBFWrapper,
+        policy: Any,
+        *,
+        epochs: int,
+        batch_size: int,
+        learning_rate: float,
+        intervention_weight: float,
+        seed: int | None,
+    ) -> None:
+        import torch as th
+
+        self.env = env
+        self.policy = policy
+        self.teacher = _frozen_copy(policy)
+        self.box = (
+            policy.action_space.low.astype(np.float64),
+            policy.action_space.high.astype(np.float64),
+            bool(policy.squash_output),
+        )
+        self.rng = np.random.default_rng(seed)
+        self._reset_seed = seed  # the first episode's only
+        self.optimizer = th.optim.Adam(policy.parameters(), lr=learning_rate)
+        self.epochs = epochs
+        self.batch_size = batch_size
+        self.intervention_weight = intervention_weight
+        self.observations: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        self.weights: list[float] = []
+
+    def iteration(self, episodes: int, *, by_teacher: bool) -> DistillIteration:
+        """Steps 1-3 of the module docstring."""
+        steps, collisions, cost_steps, interventions = self._rollouts(
+            episodes, by_teacher
+        )
+        loss = _fit(
+            self.policy,
+            self.optimizer,
+            np.stack(self.observations),
+            np.stack(self.labels),
+            np.asarray(self.weights),
+            self.box,
+            self.epochs,
+            self.batch_size,
+            self.rng,
+        )
+        return DistillIteration(
+            driver="teacher" if by_teacher else "student",
+            episodes=episodes,
+            steps=steps,
+            collisions=collisions,
+            cost_steps=cost_steps,
+            student_intervention_rate=interventions / steps,
+            samples=len(self.labels),
+            loss=loss,
+        )
+
+    def _rollouts(self, episodes: int, by_teacher: bool) -> tuple[int, int, int, int]:
+        """Drive and label ``episodes`` episodes (steps 1-2); returns their
+        steps, collisions, steps inside ``r_safe`` and states where the filter
+        would replace the student's action."""
+        env, inner = self.env, self.env.env
+        n_steps = collisions = cost_steps = student_interventions = 0
+        for _ in range(episodes):
+            obs, _ = env.reset(seed=self._reset_seed)
+            self._reset_seed = None
+            done = False
+            while not done:
+                state = env.current_state()
+                taught = env.safety_filter.filter(
+                    state, _deterministic(self.teacher, obs)
+                )
+                own = _deterministic(self.policy, obs)
+                student_interventions += env.safety_filter.filter(state, own).intervened
+                self.observations.append(np.array(obs, dtype=np.float32))
+                self.labels.append(taught.action.astype(np.float64))
+                self.weights.append(
+                    self.intervention_weight if taught.intervened else 1.0
+                )
+                act = taught.action if by_teacher else own
+                obs, _, terminated, truncated, info = inner.step(
+                    act.astype(env.action_space.dtype, copy=False)
+                )
+                n_steps += 1
+                cost_steps += float(info.get("cost", 0.0)) > 0.0
+                done = terminated or truncated
+                collisions += bool(done and info.get("collision", False))
+        return n_steps, collisions, cost_steps, student_interventions
 
 
 def distill_filter(
@@ -151,7 +273,8 @@ def distill_filter(
     intervention_weight: float = 1.0,
     seed: int | None = None,
 ) -> DistillResult:
-    """Fit ``model``'s policy to its own filtered actions (DAgger), in place.
+    """Fit ``model``'s policy to its own filtered actions (DAgger), in place;
+    returns the figures of each iteration (steps: the module docstring).
 
     Parameters
     ----------
@@ -160,138 +283,45 @@ def distill_filter(
         action space (SAPORM, PPO, TRPO, PPOLagrangian).
     env : PCBFWrapper
         The filter that teaches, around a single (not vectorised) env; its
-        ``noise_model`` must not be ``"online"`` (the student's steps bypass
-        the wrapper, so an online estimator would miss them). A teacher a
-        little more cautious than the deployment's radius (e.g.
-        ``PCBFWrapper(env, r_safe=TEACHER_R_SAFE)`` for the env's 8 m) leaves
-        the student room for its imitation error (docs/saporm.md, section 7).
-    iterations : int, default 8
-        DAgger iterations (rollouts, then a fit).
-    episodes : int, default 40
-        Episodes per iteration.
+        ``noise_model`` must not be ``"online"``. A teacher a little more
+        cautious than the deployment's radius (e.g. ``PCBFWrapper(env,
+        r_safe=TEACHER_R_SAFE)`` for the env's 8 m) leaves the student room
+        for its imitation error (docs/saporm.md, section 7).
+    iterations, episodes : int, default 8, 40
+        DAgger iterations (rollouts, then a fit); episodes per iteration.
     teacher_iterations : int, default 1
         How many of the first iterations the teacher drives (filtered), so
         the first fit sees the states the filtered policy visits.
-    epochs : int, default 10
-        Passes over the aggregated data per iteration.
-    batch_size : int, default 256
-        Minibatch size of the fit.
+    epochs, batch_size : int, default 10, 256
+        Passes over the aggregated data per iteration; minibatch size.
     learning_rate : float, default 3e-4
         Adam's step size (a fresh optimiser; the model's own is untouched).
     intervention_weight : float, default 1.0
         Weight of a state where the filter replaces the teacher's nominal
-        action, relative to 1 for the others (those are rare and are the
-        ones that matter).
+        action, relative to 1 for the others (rare, and the ones that matter).
     seed : int, optional
         Seeds the first episode's reset and the minibatch order; a seeded
         call is reproducible.
-
-    Returns
-    -------
-    DistillResult
-        Per-iteration figures; ``env_steps`` counts every step taken.
     """
-    import torch as th
-    from stable_baselines3.common.policies import ActorCriticPolicy
-
-    if not isinstance(env, PCBFWrapper):
-        raise TypeError(f"env: expected a PCBFWrapper, got {type(env).__name__}")
-    if env._online is not None:
-        raise InvalidArgumentError(
-            "env", "a PCBFWrapper with noise_model='online' cannot teach"
-        )
-    policy = getattr(model, "policy", None)
-    if not isinstance(policy, ActorCriticPolicy):
-        raise TypeError(
-            f"model: expected an algorithm with an ActorCriticPolicy, got {model!r}"
-        )
-    if not isinstance(policy.observation_space, gym.spaces.Box):
-        raise TypeError(
-            "model: distill_filter needs a Box observation space, got "
-            f"{policy.observation_space}"
-        )
-    if policy.action_space != env.action_space:
-        raise InvalidArgumentError(
-            "model",
-            f"action space {policy.action_space} differs from env's {env.action_space}",
-        )
-    iterations = _positive_int("iterations", iterations)
-    episodes = _positive_int("episodes", episodes)
-    teacher_iterations = _positive_int("teacher_iterations", teacher_iterations, 0)
-    epochs = _positive_int("epochs", epochs)
-    batch_size = _positive_int("batch_size", batch_size)
-    learning_rate = _positive_float("learning_rate", learning_rate)
-    intervention_weight = _positive_float("intervention_weight", intervention_weight)
-    if seed is not None:
-        seed = _positive_int("seed", seed, 0)
-
-    # A fresh policy with the same weights (a gSDE policy's exploration
-    # matrix is not a leaf tensor, so it cannot be deep-copied).
-    teacher = type(policy)(**policy._get_constructor_parameters()).to(policy.device)
-    teacher.load_state_dict(policy.state_dict())
-    teacher.set_training_mode(False)
-    low = policy.action_space.low.astype(np.float64)
-    high = policy.action_space.high.astype(np.float64)
-    squash = bool(policy.squash_output)
-    rng = np.random.default_rng(seed)
-    optimizer = th.optim.Adam(policy.parameters(), lr=learning_rate)
-    inner = env.env
-
-    observations: list[np.ndarray] = []
-    labels: list[np.ndarray] = []
-    weights: list[float] = []
-    report: list[DistillIteration] = []
-    reset_seed = seed
-    for it in range(iterations):
-        by_teacher = it < teacher_iterations
-        n_steps = collisions = cost_steps = student_interventions = 0
-        for _ in range(episodes):
-            obs, _ = env.reset(seed=reset_seed)
-            reset_seed = None
-            done = False
-            while not done:
-                state = env.current_state()
-                taught = env.safety_filter.filter(state, _deterministic(teacher, obs))
-                student = _deterministic(policy, obs)
-                student_interventions += env.safety_filter.filter(
-                    state, student
-                ).intervened
-                observations.append(np.array(obs, dtype=np.float32))
-                labels.append(taught.action.astype(np.float64))
-                weights.append(intervention_weight if taught.intervened else 1.0)
-                act = taught.action if by_teacher else student
-                obs, _, terminated, truncated, info = inner.step(
-                    act.astype(env.action_space.dtype, copy=False)
-                )
-                n_steps += 1
-                cost_steps += float(info.get("cost", 0.0)) > 0.0
-                done = terminated or truncated
-                collisions += bool(done and info.get("collision", False))
-        loss = _fit(
-            policy,
-            optimizer,
-            np.stack(observations),
-            np.stack(labels),
-            np.asarray(weights),
-            (low, high, squash),
-            epochs,
-            batch_size,
-            rng,
-        )
-        report.append(
-            DistillIteration(
-                driver="teacher" if by_teacher else "student",
-                episodes=episodes,
-                steps=n_steps,
-                collisions=collisions,
-                cost_steps=cost_steps,
-                student_intervention_rate=student_interventions / n_steps,
-                samples=len(labels),
-                loss=loss,
-            )
-        )
+    policy = _student_policy(model, env)
+    iterations = int_at_least("iterations", iterations, 1)
+    episodes = int_at_least("episodes", episodes, 1)
+    teacher_iterations = int_at_least("teacher_iterations", teacher_iterations, 0)
+    dagger = _DAgger(
+        env,
+        policy,
+        epochs=int_at_least("epochs", epochs, 1),
+        batch_size=int_at_least("batch_size", batch_size, 1),
+        learning_rate=positive_scalar("learning_rate", learning_rate),
+        intervention_weight=positive_scalar("intervention_weight", intervention_weight),
+        seed=None if seed is None else int_at_least("seed", seed, 0),
+    )
+    report = tuple(
+        dagger.iteration(episodes, by_teacher=it < teacher_iterations)
+        for it in range(iterations)
+    )
     policy.set_training_mode(False)
-    return DistillResult(tuple(report))
+    return DistillResult(report)
 
 
 def _fit(

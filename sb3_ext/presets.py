@@ -24,6 +24,7 @@ from typing import Any
 import gymnasium as gym
 
 from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.validation import choice, int_at_least
 
 from .experiments.config import FilterSettings, TrainConfig, algo_spec, check_env_id
 from .saporm.saporm import PAPER_DEFAULTS, PAPER_N_TRAJECTORIES, PAPER_TRAJECTORY_LENGTH
@@ -79,11 +80,7 @@ class Preset:
     def __post_init__(self) -> None:
         check_env_id(self.env_id)
         for name in ("n_trajectories", "trajectory_length", "batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InvalidArgumentError(
-                    name, f"must be a positive int, got {value!r}"
-                )
+            object.__setattr__(self, name, int_at_least(name, getattr(self, name), 1))
         for name in ("env_kwargs", "policy_kwargs", "saporm_kwargs", "start_states"):
             object.__setattr__(self, name, _frozen_mapping(getattr(self, name)))
         if "max_episode_steps" in self.env_kwargs:
@@ -104,7 +101,7 @@ class Preset:
 
     def n_steps(self, n_envs: int = 1) -> int:
         """``n_steps`` per env so that ``n_steps * n_envs`` is the rollout."""
-        if self.rollout_steps % n_envs:
+        if self.rollout_steps % int_at_least("n_envs", n_envs, 1):
             raise InvalidArgumentError(
                 "n_envs", f"must divide the rollout of {self.rollout_steps} steps"
             )
@@ -246,9 +243,5 @@ PRESETS = {"paper": paper_preset}
 
 def preset(name: str, env_id: str = "RampMerge-v0", **kwargs: Any) -> Preset:
     """The preset ``name`` (see :data:`PRESETS`) for ``env_id``."""
-    key = str(name).strip().lower()
-    if key not in PRESETS:
-        raise InvalidArgumentError(
-            "preset", f"unknown preset {name!r}; choose from {', '.join(PRESETS)}"
-        )
+    key = choice("preset", str(name).strip().lower(), tuple(PRESETS))
     return PRESETS[key](env_id, **kwargs)

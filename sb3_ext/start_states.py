@@ -23,35 +23,32 @@ family (``get_state()`` / ``reset(options={"state": s})``).
 
 from __future__ import annotations
 
-import math
-from typing import Any, SupportsFloat
+from typing import Any, NamedTuple, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 
 from envs.ramp_merge import RampMergeEnv, RampMergeState
-from pcbf_filter.errors import InvalidArgumentError
+from pcbf_filter.errors import InvalidArgumentError, InvalidTypeError
+from pcbf_filter.validation import (
+    instance,
+    int_at_least,
+    integer,
+    positive_scalar,
+    real,
+    real_pair,
+)
 
 __all__ = ["SavedStateStarts", "StartStateSampler", "with_start_states"]
 
 
-def _probability(name: str, value: Any) -> float:
-    p = float(value)
-    if not 0.0 <= p <= 1.0:
-        raise InvalidArgumentError(name, f"must be in [0, 1], got {value!r}")
-    return p
+class _RegionDraw(NamedTuple):
+    """One draw of :meth:`StartStateSampler.region_state`."""
 
-
-def _range(name: str, value: Any, low: float = -math.inf) -> tuple[float, float]:
-    try:
-        a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected a pair of numbers, got {value!r}") from None
-    if not (math.isfinite(a) and math.isfinite(b) and low <= a <= b):
-        raise InvalidArgumentError(
-            name, f"must be finite with {low} <= low <= high, got {value!r}"
-        )
-    return a, b
+    clearance: float  # [m] the ego's distance to the nearest host
+    ego: np.ndarray  # (4,) x, y, vx, vy
+    hosts: np.ndarray  # (k, 4)
+    merged: bool  # the ego starts past the merge point
 
 
 class StartStateSampler:
@@ -101,34 +98,22 @@ class StartStateSampler:
         host_offset: float = 8.0,
         start_margin: float = 4.0,
     ) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)):
-            raise TypeError(f"capacity: expected an int, got {capacity!r}")
-        if capacity < 1:
-            raise InvalidArgumentError("capacity", f"must be >= 1, got {capacity}")
-        self.capacity = int(capacity)
-        self.p_saved = _probability("p_saved", p_saved)
-        self.p_reset = _probability("p_reset", p_reset)
+        self.capacity = int_at_least("capacity", capacity, 1)
+        self.p_saved = real("p_saved", p_saved, low=0, high=1)
+        self.p_reset = real("p_reset", p_reset, low=0, high=1)
         if self.p_saved + self.p_reset > 1.0:
             raise InvalidArgumentError(
                 "p_reset", f"p_saved + p_reset must be <= 1, got {p_saved} + {p_reset}"
             )
-        self.ego_s_range = _range("ego_s_range", ego_s_range)
-        self.ego_speed_range = _range("ego_speed_range", ego_speed_range, low=0.0)
-        self.conflict_time_range = _range(
+        self.ego_s_range = real_pair("ego_s_range", ego_s_range)
+        self.ego_speed_range = real_pair("ego_speed_range", ego_speed_range, low=0.0)
+        self.conflict_time_range = real_pair(
             "conflict_time_range", conflict_time_range, low=0.0
         )
-        offset = float(host_offset)
-        if not (math.isfinite(offset) and offset >= 0.0):
-            raise InvalidArgumentError(
-                "host_offset", f"must be finite and >= 0, got {host_offset!r}"
-            )
-        self.host_offset = offset
-        margin = float(start_margin)
-        if not (math.isfinite(margin) and margin >= 0.0):
-            raise InvalidArgumentError(
-                "start_margin", f"must be finite and >= 0, got {start_margin!r}"
-            )
-        self.start_margin = margin
+        self.host_offset = positive_scalar("host_offset", host_offset, allow_zero=True)
+        self.start_margin = positive_scalar(
+            "start_margin", start_margin, allow_zero=True
+        )
         self._states: list[RampMergeState] = []
         self._next = 0  # ring position once the buffer is full
 
@@ -137,8 +122,7 @@ class StartStateSampler:
 
     def add(self, state: RampMergeState) -> None:
         """Save one visited state (its noise stream is dropped)."""
-        if not isinstance(state, RampMergeState):
-            raise TypeError(f"state: expected a RampMergeState, got {state!r}")
+        instance("state", state, RampMergeState, "a RampMergeState")
         if state.has_stream:
             state = state.without_stream()
         if len(self._states) < self.capacity:
@@ -202,64 +186,77 @@ class StartStateSampler:
         measured acceptance per draw: 5.4 % with one host, 4.3 % with the three
         hosts of RampMergeMulti-v0 (a 20-40 m gap keeps a host near the merge).
         """
-        c, g, k = env.config, env.geometry, env.config.n_hosts
-        v_host = c.host_speed_kmh / 3.6
-        best: tuple[float, np.ndarray, np.ndarray, bool] | None = None
-        for _ in range(max(int(max_tries), 1)):
-            s0 = g.s_merge + float(rng.uniform(*self.ego_s_range))
-            v0 = float(rng.uniform(*self.ego_speed_range))
-            x, y, tx, ty = g.point(s0)
-            ego = np.array([x, y, v0 * tx, v0 * ty])
-            tau = float(rng.uniform(*self.conflict_time_range))
-            x_c = g.point(s0 + v0 * tau)[0]
-            contested = int(rng.integers(k))
-            gaps = rng.uniform(*c.host_gap_range, size=max(k - 1, 1))
-            xs = np.zeros(k)
-            xs[contested] = (
-                x_c
-                + float(rng.uniform(-self.host_offset, self.host_offset))
-                - v_host * tau
-            )
-            for j in range(contested + 1, k):  # behind the contested host
-                xs[j] = xs[j - 1] - gaps[j - 1]
-            for j in range(contested - 1, -1, -1):  # ahead of it
-                xs[j] = xs[j + 1] + gaps[j]
-            for j in range(k):
-                if xs[j] >= g.x_dest:
-                    xs[j] = xs.min() - float(rng.uniform(*c.host_gap_range))
-            hosts = np.zeros((k, 4))
-            hosts[:, 0] = xs
-            hosts[:, 2] = v_host
-            d = float(np.min(np.hypot(hosts[:, 0] - ego[0], hosts[:, 1] - ego[1])))
-            if best is None or d > best[0]:
-                best = (d, ego, hosts, s0 >= g.s_merge)
-            if d > c.r_safe + self.start_margin:
+        tries = max(int(max_tries), 1)
+        enough = env.config.r_safe + self.start_margin
+        best = self._region_draw(env, rng)
+        for _ in range(tries - 1):
+            if best.clearance > enough:
                 break
-        assert best is not None  # at least one try ran
-        _, ego, hosts, merged = best
+            best = max(best, self._region_draw(env, rng), key=lambda d: d.clearance)
+        k = env.config.n_hosts
         return RampMergeState(
             n_hosts=k,
-            action_mode=c.action_mode,
-            ego=ego,
-            hosts=hosts,
+            action_mode=env.config.action_mode,
+            ego=best.ego,
+            hosts=best.hosts,
             host_integrators=np.zeros(k),
             steps=0,
-            merged=bool(merged),
+            merged=bool(best.merged),
             collided=False,
             rng_state=None,
             noise=None,
             noise_index=0,
         )
 
+    def _region_draw(self, env: RampMergeEnv, rng: np.random.Generator) -> _RegionDraw:
+        """One draw of :meth:`region_state`'s distribution, before the
+        clearance condition."""
+        c, g, k = env.config, env.geometry, env.config.n_hosts
+        v_host = c.host_speed_kmh / 3.6
+        s0 = g.s_merge + float(rng.uniform(*self.ego_s_range))
+        v0 = float(rng.uniform(*self.ego_speed_range))
+        x, y, tx, ty = g.point(s0)
+        ego = np.array([x, y, v0 * tx, v0 * ty])
+        tau = float(rng.uniform(*self.conflict_time_range))
+        x_c = g.point(s0 + v0 * tau)[0]
+        hosts = np.zeros((k, 4))
+        hosts[:, 0] = self._host_xs(env, rng, x_c, v_host * tau)
+        hosts[:, 2] = v_host
+        d = float(np.min(np.hypot(hosts[:, 0] - ego[0], hosts[:, 1] - ego[1])))
+        return _RegionDraw(d, ego, hosts, s0 >= g.s_merge)
+
+    def _host_xs(
+        self, env: RampMergeEnv, rng: np.random.Generator, x_c: float, travel: float
+    ) -> np.ndarray:
+        """The hosts' x [m]: a random (contested) one ``travel`` before
+        ``x_c + U(-host_offset, host_offset)``, the others at the env's
+        ``host_gap_range`` around it, one beyond the destination behind the
+        last (as a respawn would put it)."""
+        c, g, k = env.config, env.geometry, env.config.n_hosts
+        contested = int(rng.integers(k))
+        gaps = rng.uniform(*c.host_gap_range, size=max(k - 1, 1))
+        xs = np.zeros(k)
+        xs[contested] = (
+            x_c + float(rng.uniform(-self.host_offset, self.host_offset)) - travel
+        )
+        for j in range(contested + 1, k):  # behind the contested host
+            xs[j] = xs[j - 1] - gaps[j - 1]
+        for j in range(contested - 1, -1, -1):  # ahead of it
+            xs[j] = xs[j + 1] + gaps[j]
+        for j in range(k):
+            if xs[j] >= g.x_dest:
+                xs[j] = xs.min() - float(rng.uniform(*c.host_gap_range))
+        return xs
+
 
 def _ramp_merge(env: gym.Env[Any, Any], argument: str) -> RampMergeEnv:
-    base = env.unwrapped
-    if not isinstance(base, RampMergeEnv):
-        raise TypeError(
-            f"{argument}: saved-state starts need a RampMerge env "
-            f"(get_state / reset(options={{'state': s}})), got {type(base).__name__}"
-        )
-    return base
+    return instance(
+        argument,
+        env.unwrapped,
+        RampMergeEnv,
+        "a RampMerge env (saved-state starts need get_state / "
+        "reset(options={'state': s}))",
+    )
 
 
 class SavedStateStarts(
@@ -301,14 +298,10 @@ class SavedStateStarts(
         )
         gym.Wrapper.__init__(self, env)
         _ramp_merge(env, "env")
-        if not isinstance(sampler, StartStateSampler):
-            raise TypeError(f"sampler: expected a StartStateSampler, got {sampler!r}")
-        if isinstance(save_every, bool) or int(save_every) < 0:
-            raise InvalidArgumentError(
-                "save_every", f"must be an int >= 0, got {save_every!r}"
-            )
-        self.sampler = sampler
-        self.save_every = int(save_every)
+        self.sampler = instance(
+            "sampler", sampler, StartStateSampler, "a StartStateSampler"
+        )
+        self.save_every = integer("save_every", save_every, low=0)
         self._rng = np.random.default_rng()
         self._steps = 0
 
@@ -358,18 +351,16 @@ def with_start_states(env: Any, sampler: StartStateSampler | None) -> Any:
     """
     if sampler is None:
         return env
-    if not isinstance(sampler, StartStateSampler):
-        raise TypeError(
-            f"start_states: expected a StartStateSampler or None, got {sampler!r}"
-        )
+    instance("start_states", sampler, StartStateSampler, "a StartStateSampler or None")
     from stable_baselines3.common.vec_env import VecEnv
 
     if isinstance(env, VecEnv):
         if not all(env.env_is_wrapped(SavedStateStarts)):
-            raise TypeError(
-                "start_states: wrap each sub-env of the VecEnv in SavedStateStarts "
+            raise InvalidTypeError(
+                "start_states",
+                "wrap each sub-env of the VecEnv in SavedStateStarts "
                 "(make_vec_env(..., wrapper_class=SavedStateStarts, "
-                "wrapper_kwargs={'sampler': sampler})) or pass a gym env / id"
+                "wrapper_kwargs={'sampler': sampler})) or pass a gym env / id",
             )
         return env
     if isinstance(env, str):

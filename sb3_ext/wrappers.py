@@ -234,6 +234,8 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         self.config = self.safety_filter.config
         self.qp = self.safety_filter.qp
         self._noise = _NoiseSource(noise_model)
+        #: The ``noise_model`` argument, as given.
+        self.noise_model = noise_model
         self.last_result: FilterResult | None = None
         self._dtype = box.dtype
 

@@ -18,7 +18,8 @@ import sys
 from collections.abc import Sequence
 
 _SUBCOMMAND_MODULES = (
-    "sb3_ext.cli.experiments",  # train / evaluate / compare / demo
+    "sb3_ext.cli.experiments",  # train / evaluate
+    "sb3_ext.cli.compare",  # compare / demo
     "sb3_ext.cli.ngsim",  # ngsim extract ...
     "sb3_ext.cli.noise",  # noise fit / coverage
 )

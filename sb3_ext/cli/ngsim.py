@@ -19,6 +19,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from . import CLIError
+from .options import options
+
 __all__ = ["register"]
 
 
@@ -125,8 +128,6 @@ def _summary(ds: Any, out: Path) -> str:
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
-    from sb3_ext.cli import CLIError
-
     for raw in args.raw:
         if Path(raw).is_dir():
             raise CLIError(f"RAW: {raw!r} is a directory, not an NGSIM file")
@@ -152,10 +153,11 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from sb3_ext.cli import CLIError
+    from pcbf_filter.validation import int_at_least
 
-    if args.n_merges < 0 or args.n_background < 0:
-        raise CLIError("--n-merges/--n-background: must be >= 0")
+    with options(n_merges="--n-merges", n_background="--n-background"):
+        int_at_least("n_merges", args.n_merges, 0)
+        int_at_least("n_background", args.n_background, 0)
     from envs.ngsim.synthetic import generate_raw
 
     truth = generate_raw(

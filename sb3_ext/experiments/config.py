@@ -10,13 +10,19 @@ import dataclasses
 import hashlib
 import importlib
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.state import FilterConfig
-from pcbf_filter.validation import check_config_keys
+from pcbf_filter.validation import (
+    check_config_keys,
+    choice,
+    flag,
+    instance,
+    int_at_least,
+)
 
 __all__ = [
     "ALGOS",
@@ -70,21 +76,17 @@ class AlgoSpec:
         return getattr(importlib.import_module(module), attr)
 
 
+#: Off-policy defaults: a short warm-up and a buffer that holds a whole
+#: comparison run.
+_REPLAY_DEFAULTS = {"learning_starts": 256, "buffer_size": 100_000}
+
 ALGOS: dict[str, AlgoSpec] = {
     spec.name: spec
     for spec in (
         AlgoSpec("ppo", "stable_baselines3:PPO", {"n_steps": 512, "batch_size": 64}),
         AlgoSpec("a2c", "stable_baselines3:A2C", {}),
-        AlgoSpec(
-            "sac",
-            "stable_baselines3:SAC",
-            {"learning_starts": 256, "buffer_size": 100_000},
-        ),
-        AlgoSpec(
-            "td3",
-            "stable_baselines3:TD3",
-            {"learning_starts": 256, "buffer_size": 100_000},
-        ),
+        AlgoSpec("sac", "stable_baselines3:SAC", dict(_REPLAY_DEFAULTS)),
+        AlgoSpec("td3", "stable_baselines3:TD3", dict(_REPLAY_DEFAULTS)),
         AlgoSpec("trpo", "sb3_contrib:TRPO", {"n_steps": 512, "batch_size": 128}),
         AlgoSpec(
             "ppo-lag",
@@ -109,12 +111,7 @@ def algo_spec(name: str) -> AlgoSpec:
     InvalidArgumentError
         If ``name`` is not a registered algorithm.
     """
-    key = str(name).strip().lower()
-    if key not in ALGOS:
-        raise InvalidArgumentError(
-            "algo", f"unknown algorithm {name!r}; choose from {', '.join(ALGOS)}"
-        )
-    return ALGOS[key]
+    return ALGOS[choice("algo", str(name).strip().lower(), tuple(ALGOS))]
 
 
 def check_env_id(env_id: str) -> str:
@@ -132,8 +129,9 @@ def check_env_id(env_id: str) -> str:
 
     import envs
 
-    if not isinstance(env_id, str) or not env_id:
-        raise InvalidArgumentError("env", f"must be a non-empty string, got {env_id!r}")
+    instance("env", env_id, str, "a Gymnasium id (str)")
+    if not env_id:
+        raise InvalidArgumentError("env", "must be a non-empty string, got ''")
     name = env_id
     if ":" in env_id:
         module, _, name = env_id.partition(":")
@@ -170,10 +168,7 @@ class FilterSettings(FilterConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.backend not in ("auto", "osqp", "exact"):
-            raise InvalidArgumentError(
-                "backend", f"must be 'auto', 'osqp' or 'exact', got {self.backend!r}"
-            )
+        choice("backend", self.backend, ("auto", "osqp", "exact"))
 
     @property
     def filter_config(self) -> FilterConfig:
@@ -208,18 +203,15 @@ def _checked_keys(cls: type, d: Mapping[str, Any]) -> dict[str, Any]:
     return dict(d)
 
 
-def _positive_int(argument: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise InvalidArgumentError(
-            argument, f"must be a positive integer, got {value!r}"
-        )
-    return int(value)
+def _set_checked(obj: Any, name: str, check: Callable[..., Any], *args: Any) -> None:
+    """Store ``check(name, value, *args)`` back on the frozen ``obj``: the field
+    then holds the checked value (an ``int``, not a ``numpy.int64``: it goes
+    into the JSON digest)."""
+    object.__setattr__(obj, name, check(name, getattr(obj, name), *args))
 
 
 def _json_mapping(argument: str, value: Any) -> dict[str, Any]:
-    if not isinstance(value, Mapping):
-        raise InvalidArgumentError(argument, f"must be a mapping, got {type(value)!r}")
-    out = dict(value)
+    out = dict(instance(argument, value, Mapping, "a mapping"))
     try:
         json.dumps(out, sort_keys=True)
     except TypeError as exc:
@@ -227,6 +219,19 @@ def _json_mapping(argument: str, value: Any) -> dict[str, Any]:
             argument, f"must be JSON-serialisable: {exc}"
         ) from exc
     return out
+
+
+def _start_states(argument: str, value: Any, preset: str | None) -> dict[str, Any]:
+    """``TrainConfig.start_states`` checked: no preset beside it, JSON-ready
+    :class:`~sb3_ext.start_states.StartStateSampler` keywords of valid values."""
+    if preset is not None:
+        raise InvalidArgumentError(argument, "a preset brings its own start states")
+    starts = _json_mapping(argument, value)
+    from sb3_ext.start_states import StartStateSampler
+
+    check_config_keys(StartStateSampler, starts, label=argument)
+    StartStateSampler(**starts)  # a bad value names its keyword
+    return starts
 
 
 @dataclass(frozen=True)
@@ -282,41 +287,18 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "algo", algo_spec(self.algo).name)
-        if (
-            isinstance(self.seed, bool)
-            or not isinstance(self.seed, int)
-            or self.seed < 0
-        ):
-            raise InvalidArgumentError(
-                "seed", f"must be an int >= 0, got {self.seed!r}"
-            )
-        _positive_int("timesteps", self.timesteps)
-        if not isinstance(self.filter, bool):
-            raise InvalidArgumentError("filter", f"must be a bool, got {self.filter!r}")
-        if not isinstance(self.filter_settings, FilterSettings):
-            raise InvalidArgumentError(
-                "filter_settings",
-                f"must be FilterSettings, got {self.filter_settings!r}",
-            )
+        _set_checked(self, "seed", int_at_least, 0)
+        _set_checked(self, "timesteps", int_at_least, 1)
+        _set_checked(self, "filter", flag)
+        instance(
+            "filter_settings", self.filter_settings, FilterSettings, "FilterSettings"
+        )
         for name in ("env_kwargs", "algo_kwargs", "policy_kwargs"):
-            object.__setattr__(self, name, _json_mapping(name, getattr(self, name)))
-        if self.preset is not None and self.preset not in PRESET_NAMES:
-            raise InvalidArgumentError(
-                "preset",
-                f"unknown preset {self.preset!r}; "
-                f"choose from {', '.join(PRESET_NAMES)}",
-            )
+            _set_checked(self, name, _json_mapping)
+        if self.preset is not None:
+            choice("preset", self.preset, PRESET_NAMES)
         if self.start_states is not None:
-            if self.preset is not None:
-                raise InvalidArgumentError(
-                    "start_states", "a preset brings its own start states"
-                )
-            starts = _json_mapping("start_states", self.start_states)
-            from sb3_ext.start_states import StartStateSampler
-
-            check_config_keys(StartStateSampler, starts, label="start_states")
-            StartStateSampler(**starts)  # a bad value names its keyword
-            object.__setattr__(self, "start_states", starts)
+            _set_checked(self, "start_states", _start_states, self.preset)
 
     @property
     def spec(self) -> AlgoSpec:
@@ -377,15 +359,10 @@ class EvalConfig:
     record_episodes: int = 1
 
     def __post_init__(self) -> None:
-        _positive_int("episodes", self.episodes)
-        if not isinstance(self.seed_base, int) or self.seed_base < 0:
-            raise InvalidArgumentError(
-                "seed_base", f"must be an int >= 0, got {self.seed_base!r}"
-            )
-        if not isinstance(self.record_episodes, int) or self.record_episodes < 0:
-            raise InvalidArgumentError(
-                "record_episodes", f"must be an int >= 0, got {self.record_episodes!r}"
-            )
+        _set_checked(self, "episodes", int_at_least, 1)
+        _set_checked(self, "seed_base", int_at_least, 0)
+        _set_checked(self, "record_episodes", int_at_least, 0)
+        _set_checked(self, "deterministic", flag)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EvalConfig:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from pcbf_filter.errors import InvalidTypeError
 
 from .config import EvalConfig, FilterSettings
 
@@ -88,6 +90,37 @@ class _EpisodeStats:
     fallbacks: int = 0
     dt: float = float("nan")
 
+    def add_step(
+        self, state: Any, reward: float, info: Mapping[str, Any], filtered: bool
+    ) -> tuple[float, float]:
+        """Count one step: ``state`` after it (the env's ``safety_state()``),
+        its reward and info; returns its distance [m] and ego speed [m/s]."""
+        self.dt = float(state.dt)
+        self.ret += float(reward)
+        inside = float(info.get("cost", 0.0)) > 0.0
+        clear_before = self.clear  # the state the action was taken in
+        self.cost_steps += inside
+        self.clear = self.clear or not inside
+        self.initial_cost_steps += inside and not self.clear
+        self.collision |= bool(info.get("collision", False))
+        # As SB3's Monitor/EvalCallback: success is read from the last step.
+        self.success = bool(info.get("is_success", False))
+        if self.first_merge_step is None and bool(info.get("merged", False)):
+            self.first_merge_step = self.steps
+        dist = float(info.get("min_distance", math.inf))
+        self.min_distance = min(self.min_distance, dist)
+        speed = float(np.linalg.norm(state.v_ego))
+        self.speed_sum += speed
+        pcbf = info.get("pcbf")
+        if filtered and pcbf is not None:
+            self.interventions += bool(pcbf["intervened"])
+            infeasible = _status_value(pcbf["status"]) == "infeasible_relaxed"
+            self.infeasible += infeasible
+            self.initial_infeasible += infeasible and not clear_before
+            self.fallbacks += bool(pcbf.get("fallback"))
+        self.steps += 1
+        return dist, speed
+
 
 def _status_value(status: Any) -> str:
     return str(getattr(status, "value", status))
@@ -153,6 +186,87 @@ class EvalResult:
     traces: list[dict[str, Any]]
 
 
+@contextlib.contextmanager
+def _torch_seeding(sampling: bool) -> Iterator[Callable[[int], Any] | None]:
+    """Yields how to seed an episode's sampled actions (None if not
+    ``sampling``).
+
+    Sampled actions draw from torch's global RNG: seeded per episode (as the
+    env) inside a fork, so a stochastic evaluation is reproducible and leaves
+    the caller's RNG as it was.
+    """
+    if not sampling:
+        yield None
+        return
+    import torch
+
+    with torch.random.fork_rng(devices=[]):
+        yield torch.manual_seed
+
+
+def _episode(
+    env: Any,
+    model: Any,
+    seed: int,
+    *,
+    deterministic: bool,
+    filtered: bool,
+    seed_torch: Callable[[int], Any] | None,
+    record: bool,
+) -> tuple[_EpisodeStats, EpisodeTrace | None]:
+    """One evaluated episode from ``env.reset(seed=seed)``: its statistics and
+    (``record``) its trace. A scripted ``model`` (no ``predict``) acts on the
+    env's ``safety_state()`` and is reset with the episode's seed."""
+    base = env.unwrapped
+    scripted = not hasattr(model, "predict")
+    obs, info = env.reset(seed=seed)
+    if scripted:
+        model.reset(seed=seed)
+    if seed_torch is not None:
+        seed_torch(seed)
+    ep = _EpisodeStats()
+    ep.clear = float(info.get("cost", 0.0)) == 0.0
+    trace = EpisodeTrace(seed=seed) if record else None
+    done = False
+    while not done:
+        if scripted:
+            action = model(base.safety_state())
+        else:
+            action, _ = model.predict(obs, deterministic=deterministic)
+        obs, reward, terminated, truncated, info = env.step(action)
+        done = bool(terminated or truncated)
+        state = base.safety_state()
+        dist, speed = ep.add_step(state, reward, info, filtered)
+        if trace is not None:
+            _record(trace, ep, state, info, action, info.get("pcbf"), dist, speed)
+    return ep, trace
+
+
+def _episodes(
+    env: Any, model: Any, cfg: EvalConfig, filtered: bool
+) -> tuple[list[_EpisodeStats], list[dict[str, Any]]]:
+    """Every episode of ``cfg``: the statistics of each and the traces of the
+    first ``cfg.record_episodes``."""
+    sampling = hasattr(model, "predict") and not cfg.deterministic
+    stats: list[_EpisodeStats] = []
+    traces: list[dict[str, Any]] = []
+    with _torch_seeding(sampling) as seed_torch:
+        for i in range(cfg.episodes):
+            ep, trace = _episode(
+                env,
+                model,
+                cfg.seed_base + i,
+                deterministic=cfg.deterministic,
+                filtered=filtered,
+                seed_torch=seed_torch,
+                record=i < cfg.record_episodes,
+            )
+            stats.append(ep)
+            if trace is not None:
+                traces.append(trace.to_dict())
+    return stats, traces
+
+
 def evaluate_agent(
     model: Any,
     env_id: str,
@@ -163,6 +277,12 @@ def evaluate_agent(
     eval_config: EvalConfig | None = None,
 ) -> EvalResult:
     """Run ``eval_config.episodes`` episodes and compute the safety metrics.
+
+    1. Make the env (behind the filter if ``filtered``); it must have
+       ``safety_state()``.
+    2. Run episode ``i`` from seed ``seed_base + i`` (sampled actions seeded
+       alike), tracing the first ``record_episodes``.
+    3. Aggregate the episodes' statistics into :data:`METRICS`.
 
     Parameters
     ----------
@@ -179,10 +299,6 @@ def evaluate_agent(
         Episode ``i`` is reset with seed ``seed_base + i`` so every run faces the
         same initial states.
 
-    Returns
-    -------
-    EvalResult
-
     Notes
     -----
     Named apart from SB3's ``evaluate_policy`` (mean reward only), which it
@@ -197,76 +313,13 @@ def evaluate_agent(
         filtered=filtered,
         filter_settings=filter_settings,
     )
-    base = env.unwrapped
-    if not hasattr(base, "safety_state"):
+    if not hasattr(env.unwrapped, "safety_state"):
         env.close()
-        raise TypeError(
-            f"env: {env_id!r} has no safety_state(); cannot evaluate safety"
+        raise InvalidTypeError(
+            "env", f"{env_id!r} has no safety_state(); cannot evaluate safety"
         )
-    scripted = not hasattr(model, "predict")
-    # Sampled actions draw from torch's global RNG: seeded per episode (as
-    # the env) inside a fork, so a stochastic evaluation is reproducible and
-    # leaves the caller's RNG as it was.
-    sampling = not scripted and not cfg.deterministic
-    stats: list[_EpisodeStats] = []
-    traces: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    guard: Any = contextlib.nullcontext()
-    seed_torch = None
-    if sampling:
-        import torch
-
-        guard = torch.random.fork_rng(devices=[])
-        seed_torch = torch.manual_seed
-    with guard:
-        for i in range(cfg.episodes):
-            seed = cfg.seed_base + i
-            obs, info = env.reset(seed=seed)
-            if scripted:
-                model.reset(seed=seed)
-            if seed_torch is not None:
-                seed_torch(seed)
-            ep = _EpisodeStats()
-            ep.clear = float(info.get("cost", 0.0)) == 0.0
-            trace = EpisodeTrace(seed=seed) if i < cfg.record_episodes else None
-            done = False
-            while not done:
-                if scripted:
-                    action = model(base.safety_state())
-                else:
-                    action, _ = model.predict(obs, deterministic=cfg.deterministic)
-                obs, reward, terminated, truncated, info = env.step(action)
-                done = bool(terminated or truncated)
-                state = base.safety_state()
-                ep.dt = float(state.dt)
-                ep.ret += float(reward)
-                inside = float(info.get("cost", 0.0)) > 0.0
-                clear_before = ep.clear  # the state the action was taken in
-                ep.cost_steps += inside
-                ep.clear = ep.clear or not inside
-                ep.initial_cost_steps += inside and not ep.clear
-                ep.collision |= bool(info.get("collision", False))
-                # As SB3's Monitor/EvalCallback: success is read from the last step.
-                ep.success = bool(info.get("is_success", False))
-                if ep.first_merge_step is None and bool(info.get("merged", False)):
-                    ep.first_merge_step = ep.steps
-                dist = float(info.get("min_distance", math.inf))
-                ep.min_distance = min(ep.min_distance, dist)
-                speed = float(np.linalg.norm(state.v_ego))
-                ep.speed_sum += speed
-                pcbf = info.get("pcbf")
-                if filtered and pcbf is not None:
-                    ep.interventions += bool(pcbf["intervened"])
-                    infeasible = _status_value(pcbf["status"]) == "infeasible_relaxed"
-                    ep.infeasible += infeasible
-                    ep.initial_infeasible += infeasible and not clear_before
-                    ep.fallbacks += bool(pcbf.get("fallback"))
-                ep.steps += 1
-                if trace is not None:
-                    _record(trace, ep, state, info, action, pcbf, dist, speed)
-            stats.append(ep)
-            if trace is not None:
-                traces.append(trace.to_dict())
+    stats, traces = _episodes(env, model, cfg, filtered)
     env.close()
     metrics = metrics_from_episodes(stats, filtered)
     metrics["episodes"] = float(cfg.episodes)

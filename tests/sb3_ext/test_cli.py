@@ -394,7 +394,7 @@ def test_parallel_compare_ctrl_c_prints_one_line_exit_130(tmp_path: Path) -> Non
 
 
 def test_compare_progress_lines(capsys: pytest.CaptureFixture[str]) -> None:
-    from sb3_ext.cli.experiments import _Progress
+    from sb3_ext.cli.compare import _Progress
 
     with _Progress(total=2, quiet=False, every=0.0) as p:
         p.step("a", 1, 100)
@@ -474,7 +474,7 @@ def test_train_with_the_paper_preset(
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--preset", "nope"], "--preset: unknown preset"),
+        (["--preset", "nope"], "--preset: must be one of 'paper'"),
         (["--preset", "paper", "--timesteps", "1000"], "--timesteps: the 'paper'"),
         (["--preset", "paper", "--algo", "sac"], "--algo: the 'paper' preset covers"),
     ],
@@ -520,7 +520,7 @@ def test_train_with_start_states(
     ("extra", "message"),
     [
         (["--start-states", '{"p_rest": 0.5}'], "p_rest: unknown start_states key"),
-        (["--start-states", '{"p_reset": 1.5}'], "p_reset: must be in [0, 1]"),
+        (["--start-states", '{"p_reset": 1.5}'], "p_reset: must lie in [0, 1]"),
         (["--start-states", "[1]"], "--start-states"),
         (["--start-states", "{}", "--preset", "paper"], "--start-states: a --preset"),
     ],

@@ -15,7 +15,9 @@ from gymnasium import spaces
 
 from pcbf_filter import SafetyState
 from pcbf_filter.errors import InvalidArgumentError
+from sb3_ext.experiments import backends
 from sb3_ext.experiments import compare as cmp
+from sb3_ext.experiments import jobs as jobs_mod
 from sb3_ext.experiments.compare import (
     ROW_FIELDS,
     WALL_TIME_FIELDS,
@@ -456,7 +458,7 @@ def test_interrupted_process_pool_reraises_the_interrupt(
     monkeypatch.setattr(concurrent.futures, "wait", interrupted_wait)
     jobs = build_jobs(_tiny_compare(seeds=(0, 1)))
     with pytest.raises(_Interrupted):
-        cmp._run_local(jobs, 2, None, lambda r: None)
+        backends.run_local(cmp.run_job, jobs, 2, None, lambda r: None)
     assert procs and all(not p.is_alive() for p in procs)
 
 
@@ -533,7 +535,7 @@ def test_progress_reporter_survives_and_stops_after_a_failed_write(
     tmp_path: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     path = tmp_path / "job.progress"
-    report = cmp._progress_reporter(str(path))
+    report = jobs_mod._progress_reporter(str(path))
     report(1, 10)
     assert json.loads(path.read_text()) == {"steps": 1, "total": 10}
     calls = []
@@ -542,7 +544,7 @@ def test_progress_reporter_survives_and_stops_after_a_failed_write(
         calls.append(args)
         raise OSError("disk full")
 
-    monkeypatch.setattr(cmp, "atomic_write", failing)
+    monkeypatch.setattr(jobs_mod, "atomic_write", failing)
     report(2, 10)  # no exception: progress never fails a job
     report(3, 10)
     assert len(calls) == 1  # quiet after the first failure, no retry per call

@@ -12,6 +12,8 @@ import pytest
 from pcbf_filter.errors import InvalidArgumentError
 from sb3_ext.experiments import plots
 from sb3_ext.experiments.config import FilterSettings
+from sb3_ext.experiments.plots import _figure
+from sb3_ext.experiments.plots import episode as episode_plots
 
 
 @pytest.fixture
@@ -24,7 +26,7 @@ def figures(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
         saved.append(fig)
         return path
 
-    monkeypatch.setattr(plots, "_save", keep)
+    monkeypatch.setattr(_figure, "save", keep)
     return saved
 
 
@@ -81,7 +83,8 @@ def test_wilson_interval_known_values_and_bounds() -> None:
     [
         (3, 2, {}, "trials"),
         (-1, 2, {}, "successes"),
-        (np.nan, 2, {}, "finite"),
+        (np.nan, 2, {}, "successes: contains NaN"),
+        (1, np.inf, {}, "trials: contains NaN or infinity"),
         (1, 2, {"confidence": 1.0}, "confidence"),
     ],
 )
@@ -175,7 +178,7 @@ def test_alpha_study_labels_gain_and_nominal(figures, monkeypatch) -> None:
         used.append(filter_settings)
         return _trace(merge=len(used) == 1)
 
-    monkeypatch.setattr(plots, "_one_trace", fake_trace)
+    monkeypatch.setattr(episode_plots, "_one_trace", fake_trace)
     _, order = plots.plot_alpha_study(None, "RampMerge-v0", "a.png")
     (fig,) = figures
     texts = _texts(fig)
