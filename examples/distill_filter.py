@@ -1,14 +1,14 @@
 """Make a trained policy safe without the filter: distil the filter into it.
 
-Loads a shipped SAPORM model (hosts 30 km/h: it collides in 8.5 % of its
-unfiltered episodes), evaluates it unfiltered, distils the PCBF filter into it
-with DAgger (``sb3_ext.distill_filter``) and evaluates it unfiltered again::
+Loads a shipped SAPORM model (hosts 30 km/h), evaluates it unfiltered, distils
+the PCBF filter into it with DAgger (``sb3_ext.distill_filter``) and evaluates
+it unfiltered again::
 
     python examples/distill_filter.py [--model models/saporm_rampmerge_30kmh.zip]
         [--iterations 12] [--episodes 40] [--eval-episodes 200]
 
-The full settings take about 5 minutes on one core; docs/saporm.md section 7
-(item 9) explains the method and docs/results.md has the measured figures.
+docs/saporm.md ("Beyond the paper") explains the method; docs/results.md has
+the measured figures of the shipped distilled models.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ The student's deterministic action is SB3's ``policy._predict(obs,
 deterministic=True)`` (the Gaussian's mean; ``tanh`` of it for a squashed
 policy, compared in the policy's [-1, 1] scale). Only what shapes that action
 moves: the value networks and the log std have no gradient. This goes beyond
-the paper (docs/saporm.md, section 7): the paper's policy is safe by its
+the paper (docs/saporm.md, "Beyond the paper"): the paper's policy is safe by its
 constrained update alone.
 """
 
@@ -54,9 +54,9 @@ RECIPE: dict[str, Any] = {
     "intervention_weight": 5.0,
     "seed": 50_000,
 }
-"""The :func:`distill_filter` keywords of the measured results (docs/results.md,
-"The filter distilled into the policy"; the shipped ``saporm_distilled_*``
-models); the episodes start from env seed 50000, far from the evaluation's."""
+"""The :func:`distill_filter` keywords of the shipped ``saporm_distilled_*``
+models and the ``+distill`` rows of ``benchmarks/saporm_alone.py``; the
+episodes start from env seed 50000, far from the evaluations' 10000+."""
 
 TEACHER_R_SAFE = 9.0
 """[m] R_safe of the teacher's filter in those results, 1 m more than the
@@ -286,7 +286,7 @@ def distill_filter(
         ``noise_model`` must not be ``"online"``. A teacher a little more
         cautious than the deployment's radius (e.g. ``PCBFWrapper(env,
         r_safe=TEACHER_R_SAFE)`` for the env's 8 m) leaves the student room
-        for its imitation error (docs/saporm.md, section 7).
+        for its imitation error (docs/saporm.md, "Beyond the paper").
     iterations, episodes : int, default 8, 40
         DAgger iterations (rollouts, then a fit); episodes per iteration.
     teacher_iterations : int, default 1

@@ -182,9 +182,9 @@ class StartStateSampler:
         destination goes behind the last one (as a respawn would). Draws whose
         ego starts within ``r_safe + start_margin`` of a host are redrawn (up to
         ``max_tries``, then the draw with the largest clearance is kept). The
-        distribution is therefore the one above conditioned on that clearance;
-        measured acceptance per draw: 5.4 % with one host, 4.3 % with the three
-        hosts of RampMergeMulti-v0 (a 20-40 m gap keeps a host near the merge).
+        distribution is therefore the one above conditioned on that clearance
+        (most draws are rejected: a host starts near the merge, so ``max_tries``
+        must be generous).
         """
         tries = max(int(max_tries), 1)
         enough = env.config.r_safe + self.start_margin

@@ -1,24 +1,24 @@
-"""Issue 13: distil the filter into a trained policy (DAgger,
+"""Distil the filter into a model written by ``pcbf train`` (DAgger,
 ``sb3_ext.distill_filter``), then evaluate it *without* the filter.
 
-The teacher is the default ``PCBFWrapper`` around the model's own training env
-(``model.json`` beside the zip gives the env id and keywords) applied to the
-model's deterministic action as loaded; the student is the model, deployed
-unfiltered. The distilled model is evaluated on the 200-episode protocol of
-``scripts/more_seeds.sh`` (env seeds 10000+, deterministic); distillation's own
-episodes start from ``--distill-seed`` (default 50000), far from those.
+The teacher is a ``PCBFWrapper`` (``--filter-kwargs`` over the default filter)
+around the model's own training env (``model.json`` beside the zip gives the
+env id and keywords), applied to the model's deterministic action as loaded;
+the student is the model, deployed unfiltered. The distilled model is evaluated
+on ``--eval-episodes`` deterministic unfiltered episodes (env seeds 10000+);
+distillation's own episodes start from ``--distill-seed`` (default 50000), far
+from those.
 
 Usage::
 
-    python scripts/distill_model.py out/cost0.05_rerun/saporm_s0/model.zip
-        [--tag distill] [--name saporm_s0] [--iterations 8] [--episodes 40]
+    python scripts/distill_model.py out/train/model.zip
+        [--out out/distill] [--iterations 8] [--episodes 40]
         [--epochs 10] [--intervention-weight 1.0] [--distill-seed 50000]
         [--filter-kwargs '{"r_safe": 9.0}']
 
-Writes ``out/<tag>/<name>/model.zip`` (with the source's ``model.json`` card,
-so ``pcbf evaluate`` reads it) and
-``benchmarks/results/<tag>/<name>.json`` (evaluation metrics, the per-iteration
-distillation figures, the command).
+Writes ``<out>/model.zip`` (with the source's ``model.json`` card, so ``pcbf
+evaluate`` reads it) and ``<out>/distill.json`` (the evaluation, the
+per-iteration distillation figures, the command).
 """
 
 from __future__ import annotations
@@ -32,15 +32,12 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-ROOT = Path(__file__).resolve().parent.parent
-
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("model", help="model.zip written by `pcbf train`")
     p.add_argument("--algo", default=None, help="default: from model.json")
-    p.add_argument("--tag", default="distill")
-    p.add_argument("--name", default=None, help="default: the model's folder name")
+    p.add_argument("--out", type=Path, default=Path("out/distill"))
     p.add_argument("--iterations", type=int, default=8)
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--teacher-iterations", type=int, default=1)
@@ -71,7 +68,6 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     src = Path(args.model)
-    name = args.name or src.parent.name
     model, saved = load_model(src, args.algo)
     env_id = saved.env_id if saved is not None else "RampMerge-v0"
     env_kwargs = dict(saved.env_kwargs) if saved is not None else {}
@@ -103,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.distill_seed,
     )
     distill_s = time.perf_counter() - t0
-    out = ROOT / "out" / args.tag / name
+    out = args.out
     out.mkdir(parents=True, exist_ok=True)
     if saved is not None:
         # The training card, with the distilled zip's sha256: `pcbf evaluate`
@@ -118,11 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         "distill_wall_s": distill_s,
         "source_model": str(src),
         "command": "python scripts/distill_model.py " + " ".join(sys.argv[1:]),
-        "date": time.strftime("%Y-%m-%d"),
     }
-    dest = ROOT / "benchmarks" / "results" / args.tag
-    dest.mkdir(parents=True, exist_ok=True)
-    (dest / f"{name}.json").write_text(dumps_json(record, indent=2) + "\n")
+    (out / "distill.json").write_text(dumps_json(record, indent=2) + "\n")
+    print(json.dumps({k: record[k] for k in ("collision_rate", "cost_rate")}))
     return 0
 
 

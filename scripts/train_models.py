@@ -60,7 +60,7 @@ MODELS: dict[str, tuple[str, float, dict[str, Any]]] = {
     "saporm_distilled_rampmerge_40kmh": ("saporm", 40.0, SAPORM_RECIPE),
 }
 #: Models that are not trained but distilled (``sb3_ext.distill_filter``) from
-#: another shipped one: name -> source name. docs/saporm.md section 7, item 9.
+#: another shipped one: name -> source name (docs/saporm.md, "Beyond the paper").
 DISTILLED_FROM = {
     f"saporm_distilled_rampmerge_{s}kmh": f"saporm_rampmerge_{s}kmh"
     for s in (20, 30, 40)

@@ -79,11 +79,7 @@ class HighwayRampMergeConfig(ConfigMixin):
     host_accel_spread : float, default 1.5
         ``safety_state().accel_spread`` [m/s^2]: how much harder than they report
         the IDM hosts may accelerate in the next seconds (an IDM follower speeds
-        up when its leader leaves; seed 5001 of ``benchmarks/filter_safety.py``
-        had one take 1 m/s^2 against the 0.1 it reported). 1.5 is the smallest
-        of 0.5 / 1 / 1.5 that kept the coast, uniform-random and stop-and-go
-        drivers within 1 % of steps inside R_safe (docs/filter_safety.md); 0
-        counts on the reported accelerations.
+        up when its leader leaves); 0 counts on the reported accelerations.
     merge_offset : float, default 10.0
         Distance into the parallel lane where the lane keeping controller switches
         to the main lane [m] (0 to 60).

@@ -2,7 +2,7 @@
 
 ``RampMerge-v0``, ``RampMerge2D-v0`` and ``RampMergeMulti-v0``; see
 :mod:`envs.ramp_merge.env` for the dynamics and ``docs/envs.md`` for the
-geometry, the observation layout and the measured conflict shares.
+geometry and the observation layout.
 
 Modules
 -------

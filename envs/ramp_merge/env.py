@@ -2,8 +2,8 @@
 
 The ego drives a curved on-ramp that joins the host lane tangentially at the
 merge point and must reach a destination after it while non-reactive human
-drivers ("hosts") drive the lane. See ``docs/envs.md`` for the geometry, the
-observation layout and the measured conflict shares.
+drivers ("hosts") drive the lane. See ``docs/envs.md`` for the geometry and
+the observation layout.
 
 Dynamics (paper Eq. 1) for every vehicle: ``p' = v + eps``, ``v' = u``, with
 ``eps ~ N(mean, Sigma)`` the velocity noise. The env step ``dt`` holds ``u``

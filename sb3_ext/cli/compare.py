@@ -298,7 +298,7 @@ def _register_compare(subparsers: Any) -> None:
 
 def _register_demo(subparsers: Any) -> None:
     p = subparsers.add_parser(
-        "demo", help="a small real compare on RampMerge-v0 (~5 min on 2 cores)"
+        "demo", help="a small real compare on RampMerge-v0 (minutes on 2 cores)"
     )
     p.add_argument("--out", default="out/demo")
     p.add_argument("--jobs", type=int, help=f"parallel jobs (default {DEMO['jobs']})")

@@ -1,4 +1,4 @@
-"""Noise model: fit, calibration, coverage, online estimator (issue 7).
+"""Noise model: fit, calibration, coverage, online estimator.
 
 The ``pcbf noise`` command on top of it: tests/sb3_ext/test_cli_noise.py.
 """

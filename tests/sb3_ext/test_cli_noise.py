@@ -1,5 +1,5 @@
 """``pcbf noise fit`` / ``pcbf noise coverage`` (:mod:`sb3_ext.cli.noise`):
-the noise model fitted and checked from car-following data (issue 7)."""
+the noise model fitted and checked from car-following data."""
 
 from __future__ import annotations
 
