@@ -74,9 +74,7 @@ class FilterConfig:
     lookahead_margin : float, default 1.0
         Distance [m] the look-ahead keeps beyond ``r_safe`` and the noise margin,
         for what its prediction leaves out (other vehicles' changes of
-        acceleration, the ego's path-following error). Measured on
-        HighwayRampMerge-v0 at full throttle: 0.5 m left 0.3-0.8 % of steps
-        inside R_safe, 1.0 m none (``benchmarks/filter_safety.py``).
+        acceleration, the ego's path-following error).
     lookahead_accel : float or None, default None
         The look-ahead's bound [m/s^2] on the other vehicles' unpredicted
         acceleration; ``None``: each state's own ``accel_spread`` (what its env

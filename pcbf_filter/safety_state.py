@@ -50,8 +50,10 @@ class SafetyState:
     action_low, action_high : ndarray, shape (n_a,)
         Bounds of the agent's action ``a`` (the env's action space).
     dt : float, [s]
-        The environment's control step (for logging and estimators; the filter's
-        own ``dt`` is :attr:`FilterConfig.dt`).
+        The environment's control step: the look-ahead holds each candidate
+        action for it, its noise margin grows with it, and the online noise
+        estimator steps with it (the order-1 rows' "time unit" is
+        :attr:`FilterConfig.dt`, another thing).
     mean_ego : ndarray, shape (2,), [m/s], optional
         Mean of the ego velocity noise; zero if omitted.
     cov_ego : ndarray, shape (2, 2), [m^2/s^2], optional

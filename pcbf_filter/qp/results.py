@@ -61,7 +61,8 @@ class FilterResult:
     fallback : str
         ``""`` when ``action`` is the QP's; otherwise the backup manoeuvre of
         the look-ahead (:mod:`pcbf_filter.lookahead`) that certifies the action
-        that replaced it (``"brake"``, ``"hold"`` or ``"throttle"``).
+        that replaced it (``"brake"``, ``"hold"``, ``"throttle"`` or
+        ``"match_j"``, matching other vehicle ``j``'s speed).
     backup_margin : float or None, [m]
         The look-ahead margin of ``action`` (``>= 0``: some backup keeps
         ``R_safe`` over the horizon; a lower bound of it where the look-ahead's
