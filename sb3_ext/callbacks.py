@@ -19,8 +19,17 @@ _INFEASIBLE = FilterStatus.INFEASIBLE_RELAXED.value
 class SafetyLoggingCallback(BaseCallback):
     """Log safety statistics through the SB3 logger at the end of each rollout.
 
-    Keys
-    ----
+    Parameters
+    ----------
+    window : int, default 100
+        Number of recent episodes the episode statistics average over (SB3's
+        ``stats_window_size`` default).
+    verbose : int, default 0
+
+    Notes
+    -----
+    The keys it logs:
+
     ``safety/intervention_rate``
         Fraction of this rollout's steps where the filter changed the action.
     ``safety/qp_infeasible_rate``
@@ -38,13 +47,6 @@ class SafetyLoggingCallback(BaseCallback):
 
     The filter rates are logged only when the env is filtered (``info["pcbf"]``
     present).
-
-    Parameters
-    ----------
-    window : int, default 100
-        Number of recent episodes the episode statistics average over (SB3's
-        ``stats_window_size`` default).
-    verbose : int, default 0
     """
 
     def __init__(self, window: int = 100, verbose: int = 0) -> None:

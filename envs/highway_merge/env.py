@@ -97,26 +97,21 @@ class HighwayRampMergeEnv(SafetyInterface, MergeGenericEnv):
         Fields of :class:`HighwayRampMergeConfig`; an unknown name raises
         :class:`pcbf_filter.UnknownKeyError` (a ``TypeError``).
 
-    Observation
-    -----------
-    ``Box(-1, 1, (7 + 4 n_hosts,), float32)``; each feature is scaled and clipped:
+    Notes
+    -----
+    **Observation**: ``Box(-1, 1, (7 + 4 n_hosts,), float32)``; each feature is
+    scaled and clipped:
     ego ``[(x_end - x) / x_end, (x - x_merge) / x_end, (y - y_lane) / 20 m,
     speed / 40 m/s, sin(heading), merged, t / duration]`` then, nearest host first,
     ``[dx / 100 m, dy / 20 m, dvx / 20 m/s, dvy / 20 m/s]`` (host minus ego).
 
-    Action
-    ------
-    ``Box(-1, 1, (1,), float32)``: longitudinal acceleration
+    **Action**: ``Box(-1, 1, (1,), float32)``: longitudinal acceleration
     ``u = (u_max + u_min) / 2 + a (u_max - u_min) / 2`` along the heading.
 
-    Reward
-    ------
-    ``w_progress * dx / (desired_speed dt) - w_speed |v - v_d| / v_d`` per step,
+    **Reward**: ``w_progress * dx / (desired_speed dt) - w_speed |v - v_d| / v_d`` per step,
     minus ``collision_penalty`` on a crash.
 
-    Episode end
-    -----------
-    Terminates on a crash (highway-env's) or when the ego passes the end of the
+    **Episode end**: terminates on a crash (highway-env's) or when the ego passes the end of the
     parallel lane (x = 310 m); truncates after ``duration``.
     """
 
