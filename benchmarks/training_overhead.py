@@ -93,9 +93,9 @@ def breakdown(
 ) -> dict[str, dict[str, float]]:
     """Count and time the look-ahead's outcomes over one guarded PPO run."""
     import pcbf_filter.filter as filter_module
-    from pcbf_filter import lookahead
+    from pcbf_filter.lookahead.prediction import _Prediction
 
-    choose, evaluate = filter_module.choose_action, lookahead._Prediction.evaluate
+    choose, evaluate = filter_module.choose_action, _Prediction.evaluate
     sampled = [0]
     stats: dict[str, list[float]] = {}
 
@@ -122,12 +122,12 @@ def breakdown(
         return choice
 
     filter_module.choose_action = timed
-    lookahead._Prediction.evaluate = counted
+    _Prediction.evaluate = counted
     try:
         train("pcbf_guard", steps, n_steps, env_id=env_id)
     finally:
         filter_module.choose_action = choose
-        lookahead._Prediction.evaluate = evaluate
+        _Prediction.evaluate = evaluate
     total = sum(w for _, w in stats.values())
     return {
         key: {

@@ -14,7 +14,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 project = "pcbf-sb3"
 author = "pcbf-sb3 developers"
-copyright = "the pcbf-sb3 developers"  # noqa: A001  (Sphinx's name)
+copyright = "the pcbf-sb3 developers"
 release = version = "0.1.0"
 
 extensions = [
@@ -34,6 +34,9 @@ myst_heading_anchors = 3
 
 autodoc_member_order = "bysource"
 autodoc_typehints = "none"  # the numpy docstrings state the types
+# A method without a docstring of its own shows none (not gymnasium's or
+# SB3's, whose Google-style docstrings numpydoc cannot parse).
+autodoc_inherit_docstrings = False
 numpydoc_show_class_members = False
 numpydoc_class_members_toctree = False
 

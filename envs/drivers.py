@@ -95,7 +95,7 @@ def _heading(state: SafetyState) -> np.ndarray:
     """Unit tangent of the ego's path (or of its velocity)."""
     speed = math.hypot(*state.v_ego.tolist())
     if state.path is not None or speed < 0.1:
-        from pcbf_filter.lookahead import _Ego
+        from pcbf_filter.lookahead.ego import _Ego
 
         return _Ego(state).t0
     return state.v_ego / speed

@@ -92,7 +92,7 @@ class SafetyState:
         react to traffic the ego does not see: an IDM follower speeds up when
         its leader leaves). The look-ahead counts each up to ``0.5 accel_spread
         t^2`` further along its heading than predicted (module
-        :mod:`pcbf_filter.lookahead`, "Unpredicted acceleration"); ``0``: as
+        :mod:`pcbf_filter.lookahead.prediction`, "Unpredicted acceleration"); ``0``: as
         predicted (the paper's constant-speed hosts).
     others_speed_max : ndarray, shape (k,), [m/s], optional
         Speeds the other vehicles do not accelerate beyond (a driver's desired

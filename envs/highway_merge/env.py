@@ -108,11 +108,11 @@ class HighwayRampMergeEnv(SafetyInterface, MergeGenericEnv):
     **Action**: ``Box(-1, 1, (1,), float32)``: longitudinal acceleration
     ``u = (u_max + u_min) / 2 + a (u_max - u_min) / 2`` along the heading.
 
-    **Reward**: ``w_progress * dx / (desired_speed dt) - w_speed |v - v_d| / v_d`` per step,
-    minus ``collision_penalty`` on a crash.
+    **Reward**: ``w_progress * dx / (desired_speed dt) - w_speed |v - v_d| /
+    v_d`` per step, minus ``collision_penalty`` on a crash.
 
-    **Episode end**: terminates on a crash (highway-env's) or when the ego passes the end of the
-    parallel lane (x = 310 m); truncates after ``duration``.
+    **Episode end**: terminates on a crash (highway-env's) or when the ego passes
+    the end of the parallel lane (x = 310 m); truncates after ``duration``.
     """
 
     metadata: ClassVar[dict[str, Any]] = {

@@ -29,6 +29,8 @@ def load_benchmark() -> Callable[[str], ModuleType]:
         if spec is None or spec.loader is None:
             raise FileNotFoundError(BENCHMARKS / f"{name}.py")
         module = importlib.util.module_from_spec(spec)
+        # Registered, so its functions pickle for a benchmark's process pool.
+        sys.modules[name] = module
         spec.loader.exec_module(module)
         return module
 

@@ -5,6 +5,7 @@ each case is what the look-ahead now handles (docs/filter_safety.md)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import pytest
@@ -25,7 +26,12 @@ CASES = [
     # Sandwiched: the stop plan looked fine until the 4 s tail's end.
     ("RampMergeMulti-v0", {"host_speed_kmh": 40.0}, "full_throttle", 5033),
     ("RampMergeMulti-v0", {"host_speed_kmh": 40.0}, "throttle_0.6", 5033),
-    # Entered a bend above its speed limit with a 2-D action box.
+    # Entered a bend above its speed limit with a 2-D action box: the lateral
+    # demand entering a bend exceeds kappa v^2 (by 30 % here: it entered a
+    # 10.1 m/s bend at 11.1 m/s, lost its braking and collided). The bends'
+    # limits sit ego._BEND_SPEED_MARGIN below sqrt(u_n / kappa) for it (with
+    # today's 2-D lateral model the episode stays clear without that margin
+    # too).
     ("RampMerge2D-v0", {"host_speed_kmh": 20.0}, "full_throttle", 5009),
     # Overtaking a braking host, the ego eased off its throttle step after
     # step (a 5 cm tie band among unrecoverable candidates) and was still
@@ -34,9 +40,16 @@ CASES = [
 ]
 
 
+class Episode(NamedTuple):
+    collided: bool
+    steps: int
+    infeasible: int  # QP-infeasible steps
+    inside: int  # steps inside R_safe
+    success: bool  # the env's ``is_success`` at the end
+
+
 def _replay(env_id, kwargs, driver, seed):
-    """One filtered episode: (collided, steps, QP-infeasible steps, steps
-    inside R_safe)."""
+    """One filtered episode."""
     env = PCBFWrapper(gym.make(env_id, **kwargs))
     base = env.unwrapped
     policy = make_driver(driver)
@@ -51,32 +64,33 @@ def _replay(env_id, kwargs, driver, seed):
         done = term or trunc
         steps += 1
     env.close()
-    return collided, steps, infeasible, inside
+    return Episode(collided, steps, infeasible, inside, bool(info["is_success"]))
 
 
 @pytest.mark.parametrize(("env_id", "kwargs", "driver", "seed"), CASES)
 def test_once_colliding_episode_stays_clear(env_id, kwargs, driver, seed):
-    collided, steps, _, _ = _replay(env_id, kwargs, driver, seed)
-    assert not collided
-    assert steps > 20  # a real episode, not an early reset
+    ep = _replay(env_id, kwargs, driver, seed)
+    assert not ep.collided
+    assert ep.steps > 20  # a real episode, not an early reset
 
 
 def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
-    # RampMerge2D-v0, hosts 60 km/h: the ego brakes for a host 60 m behind.
-    # Ranking unrecoverable candidates with the 5 cm tie band alone (not
-    # checked held for a second) it took a little less than the best braking
-    # every step, crept to 7.6 m from the main lane and was inside R_safe, the
-    # QP infeasible, when the host passed.
-    from pcbf_filter import lookahead
+    # Why ties are checked held for ranking._TIE_HOLD. RampMerge2D-v0, hosts
+    # 60 km/h: the ego brakes for a host 60 m behind. Ranking unrecoverable
+    # candidates with the 5 cm tie band alone (not checked held for a second)
+    # it took 4.8 of its 6 m/s^2, a little less than the best braking, step
+    # after step, crept to 7.6 m from the main lane and was inside R_safe,
+    # the QP infeasible, when the host passed.
+    from pcbf_filter.lookahead import ranking
 
     case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5000)
-    assert _replay(*case)[2:] == (0, 0)
-    monkeypatch.setattr(lookahead, "_TIE_HOLD", 0.0)
+    ep = _replay(*case)
+    assert (ep.infeasible, ep.inside) == (0, 0)
+    monkeypatch.setattr(ranking, "_TIE_HOLD", 0.0)
     # (Since the box's corners are candidates too, the deferring ego brakes
     # hard enough in the end to stay outside R_safe, but not to keep the QP
     # feasible.)
-    _, _, infeasible, _ = _replay(*case)
-    assert infeasible >= 3
+    assert _replay(*case).infeasible >= 3
 
 
 def test_a_drifting_2d_ego_is_steered_back_before_a_host_passes():
@@ -88,11 +102,12 @@ def test_a_drifting_2d_ego_is_steered_back_before_a_host_passes():
     # it brakes (the path runs at 30 degrees to the box's axes: braking pushes
     # the ego off the path), the filter steers it back in time.
     case = ("RampMerge2D-v0", {"host_speed_kmh": 40.0}, "uniform_random", 5025)
-    collided, _, _, inside = _replay(*case)
-    assert not collided and inside == 0
+    ep = _replay(*case)
+    assert not ep.collided and ep.inside == 0
 
 
 def test_a_spread_no_action_changes_does_not_hold_the_ego_back(monkeypatch):
+    # Why the tie band ranking._TIE is not narrower.
     # SumoRampMerge-v0, throttle 0.6: on the ramp's last 20 m, 3.5 m beside the
     # right main lane, every candidate's margin is set by hosts passing beside,
     # a few cm apart. With a 1 cm tie band braking's slightly larger margin won
@@ -100,14 +115,14 @@ def test_a_spread_no_action_changes_does_not_hold_the_ego_back(monkeypatch):
     # steps inside R_safe, no merge in the time limit); the 5 cm band, checked
     # held for 1 s, keeps the policy's throttle.
     pytest.importorskip("traci", reason="needs the extra pcbf-sb3[sumo]")
-    from pcbf_filter import lookahead
+    from pcbf_filter.lookahead import ranking
 
     case = ("SumoRampMerge-v0", {}, "throttle_0.6", 5028)
-    collided, steps, _, inside = _replay(*case)
-    assert not collided and inside <= 25 and steps < 280
-    monkeypatch.setattr(lookahead, "_TIE", 0.01)
-    _, steps_narrow, _, inside_narrow = _replay(*case)
-    assert inside_narrow >= 2 * inside and steps_narrow > steps
+    ep = _replay(*case)
+    assert not ep.collided and ep.inside <= 25 and ep.steps < 280
+    monkeypatch.setattr(ranking, "_TIE", 0.01)
+    narrow = _replay(*case)
+    assert narrow.inside >= 2 * ep.inside and narrow.steps > ep.steps
 
 
 def test_a_2d_ego_pushed_off_its_path_is_kept_from_the_main_road(monkeypatch):
@@ -124,7 +139,7 @@ def test_a_2d_ego_pushed_off_its_path_is_kept_from_the_main_road(monkeypatch):
 
     import numpy as np
 
-    from pcbf_filter import lookahead
+    from pcbf_filter.lookahead import prediction
 
     actions = np.load(DATA / "ppo2d_60kmh_seed5037_actions.npy")
 
@@ -143,7 +158,7 @@ def test_a_2d_ego_pushed_off_its_path_is_kept_from_the_main_road(monkeypatch):
 
     assert replay() == (0, 0)
     monkeypatch.setattr(
-        lookahead, "_Ego", functools.partial(lookahead._Ego, pd_follower=True)
+        prediction, "_Ego", functools.partial(prediction._Ego, pd_follower=True)
     )
     inside, infeasible = replay()
     assert inside >= 3 and infeasible >= 3
@@ -153,15 +168,34 @@ def test_a_2d_ego_pushed_off_its_path_is_kept_from_the_main_road(monkeypatch):
 def test_a_host_that_speeds_up_again_is_allowed_for(seed):
     # HighwayRampMerge-v0, coast, hosts 22-28 m/s: the guard kept a plan that
     # got ahead of a host coming from behind in the next lane, and that host
-    # (IDM, below its desired speed) sped up. Counting on its reported
-    # acceleration alone (host_accel_spread=0) the ego ends up inside R_safe
-    # with the QP infeasible; with the default bound it never does.
+    # (IDM, below its desired speed) sped up (seed 5001: 1 m/s^2 against the
+    # 0.1 it reported). Counting on its reported acceleration alone
+    # (host_accel_spread=0) the ego ends up inside R_safe with the QP
+    # infeasible; with the default bound (the prediction's "Unpredicted
+    # acceleration") it never does.
     case = ("HighwayRampMerge-v0", {}, "coast", seed)
-    assert _replay(*case)[2:] == (0, 0)
-    _, _, infeasible, inside = _replay(
-        "HighwayRampMerge-v0", {"host_accel_spread": 0.0}, "coast", seed
-    )
-    assert inside >= 4 and infeasible >= 5
+    ep = _replay(*case)
+    assert (ep.infeasible, ep.inside) == (0, 0)
+    ep = _replay("HighwayRampMerge-v0", {"host_accel_spread": 0.0}, "coast", seed)
+    assert ep.inside >= 4 and ep.infeasible >= 5
+
+
+def test_reactive_hosts_keep_the_short_tail_in_the_ranking(monkeypatch):
+    # Why ranking.RANK_TAIL is for vehicles that do not yield only.
+    # HighwayRampMerge-v0, hosts 22-28 m/s (IDM drivers, which react), coast:
+    # with the reactive hosts' tail as long as RANK_TAIL too, the ranking
+    # holds the ego back and it does not merge in the time limit; with TAIL
+    # for them it merges. (When the rule came in, seeds 5036 and 5094 of the
+    # coasting and speed-holding rows collided with the longer tail; with
+    # today's look-ahead they stay clear either way.)
+    from pcbf_filter.lookahead import sampled
+
+    case = ("HighwayRampMerge-v0", {}, "coast", 5036)
+    ep = _replay(*case)
+    assert ep.success and not ep.collided
+    monkeypatch.setattr(sampled, "_tails", lambda pred, tail: tail)
+    held_back = _replay(*case)
+    assert not held_back.success and held_back.steps > ep.steps
 
 
 @pytest.mark.xfail(
@@ -177,6 +211,6 @@ def test_full_throttle_behind_a_slower_host_on_the_three_host_ramp(seed):
     # behind a host at 11 m/s and, behind the default filter, collides on
     # these two seeds. When fixed, this passes and strict xfail fails it:
     # then drop the marker.
-    collided, steps, _, _ = _replay("RampMergeMulti-v0", {}, "full_throttle", seed)
-    assert steps > 20
-    assert not collided
+    ep = _replay("RampMergeMulti-v0", {}, "full_throttle", seed)
+    assert ep.steps > 20
+    assert not ep.collided

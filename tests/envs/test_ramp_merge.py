@@ -813,7 +813,7 @@ def test_footprint_is_the_collision_test(env_id):
     """The state's footprint is the rectangle the env's collision test uses:
     the look-ahead's clearance is positive exactly when the env sees no
     collision, for hosts placed all around the ego."""
-    from pcbf_filter.lookahead import _clearance
+    from pcbf_filter.lookahead.footprint import _clearance
 
     env = gym.make(env_id)
     env.reset(seed=5)

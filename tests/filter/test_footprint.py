@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 
 from pcbf_filter import CBFQP, FilterConfig, SafetyFilter, SafetyState
 from pcbf_filter.errors import InvalidArgumentError
-from pcbf_filter.lookahead import _clearance, _pair_reach, choose_action
+from pcbf_filter.lookahead import choose_action
+from pcbf_filter.lookahead.footprint import _clearance, _pair_reach
 
 FOOT = (5.0, 2.0)
 
@@ -213,10 +214,11 @@ def test_far_followers_can_stop_behind_the_ego_braking_hardest(gap, v_e, v_f):
     """A yielding car behind the ego is left out of the ranking exactly when,
     braking at YIELD_DECEL, it stays a footprint length behind the ego braking
     as hard as its box allows (5 m/s^2 here): against a time-grid oracle."""
-    from pcbf_filter.lookahead import YIELD_DECEL, _Prediction
+    from pcbf_filter.lookahead.prediction import _Prediction
+    from pcbf_filter.lookahead.ranking import YIELD_DECEL, far_followers
 
     s = _follow_state([gap], [v_f], v_e, [True])
-    got = _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0).far_followers(s)
+    got = far_followers(_Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0), s)
     want = _min_gap_oracle(gap, v_e, 5.0, v_f, YIELD_DECEL) - FOOT[0]
     if abs(want) > 1e-3:  # the grid resolves the minimum to ~1e-4 m
         assert (got is not None and bool(got[0])) == (want > 0.0)
@@ -227,20 +229,23 @@ def test_far_followers_are_behind_yielding_and_moving():
     footprint are never far followers; the ego's own braking distance counts
     (a car 50 m behind at 18 m/s could not stop for a standing ego, 52 m at
     YIELD_DECEL plus a length, but can for one braking from 10 m/s)."""
-    from pcbf_filter.lookahead import YIELD_DECEL, _Prediction
+    from pcbf_filter.lookahead.prediction import _Prediction
+    from pcbf_filter.lookahead.ranking import YIELD_DECEL, far_followers
 
     v = 18.0
     assert v**2 / (2 * YIELD_DECEL) + FOOT[0] > 50.0
     gaps = [50.0, -80.0, 80.0, 80.0]
     s = _follow_state(gaps, [v, v, v, 0.0], 10.0, [True, True, False, True])
     pred = _Prediction(s, 8.0, 2.33, 6.0, 0.2, 1.0)
-    assert pred.far_followers(s).tolist() == [True, False, False, False]
+    assert far_followers(pred, s).tolist() == [True, False, False, False]
     standing = _follow_state(gaps, [v, v, v, 0.0], 0.0, [True, True, False, True])
     assert (
-        _Prediction(standing, 8.0, 2.33, 6.0, 0.2, 1.0).far_followers(standing) is None
+        far_followers(_Prediction(standing, 8.0, 2.33, 6.0, 0.2, 1.0), standing) is None
     )
     no_foot = _follow_state(gaps, [v] * 4, 10.0, [True] * 4, foot=None)
-    assert _Prediction(no_foot, 8.0, 2.33, 6.0, 0.2, 1.0).far_followers(no_foot) is None
+    assert (
+        far_followers(_Prediction(no_foot, 8.0, 2.33, 6.0, 0.2, 1.0), no_foot) is None
+    )
 
 
 def test_a_reactive_leader_is_not_counted_on_to_speed_up():
@@ -248,7 +253,8 @@ def test_a_reactive_leader_is_not_counted_on_to_speed_up():
     ahead of the ego that speeds up (it may brake for traffic the ego does not
     see), keeps its lateral part, and keeps the acceleration of one that
     brakes, of one behind the ego and of one that does not yield."""
-    from pcbf_filter.lookahead import ACCEL_HOLD, _Prediction
+    from pcbf_filter.lookahead import ACCEL_HOLD
+    from pcbf_filter.lookahead.prediction import _Prediction
 
     def pred(x_o, a_along, a_lat, yields):
         s = SafetyState(

@@ -438,10 +438,10 @@ def test_a_sandwiched_ego_slows_to_the_leader_instead_of_deferring(monkeypatch):
     wins every step (the rear host reaching the stopped ego only at the tail's
     end looks harmless), the braking never comes and the ego hits the leader;
     ranked with RANK_TAIL it brakes to the leader's speed and keeps R_safe."""
-    from pcbf_filter import lookahead
+    from pcbf_filter.lookahead import ranking
 
     assert _sandwich_min_gap() > 8.0
-    monkeypatch.setattr(lookahead, "RANK_TAIL", TAIL)
+    monkeypatch.setattr(ranking, "RANK_TAIL", TAIL)
     assert _sandwich_min_gap() < 4.5
 
 
@@ -491,7 +491,7 @@ def test_a_steering_egos_brake_backup_brakes_and_returns_as_predicted(e0, w0):
     braking the box has left beside it. A stiff PD demand (-4 e - 4 w, -36.8
     m/s^2 at 4.5 m off and 4.7 m/s away) saturates the box, and its clipped
     action accelerates along the path at +1.1 m/s^2 instead of braking."""
-    from pcbf_filter.lookahead import _Ego
+    from pcbf_filter.lookahead.ego import _Ego
 
     state, t0, n0 = _steering_at_30_degrees(e0, w0)
     brake = backup_actions(state)[0]
@@ -521,11 +521,12 @@ def test_a_steering_ego_returns_to_its_path_no_faster_than_its_box(e0, w0, lat):
     the fastest rate whose first demand the box's lateral range meets (the
     path follower's 2 /s when it can): 8 m off at 3 m/s^2 returns at
     sqrt(3 / 8) /s, not in a second."""
-    from pcbf_filter.lookahead import _Prediction
+    from pcbf_filter.lookahead.prediction import _Prediction
+    from pcbf_filter.lookahead.sampled import lateral_offsets
 
     pred = _Prediction(_steering(e0, w0, lat), 8.0, 0.0, 6.0, 0.2, 0.0)
     a_y = 0.2  # the candidate's first step: +0.2 lat m/s^2 off the path
-    off = pred.lateral_offsets(np.array([[0.0, a_y]]))[0]
+    off = lateral_offsets(pred, np.array([[0.0, a_y]]))[0]
     u = a_y * lat
     e1, w1 = e0 + w0 * 0.1 + 0.005 * u, w0 + 0.1 * u
     omega = min((-w1 + np.sqrt(w1 * w1 + lat * e1)) / e1, 2.0)

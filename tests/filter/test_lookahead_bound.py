@@ -1,4 +1,4 @@
-"""The look-ahead's broad phase (``_Prediction.brake_bound``): a lower bound of
+"""The look-ahead's broad phase (``broad_phase.brake_bound``): a lower bound of
 the brake backup's margin, checked against the sampled margin it stands for,
 and the filter keeping the same actions with it."""
 
@@ -12,7 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pcbf_filter import SafetyState, lookahead_margins
-from pcbf_filter.lookahead import _Prediction, choose_action
+from pcbf_filter.lookahead import choose_action
+from pcbf_filter.lookahead.broad_phase import brake_bound
+from pcbf_filter.lookahead.prediction import _Prediction
 
 KW = dict(r_safe=8.0, z=2.33, horizon=6.0, step=0.2, margin=1.0)
 BRAKE = 0
@@ -64,7 +66,7 @@ def ramp_state(rng: np.random.Generator, k: int, **extra) -> SafetyState:
 def test_brake_bound_never_exceeds_the_sampled_brake_margin(seed, k, a):
     s = ramp_state(np.random.default_rng(seed), k)
     pred = _Prediction(s, **KW)
-    bound = pred.brake_bound(np.array([a]))
+    bound = brake_bound(pred, np.array([a]))
     exact = lookahead_margins(s, [[a]], **KW)[0, BRAKE]
     assert bound <= exact + 1e-9
 
@@ -97,7 +99,7 @@ def test_brake_bound_is_the_margin_for_a_standing_host_ahead(low, x_host, driven
     )
     kw = dict(KW, z=0.0, margin=0.0)
     want = x_host - driven - 8.0
-    assert _Prediction(s, **kw).brake_bound(np.array([low])) == pytest.approx(want)
+    assert brake_bound(_Prediction(s, **kw), np.array([low])) == pytest.approx(want)
     assert lookahead_margins(s, [[low]], **kw)[0, BRAKE] == pytest.approx(want)
 
 
@@ -116,7 +118,7 @@ def test_broad_phase_certifies_far_states_and_reports_its_bound():
         }
     )
     pred = _Prediction(far, **KW)
-    bound = pred.brake_bound(np.array([0.5]))
+    bound = brake_bound(pred, np.array([0.5]))
     assert bound >= 0.0
     choice = choose_action(far, [0.5], **KW)
     assert not choice.replaced and choice.backup == "brake"
@@ -139,6 +141,6 @@ def test_broad_phase_stands_aside_where_it_cannot_bound():
         dt=0.1,
         path=PATH,
     )
-    assert _Prediction(steering, **KW).brake_bound(np.zeros(2)) == -math.inf
+    assert brake_bound(_Prediction(steering, **KW), np.zeros(2)) == -math.inf
     alone = ramp_state(np.random.default_rng(0), 0)
-    assert _Prediction(alone, **KW).brake_bound(np.array([0.0])) == math.inf
+    assert brake_bound(_Prediction(alone, **KW), np.array([0.0])) == math.inf
