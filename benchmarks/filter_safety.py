@@ -278,7 +278,7 @@ def _row_tables(rows: list[dict[str, Any]], targets: list[dict[str, Any]]) -> li
             for f in forms
         ]
         head += ["order2: interv / success / t merge / speed", "target"]
-        lines += [f"#### {env_id}, {setting}", ""]
+        lines += [f"**{env_id}, {setting}**", ""]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for k in (k for k in keys if k[:2] == (env_id, setting)):
             cells = [k[2]] + [_form_cell(by.get((*k, f)), f) for f in forms]

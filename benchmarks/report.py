@@ -82,9 +82,10 @@ def _from_benchmark(name: str, *files: str) -> Callable[[], str]:
     return render
 
 
-def _compare(name: str) -> Callable[[], str]:
-    """A ``pcbf compare`` run (ingested as ``<name>.json``): the command and
-    the same table ``pcbf compare`` prints."""
+def _compare(name: str, *figures: str) -> Callable[[], str]:
+    """A ``pcbf compare`` run (ingested as ``<name>.json``): the command, the
+    same table ``pcbf compare`` prints and the run's ``figures`` (paths under
+    docs/figures/)."""
 
     def render() -> str:
         import pandas as pd
@@ -100,6 +101,7 @@ def _compare(name: str) -> Callable[[], str]:
                 "",
                 format_table(aggregate(rows)),
                 "",
+                *(f"![{Path(f).stem}](figures/{f})\n" for f in figures),
             ]
         )
 
@@ -220,8 +222,44 @@ def _paper_figures() -> str:
     )
 
 
+def _noise() -> str:
+    """Coverage of the shipped NGSIM I-80 noise preset (its own JSON file)."""
+    data = json.loads((ROOT / "envs" / "data" / "noise_ngsim_i80.json").read_text())
+    rows = []
+    for part in ("fit", "test"):
+        for kind, label in (
+            ("car_following", "along the lane"),
+            ("all_directions", "8 directions"),
+        ):
+            for model in ("gaussian", "calibrated"):
+                r = data["coverage"][part][kind][model]
+                cells = [
+                    f"{c:.4f} ± {e:.4f}"
+                    for c, e in zip(r["coverage"], r["standard_error"], strict=True)
+                ]
+                rows.append([part, label, model, f"{r['n']:,}", *cells])
+    etas = data["coverage"]["test"]["car_following"]["gaussian"]["eta"]
+    head = ["part", "directions", "model", "residuals", *(f"eta {e:g}" for e in etas)]
+    return "\n".join(
+        [
+            f"`{data['command']}` (`envs/data/noise_ngsim_i80.json`, the preset "
+            f"`ngsim-i80-calibrated`): the share of one-step velocity residuals "
+            "inside the model's eta-quantile, with its standard error; "
+            f"`calibrated` inflates the covariance by {data['inflation']:.3f}.",
+            "",
+            *table(head, rows, "llllrrr"),
+            "",
+            "![noise fit](figures/noise_ngsim_i80.png)",
+            "",
+        ]
+    )
+
+
 SECTIONS: dict[str, Callable[[], str]] = {
-    "demo": lambda: _demo_table() + "\n",
+    "demo": lambda: (
+        _demo_table()
+        + "\n\n![a filtered PPO episode](figures/episode_ppo_filtered.png)\n"
+    ),
     "filter_safety": _from_benchmark("filter_safety"),
     "filter_speed": _from_benchmark("filter_speed"),
     "env_speed": _from_benchmark("env_speed"),
@@ -233,8 +271,15 @@ SECTIONS: dict[str, Callable[[], str]] = {
     ),
     "saporm_update": _from_benchmark("saporm_update"),
     "saporm_alone": _from_benchmark("saporm_alone"),
-    "compare_ramp": _compare("compare_ramp"),
-    "compare_sumo": _compare("compare_sumo"),
+    "compare_ramp": _compare("compare_ramp", "compare_ramp_metrics.png"),
+    "compare_sumo": _compare(
+        "compare_sumo",
+        "sumo/metrics.png",
+        "sumo/learning_curves.png",
+        "sumo/episode_ppo_unfiltered.png",
+        "sumo/episode_ppo_filtered.png",
+    ),
+    "noise": _noise,
     "models": _models,
     "paper_figures": _paper_figures,
     "ngsim_load": _from_benchmark("ngsim_load"),
