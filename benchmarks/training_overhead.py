@@ -93,15 +93,16 @@ def breakdown(
 ) -> dict[str, dict[str, float]]:
     """Count and time the look-ahead's outcomes over one guarded PPO run."""
     import pcbf_filter.filter as filter_module
-    from pcbf_filter.lookahead.prediction import _Prediction
+    from pcbf_filter.lookahead import sampled as sampled_check
 
-    choose, evaluate = filter_module.choose_action, _Prediction.evaluate
+    # Every margin the look-ahead samples goes through sampled.evaluate.
+    choose, evaluate = filter_module.choose_action, sampled_check.evaluate
     sampled = [0]
     stats: dict[str, list[float]] = {}
 
-    def counted(self, *args, **kwargs):
+    def counted(*args, **kwargs):
         sampled[0] += 1
-        return evaluate(self, *args, **kwargs)
+        return evaluate(*args, **kwargs)
 
     def timed(state, first, **kwargs):
         sampled[0] = 0
@@ -122,12 +123,12 @@ def breakdown(
         return choice
 
     filter_module.choose_action = timed
-    _Prediction.evaluate = counted
+    sampled_check.evaluate = counted
     try:
         train("pcbf_guard", steps, n_steps, env_id=env_id)
     finally:
         filter_module.choose_action = choose
-        _Prediction.evaluate = evaluate
+        sampled_check.evaluate = evaluate
     total = sum(w for _, w in stats.values())
     return {
         key: {

@@ -44,9 +44,8 @@ instead of two.
 
 from .choice import LookaheadChoice, backup_actions, choose_action, lookahead_margins
 from .ego import tangential_action, tangential_range
-from .prediction import ACCEL_HOLD, LATERAL_TAU, backup_names
+from .prediction import ACCEL_HOLD, LATERAL_TAU, TAIL, backup_names
 from .ranking import RANK_TAIL, YIELD_DECEL
-from .sampled import TAIL
 
 __all__ = [
     "ACCEL_HOLD",

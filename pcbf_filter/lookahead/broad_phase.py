@@ -21,8 +21,7 @@ import math
 
 from ..validation import FloatArray
 from .ego import _Ego
-from .prediction import _Prediction
-from .sampled import TAIL
+from .prediction import TAIL, _Prediction
 
 
 def brake_bound(pred: _Prediction, action: FloatArray) -> float:

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..state import SafetyState
 from ..validation import FloatArray, positive_scalar
+from . import sampled
 from .broad_phase import brake_bound
 from .prediction import _Prediction
 from .ranking import rank
@@ -95,7 +96,7 @@ def lookahead_margins(
         accel_spread = positive_scalar("accel_spread", accel_spread, allow_zero=True)
     pred = _Prediction(state, r_safe, z, horizon, step, margin, accel_spread)
     acts = np.atleast_2d(np.asarray(actions, dtype=np.float64))
-    return pred.evaluate(acts, held_for=held)[0]
+    return sampled.evaluate(pred, acts, held_for=held)[0]
 
 
 def choose_action(
@@ -148,12 +149,12 @@ def choose_action(
         bound = brake_bound(pred, first)
         if bound >= 0.0:
             return LookaheadChoice(first, "brake", bound, False)
-        m0 = pred.margins(first[None])[0]  # 2.
+        m0 = sampled.margins(pred, first[None])[0]  # 2.
         best0 = int(m0.argmax())
         if m0[best0] >= 0.0:
             return LookaheadChoice(first, pred.names[best0], float(m0[best0]), False)
     cands = candidates(pred, first)  # 3.
-    m = pred.margins(cands)
+    m = sampled.margins(pred, cands)
     dist = np.linalg.norm(cands - first, axis=1)
     ok = m.max(axis=1) >= 0.0
     if ok.any() and not safest:  # 4.

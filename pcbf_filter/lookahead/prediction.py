@@ -35,10 +35,8 @@ import numpy as np
 
 from ..state import SafetyState
 from ..validation import FloatArray
-from . import sampled
 from .ego import _STOP_SPEED, _V_CAP, _Ego
 from .geometry import _memo
-from .sampled import TAIL
 
 LATERAL_TAU = 1.0
 """Time constant [s] with which the ego's offset from ``state.path`` decays in
@@ -46,6 +44,13 @@ the prediction (its own path follower or lane keeping closes it)."""
 
 ACCEL_HOLD = 1.0
 """How long [s] another vehicle is predicted to keep its reported acceleration."""
+
+TAIL = 4.0
+"""How long [s] after the horizon both vehicles are extrapolated at constant
+velocity. Long enough to see a host that will pass a stopped ego; finite,
+because with constant velocities any two vehicles on one lane at different
+speeds collide *eventually*, which says nothing about the next seconds."""
+
 
 _HOLD = 1  # column of the "hold" backup
 
@@ -191,14 +196,6 @@ class _Prediction:
         ego = self.ego
         goals = np.where(np.isnan(self.goals), ego.v_t, self.goals)
         return np.stack([ego.realise(ego.step_ut(float(g))) for g in goals])
-
-    def margins(self, actions: FloatArray) -> FloatArray:
-        """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B)."""
-        return self.evaluate(actions)[0]
-
-    # The sampled check: every margin the look-ahead samples goes through
-    # this one method (benchmarks/training_overhead.py --breakdown counts it).
-    evaluate = sampled.evaluate
 
 
 def _complex(a: FloatArray) -> Any:

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..state import SafetyState
 from ..validation import FloatArray
+from . import sampled
 from .ego import _STOP_SPEED
 from .prediction import _Prediction
 
@@ -45,7 +46,7 @@ ego ahead of it (highway-env's IDM drivers brake up to 6, SUMO's to 4.5)."""
 RANK_TAIL = 8.0
 """How long [s] the tail of a vehicle that does not yield lasts when no
 action keeps ``R_safe`` and the ways out are ranked; a power of two, as
-:data:`~pcbf_filter.lookahead.sampled.TAIL`. Yielding vehicles keep ``TAIL``:
+:data:`~pcbf_filter.lookahead.prediction.TAIL`. Yielding vehicles keep ``TAIL``:
 they react, and their constant velocity is not to be extrapolated long."""
 
 _APART = 1e6  # [m] ranks every action that keeps the footprints apart first
@@ -97,8 +98,8 @@ def _keys(
 ) -> FloatArray:
     """(C, B) ranking keys: the R_safe margin where the footprints stay
     ``margin`` apart, else the clearance's shortfall less :data:`_APART`."""
-    key, clear = pred.evaluate(
-        actions, state.footprint, ignore, tail=RANK_TAIL, held_for=held_for
+    key, clear = sampled.evaluate(
+        pred, actions, state.footprint, ignore, tail=RANK_TAIL, held_for=held_for
     )
     if clear is None:
         return key

@@ -30,22 +30,19 @@ state already inside ``R_safe`` still ranks actions by what follows.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ..validation import FloatArray
 from .ego import _Ego, _lateral_rate
 from .footprint import sampled_clearance
+from .prediction import TAIL, _Prediction
 
-if TYPE_CHECKING:
-    from .prediction import _Prediction
 
-TAIL = 4.0
-"""How long [s] after the horizon both vehicles are extrapolated at constant
-velocity. Long enough to see a host that will pass a stopped ego; finite,
-because with constant velocities any two vehicles on one lane at different
-speeds collide *eventually*, which says nothing about the next seconds."""
+def margins(pred: _Prediction, actions: FloatArray) -> FloatArray:
+    """``m(c, b)`` [m] of candidate actions (C, n_a) -> (C, B)."""
+    return evaluate(pred, actions)[0]
 
 
 def evaluate(

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..validation import FloatArray
+from . import sampled
 from .geometry import _box_geometry
 from .prediction import _Prediction
 
@@ -48,7 +49,7 @@ def refine(
     :data:`_REFINE` steps while the candidates stay recoverable."""
     frac = np.linspace(0.0, 1.0, _REFINE + 2)[1:-1, None]
     fine = a_best + frac * (first - a_best)
-    mf = pred.margins(fine)
+    mf = sampled.margins(pred, fine)
     bad = np.flatnonzero(mf.max(axis=1) < 0.0)
     last = (bad[0] if bad.size else len(fine)) - 1
     if last >= 0:
