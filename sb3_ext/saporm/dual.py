@@ -204,6 +204,45 @@ def dual_objective(
     return -quad / (2.0 * lam) - lam * delta + float(nu @ z)
 
 
+#: ``(dual value, lam, nu)`` of one active set's multipliers.
+_Face = tuple[float, float, np.ndarray]
+
+
+def _face_solutions(
+    q: float, r: np.ndarray, S: np.ndarray, z: np.ndarray, delta: float
+) -> tuple[list[_Face], list[_Face]]:
+    """``(value, lam, nu)`` of every active set's closed-form multipliers, split
+    into the admissible ones (``nu >= 0``, the inactive linearized constraints
+    met) and those that break an inactive one (the fallback)."""
+    m = z.shape[0]
+    # A vanishing numerator (g in the span of C, or g = 0) would give lam = 0 and
+    # an undefined step; flooring it keeps the step finite and the constraints met.
+    q_floor = 1e-12 * max(q, float(np.max(np.abs(S))) if m else 0.0, 1e-30)
+    scale = max(1.0, abs(q), float(np.max(np.abs(S))) if m else 1.0)
+    tol = 1e-7 * scale
+    admissible: list[_Face] = []
+    fallback: list[_Face] = []
+    for face in _subsets(m):
+        idx = list(face)
+        candidate = _face_multipliers(idx, q, r, S, z, delta, q_floor)
+        if candidate is None:
+            continue
+        lam, nu = candidate
+        if idx and np.any(nu[idx] < -tol):
+            continue
+        nu = np.maximum(nu, 0.0)
+        value = dual_objective(lam, nu, q, r, S, z, delta)
+        # Linearized constraints at the primal point D = H^-1 (g - C nu) / lam.
+        lin = z + (r - S @ nu) / lam
+        free = [j for j in range(m) if j not in face]
+        ctol = 1e-7 * max(1.0, float(np.max(np.abs(z))) if m else 1.0)
+        if free and np.any(lin[free] > ctol):
+            fallback.append((value, lam, nu))
+            continue
+        admissible.append((value, lam, nu))
+    return admissible, fallback
+
+
 def solve_trust_region_dual(
     q: float, r: np.ndarray, S: np.ndarray, z: np.ndarray, delta: float
 ) -> TrustRegionDual:
@@ -243,38 +282,13 @@ def solve_trust_region_dual(
     r = _check_r(r, z.shape[0])
     q = real("q", q, low=0.0)
     delta = real("delta", delta, low=0.0, low_open=True)
-    m = z.shape[0]
     if not solve_feasibility_dual(S, z).feasible(delta):
         raise InvalidArgumentError(
             "z",
             "the linearized problem is infeasible for this delta; "
             "use the recovery step",
         )
-    # A vanishing numerator (g in the span of C, or g = 0) would give lam = 0 and
-    # an undefined step; flooring it keeps the step finite and the constraints met.
-    q_floor = 1e-12 * max(q, float(np.max(np.abs(S))) if m else 0.0, 1e-30)
-    scale = max(1.0, abs(q), float(np.max(np.abs(S))) if m else 1.0)
-    tol = 1e-7 * scale
-    admissible: list[tuple[float, float, np.ndarray]] = []
-    fallback: list[tuple[float, float, np.ndarray]] = []
-    for face in _subsets(m):
-        idx = list(face)
-        candidate = _face_multipliers(idx, q, r, S, z, delta, q_floor)
-        if candidate is None:
-            continue
-        lam, nu = candidate
-        if idx and np.any(nu[idx] < -tol):
-            continue
-        nu = np.maximum(nu, 0.0)
-        value = dual_objective(lam, nu, q, r, S, z, delta)
-        # Linearized constraints at the primal point D = H^-1 (g - C nu) / lam.
-        lin = z + (r - S @ nu) / lam
-        free = [j for j in range(m) if j not in face]
-        ctol = 1e-7 * max(1.0, float(np.max(np.abs(z))) if m else 1.0)
-        if free and np.any(lin[free] > ctol):
-            fallback.append((value, lam, nu))
-            continue
-        admissible.append((value, lam, nu))
+    admissible, fallback = _face_solutions(q, r, S, z, delta)
     if admissible:
         value, lam, nu = max(admissible, key=lambda t: t[0])
         return TrustRegionDual(lam=lam, nu=nu, value=value, kkt_exact=True)
