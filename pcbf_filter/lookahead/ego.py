@@ -17,6 +17,7 @@ with bends its speed is limited where the box cannot turn it
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -163,6 +164,24 @@ class _Ego:
         # cannot make it (the time to the goal speed is then 0).
         self.fut_hi_div = self.fut_hi if self.fut_hi > 0.0 else math.inf
         self.fut_lo_div = self.fut_lo if self.fut_lo < 0.0 else -math.inf
+
+    @functools.cached_property
+    def kernel_scalars(self) -> FloatArray:
+        """The scalars the sampled check's kernel reads, (9,): ``u0_t, v_t,
+        dt, v_max, s0, fut_hi, fut_lo, fut_hi_div, fut_lo_div``."""
+        return np.array(
+            [
+                self.u0_t,
+                self.v_t,
+                self.dt,
+                self.v_max,
+                self.s0,
+                self.fut_hi,
+                self.fut_lo,
+                self.fut_hi_div,
+                self.fut_lo_div,
+            ]
+        )
 
     def _range_along(
         self, t_dirs: FloatArray, u_lat: Any

@@ -30,14 +30,18 @@ state already inside ``R_safe`` still ranks actions by what follows.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
+from .._jit import cabs, cdiv_real, cmul, kernel
 from ..validation import FloatArray
-from .ego import _Ego, _lateral_rate
-from .footprint import sampled_clearance
+from .ego import _STOP_SPEED, _lateral_rate
+from .footprint import pair_reach, sat_gap
 from .prediction import TAIL, _Prediction
+
+_HOLD = 1  # column of the "hold" backup (its goal: the speed after the step)
 
 
 def margins(pred: _Prediction, actions: FloatArray) -> FloatArray:
@@ -63,15 +67,9 @@ def evaluate(
     acceleration along the path is kept that much longer (never reversing
     the ego, never beyond its speed cap) before the backups start.
 
-    1. The first control step (and the hold): where the backups start.
-    2. Each backup's arc length at the samples and the path's points there;
-       where it is faster than a bend allows; its velocity at the horizon.
-    3. The relative positions to each other vehicle at the samples (with the
-       ego's lateral offset), and the tail as one more segment.
-    4. The closest approach on each segment less the noise margin (and the
-       unpredicted acceleration's shift); the smallest over vehicles and
-       segments less ``r_safe + margin`` is ``m``.
-    5. With a footprint, the rectangles' clearance at the same points.
+    The arrays of the prediction go to one compiled kernel,
+    :func:`_sampled_kernel`, which follows the numbered steps of its
+    docstring for every candidate and backup.
     """
     ego = pred.ego
     C = actions.shape[0]
@@ -79,136 +77,52 @@ def evaluate(
         m = np.full((C, pred.goals.shape[0]), np.inf)
         return m, (None if footprint is None else m)
     acts = np.clip(actions, ego.lo, ego.hi)
-    v1, s_start, T, v_held = _start(pred, acts, held_for)
-    goal, ut, t_end, tt, s_ext = _backups(pred, v1, s_start, T)
-    z_ext = np.interp(s_ext, ego.ps, ego.pz)  # one interpolation, x + iy
-    z, s = z_ext[..., :-1], s_ext[..., :-1]
-    over = _bend_excess(ego, v1, ut, tt, T, s, v_held)
-    # End-of-horizon velocity along the path's direction there.
-    h = z_ext[..., -1] - z_ext[..., -2]
-    v_end = np.where(t_end < T[-1], goal, v1[:, None] + ut * T[-1])
-    w_end = h * (v_end / np.maximum(np.abs(h), 1e-12))
-    # Relative positions at the samples (with the lateral offset),
-    # (C, B, k, J).
-    off = lateral_offsets(pred, acts)[:, None] if pred.off is None else pred.off
-    r = (z + off)[:, :, None, :] - pred.zo
+    off = lateral_offsets(pred, acts) if pred.off is None else pred.off[None]
     tails = _tails(pred, tail)
-    c = _closest_points(r, _segments(pred, r, w_end, tails))
     noise = pred.noise if tail == TAIL else pred.noise_for(tails)
-    left_out = None if ignore is None else np.asarray(ignore)[:, None]
-    margin = _margin(pred, _distances(pred, c, noise), left_out, over)
-    if footprint is None:
-        return margin, None
-    clear = sampled_clearance(ego, pred.wo, z, s, c, r, footprint)
-    if left_out is not None:
-        clear = np.where(left_out, np.inf, clear)
-    clear = (clear - noise).min(axis=(-2, -1))
-    return margin, np.asarray(clear)
+    k = pred.k
+    foot = np.empty(0)
+    if footprint is not None:
+        hl, hw = 0.5 * footprint[0], 0.5 * footprint[1]
+        foot = np.array([hl, hw, math.hypot(hl, hw)])
+    out = np.empty((2, C, pred.goals.shape[0]))
+    _sampled_kernel(
+        acts,
+        ego.kernel_scalars,
+        ego.gain_t,
+        ego.ps,
+        ego.pz,
+        _EMPTY if ego.curve_s is None else ego.curve_s,
+        _EMPTY if ego.curve_v is None else ego.curve_v,
+        pred.goals,
+        pred.t_ext,
+        pred.bump,
+        off,
+        pred.zo,
+        pred.wo,
+        np.broadcast_to(np.asarray(tails, dtype=np.float64), (k,)),
+        pred.yields,
+        pred.ho_conj if pred.any_yield else _no_heading(k),
+        noise[0, 0],
+        _EMPTY_2D if pred.ahead is None else pred.ahead,
+        pred.heading_conj[:, 0] if pred.ahead is not None else _no_heading(k),
+        np.zeros(k, dtype=bool) if ignore is None else np.asarray(ignore, bool),
+        pred.threshold,
+        float(held_for),
+        foot,
+        out,
+    )
+    return out[0], (None if footprint is None else out[1])
 
 
-def _margin(pred: _Prediction, d: FloatArray, left_out: Any, over: Any) -> FloatArray:
-    """``m`` (C, B) [m] from the distances ``d`` (C, B, k, J) less the noise
-    margins: the smallest over the vehicles not ``left_out`` (k, 1) and the
-    segments, less ``r_safe + margin``, and at most ``-over`` where a backup
-    exceeds a bend's speed limit by ``over`` [m/s] (:func:`_bend_excess`)."""
-    if left_out is not None:
-        d = np.where(left_out, np.inf, d)
-    margin = d.min(axis=(-2, -1)) - pred.threshold
-    if not isinstance(over, float):  # bends checked
-        margin = np.where(over > 0.0, np.minimum(margin, -over), margin)
-    return np.asarray(margin)
+_EMPTY = np.empty(0)
+_EMPTY_2D = np.empty((0, 0))
+_EMPTY.flags.writeable = _EMPTY_2D.flags.writeable = False
 
 
-def _start(
-    pred: _Prediction, acts: FloatArray, held_for: float
-) -> tuple[FloatArray, Any, FloatArray, FloatArray | None]:
-    """Where the backups start, for candidates ``acts`` (C, n_a) clipped to
-    the box: their speeds (C,) [m/s], arc lengths (C, 1, 1) or, held, at each
-    sample (C, 1, J + 1) [m], the sample times from then (J + 1,) [s] and,
-    held, the speeds at the samples inside the hold (C, J + 1) (else
-    ``None``). The first control step is plain kinematics (the state's action
-    bounds, to which the candidate is clipped, carry the env's no-reverse
-    limit)."""
-    ego = pred.ego
-    u_t = acts @ ego.gain_t + ego.u0_t  # (C,)
-    v1 = np.minimum(ego.v_t + u_t * ego.dt, ego.v_max)
-    s1 = 0.5 * (ego.v_t + v1) * ego.dt
-    if held_for > 0.0:
-        v1, s_held, v_held, T = _held(u_t, v1, held_for, pred.t_ext, ego.v_max)
-        return v1, (ego.s0 + s1)[:, None, None] + s_held[:, None, :], T, v_held
-    # From the end of the first step; (J + 1,).
-    return v1, (ego.s0 + s1)[:, None, None], pred.t_ext, None
-
-
-def _held(
-    u_t: FloatArray, v1: FloatArray, hold: float, T: FloatArray, v_max: float
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """The candidates' accelerations ``u_t`` (C,) kept for ``hold`` [s]
-    from speeds ``v1`` (C,) (until the ego stops or reaches its cap
-    ``v_max``), at sample times ``T`` (J + 1,). Returns the speeds when the
-    hold ends (C,), the arc length driven by each sample time within the hold
-    (C, J + 1) and the speed then (C, J + 1), and the sample times from the
-    hold's end (J + 1,) (0 inside it)."""
-    cap = np.where(u_t > 0.0, v_max, 0.0)
-    moving = ((u_t > 0.0) & (v1 < cap)) | ((u_t < 0.0) & (v1 > cap))
-    t_cap = np.where(moving, (cap - v1) / np.where(moving, u_t, 1.0), 0.0)
-    t_in = np.minimum(T, hold)  # time into the hold at each sample
-    ta = np.minimum(t_in, t_cap[:, None])  # ... while accelerating
-    v_held = v1[:, None] + u_t[:, None] * ta
-    s_held = v1[:, None] * ta + 0.5 * u_t[:, None] * ta * ta
-    s_held += v_held * (t_in - ta)
-    t_c = min(hold, float(T[-1]))
-    v_end = v1 + u_t * np.minimum(t_c, t_cap)
-    return v_end, s_held, v_held, np.asarray(T - t_in)
-
-
-def _backups(
-    pred: _Prediction, v1: FloatArray, s_start: Any, T: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Each backup from speeds ``v1`` (C,) and arc lengths ``s_start``: full
-    acceleration or braking to its goal speed, then that speed. Returns the
-    goal speeds (C, B) [m/s], the accelerations (C, B) [m/s^2], the times to
-    the goal (C, B) [s], the times accelerating at each sample (C, B, J + 1)
-    and the arc lengths at the samples and, last, half a metre past the
-    horizon's end (for the path's direction there), (C, B, J + 1) [m]."""
-    ego = pred.ego
-    v1c = v1[:, None]
-    goal = np.where(pred.hold, v1c, pred.goals)  # (C, B)
-    dv = goal - v1c
-    up = dv > 0.0
-    ut = np.where(up, ego.fut_hi, ego.fut_lo)
-    # Time to reach the goal speed: dv / ut, or 0 where ut cannot get
-    # there (it is the divisor ``+-inf`` then).
-    t_end = dv / np.where(up, ego.fut_hi_div, ego.fut_lo_div)
-    tt = np.minimum(T, t_end[..., None])
-    ut3 = ut[..., None]
-    v13 = v1[:, None, None]
-    s_ext = s_start + v13 * tt + 0.5 * ut3 * tt * tt
-    s_ext += (v13 + ut3 * tt) * (T - tt)
-    s_ext += pred.bump
-    return goal, ut, t_end, tt, s_ext
-
-
-def _bend_excess(
-    ego: _Ego,
-    v1: FloatArray,
-    ut: FloatArray,
-    tt: FloatArray,
-    T: FloatArray,
-    s: FloatArray,
-    v_held: FloatArray | None,
-) -> Any:
-    """By how much [m/s] each backup (C, B) exceeds the speed limit of a bend
-    it reaches (it leaves its path there: not a way out), or ``0.0`` where the
-    path has no bend limits (:meth:`~pcbf_filter.lookahead.ego._Ego._set_curve_limits`).
-    ``s`` (C, B, J) are the arc lengths at the samples."""
-    if ego.curve_s is None or ego.curve_v is None:
-        return 0.0
-    v = v1[:, None, None] + ut[..., None] * tt[..., :-1]
-    if v_held is not None:  # the samples inside the hold: the held speed
-        v = np.where(T[:-1] > 0.0, v, v_held[:, None, :-1])
-    limit = ego.curve_v[np.searchsorted(ego.curve_s, s)]
-    return np.maximum(v - limit, 0.0).max(axis=-1)  # (C, B)
+def _no_heading(k: int) -> Any:
+    """A stand-in heading array (k,) where the kernel reads none."""
+    return np.ones(k, dtype=np.complex128)
 
 
 def _tails(pred: _Prediction, tail: float) -> Any:
@@ -219,42 +133,343 @@ def _tails(pred: _Prediction, tail: float) -> Any:
     return tail
 
 
-def _segments(pred: _Prediction, r: Any, w_end: Any, tails: Any) -> Any:
-    """The relative motion on each segment (C, B, k, J), complex [m]: J - 1
-    between the samples ``r`` (C, B, k, J), then the tail, from the last
-    sample by ``tails`` times the relative velocity (``w_end`` (C, B) the
-    ego's), except for a yielding vehicle that is then behind the ego (it
-    brakes). The tail's length is a power of two: the scaling is exact, so
-    its closest approach is the one over ``[0, tail]`` seconds."""
-    span: Any = tails
-    if pred.any_yield:
-        behind = pred.yields & ((r[..., -1] * pred.ho_conj).real > 0.0)
-        span = np.where(behind, 0.0, tails)
-    dr = np.empty_like(r)
-    np.subtract(r[..., 1:], r[..., :-1], out=dr[..., :-1])
-    np.multiply(w_end[..., None] - pred.wo, span, out=dr[..., -1])
-    return dr
+@kernel
+def _interp(x: float, xp: FloatArray, fp: Any) -> complex:
+    """``np.interp(x, xp, fp)`` for one ``x`` and complex ``fp``, operation
+    for operation (its binary search, its special cases, its slopes as the
+    difference times ``1 / dx``)."""
+    n = xp.shape[0]
+    if x < xp[0]:
+        return complex(fp[0])
+    if x > xp[n - 1]:
+        return complex(fp[n - 1])
+    j = int(np.searchsorted(xp, x, side="right")) - 1
+    if j == n - 1 or xp[j] == x:
+        return complex(fp[j])
+    inv_dx = 1.0 / (xp[j + 1] - xp[j])
+    slope_re = (fp[j + 1].real - fp[j].real) * inv_dx
+    slope_im = (fp[j + 1].imag - fp[j].imag) * inv_dx
+    re = slope_re * (x - xp[j]) + fp[j].real
+    if math.isnan(re):
+        re = slope_re * (x - xp[j + 1]) + fp[j + 1].real
+        if math.isnan(re) and fp[j].real == fp[j + 1].real:
+            re = fp[j].real
+    im = slope_im * (x - xp[j]) + fp[j].imag
+    if math.isnan(im):
+        im = slope_im * (x - xp[j + 1]) + fp[j + 1].imag
+        if math.isnan(im) and fp[j].imag == fp[j + 1].imag:
+            im = fp[j].imag
+    return complex(re, im)
 
 
-def _closest_points(r: Any, dr: Any) -> Any:
-    """The point of each segment ``r + tau dr``, ``tau`` in [0, 1], closest to
-    the origin (C, B, k, J), complex [m]."""
-    drc = dr.conj()
-    tau = np.clip(-(r * drc).real / np.maximum((dr * drc).real, 1e-18), 0.0, 1.0)
-    return r + tau * dr
+@kernel
+def _scale(z: complex, x: float) -> complex:
+    """``z * x`` as numpy multiplies a complex by a real (``x + 0j``)."""
+    return complex(z.real * x - z.imag * 0.0, z.real * 0.0 + z.imag * x)
 
 
-def _distances(pred: _Prediction, c: Any, noise: FloatArray) -> FloatArray:
-    """The distances [m] of the closest points ``c`` (C, B, k, J) less the
-    noise margins ``noise``; with an unpredicted-acceleration bound
-    (``pred.ahead``), the part by which the ego is ahead of each vehicle
-    along its heading shrinks by that vehicle's shift, never below 0."""
-    if pred.ahead is None:
-        return np.asarray(np.abs(c) - noise)
-    cl = c * pred.heading_conj  # in each vehicle's frame; > 0: ego ahead
-    ahead = np.maximum(cl.real - pred.ahead, 0.0)
-    along = np.where(cl.real < 0.0, cl.real, ahead)
-    return np.asarray(np.hypot(along, cl.imag) - noise)
+@kernel
+def _start(
+    acts: FloatArray,
+    c: int,
+    es: FloatArray,
+    gain_t: FloatArray,
+    T_ext: FloatArray,
+    held_for: float,
+    s_start: FloatArray,
+    T: FloatArray,
+    v_held: FloatArray,
+) -> float:
+    """Where candidate ``c``'s backups start: its speed (returned) [m/s], the
+    arc length at each sample ``s_start`` [m], the sample times from then
+    ``T`` [s] and, held, the speed at the samples inside the hold
+    ``v_held``. The first control step is plain kinematics (the state's action
+    bounds, to which the candidate is clipped, carry the env's no-reverse
+    limit); with ``held_for`` the candidate's acceleration goes on for that
+    long (until the ego stops or reaches its cap)."""
+    u0_t, v_t, dt, v_max, s0 = es[0], es[1], es[2], es[3], es[4]
+    dot = 0.0
+    for d in range(acts.shape[1]):
+        dot += acts[c, d] * gain_t[d]
+    u_t = dot + u0_t
+    v1 = min(v_t + u_t * dt, v_max)
+    s1 = 0.5 * (v_t + v1) * dt
+    n = T_ext.shape[0]
+    if held_for <= 0.0:
+        for j in range(n):
+            s_start[j] = s0 + s1
+            T[j] = T_ext[j]
+        return float(v1)
+    cap = v_max if u_t > 0.0 else 0.0
+    moving = (u_t > 0.0 and v1 < cap) or (u_t < 0.0 and v1 > cap)
+    t_cap = (cap - v1) / u_t if moving else 0.0
+    for j in range(n):
+        t_in = min(T_ext[j], held_for)
+        ta = min(t_in, t_cap)
+        v_held[j] = v1 + u_t * ta
+        s_held = v1 * ta + 0.5 * u_t * ta * ta
+        s_held += v_held[j] * (t_in - ta)
+        s_start[j] = (s0 + s1) + s_held
+        T[j] = T_ext[j] - t_in
+    return float(v1 + u_t * min(min(held_for, T_ext[n - 1]), t_cap))
+
+
+@kernel
+def _backup_path(
+    v1: float,
+    goal: float,
+    es: FloatArray,
+    s_start: FloatArray,
+    T: FloatArray,
+    bump: FloatArray,
+    ps: FloatArray,
+    pz: Any,
+    tt: FloatArray,
+    s: FloatArray,
+    z: Any,
+) -> tuple[float, float]:
+    """One backup from speed ``v1``: full acceleration or braking to ``goal``
+    [m/s], then that speed. Fills the times accelerating ``tt``, the arc
+    lengths ``s`` and the path's points ``z`` at the samples and, last, half a
+    metre past the horizon's end (for the path's direction there); returns
+    the acceleration [m/s^2] and the time to the goal [s] (``0`` where the
+    range cannot get there: its divisor is ``+-inf``)."""
+    fut_hi, fut_lo, hi_div, lo_div = es[5], es[6], es[7], es[8]
+    dv = goal - v1
+    up = dv > 0.0
+    ut = fut_hi if up else fut_lo
+    t_end = dv / (hi_div if up else lo_div)
+    for j in range(T.shape[0]):
+        tt[j] = min(T[j], t_end)
+        x = s_start[j] + v1 * tt[j] + 0.5 * ut * tt[j] * tt[j]
+        x += (v1 + ut * tt[j]) * (T[j] - tt[j])
+        x += bump[j]
+        s[j] = x
+        z[j] = _interp(x, ps, pz)
+    return ut, t_end
+
+
+@kernel
+def _bend_excess(
+    v1: float,
+    ut: float,
+    tt: FloatArray,
+    T: FloatArray,
+    s: FloatArray,
+    v_held: FloatArray,
+    held: bool,
+    curve_s: FloatArray,
+    curve_v: FloatArray,
+) -> float:
+    """By how much [m/s] a backup exceeds the speed limit of a bend it
+    reaches (it leaves its path there: not a way out), over the samples."""
+    over = 0.0
+    for j in range(T.shape[0] - 1):
+        v = v1 + ut * tt[j]
+        if held and not T[j] > 0.0:  # inside the hold: the held speed
+            v = v_held[j]
+        limit = curve_v[np.searchsorted(curve_s, s[j])]
+        over = max(over, max(v - limit, 0.0))
+    return over
+
+
+@kernel
+def _sampled_kernel(
+    acts: FloatArray,
+    es: FloatArray,
+    gain_t: FloatArray,
+    ps: FloatArray,
+    pz: Any,
+    curve_s: FloatArray,
+    curve_v: FloatArray,
+    goals: FloatArray,
+    T_ext: FloatArray,
+    bump: FloatArray,
+    off: Any,
+    zo: Any,
+    wo: Any,
+    tails: FloatArray,
+    yields: Any,
+    ho_conj: Any,
+    noise: FloatArray,
+    ahead: FloatArray,
+    hd_conj: Any,
+    left_out: Any,
+    threshold: float,
+    held_for: float,
+    foot: FloatArray,
+    out: FloatArray,
+) -> None:
+    """The margins ``out[0]`` (C, B) [m] and clearances ``out[1]`` of the
+    candidates ``acts`` (C, n_a), for every candidate ``c`` and backup ``b``:
+
+    1. the first control step, and the hold (:func:`_start`);
+    2. the backup's arc lengths and path points at the samples
+       (:func:`_backup_path`), where it is faster than a bend allows
+       (:func:`_bend_excess`), its velocity at the horizon ``w_end``;
+    3. per other vehicle ``i``, the relative positions at the samples (with
+       the ego's lateral offset ``off``) and the segments between them, the
+       tail one more segment (none for a yielding vehicle then behind the
+       ego: it brakes);
+    4. the closest approach on each segment less the noise margin (and the
+       unpredicted acceleration's shift, ``ahead``); the smallest over the
+       vehicles not ``left_out`` and the segments, less ``threshold``, is
+       ``m``, at most ``-excess`` where the backup exceeds a bend's limit;
+    5. with a footprint (``foot = (hl, hw, diag)``), the rectangles'
+       clearance at the same points (the ego's heading at each sample its
+       path's direction there; each segment at the headings of both its
+       ends, the tail at the horizon's), less the noise margin.
+    """
+    C, B, k = acts.shape[0], goals.shape[0], zo.shape[0]
+    J = zo.shape[1]
+    n = T_ext.shape[0]
+    bends, held = curve_s.shape[0] > 0, held_for > 0.0
+    spread, with_foot = ahead.shape[0] > 0, foot.shape[0] > 0
+    s_start, T, v_held = np.empty(n), np.empty(n), np.empty(n)
+    tt, s = np.empty(n), np.empty(n)
+    z = np.empty(n, dtype=np.complex128)
+    r = np.empty(J, dtype=np.complex128)
+    ux, uy = np.empty(J), np.empty(J)
+    for c in range(C):
+        v1 = _start(acts, c, es, gain_t, T_ext, held_for, s_start, T, v_held)
+        oc = c if off.shape[0] > 1 else 0
+        for b in range(B):
+            goal = v1 if b == _HOLD else goals[b]
+            ut, t_end = _backup_path(v1, goal, es, s_start, T, bump, ps, pz, tt, s, z)
+            over = (
+                _bend_excess(v1, ut, tt, T, s, v_held, held, curve_s, curve_v)
+                if bends
+                else 0.0
+            )
+            h = z[n - 1] - z[n - 2]
+            v_end = goal if t_end < T[n - 1] else v1 + ut * T[n - 1]
+            w_end = _scale(h, v_end / max(cabs(h), 1e-12))
+            if with_foot:
+                _headings(s, z, ps, pz, ux, uy)
+            m_min = math.inf
+            c_min = math.inf
+            for i in range(k):
+                for j in range(J):
+                    r[j] = (z[j] + off[oc, j]) - zo[i, j]
+                span = tails[i]
+                if yields[i] and cmul(r[J - 1], ho_conj[i]).real > 0.0:
+                    span = 0.0
+                tail_dr = _scale(w_end - wo[i], span)
+                for j in range(J):
+                    dr = r[j + 1] - r[j] if j < J - 1 else tail_dr
+                    cp = _closest(r[j], dr)
+                    if left_out[i]:
+                        continue
+                    d = _distance(cp, hd_conj[i], ahead, i, j, spread)
+                    m_min = min(m_min, d - noise[i, j])
+                    if with_foot:
+                        cl = _clear(cp, r[j], ux, uy, j, wo[i], foot)
+                        c_min = min(c_min, cl - noise[i, j])
+            margin = m_min - threshold
+            if bends and over > 0.0:
+                margin = min(margin, -over)
+            out[0, c, b] = margin
+            out[1, c, b] = c_min
+
+
+@kernel
+def _closest(r: complex, dr: complex) -> complex:
+    """The point of the segment ``r + tau dr``, ``tau`` in [0, 1], closest to
+    the origin [m] (the products as numpy's ``r * conj(dr)``)."""
+    drc = dr.conjugate()
+    num = cmul(r, drc).real
+    den = cmul(dr, drc).real
+    tau = min(max(-num / max(den, 1e-18), 0.0), 1.0)
+    return r + _scale(dr, tau)
+
+
+@kernel
+def _distance(
+    cp: complex, hd: complex, ahead: Any, i: int, j: int, spread: bool
+) -> float:
+    """The distance [m] of the closest point ``cp``; with an
+    unpredicted-acceleration bound (``spread``), the part by which the ego is
+    ahead of vehicle ``i`` along its heading (conjugate ``hd``) shrinks by
+    that vehicle's shift ``ahead[i, j]``, never below 0."""
+    if not spread:
+        return cabs(cp)
+    cl = cmul(cp, hd)  # in the vehicle's frame; > 0: the ego is ahead
+    along = cl.real if cl.real < 0.0 else max(cl.real - ahead[i, j], 0.0)
+    return math.hypot(along, cl.imag)
+
+
+@kernel
+def _headings(
+    s: FloatArray, z: Any, ps: FloatArray, pz: Any, ux: FloatArray, uy: FloatArray
+) -> None:
+    """The ego's heading ``(ux, uy)`` at each sample: its path's direction
+    there (half a metre on)."""
+    for j in range(ux.shape[0]):
+        u = _interp(s[j] + 0.5, ps, pz) - z[j]
+        u = cdiv_real(u, max(cabs(u), 1e-12))
+        ux[j], uy[j] = u.real, u.imag
+
+
+@kernel
+def _clear(
+    cp: complex,
+    rj: complex,
+    ux: FloatArray,
+    uy: FloatArray,
+    j: int,
+    w: complex,
+    foot: FloatArray,
+) -> float:
+    """The rectangles' clearance [m] on segment ``j``: at its closest point
+    ``cp`` at the headings of both its ends (the tail: the horizon's), and at
+    its start ``rj``; the other vehicle's heading is its velocity ``w``."""
+    hl, hw, diag = foot[0], foot[1], foot[2]
+    speed = cabs(w)
+    known = speed > _STOP_SPEED
+    ox = w.real / speed if known else 1.0
+    oy = w.imag / speed if known else 0.0
+    j1 = j + 1 if j < ux.shape[0] - 1 else j
+    rl, rw = pair_reach(ux[j], uy[j], ox, oy, hl, hw)
+    rl1, rw1 = pair_reach(ux[j1], uy[j1], ox, oy, hl, hw)
+    cx, cy, rx, ry = cp.real, cp.imag, rj.real, rj.imag
+    along_o, across_o = abs(cx * ox + cy * oy), abs(cy * ox - cx * oy)
+    c1 = sat_gap(
+        along_o,
+        across_o,
+        abs(cx * ux[j] + cy * uy[j]),
+        abs(cy * ux[j] - cx * uy[j]),
+        rl,
+        rw,
+        known,
+        hl,
+        hw,
+        diag,
+    )
+    c2 = sat_gap(
+        along_o,
+        across_o,
+        abs(cx * ux[j1] + cy * uy[j1]),
+        abs(cy * ux[j1] - cx * uy[j1]),
+        rl1,
+        rw1,
+        known,
+        hl,
+        hw,
+        diag,
+    )
+    c3 = sat_gap(
+        abs(rx * ox + ry * oy),
+        abs(ry * ox - rx * oy),
+        abs(rx * ux[j] + ry * uy[j]),
+        abs(ry * ux[j] - rx * uy[j]),
+        rl,
+        rw,
+        known,
+        hl,
+        hw,
+        diag,
+    )
+    return min(min(c1, c2), c3)
 
 
 def lateral_offsets(pred: _Prediction, acts: FloatArray) -> Any:

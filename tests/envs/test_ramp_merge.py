@@ -813,7 +813,7 @@ def test_footprint_is_the_collision_test(env_id):
     """The state's footprint is the rectangle the env's collision test uses:
     the look-ahead's clearance is positive exactly when the env sees no
     collision, for hosts placed all around the ego."""
-    from pcbf_filter.lookahead.footprint import _clearance
+    from pcbf_filter.lookahead.footprint import rect_clearance
 
     env = gym.make(env_id)
     env.reset(seed=5)
@@ -829,10 +829,11 @@ def test_footprint_is_the_collision_test(env_id):
         v_hosts = 8.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
         base.set_state(st.p_ego, st.v_ego, p_hosts, v_hosts)
         ec, es = base._heading()
-        clear = _clearance(
-            p_hosts[:, 0] - st.p_ego[0], p_hosts[:, 1] - st.p_ego[1],
-            ec, es, np.cos(ang), np.sin(ang), True, st.footprint,
-        )  # fmt: skip
+        rel = p_hosts - st.p_ego
+        clear = np.array([
+            rect_clearance(x, y, ec, es, np.cos(a), np.sin(a), True, *st.footprint)
+            for (x, y), a in zip(rel, ang, strict=True)
+        ])  # fmt: skip
         if np.min(np.abs(clear)) < 1e-6:
             continue
         collides = bool(np.any(clear <= 0.0))

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from pcbf_filter import CBFQP, FilterConfig, SafetyFilter, SafetyState
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.lookahead import choose_action
-from pcbf_filter.lookahead.footprint import _clearance, _pair_reach
+from pcbf_filter.lookahead.footprint import pair_reach, rect_clearance
 
 FOOT = (5.0, 2.0)
 
@@ -57,10 +57,7 @@ def overlap(a, b):
 def clearance(p_rel, ego_heading, other_heading, foot=FOOT):
     u = np.array([np.cos(ego_heading), np.sin(ego_heading)])
     o = np.array([np.cos(other_heading), np.sin(other_heading)])
-    out = _clearance(
-        np.array(p_rel[0]), np.array(p_rel[1]), u[0], u[1], o[0], o[1], True, foot
-    )
-    return float(out)
+    return rect_clearance(p_rel[0], p_rel[1], u[0], u[1], o[0], o[1], True, *foot)
 
 
 @settings(max_examples=400, deadline=None)
@@ -86,8 +83,8 @@ def test_clearance_values():
     # A turned ego reaches further across: at 90 degrees its length is lateral.
     assert clearance((0.0, 4.0), np.pi / 2, 0.0) == pytest.approx(4.0 - 3.5)
     # A stopped other (no heading) is taken in every orientation.
-    out = _clearance(np.array(0.0), np.array(6.0), 1.0, 0.0, 1.0, 0.0, False, FOOT)
-    assert float(out) == pytest.approx(6.0 - 1.0 - np.hypot(2.5, 1.0))
+    out = rect_clearance(0.0, 6.0, 1.0, 0.0, 1.0, 0.0, False, *FOOT)
+    assert out == pytest.approx(6.0 - 1.0 - np.hypot(2.5, 1.0))
 
 
 def state(**extra):
@@ -287,26 +284,31 @@ def test_a_reactive_leader_is_not_counted_on_to_speed_up():
     np.testing.assert_allclose(p.zo[0].real, 30.0 + 20.0 * p.t_abs, atol=1e-12)
 
 
-@pytest.mark.parametrize("known", [True, False])
-def test_shared_reach_and_projections_give_the_same_clearances(known):
-    """The look-ahead passes the pair's reach (shifted by one sample for the
-    segments' later ends) and the others' projections to three clearance
-    calls; each equals the clearance computed from scratch."""
+@pytest.mark.parametrize("speed", [12.0, 0.05])
+def test_a_segments_clearance_is_the_three_from_scratch(speed):
+    """The sampled check's clearance of a segment shares the pair's reach
+    (shifted by one sample for the segment's later end) and the other's
+    projections between three separating-axis tests; it equals the smallest
+    of the three computed from scratch (for a stopped other vehicle too)."""
+    from pcbf_filter.lookahead.sampled import _clear
+
     rng = np.random.default_rng(7)
-    shape = (5, 4, 3, 9)  # (C, B, k, J)
-    px, py = rng.normal(0.0, 6.0, shape), rng.normal(0.0, 6.0, shape)
-    h = rng.uniform(-np.pi, np.pi, (5, 4, 1, 9))
-    ux, uy = np.cos(h), np.sin(h)
-    g = rng.uniform(-np.pi, np.pi, (3, 1))
-    ox, oy = np.cos(g), np.sin(g)
-    o_known = np.array([[True], [known], [True]])
-    reach = _pair_reach(ux, uy, ox, oy, FOOT)
-    shifted = tuple(np.concatenate([x[..., 1:], x[..., -1:]], -1) for x in reach)
-    ux1 = np.concatenate([ux[..., 1:], ux[..., -1:]], -1)
-    uy1 = np.concatenate([uy[..., 1:], uy[..., -1:]], -1)
-    other = (np.abs(px * ox + py * oy), np.abs(py * ox - px * oy))
-    for u, r in (((ux, uy), reach), ((ux1, uy1), shifted)):
-        plain = _clearance(px, py, *u, ox, oy, o_known, FOOT)
-        np.testing.assert_array_equal(
-            _clearance(px, py, *u, ox, oy, o_known, FOOT, r, other), plain
-        )
+    hl, hw = 0.5 * FOOT[0], 0.5 * FOOT[1]
+    foot = np.array([hl, hw, np.hypot(hl, hw)])
+    for _ in range(200):
+        h = rng.uniform(-np.pi, np.pi, 4)
+        ux, uy = np.cos(h), np.sin(h)
+        g = rng.uniform(-np.pi, np.pi)
+        w = speed * complex(np.cos(g), np.sin(g))
+        known = abs(w) > 0.1
+        ox, oy = (w.real / abs(w), w.imag / abs(w)) if known else (1.0, 0.0)
+        cp, rj = complex(*rng.normal(0, 6, 2)), complex(*rng.normal(0, 6, 2))
+        for j in range(4):
+            j1 = min(j + 1, 3)
+            want = min(
+                rect_clearance(cp.real, cp.imag, ux[j], uy[j], ox, oy, known, *FOOT),
+                rect_clearance(cp.real, cp.imag, ux[j1], uy[j1], ox, oy, known, *FOOT),
+                rect_clearance(rj.real, rj.imag, ux[j], uy[j], ox, oy, known, *FOOT),
+            )
+            assert _clear(cp, rj, ux, uy, j, w, foot) == pytest.approx(want, abs=1e-12)
+    assert pair_reach(1.0, 0.0, 1.0, 0.0, hl, hw) == (2 * hl, 2 * hw)
