@@ -18,9 +18,12 @@ negative the samples decide.
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import numpy as np
+
+from .._jit import kernel
 from ..validation import FloatArray
-from .ego import _Ego
 from .prediction import TAIL, _Prediction
 
 
@@ -60,55 +63,91 @@ def brake_bound(pred: _Prediction, action: FloatArray) -> float:
         return math.inf
     if ego.steers or ego.curve_s is not None:
         return -math.inf
-    r_e = _ego_reach(ego, action, float(pred.t_ext[-1]))
-    span = float(pred.t_abs[-1]) + TAIL
-    px, py = ego.pe.tolist()
-    ahead = [0.0] * pred.k if pred.ahead is None else pred.ahead.max(axis=1).tolist()
+    ahead = np.zeros(pred.k) if pred.ahead is None else pred.ahead.max(axis=1)
+    return float(
+        _bound(
+            np.asarray(action, dtype=np.float64),
+            ego.lo,
+            ego.hi,
+            ego.gain_t,
+            ego.kernel_scalars,
+            ego.offset,
+            ego.pe,
+            float(pred.t_ext[-1]),
+            float(pred.t_abs[-1]) + TAIL,
+            pred.zpo,
+            pred.wo,
+            pred.deviation,
+            pred.noise[0, 0, :, -1],
+            ahead,
+        )
+        - pred.threshold
+    )
+
+
+@kernel
+def _bound(
+    action: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    gain_t: FloatArray,
+    es: FloatArray,
+    offset: FloatArray,
+    pe: FloatArray,
+    t_max: float,
+    span: float,
+    zpo: Any,
+    wo: Any,
+    deviation: FloatArray,
+    noise: FloatArray,
+    ahead: FloatArray,
+) -> float:
+    """Steps 1-3 of :func:`brake_bound` (less the threshold) on the
+    prediction's arrays: the distance of ``p_ego`` from each other vehicle's
+    capsule, less its deviation, noise margin and shift, less the ego's
+    reach."""
+    r_e = _ego_reach(action, lo, hi, gain_t, es, offset, t_max)
+    px, py = pe[0], pe[1]
     gap = math.inf
-    # Plain floats, not arrays: ~12 % of a PCBFWrapper step on RampMerge-v0.
-    for zp, w, dev, noise, shift in zip(
-        pred.zpo.tolist(),
-        pred.wo.tolist(),
-        pred.deviation.tolist(),
-        pred.noise[0, 0, :, -1].tolist(),
-        ahead,
-        strict=True,
-    ):
-        rx, ry = px - zp.real, py - zp.imag
-        sx, sy = w.real * span, w.imag * span
+    for i in range(zpo.shape[0]):
+        rx, ry = px - zpo[i].real, py - zpo[i].imag
+        sx, sy = wo[i].real * span, wo[i].imag * span
         n2 = sx * sx + sy * sy
         tau = min(max((rx * sx + ry * sy) / n2, 0.0), 1.0) if n2 > 0.0 else 0.0
-        d = math.hypot(rx - tau * sx, ry - tau * sy) - dev - noise - shift
-        gap = min(gap, d)
-    return gap - r_e - pred.threshold
+        d = math.hypot(rx - tau * sx, ry - tau * sy) - deviation[i] - noise[i]
+        gap = min(gap, d - ahead[i])
+    return gap - r_e
 
 
-def _ego_reach(ego: _Ego, action: FloatArray, t_max: float) -> float:
+@kernel
+def _ego_reach(
+    action: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    gain_t: FloatArray,
+    es: FloatArray,
+    offset: FloatArray,
+    t_max: float,
+) -> float:
     """How far [m] from ``p_ego`` the ego gets braking after ``action`` (n_a,)
     over the first control step, ``t_max`` seconds after it and the tail: the
     arc length (as the sampled check drives it) plus its offset from the
-    path."""
-    u_t = ego.u0_t
-    for x, lo, hi, g in zip(
-        action.tolist(),
-        ego.lo.tolist(),
-        ego.hi.tolist(),
-        ego.gain_t.tolist(),
-        strict=True,
-    ):
-        u_t += min(max(x, lo), hi) * g
-    v1 = min(ego.v_t + u_t * ego.dt, ego.v_max)
+    path (``es``: the ego's kernel scalars)."""
+    u0_t, v_t, dt, v_max, fut_hi, fut_lo = es[0], es[1], es[2], es[3], es[5], es[6]
+    u_t = u0_t
+    for d in range(action.shape[0]):
+        u_t += min(max(action[d], lo[d]), hi[d]) * gain_t[d]
+    v1 = min(v_t + u_t * dt, v_max)
     # Arc length from the end of the first step to the goal speed 0, as in
     # the sampled check: at fut_lo (fut_hi for an ego rolling backwards), or
     # on at |v1| where the range cannot get there (its time to the goal is 0).
     speed = abs(v1)
-    rate = -ego.fut_lo if v1 > 0.0 else ego.fut_hi
+    rate = -fut_lo if v1 > 0.0 else fut_hi
     stretch, v_end = speed * t_max, 0.0
     if rate > 0.0:
         t_in = min(speed / rate, t_max)
         stretch = speed * t_in - 0.5 * rate * t_in * t_in
         v_end = speed - rate * t_in
-    ox, oy = ego.offset.tolist()
-    r_e = abs(0.5 * (ego.v_t + v1) * ego.dt) + stretch + v_end * TAIL
-    r_e += math.hypot(ox, oy)
-    return r_e
+    r_e = abs(0.5 * (v_t + v1) * dt) + stretch + v_end * TAIL
+    r_e += math.hypot(offset[0], offset[1])
+    return float(r_e)

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .._jit import cabs, cmul, kernel
 from ..state import SafetyState
 from ..validation import FloatArray
 from .geometry import _box_geometry, _path_geometry
@@ -209,18 +210,15 @@ class _Ego:
         curvature where it is on ``path`` (its nearest point)."""
         geo = _path_geometry(path)
         length, cum = geo.length, geo.cum
-        rel = complex(*self.pe.tolist()) - geo.zstart
-        # Not np.clip: ~5 % of a PCBFWrapper step on RampMerge-v0 (uniform_random).
-        tau = np.minimum(np.maximum((rel * geo.zseg_conj).real / geo.length2, 0.0), 1.0)
-        gap = rel - tau * geo.zseg
-        i = int(np.abs(gap).argmin())
-        self.s0 = float(cum[i] + tau[i] * length[i])
+        i, tau_i, g = _project(
+            complex(*self.pe.tolist()), geo.zstart, geo.zseg, geo.zseg_conj, geo.length2
+        )
+        self.s0 = float(cum[i] + tau_i * length[i])
         self.t0 = geo.unit[i]
         if self.M.shape[1] > 1:
             # Directions of the path ahead (for a 2-D action's range).
             near = np.flatnonzero((cum[1:] > self.s0) & (cum[:-1] < self.s0 + _AHEAD))
             self.ahead: FloatArray = geo.unit[near]
-        g = complex(gap[i])
         self.offset = np.array([g.real, g.imag])
         self.px, self.py, self.ps, self.pz = geo.px, geo.py, geo.ps, geo.pz
         self.kappa = geo.kappa[i]
@@ -292,6 +290,25 @@ class _Ego:
     def step_ut(self, goal: float) -> float:
         """Tangential acceleration of one control step towards speed ``goal``."""
         return min(max((goal - self.v_t) / self.dt, self.ut_lo), self.ut_hi)
+
+
+@kernel
+def _project(
+    p: complex, zstart: Any, zseg: Any, zseg_conj: Any, length2: FloatArray
+) -> tuple[int, float, complex]:
+    """The nearest point of a polyline (segments ``zstart + tau zseg``,
+    complex) to ``p``: its segment ``i``, the fraction ``tau`` along it and
+    the offset ``p - point`` (the first segment of the smallest distance)."""
+    best, best_i, best_tau, best_gap = np.inf, -1, 0.0, 0j
+    for i in range(zstart.shape[0]):
+        rel = p - zstart[i]
+        tau = min(max(cmul(rel, zseg_conj[i]).real / length2[i], 0.0), 1.0)
+        gap = rel - complex(tau * zseg[i].real - 0.0 * zseg[i].imag,
+                            0.0 * zseg[i].real + tau * zseg[i].imag)  # fmt: skip
+        d = cabs(gap)
+        if best_i < 0 or d < best:  # the first smallest, as argmin
+            best, best_i, best_tau, best_gap = d, i, tau, gap
+    return best_i, best_tau, best_gap
 
 
 def _lateral_rate(e: Any, w: Any, cap: Any) -> Any:

@@ -33,6 +33,7 @@ from typing import Any, cast
 
 import numpy as np
 
+from .._jit import cabs, cdiv_real, cmul, kernel
 from ..state import SafetyState
 from ..validation import FloatArray
 from .ego import _STOP_SPEED, _V_CAP, _Ego
@@ -50,9 +51,6 @@ TAIL = 4.0
 velocity. Long enough to see a host that will pass a stopped ego; finite,
 because with constant velocities any two vehicles on one lane at different
 speeds collide *eventually*, which says nothing about the next seconds."""
-
-
-_HOLD = 1  # column of the "hold" backup
 
 
 def backup_names(n_others: int) -> tuple[str, ...]:
@@ -89,7 +87,6 @@ class _Prediction:
         self.threshold = r_safe + margin
         self.t, self.t_abs, self.decay = _grid(horizon, step, ego.dt)
         self.t_ext, self.bump = _grid_ext(horizon, step, ego.dt)
-        self.hold = np.arange(3 + k) == _HOLD  # (B,) bool: the "hold" column
         yields = state.others_yield
         self.yields = (
             np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
@@ -114,35 +111,21 @@ class _Prediction:
             )
 
     def _set_motion(self, state: SafetyState) -> None:
-        """The others' motion: positions ``zpo``, velocities and accelerations
-        (complex ``x + iy``: every vector operation below is then one array
+        """The others' motion (:func:`_motion`): positions ``zpo``, velocities
+        and accelerations (complex ``x + iy``: every vector operation is one
         operation instead of two), how long each keeps its acceleration
         ``t_acc``, its velocity after that ``wo``, its largest deviation from
         the line ``zpo + wo t`` and, for yielding ones, its heading then."""
         zpo, zvo = _complex(state.p_others), _complex(state.v_others)
         ao = state.accel_others
         zao = np.zeros_like(zvo) if ao is None else _complex(ao)
-        speeds = np.abs(zvo)
-        along = (zao * zvo.conj()).real / np.maximum(speeds, 1e-12)
-        if self.any_yield:
-            p_ego = complex(*state.p_ego.tolist())
-            zao, along = _reactive_accel(
-                zpo, zvo, zao, speeds, along, self.yields, p_ego
-            )
-        # Others: acceleration for ACCEL_HOLD (or until they stop), then
-        # constant velocity.
-        t_acc = np.where(
-            along < 0.0, np.minimum(ACCEL_HOLD, speeds / np.maximum(-along, 1e-12)),
-            ACCEL_HOLD,
-        )  # fmt: skip
-        self.wo = wo = zvo + zao * t_acc  # velocities after the acceleration
-        self.zpo, self.zvo, self.zao, self.t_acc = zpo, zvo, zao, t_acc
-        # Each predicted position (the tail's included) is within
-        # |zao| t_acc^2 / 2 of the line zpo + wo t (brake_bound's capsules).
-        self.deviation = 0.5 * np.abs(zao) * t_acc * t_acc
+        self.zpo, self.zvo = zpo, zvo
+        self.zao, self.t_acc, self.wo, self.deviation, ho_conj = _motion(
+            zpo, zvo, zao, self.yields, complex(*state.p_ego.tolist())
+        )
         if self.any_yield:
             # Heading of each other vehicle at the horizon (for yielding ones).
-            self.ho_conj = (wo / np.maximum(np.abs(wo), 1e-12)).conj()
+            self.ho_conj = ho_conj
 
     # The samples every candidate shares, computed on first use: where
     # brake_bound certifies the action, no candidate is sampled.
@@ -204,23 +187,55 @@ def _complex(a: FloatArray) -> Any:
     return np.ascontiguousarray(a, dtype=np.float64).view(np.complex128)[:, 0]
 
 
-def _reactive_accel(
-    zpo: Any, zvo: Any, zao: Any, speeds: Any, along: Any, yields: Any, p_ego: complex
-) -> tuple[Any, Any]:
-    """The accelerations ``zao`` (k,) and their parts along the velocity
-    ``along`` (k,) without the speed-up of a yielding vehicle ahead of the ego
-    ``p_ego``: it reacts to traffic the ego does not see and may brake
-    instead (its braking is kept)."""
-    ahead = (p_ego - zpo) * zvo.conj()
-    up = yields & (ahead.real < 0.0) & (along > 0.0)
-    if up.any():
-        zao = np.where(up, zao - along * zvo / np.maximum(speeds, 1e-12), zao)
-        along = np.where(up, 0.0, along)
-    return zao, along
+@kernel
+def _motion(
+    zpo: Any, zvo: Any, zao_in: Any, yields: Any, p_ego: complex
+) -> tuple[Any, FloatArray, Any, FloatArray, Any]:
+    """The others' motion (k,) from positions ``zpo``, velocities ``zvo`` and
+    accelerations ``zao_in`` (complex):
+
+    1. a yielding vehicle ahead of the ego ``p_ego`` is not counted on to
+       speed up (it reacts to traffic the ego does not see and may brake
+       instead: its braking is kept);
+    2. each keeps its acceleration for :data:`ACCEL_HOLD` seconds or until it
+       stops (``t_acc``), then its velocity ``wo``;
+    3. each predicted position lies within ``|a| t_acc^2 / 2`` of the line
+       ``zpo + wo t`` (``deviation``, the broad phase's capsules);
+    4. each one's heading after the acceleration (conjugate; for the yielding
+       ones' tails).
+
+    Returns ``(zao, t_acc, wo, deviation, ho_conj)``."""
+    k = zpo.shape[0]
+    zao = zao_in.copy()
+    t_acc, deviation = np.empty(k), np.empty(k)
+    wo = np.empty(k, dtype=np.complex128)
+    ho_conj = np.empty(k, dtype=np.complex128)
+    for i in range(k):
+        speed = cabs(zvo[i])
+        along = cmul(zao[i], zvo[i].conjugate()).real / max(speed, 1e-12)
+        if yields[i] and along > 0.0:
+            ahead = cmul(p_ego - zpo[i], zvo[i].conjugate())
+            if ahead.real < 0.0:
+                zao[i] = zao[i] - cdiv_real(_times(zvo[i], along), max(speed, 1e-12))
+                along = 0.0
+        t_acc[i] = (
+            min(ACCEL_HOLD, speed / max(-along, 1e-12)) if along < 0.0 else ACCEL_HOLD
+        )
+        wo[i] = zvo[i] + _times(zao[i], t_acc[i])
+        deviation[i] = 0.5 * cabs(zao[i]) * t_acc[i] * t_acc[i]
+        ho_conj[i] = cdiv_real(wo[i], max(cabs(wo[i]), 1e-12)).conjugate()
+    return zao, t_acc, wo, deviation, ho_conj
 
 
+@kernel
+def _times(z: complex, x: float) -> complex:
+    """``z * x`` as numpy multiplies a complex by a real (``x + 0j``)."""
+    return complex(z.real * x - z.imag * 0.0, z.real * 0.0 + z.imag * x)
+
+
+@kernel
 def _spread_shift(
-    t_abs: FloatArray, horizon: float, spread: float, speed_max: Any, wo: Any
+    t_abs: FloatArray, horizon: float, spread: float, speed_max: FloatArray, wo: Any
 ) -> tuple[FloatArray, Any]:
     """How much further along its heading each vehicle may be (module
     docstring, "Unpredicted acceleration"), (k, J) [m] at each segment's later
@@ -231,16 +246,22 @@ def _spread_shift(
        the acceleration ``|wo|`` until its headroom to ``speed_max`` is used.
     2. The shift is ``0.5 spread t^2`` while it gains speed, then the headroom
        times the time after that (``t`` capped at the horizon)."""
-    end_speeds = np.abs(wo)
-    t_end = np.minimum(np.append(t_abs[1:], t_abs[-1]), horizon)
-    cap = np.minimum(speed_max, _V_CAP)
-    gain = np.maximum(cap - end_speeds, 0.0)[:, None]
-    t_up = np.minimum(t_end, gain / spread)
-    shift = 0.5 * spread * t_up * t_up
-    shift += np.where(t_end > t_up, gain * (t_end - t_up), 0.0)
-    moving = end_speeds > _STOP_SPEED
-    heading_conj = np.where(moving, (wo / np.maximum(end_speeds, 1e-12)).conj(), 1.0)
-    return np.where(moving[:, None], shift, 0.0), heading_conj[:, None]
+    k, J = wo.shape[0], t_abs.shape[0]
+    shift = np.zeros((k, J))
+    heading_conj = np.ones((k, 1), dtype=np.complex128)
+    for i in range(k):
+        end_speed = cabs(wo[i])
+        if not end_speed > _STOP_SPEED:
+            continue
+        heading_conj[i, 0] = cdiv_real(wo[i], max(end_speed, 1e-12)).conjugate()
+        gain = max(min(speed_max[i], _V_CAP) - end_speed, 0.0)
+        for j in range(J):
+            t_end = min(t_abs[j + 1] if j < J - 1 else t_abs[J - 1], horizon)
+            t_up = min(t_end, gain / spread)
+            x = 0.5 * spread * t_up * t_up
+            x += gain * (t_end - t_up) if t_end > t_up else 0.0
+            shift[i, j] = x
+    return shift, heading_conj
 
 
 def _noise_margins(
