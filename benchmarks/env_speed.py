@@ -13,7 +13,8 @@ Times, side by side in one run:
     simulation per process), each keeping its fastest chunk.
 
 Actions are drawn uniformly from [0, 1] (seeded) so the ego makes progress and
-meets the hosts; resets are included in the timings. The configurations are
+meets the hosts, and for RampMerge-v0 also uniformly over the whole action box
+(``box actions``); resets are included in the timings. The configurations are
 timed in interleaved chunks and each keeps its fastest chunk, so a slow spell
 of a shared machine does not land on one side of a ratio.
 
@@ -45,10 +46,15 @@ import envs  # noqa: F401  (registers the ids)
 from _common import RESULTS, run_meta, table, write_result
 
 
-def _actions(space: gym.Space[Any], n: int, seed: int = 0) -> list[Any]:
+def _actions(
+    space: gym.Space[Any], n: int, seed: int = 0, box: bool = False
+) -> list[Any]:
+    """``n`` seeded actions: uniform on [0, 1] (the ego makes progress), or
+    with ``box`` uniform over the whole action box."""
     if isinstance(space, gym.spaces.Box):
         rng = np.random.default_rng(seed)
-        acts = rng.uniform(0.0, 1.0, size=(n, *space.shape)).astype(space.dtype)
+        lo, hi = (space.low, space.high) if box else (0.0, 1.0)
+        acts = rng.uniform(lo, hi, size=(n, *space.shape)).astype(space.dtype)
         return list(acts)
     space.seed(seed)
     return [space.sample() for _ in range(n)]
@@ -58,8 +64,9 @@ class _EnvRunner:
     """Steps one env in chunks (resetting on episode end), keeping its seeded
     action stream and episode state across chunks."""
 
-    def __init__(self, env: gym.Env[Any, Any], steps: int) -> None:
-        self.env, self.acts, self.i = env, _actions(env.action_space, steps), 0
+    def __init__(self, env: gym.Env[Any, Any], steps: int, box: bool = False) -> None:
+        self.env, self.i = env, 0
+        self.acts = _actions(env.action_space, steps, box=box)
         self.episodes = 0
         env.reset(seed=0)
 
@@ -156,6 +163,12 @@ def run(steps: int, highway_steps: int, n_envs: int = 16) -> dict[str, Any]:
         "RampMergeMulti-v0 PCBFWrapper": lambda s: _EnvRunner(
             PCBFWrapper(gym.make("RampMergeMulti-v0")), s
         ),
+        "RampMerge-v0 gym.make (box actions)": lambda s: _EnvRunner(
+            gym.make("RampMerge-v0"), s, box=True
+        ),
+        "RampMerge-v0 PCBFWrapper (box actions)": lambda s: _EnvRunner(
+            PCBFWrapper(gym.make("RampMerge-v0")), s, box=True
+        ),
         f"RampMerge-v0 DummyVecEnv x{n_envs}": lambda s: _VecRunner(make_vec(), s),
         f"RampMerge-v0 PCBFVecEnvFilter x{n_envs}": lambda s: _VecRunner(
             PCBFVecEnvFilter(make_vec()), s
@@ -181,6 +194,10 @@ def ratios(res: dict[str, Any], n_envs: int = 16) -> dict[str, float]:
         "PCBFWrapper / gym.make (RampMerge-v0)": (
             "RampMerge-v0 PCBFWrapper",
             "RampMerge-v0 gym.make",
+        ),
+        "PCBFWrapper / gym.make (RampMerge-v0, box actions)": (
+            "RampMerge-v0 PCBFWrapper (box actions)",
+            "RampMerge-v0 gym.make (box actions)",
         ),
         "PCBFWrapper / gym.make (RampMergeMulti-v0)": (
             "RampMergeMulti-v0 PCBFWrapper",

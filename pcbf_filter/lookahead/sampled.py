@@ -84,7 +84,10 @@ def evaluate(
     foot = np.empty(0)
     if footprint is not None:
         hl, hw = 0.5 * footprint[0], 0.5 * footprint[1]
-        foot = np.array([hl, hw, math.hypot(hl, hw)])
+        diag = math.hypot(hl, hw)
+        # The largest reach of the pair (hl + diag), with slack: the
+        # clearance's part of the segment bound (the kernel's step 5).
+        foot = np.array([hl, hw, diag, (max(hl, hw) + diag) * (1.0 + 1e-12) + 1e-9])
     out = np.empty((2, C, pred.goals.shape[0]))
     _sampled_kernel(
         acts,
@@ -315,10 +318,14 @@ def _sampled_kernel(
        unpredicted acceleration's shift, ``ahead``); the smallest over the
        vehicles not ``left_out`` and the segments, less ``threshold``, is
        ``m``, at most ``-excess`` where the backup exceeds a bend's limit;
-    5. with a footprint (``foot = (hl, hw, diag)``), the rectangles'
-       clearance at the same points (the ego's heading at each sample its
-       path's direction there; each segment at the headings of both its
-       ends, the tail at the horizon's), less the noise margin.
+    5. with a footprint (``foot = (hl, hw, diag, reach bound)``), the
+       rectangles' clearance at the same points (the ego's heading at each
+       sample its path's direction there; each segment at the headings of
+       both its ends, the tail at the horizon's), less the noise margin.
+
+    A segment whose lower bound (:func:`_segment_bound`; for the clearance,
+    over ``sqrt 2`` less the pair's largest reach) cannot lower the minimum
+    so far is skipped: both minima are exactly what computing it would give.
     """
     C, B, k = acts.shape[0], goals.shape[0], zo.shape[0]
     J = zo.shape[1]
@@ -349,27 +356,63 @@ def _sampled_kernel(
             m_min = math.inf
             c_min = math.inf
             for i in range(k):
+                if left_out[i]:
+                    continue
                 for j in range(J):
                     r[j] = (z[j] + off[oc, j]) - zo[i, j]
                 span = tails[i]
                 if yields[i] and cmul(r[J - 1], ho_conj[i]).real > 0.0:
                     span = 0.0
                 tail_dr = _scale(w_end - wo[i], span)
+                ox, oy, known = _heading_of(wo[i])
                 for j in range(J):
                     dr = r[j + 1] - r[j] if j < J - 1 else tail_dr
-                    cp = _closest(r[j], dr)
-                    if left_out[i]:
+                    # A lower bound of the segment's distance (max-norms, no
+                    # division): segments that cannot lower either minimum
+                    # are skipped, which leaves both minima as they are.
+                    lb = _segment_bound(r[j], dr)
+                    shift = ahead[i, j] if spread else 0.0
+                    need_m = lb - shift - noise[i, j] < m_min
+                    need_c = (
+                        with_foot and lb * _INV_SQRT2 - foot[3] - noise[i, j] < c_min
+                    )
+                    if not (need_m or need_c):
                         continue
-                    d = _distance(cp, hd_conj[i], ahead, i, j, spread)
-                    m_min = min(m_min, d - noise[i, j])
-                    if with_foot:
-                        cl = _clear(cp, r[j], ux, uy, j, wo[i], foot)
+                    cp = _closest(r[j], dr)
+                    if need_m:
+                        d = _distance(cp, hd_conj[i], ahead, i, j, spread)
+                        m_min = min(m_min, d - noise[i, j])
+                    if need_c:
+                        cl = _clear(cp, r[j], ux, uy, j, ox, oy, known, foot)
                         c_min = min(c_min, cl - noise[i, j])
             margin = m_min - threshold
             if bends and over > 0.0:
                 margin = min(margin, -over)
             out[0, c, b] = margin
             out[1, c, b] = c_min
+
+
+_INV_SQRT2 = 0.7071067811865475  # 1 / sqrt(2), rounded down
+_LB_REL, _LB_ABS = 1.0 - 1e-12, 1e-9  # slack for the bound's own rounding
+
+
+@kernel
+def _segment_bound(r: complex, dr: complex) -> float:
+    """A lower bound [m] of the distance from the origin of every point
+    ``r + tau dr``, ``tau`` in [0, 1]: ``|p| >= |p|_inf >= |r|_inf -
+    |dr|_inf``, less a slack for rounding."""
+    lb = max(abs(r.real), abs(r.imag)) - max(abs(dr.real), abs(dr.imag))
+    return max(lb, 0.0) * _LB_REL - _LB_ABS
+
+
+@kernel
+def _heading_of(w: complex) -> tuple[float, float, bool]:
+    """The unit heading of a vehicle moving at ``w`` and whether it has one
+    (``|w|`` above the stop speed; else ``(1, 0)`` and ``False``)."""
+    speed = cabs(w)
+    if speed > _STOP_SPEED:
+        return w.real / speed, w.imag / speed, True
+    return 1.0, 0.0, False
 
 
 @kernel
@@ -417,17 +460,16 @@ def _clear(
     ux: FloatArray,
     uy: FloatArray,
     j: int,
-    w: complex,
+    ox: float,
+    oy: float,
+    known: bool,
     foot: FloatArray,
 ) -> float:
     """The rectangles' clearance [m] on segment ``j``: at its closest point
     ``cp`` at the headings of both its ends (the tail: the horizon's), and at
-    its start ``rj``; the other vehicle's heading is its velocity ``w``."""
+    its start ``rj``; the other vehicle's heading ``(ox, oy)`` (``known``
+    false: stopped, :func:`_heading_of`)."""
     hl, hw, diag = foot[0], foot[1], foot[2]
-    speed = cabs(w)
-    known = speed > _STOP_SPEED
-    ox = w.real / speed if known else 1.0
-    oy = w.imag / speed if known else 0.0
     j1 = j + 1 if j < ux.shape[0] - 1 else j
     rl, rw = pair_reach(ux[j], uy[j], ox, oy, hl, hw)
     rl1, rw1 = pair_reach(ux[j1], uy[j1], ox, oy, hl, hw)

@@ -310,5 +310,6 @@ def test_a_segments_clearance_is_the_three_from_scratch(speed):
                 rect_clearance(cp.real, cp.imag, ux[j1], uy[j1], ox, oy, known, *FOOT),
                 rect_clearance(rj.real, rj.imag, ux[j], uy[j], ox, oy, known, *FOOT),
             )
-            assert _clear(cp, rj, ux, uy, j, w, foot) == pytest.approx(want, abs=1e-12)
+            got = _clear(cp, rj, ux, uy, j, ox, oy, known, foot)
+            assert got == pytest.approx(want, abs=1e-12)
     assert pair_reach(1.0, 0.0, 1.0, 0.0, hl, hw) == (2 * hl, 2 * hw)
