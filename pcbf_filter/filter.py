@@ -84,19 +84,19 @@ class SafetyFilter:
         ----------
         state : SafetyState
         action : array_like, shape (n_a,)
-            The nominal action.
+            The nominal action (a number for ``n_a = 1``): real numbers, else
+            :class:`~pcbf_filter.errors.InvalidTypeError`; another shape
+            raises :class:`~pcbf_filter.errors.InvalidShapeError`.
 
         Returns
         -------
         FilterResult
             ``fallback`` and ``backup_margin`` report the look-ahead.
         """
-        try:
-            nominal = np.asarray(action, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            # The same conversion raises there, naming the argument (the QP
-            # checks the values: no second pass over them here).
-            nominal = as_finite_array("action", action)
+        nominal = as_finite_array("action", action)
+        if nominal.ndim == 0:  # a number for a 1-D action
+            nominal = nominal.reshape(1)
+        check_shape("action", nominal, (self.qp.n,))
         A, b = constraints_from_state(state, self.config)
         try:
             res = self.qp.solve(nominal, A, b)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidArgumentError
+from .errors import InvalidArgumentError, InvalidShapeError, InvalidTypeError
 from .validation import (
     FloatArray,
     as_finite_array,
@@ -239,25 +239,38 @@ _ARRAY_FIELDS: tuple[str, ...] = (
 )
 
 
+#: Array fields a state must have (the others are optional: ``None`` omits them).
+_REQUIRED = frozenset(
+    ("p_ego", "v_ego", "p_others", "v_others", "action_matrix", "action_offset",
+     "action_low", "action_high")
+)  # fmt: skip
+
+
+#: Array fields with a row per other vehicle (of ``p_others``).
+_PER_VEHICLE = frozenset(("v_others", "mean_others", "cov_others", "accel_others"))
+
+
 def _converted(state: SafetyState) -> dict[str, FloatArray]:
     """The array fields of ``state`` given (``None`` left out) as float64
-    copies; empty others as (0, 2); the others' noise terms and
-    accelerations, where omitted, as zeros of ``k`` vehicles."""
+    copies; empty others as (0, 2); the ego's omitted noise terms as zeros,
+    the others' noise terms and accelerations, where omitted, as zeros of
+    ``k`` vehicles. A required field that is ``None``, or any field that is
+    not real numbers (strings, complex, objects), raises naming it."""
     arrs: dict[str, FloatArray] = {}
     for name in _ARRAY_FIELDS:
         value = getattr(state, name)
         if value is None:
+            if name in _REQUIRED:
+                raise InvalidTypeError(name, "required, got None")
             continue
-        try:
-            arrs[name] = np.array(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            # The same conversion raises there, naming the field.
-            arrs[name] = as_finite_array(name, value)
+        arrs[name] = np.array(as_finite_array(name, value), dtype=np.float64)
     for name in ("p_others", "v_others"):
         if arrs[name].size == 0:
             arrs[name] = arrs[name].reshape(0, 2)
     po = arrs["p_others"]
     k = po.shape[0] if po.ndim == 2 else 0
+    arrs.setdefault("mean_ego", np.zeros(2))
+    arrs.setdefault("cov_ego", np.zeros((2, 2)))
     arrs.setdefault("mean_others", np.zeros((k, 2)))
     arrs.setdefault("cov_others", np.zeros((k, 2, 2)))
     arrs.setdefault("accel_others", np.zeros((k, 2)))
@@ -280,8 +293,15 @@ def _check_shapes(arrs: dict[str, FloatArray], k: int) -> None:
         check_shape("path", path, (None, 2))
         raise InvalidArgumentError("path", "needs at least 2 points")
     for name, want in shapes.items():
-        if arrs[name].shape != want:  # raise, naming the field and its shape
-            check_shape(name, arrs[name], (None, 2) if name == "p_others" else want)
+        have = arrs[name].shape
+        if have == want:
+            continue
+        if name in _PER_VEHICLE and have[:1] != (k,):
+            raise InvalidShapeError(
+                name, f"expected shape {want} (a row per vehicle of p_others, "
+                f"which has {k}), got {have}",
+            )  # fmt: skip
+        check_shape(name, arrs[name], (None, 2) if name == "p_others" else want)
     if n_a < 1:
         raise InvalidArgumentError("action_matrix", "needs at least one column")
 
@@ -292,6 +312,13 @@ def _check_values(arrs: dict[str, FloatArray]) -> None:
     if not np.isfinite(np.concatenate([a.ravel() for a in arrs.values()])).all():
         for name, arr in arrs.items():
             as_finite_array(name, arr)
+    path = arrs.get("path")
+    if path is not None and not (np.abs(np.diff(path, axis=0)) > 1e-9).any():
+        raise InvalidArgumentError("path", "has no length: all its points coincide")
+    if not (arrs["action_matrix"] != 0.0).any():
+        raise InvalidArgumentError(
+            "action_matrix", "is all zero: no action changes the ego's acceleration"
+        )
     if (arrs["action_low"] > arrs["action_high"]).any():
         raise InvalidArgumentError("action_low", "must be <= action_high elementwise")
     try:
@@ -324,13 +351,20 @@ def _set_extras(state: SafetyState, k: int) -> None:
 
 def _check_yields(value: Any, k: int) -> Any:
     """``others_yield`` as a read-only (k,) bool array (``False`` where
-    omitted), or raise naming it."""
-    try:
-        yields = np.array(
-            np.zeros(k, dtype=bool) if value is None else value, dtype=bool
-        )
-    except (TypeError, ValueError):
-        raise InvalidArgumentError("others_yield", "expected booleans") from None
+    omitted): booleans, or numbers that are 0 or 1; anything else (NaN, 0.5,
+    strings) raises naming it."""
+    if value is None:
+        yields = np.zeros(k, dtype=bool)
+    else:
+        try:
+            raw = np.asarray(value)
+        except (TypeError, ValueError):
+            raise InvalidArgumentError("others_yield", "expected booleans") from None
+        if raw.dtype.kind not in "biuf" or not np.isin(raw, (0, 1)).all():
+            raise InvalidArgumentError(
+                "others_yield", f"expected booleans (or 0 / 1), got {value!r}"
+            )
+        yields = raw.astype(bool)
     if yields.shape != (k,):
         check_shape("others_yield", yields.astype(float), (k,))
     yields.setflags(write=False)

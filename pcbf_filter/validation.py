@@ -179,11 +179,22 @@ def real_pair(
 
 
 def as_finite_array(name: str, value: Any) -> FloatArray:
-    """Convert ``value`` to a float64 array, rejecting NaN/inf and non-numbers."""
-    try:
+    """Convert ``value`` to a float64 array, rejecting NaN/inf and non-numbers.
+
+    Real numbers only: strings, booleans, complex, object arrays and ``None``
+    raise :class:`InvalidTypeError` (a numeric string would otherwise be
+    parsed, a complex number lose its imaginary part)."""
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
         arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
+    else:
+        try:
+            raw = np.asarray(value)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError(name, f"not a numeric array ({exc})") from None
+        if raw.dtype.kind not in "iuf":
+            what = "None" if value is None else f"an array of {raw.dtype}"
+            raise InvalidTypeError(name, f"expected real numbers, got {what}")
+        arr = raw.astype(np.float64, copy=False)
     # These run on every filter call: a few entries are checked as floats, more
     # through their sum (finite only if every entry is; an overflowing sum
     # falls back to the elementwise check) -- both avoid numpy temporaries.

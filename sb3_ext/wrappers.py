@@ -29,7 +29,7 @@ from pcbf_filter import (
     SafetyState,
 )
 from pcbf_filter.noise import NoiseModel, OnlineNoiseEstimator
-from pcbf_filter.validation import instance, real
+from pcbf_filter.validation import as_finite_array, check_shape, instance, real
 
 __all__ = ["InterventionCost", "PCBFVecEnvFilter", "PCBFWrapper", "apply_noise_model"]
 
@@ -237,7 +237,7 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         #: The ``noise_model`` argument, as given.
         self.noise_model = noise_model
         self.last_result: FilterResult | None = None
-        self._dtype = box.dtype
+        self._dtype, self._shape = box.dtype, box.shape
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -255,7 +255,13 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         return self.safety_filter.filter(self.current_state(), action)
 
     def action(self, action: Any) -> Any:
-        """The safe action to apply this step (stored in :attr:`last_result`)."""
+        """The safe action to apply this step (stored in :attr:`last_result`).
+
+        ``action`` must be real numbers of the action space's shape:
+        :class:`~pcbf_filter.InvalidTypeError` or
+        :class:`~pcbf_filter.InvalidShapeError` naming ``action`` otherwise."""
+        action = as_finite_array("action", action)
+        check_shape("action", action, self._shape)
         state = self._safety_state()
         # One observation per step: the state this action is taken in.
         self._noise.observe(state)
@@ -355,15 +361,12 @@ class PCBFVecEnvFilter(VecEnvWrapper):
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
-        try:
-            nominal = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
-        except (TypeError, ValueError) as exc:
-            raise InvalidArgumentError(
-                "actions", f"expected {self.num_envs} numeric actions ({exc})"
-            ) from None
+        nominal = as_finite_array("actions", actions)
+        check_shape("actions", nominal, (self.num_envs, *self.action_space.shape))
         self.last_result = self.safety_filter.filter_batch(self._states(), nominal)
-        safe = self.last_result.action.astype(self.action_space.dtype, copy=False)
-        self.venv.step_async(safe.reshape(np.shape(actions)))
+        self.venv.step_async(
+            self.last_result.action.astype(self.action_space.dtype, copy=False)
+        )
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()

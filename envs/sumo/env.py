@@ -408,6 +408,20 @@ class SumoRampMergeEnv(SafetyInterface, MergeEnv):
         )
         return frame
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Refuse to pickle or copy an env whose SUMO simulation runs: its
+        state lives in SUMO (a TraCI connection, or libsumo's one simulation
+        per process), not in this object."""
+        if self._sim is not None and self._sim.is_open:
+            raise TypeError(
+                "SumoRampMergeEnv: cannot be pickled or copied while its SUMO "
+                "simulation runs (the state lives in SUMO, behind a TraCI "
+                "connection or libsumo); make another with "
+                "gym.make('SumoRampMerge-v0', ...) and reset it with a seed "
+                "(SubprocVecEnv pickles env factories, which works)"
+            )
+        return dict(self.__dict__)
+
     def close(self) -> None:
         """End the SUMO instance and remove the env's work directory."""
         self._finalizer()

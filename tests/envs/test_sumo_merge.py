@@ -358,3 +358,18 @@ def test_saporm_learns_on_it_with_varying_host_counts(sumo) -> None:
     assert len(np.unique(counts)) > 1
     assert model.num_timesteps == 64
     env.close()
+
+
+def test_a_running_sumo_env_refuses_to_be_pickled_or_copied_saying_why(sumo):
+    import copy
+    import pickle
+
+    env = gym.make("SumoRampMerge-v0")
+    try:
+        pickle.dumps(env.unwrapped)  # before reset: nothing runs yet
+        env.reset(seed=0)
+        for clone in (copy.deepcopy, pickle.dumps):
+            with pytest.raises(TypeError, match="SUMO simulation runs"):
+                clone(env.unwrapped)
+    finally:
+        env.close()

@@ -9,6 +9,7 @@ from pcbf_filter import (
     FilterConfig,
     InvalidArgumentError,
     InvalidShapeError,
+    InvalidTypeError,
     SafetyState,
     constraints_from_state,
     constraints_from_states,
@@ -137,3 +138,65 @@ def test_filter_config_validation_and_typos():
         assert info.value.argument == name
     with pytest.raises(TypeError):
         FilterConfig(alpah=1.0)  # type: ignore[call-arg]
+
+
+_REQUIRED = (
+    "p_ego", "v_ego", "p_others", "v_others", "action_matrix", "action_offset",
+    "action_low", "action_high",
+)  # fmt: skip
+
+
+def _fields(**changes):
+    s = make_state()
+    return {**{f: getattr(s, f) for f in s.__dataclass_fields__}, **changes}
+
+
+@pytest.mark.parametrize("field", _REQUIRED)
+def test_a_required_field_given_none_is_named(field):
+    with pytest.raises(InvalidTypeError) as info:
+        SafetyState(**_fields(**{field: None}))
+    assert info.value.argument == field and "required" in str(info.value)
+
+
+def test_the_egos_noise_given_none_is_omitted():
+    s = SafetyState(**_fields(mean_ego=None, cov_ego=None))
+    np.testing.assert_array_equal(s.mean_ego, np.zeros(2))
+    np.testing.assert_array_equal(s.cov_ego, np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize(
+    "value", [["0", "0"], [1.0 + 2.0j, 0.0], np.array([0.0, 1.0], dtype=object)]
+)
+def test_numbers_that_are_not_real_are_refused_not_converted(value):
+    with pytest.raises(InvalidTypeError) as info:
+        SafetyState(**_fields(p_ego=value))
+    assert info.value.argument == "p_ego"
+
+
+def test_a_path_without_length_is_refused():
+    # All points equal: the look-ahead would have no direction to follow.
+    with pytest.raises(InvalidArgumentError, match="no length") as info:
+        SafetyState(**_fields(path=[[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    assert info.value.argument == "path"
+    SafetyState(**_fields(path=[[0.0, 0.0], [0.0, 0.0], [5.0, 0.0]]))  # one segment
+
+
+@pytest.mark.parametrize("value", [[np.nan, 0.0], [0.5, 1.0], ["yes", "no"]])
+def test_yielding_flags_must_be_booleans(value):
+    with pytest.raises(InvalidArgumentError) as info:
+        SafetyState(**_fields(others_yield=value))
+    assert info.value.argument == "others_yield"
+    flags = SafetyState(**_fields(others_yield=[1, 0])).others_yield
+    assert flags.dtype == bool and flags.tolist() == [True, False]
+
+
+def test_a_vehicle_count_mismatch_names_p_others():
+    with pytest.raises(InvalidShapeError, match="p_others, which has 0") as info:
+        SafetyState(**_fields(p_others=np.zeros((0, 2))))
+    assert info.value.argument == "v_others"
+
+
+def test_an_all_zero_action_map_is_refused():
+    with pytest.raises(InvalidArgumentError, match="all zero") as info:
+        SafetyState(**_fields(action_matrix=np.zeros((2, 1))))
+    assert info.value.argument == "action_matrix"

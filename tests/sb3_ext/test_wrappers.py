@@ -21,6 +21,8 @@ from pcbf_filter import (
     CBFQP,
     FilterConfig,
     InvalidArgumentError,
+    InvalidShapeError,
+    InvalidTypeError,
     NonFiniteError,
     SafetyFilter,
     SafetyState,
@@ -409,3 +411,45 @@ def test_wrappers_reject_bad_nominal_actions_naming_them():
     with pytest.raises(InvalidArgumentError) as info:
         PCBFWrapper(Follow(), noise_model="gaussian")
     assert info.value.argument == "noise_model"
+
+
+@pytest.mark.parametrize(
+    "bad",
+    ["0.5", np.array([0.5 + 0.0j]), np.array([0.5], dtype=object), None],
+)
+def test_wrapper_refuses_actions_that_are_not_real_numbers(bad):
+    """A string is not parsed, a complex number not truncated, an object
+    array not converted, and ``None`` is named for what it is."""
+    env = PCBFWrapper(Follow())
+    env.reset(seed=0)
+    with pytest.raises(InvalidTypeError) as info:
+        env.step(bad)
+    assert info.value.argument == "action"
+    if bad is None:
+        assert "None" in str(info.value)
+
+
+def test_wrappers_refuse_actions_of_another_shape():
+    env = PCBFWrapper(Follow())
+    env.reset(seed=0)
+    with pytest.raises(InvalidShapeError) as info:
+        env.step(np.array([[0.5]]))  # (1, n), not the space's (n,)
+    assert info.value.argument == "action"
+    venv = PCBFVecEnvFilter(DummyVecEnv([Follow, Follow]))
+    try:
+        venv.reset()
+        with pytest.raises(InvalidShapeError) as info:
+            venv.step(np.zeros(2))  # the right total size, not (num_envs, n)
+        assert info.value.argument == "actions"
+    finally:
+        venv.close()
+
+
+def test_the_filter_takes_a_number_for_a_1d_action_and_refuses_strings():
+    env = PCBFWrapper(Follow())
+    env.reset(seed=0)
+    state = env.current_state()
+    assert env.safety_filter.filter(state, 0.5).action.shape == (1,)
+    with pytest.raises(InvalidTypeError) as info:
+        env.safety_filter.filter(state, ["0.5"])
+    assert info.value.argument == "action"
