@@ -401,3 +401,7 @@ def section(result: dict[str, Any]) -> str:
             *lines,
         ]
     )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

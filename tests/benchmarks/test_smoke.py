@@ -56,3 +56,24 @@ def test_ngsim_load(load_benchmark, tmp_path):
     data = _result(tmp_path / "ngsim_load.json")
     assert data["rows"] >= 3000 and data["within_limit"]
     assert "load_raw from cache" in bench.section(data)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["env_speed", "filter_safety", "filter_speed", "ngsim_load", "report",
+     "saporm_alone", "saporm_update", "training_overhead"],
+)  # fmt: skip
+def test_each_benchmark_runs_as_a_script(name):
+    """``python benchmarks/<name>.py --help`` reaches the script's argument
+    parser (a script whose main is never called would print nothing)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / f"{name}.py"
+    out = subprocess.run(
+        [sys.executable, str(script), "--help"], capture_output=True, text=True,
+        check=False,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("usage:")
