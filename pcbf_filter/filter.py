@@ -99,7 +99,8 @@ class SafetyFilter:
         check_shape("action", nominal, (self.qp.n,))
         A, b = constraints_from_state(state, self.config)
         try:
-            res = self.qp.solve(nominal, A, b)
+            # The rows come from a validated state, the action was checked.
+            res = self.qp._solve_checked(nominal, A, b)
         except InvalidArgumentError as exc:
             raise _renamed(exc, "a_nom", "action") from None
         return self._check(state, res, A, b)

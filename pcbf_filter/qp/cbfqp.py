@@ -166,6 +166,14 @@ class CBFQP:
         check_shape("b", b_arr, (A_arr.shape[0],))
         return self._single(A_arr.shape[0])(a, A_arr, b_arr)
 
+    def _solve_checked(
+        self, a_nom: FloatArray, A: FloatArray, b: FloatArray
+    ) -> FilterResult:
+        """:meth:`solve` on inputs its caller has checked: ``a_nom`` (n,) finite,
+        ``A`` (m, n) and ``b`` (m,) finite float64 rows (e.g. built by
+        :func:`pcbf_filter.constraints_from_state` from a validated state)."""
+        return self._single(A.shape[0])(a_nom, A, b)
+
     def solve_batch(self, a_nom: Any, A: Any, b: Any) -> BatchFilterResult:
         """Filter ``N`` actions; vectorised on the exact backend.
 
