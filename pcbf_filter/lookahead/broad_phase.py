@@ -66,7 +66,7 @@ def brake_bound(pred: _Prediction, action: FloatArray) -> float:
     ahead = np.zeros(pred.k) if pred.ahead is None else pred.ahead.max(axis=1)
     return float(
         _bound(
-            np.asarray(action, dtype=np.float64),
+            np.array(action, dtype=np.float64),
             ego.lo,
             ego.hi,
             ego.gain_t,
@@ -78,7 +78,7 @@ def brake_bound(pred: _Prediction, action: FloatArray) -> float:
             pred.zpo,
             pred.wo,
             pred.deviation,
-            pred.noise[0, 0, :, -1],
+            pred.noise[0, 0, :, -1].copy(),  # one array type: one compiled kernel
             ahead,
         )
         - pred.threshold

@@ -45,9 +45,11 @@ class _Ego:
 
     def __init__(self, state: SafetyState, pd_follower: bool = False) -> None:
         s = state
-        self.pe, self.ve = s.p_ego, s.v_ego
+        # Writeable copies: the kernels are compiled for one array type, and
+        # an env's read-only arrays would be another.
+        self.pe, self.ve = np.array(s.p_ego), np.array(s.v_ego)
         self.M, self.u0 = s.action_matrix, s.action_offset
-        self.lo, self.hi = s.action_low, s.action_high
+        self.lo, self.hi = np.array(s.action_low), np.array(s.action_high)
         self.dt = float(s.dt)
         self.steers = s.path is not None and self.M.shape[1] > 1
         if s.path is not None:

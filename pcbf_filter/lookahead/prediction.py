@@ -89,7 +89,7 @@ class _Prediction:
         self.t_ext, self.bump = _grid_ext(horizon, step, ego.dt)
         yields = state.others_yield
         self.yields = (
-            np.zeros(k, dtype=bool) if yields is None else np.asarray(yields, bool)
+            np.zeros(k, dtype=bool) if yields is None else np.array(yields, bool)
         )
         self.any_yield = bool(self.yields.any())
         self._set_motion(state)
@@ -182,9 +182,9 @@ class _Prediction:
 
 
 def _complex(a: FloatArray) -> Any:
-    """(k, 2) points or vectors as (k,) complex numbers ``x + iy`` (a view
-    when ``a`` is contiguous)."""
-    return np.ascontiguousarray(a, dtype=np.float64).view(np.complex128)[:, 0]
+    """(k, 2) points or vectors as (k,) complex numbers ``x + iy`` (a
+    writeable copy, whatever the state's arrays: one compiled kernel)."""
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.complex128)[:, 0].copy()
 
 
 @kernel

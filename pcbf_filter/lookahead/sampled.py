@@ -103,7 +103,7 @@ def evaluate(
         off,
         pred.zo,
         pred.wo,
-        np.broadcast_to(np.asarray(tails, dtype=np.float64), (k,)),
+        np.full(k, tails) if np.ndim(tails) == 0 else np.array(tails, np.float64),
         pred.yields,
         pred.ho_conj if pred.any_yield else _no_heading(k),
         noise[0, 0],
@@ -118,9 +118,9 @@ def evaluate(
     return out[0], (None if footprint is None else out[1])
 
 
+# Writeable like the arrays they stand in for (one compiled kernel for both).
 _EMPTY = np.empty(0)
 _EMPTY_2D = np.empty((0, 0))
-_EMPTY.flags.writeable = _EMPTY_2D.flags.writeable = False
 
 
 def _no_heading(k: int) -> Any:
