@@ -21,12 +21,13 @@ Two backends solve it:
 ``"osqp"``
     One OSQP workspace per row count, set up once with a fixed (dense, explicit
     zeros kept) sparsity pattern; each call only ``update``\\ s the vectors and
-    matrix values and warm-starts ``solve`` (OSQP's public calls only). OSQP
-    does not report a rejected update, after which ``solve`` answers the
-    previous problem, so every answer is checked against the call's own
-    problem (KKT conditions, or an infeasibility certificate) and one that
-    fails is replaced by the exact backend's where it applies, else by a
-    fresh set-up's.
+    matrix values and solves from the set-up's start (zero iterates, the
+    set-up's ``rho``: the answer depends on the call's problem alone; OSQP's
+    public calls only). OSQP does not report a rejected update, after which
+    ``solve`` answers the previous problem, so every answer is checked
+    against the call's own problem (KKT conditions, or an infeasibility
+    certificate) and one that fails is replaced by the exact backend's where
+    it applies, else by a fresh set-up's.
 ``"exact"``
     Closed forms for ``n <= 2`` and a few rows. In 1-D the feasible set is an
     interval. In 2-D the optimum is the projection onto the most violated

@@ -115,7 +115,8 @@ class CBFQP:
 
     @property
     def n_setups(self) -> int:
-        """Number of OSQP workspaces set up so far (one per row count)."""
+        """Number of OSQP set-ups so far: the hard QP's workspace once per row
+        count, the relaxed QP once per infeasible problem."""
         return sum(ws.n_setups for ws in self._workspaces.values())
 
     def backend_for(self, n_rows: int) -> Literal["osqp", "exact"]:

@@ -1,7 +1,10 @@
 """OSQP backend: one workspace per (n, m), on OSQP's public calls only.
 
 Set up once with a fixed (dense, explicit zeros kept) sparsity pattern; each
-call ``update``\\ s the vectors and matrix values and warm-starts ``solve``.
+call ``update``\\ s the vectors and matrix values and solves from the same
+start: the iterates at zero and the step size ``rho`` at its set-up value
+(:func:`_solve`), so the answer depends on the call's problem alone, never on
+the problems solved before it.
 OSQP does not report a rejected update, after which ``solve`` answers the
 previous problem, so every answer is checked against the call's own problem
 (KKT conditions, or an infeasibility certificate); one that fails is replaced
@@ -37,7 +40,13 @@ _OSQP_SETTINGS: dict[str, Any] = {
     # scaling buys nothing and costs a few microseconds per solve.
     "scaling": 0,
     "max_iter": 2000,
+    # Each solve starts from zero iterates and this rho (_solve). OSQP adapts
+    # rho during a solve; with the interval at 0 it picks that interval from
+    # the set-up's measured time, so the same problem would iterate
+    # differently from run to run: a fixed interval keeps it reproducible.
     "warm_starting": True,
+    "rho": 0.1,
+    "adaptive_rho_interval": 25,
 }
 # The relaxed QP (slack weight rho in its objective): Ruiz scaling, more iterations.
 _RELAXED_SETTINGS = {**_OSQP_SETTINGS, "max_iter": 20000, "scaling": 10}
@@ -123,12 +132,12 @@ class OSQPWorkspace:
             ]
         )
         self._relaxed_AT = np.ascontiguousarray(R.T)
-        self._relaxed_Ax = self._relaxed_AT.reshape(-1)
         self._relaxed_l = np.concatenate([np.full(m, -big), np.zeros(m), lo])
         self._relaxed_u = np.concatenate([np.ones(m), np.full(m, big), hi])
         self._relaxed_q = np.zeros(n + m)
+        # The relaxed objective's (diagonal) Hessian.
+        self._relaxed_Px = np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * rho)])
         self._hard = self._setup_hard()
-        self._relaxed = self._setup_relaxed()
 
     def _setup_hard(self) -> osqp.OSQP:
         """A fresh hard-QP solver holding the current buffers."""
@@ -136,11 +145,17 @@ class OSQPWorkspace:
         return self._setup(sp.csc_matrix(2.0 * np.eye(self.n)), data, _OSQP_SETTINGS)
 
     def _setup_relaxed(self) -> osqp.OSQP:
-        """A fresh relaxed-QP solver holding the current buffers."""
-        n, m = self.n, self.m
-        weights = np.concatenate([np.full(n, 2.0), np.full(m, 2.0 * self._rho)])
+        """A fresh relaxed-QP solver holding the current buffers.
+
+        Set up for every call, not updated: with Ruiz scaling (which its
+        slack weight needs) OSQP rescales what it holds on a matrix update,
+        and the answer then depends on the problems loaded before (133 of 300
+        random problems, up to 2.7e-6 apart, with every value replaced). A
+        set-up costs ~12 % of a relaxed solve (~2 ms for 3 actions, 6 rows).
+        """
         data = (self._relaxed_q, self._relaxed_AT, self._relaxed_l, self._relaxed_u)
-        return self._setup(sp.csc_matrix(np.diag(weights)), data, _RELAXED_SETTINGS)
+        P = sp.csc_matrix(np.diag(self._relaxed_Px))
+        return self._setup(P, data, _RELAXED_SETTINGS)
 
     def _setup(
         self, P: sp.csc_matrix, data: tuple[FloatArray, ...], settings: dict[str, Any]
@@ -159,9 +174,10 @@ class OSQPWorkspace:
         """Solve on the unit rows ``inv_i A_i a <= inv_i b_i``.
 
         1. The hard QP: the rows scaled into its buffers (:meth:`_load_hard`),
-           a warm solve, its answer checked (:meth:`_hard_certified`); where
-           the check fails and the exact backend does not apply, a fresh
-           set-up's answer (which holds this call's data for sure).
+           a solve from the set-up's start, its answer checked
+           (:meth:`_hard_certified`); where the check fails and the exact
+           backend does not apply, a fresh set-up's answer (which holds this
+           call's data for sure).
         2. A certified solution is the answer.
         3. Where the exact backend applies (and OSQP did not certify
            infeasibility), its answer: :meth:`_exact_answer`.
@@ -233,10 +249,11 @@ class OSQPWorkspace:
         """The least-violating action from the relaxed QP (``status``: the hard
         QP's).
 
-        1. The relaxed QP solved warm with this call's rows.
+        1. The relaxed QP set up with this call's rows and solved
+           (:meth:`_setup_relaxed`).
         2. An answer that fails its check (:meth:`_relaxed_certified`) is
-           replaced by the exact enumeration where it applies, else by a fresh
-           set-up's (and, if OSQP fails outright, by the bound-clipped nominal).
+           replaced by the exact enumeration where it applies (and, if OSQP
+           fails outright, by the bound-clipped nominal).
         3. Rows that hold at the clipped answer after all (and no
            infeasibility certificate) mean OSQP was unsure, not infeasible:
            feasible and inaccurate.
@@ -246,24 +263,14 @@ class OSQPWorkspace:
         self._relaxed_AT[:n, :m] = An.T
         self._relaxed_u[:m] = bn
         self._relaxed_q[:n] = -2.0 * a_nom
-        _, xs, _, _ = _update_and_solve(
-            self._relaxed,
-            self._relaxed_q,
-            self._relaxed_l,
-            self._relaxed_u,
-            self._relaxed_Ax,
-        )
-        xr = xs[:n]
+        xr = _solve(self._setup_relaxed())[1][:n]
         if not self._relaxed_certified(xr, a_nom, An, bn):
             if self._exact_ok:
                 xr = self._exact_relaxed(a_nom, An, bn)
-            else:
-                self._relaxed = self._setup_relaxed()
-                xr = _solve(self._relaxed)[1][:n]
-                if not np.all(np.isfinite(xr)):
-                    # OSQP failed outright: the bound-clipped nominal, flagged
-                    # infeasible by the caller.
-                    xr = np.clip(a_nom, lo, hi)
+            elif not np.all(np.isfinite(xr)):
+                # OSQP failed outright: the bound-clipped nominal, flagged
+                # infeasible by the caller.
+                xr = np.clip(a_nom, lo, hi)
         feasible = bool(np.all(An @ np.clip(xr, lo, hi) <= bn + 0.1 * self._tol_p))
         feasible = feasible and status not in _INFEASIBLE
         return xr.tolist(), feasible, feasible
@@ -354,27 +361,34 @@ def _update_and_solve(
     A_x: FloatArray,
 ) -> tuple[int, FloatArray, FloatArray, FloatArray]:
     """Update q, the bounds ``lower`` and ``upper`` and the constraint values
-    ``A_x`` (column-major, as set up) of a workspace, then solve (see
-    :func:`_solve`).
+    ``A_x`` (column-major, as set up) of the hard QP's workspace, then solve
+    (see :func:`_solve`). Its scaling is off, so the update replaces what the
+    workspace holds exactly (with Ruiz scaling it would not:
+    :meth:`OSQPWorkspace._setup_relaxed`).
 
-    ``lower`` goes with ``upper`` every time: given ``u`` alone, OSQP checks it against
-    the ``l`` it holds, which its rescaling on each matrix update rounds, and
-    rejects an equality bound (``l == u``) that the rounding made cross.
+    ``lower`` goes with ``upper`` every time: given ``u`` alone, OSQP checks it
+    against the ``l`` it holds and rejects an equality bound (``l == u``) that
+    rounding made cross.
     """
     solver.update(q=q, l=lower, u=upper, Ax=A_x)
     return _solve(solver)
 
 
 def _solve(solver: osqp.OSQP) -> tuple[int, FloatArray, FloatArray, FloatArray]:
-    """Solve; returns (status, x, y, primal infeasibility certificate)."""
+    """Solve from the set-up's start; returns (status, x, y, primal
+    infeasibility certificate).
+
+    1. Reset the iterates to zero and ``rho`` to its set-up value: a warm
+       start, or the rho the previous solve adapted to, would make the answer
+       depend on the problems solved before (the same state, another action,
+       up to 2e-4 apart), and a warm start from an unrelated problem can stall
+       ADMM. (~4 us of a ~45 us solve on these sizes.)
+    2. Solve.
+    """
+    solver.warm_start(x=np.zeros(solver.n), y=np.zeros(solver.m))
+    solver.update_settings(rho=_OSQP_SETTINGS["rho"])
     res = solver.solve(raise_error=False)
     status = int(res.info.status_val)
-    if status in _INACCURATE:
-        # A warm start from an unrelated previous problem can stall ADMM; a
-        # cold start converges in a few dozen iterations on these sizes.
-        solver.warm_start(x=np.zeros(solver.n), y=np.zeros(solver.m))
-        res = solver.solve(raise_error=False)
-        status = int(res.info.status_val)
     x = np.array(res.x, dtype=np.float64)
     return status, x, np.asarray(res.y), np.asarray(res.prim_inf_cert)
 

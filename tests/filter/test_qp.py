@@ -134,9 +134,36 @@ def test_osqp_workspace_is_set_up_once_per_row_count():
     rng = np.random.default_rng(0)
     for _ in range(30):
         qp.solve(*_feasible_problem(rng, 2, 3))
-    assert qp.n_setups == 2  # hard + relaxed workspace
+    assert qp.n_setups == 1  # the hard QP's workspace, then only updated
     qp.solve(*_feasible_problem(rng, 2, 4))
-    assert qp.n_setups == 4
+    assert qp.n_setups == 2
+    # The relaxed QP is set up for each infeasible problem (Ruiz scaling
+    # would carry rounding from one problem to the next).
+    for _ in range(3):
+        res = qp.solve([0.0, 0.0], [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], [-1, -1, 0])
+        assert res.status is FilterStatus.INFEASIBLE_RELAXED
+    assert qp.n_setups == 2 + 3  # (3 rows: the first workspace's)
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_osqp_answer_does_not_depend_on_the_problems_solved_before(n):
+    # Warm-started (and with rho left where the previous solve adapted it),
+    # the same problem got another answer after other problems: up to 2e-4
+    # apart in 5 of 300 problems here. Solved from the set-up's start, the
+    # answers in any order are bit for bit those of one workspace per problem.
+    rng = np.random.default_rng(3)
+    probs = []
+    for _ in range(120):
+        A = rng.normal(size=(6, n))
+        probs.append((rng.uniform(-1, 1, n), A, 0.5 * rng.normal(size=6)))
+    probs += [(rng.uniform(-2, 2, n), rng.normal(size=(6, n)), rng.normal(size=6) - 4)]
+    qp = CBFQP(n, -1, 1, backend="osqp")
+    forward = [qp.solve(*p).action for p in probs]
+    backward = [qp.solve(*p).action for p in probs[::-1]][::-1]
+    fresh = [CBFQP(n, -1, 1, backend="osqp").solve(*p).action for p in probs]
+    for f, b, s in zip(forward, backward, fresh, strict=True):
+        np.testing.assert_array_equal(f, b)
+        np.testing.assert_array_equal(f, s)
 
 
 def test_auto_picks_exact_for_small_and_osqp_for_large():
