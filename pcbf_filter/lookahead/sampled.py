@@ -469,49 +469,43 @@ def _clear(
     ``cp`` at the headings of both its ends (the tail: the horizon's), and at
     its start ``rj``; the other vehicle's heading ``(ox, oy)`` (``known``
     false: stopped, :func:`_heading_of`)."""
-    hl, hw, diag = foot[0], foot[1], foot[2]
     j1 = j + 1 if j < ux.shape[0] - 1 else j
-    rl, rw = pair_reach(ux[j], uy[j], ox, oy, hl, hw)
-    rl1, rw1 = pair_reach(ux[j1], uy[j1], ox, oy, hl, hw)
-    cx, cy, rx, ry = cp.real, cp.imag, rj.real, rj.imag
-    along_o, across_o = abs(cx * ox + cy * oy), abs(cy * ox - cx * oy)
-    c1 = sat_gap(
-        along_o,
-        across_o,
-        abs(cx * ux[j] + cy * uy[j]),
-        abs(cy * ux[j] - cx * uy[j]),
-        rl,
-        rw,
-        known,
-        hl,
-        hw,
-        diag,
-    )
-    c2 = sat_gap(
-        along_o,
-        across_o,
-        abs(cx * ux[j1] + cy * uy[j1]),
-        abs(cy * ux[j1] - cx * uy[j1]),
-        rl1,
-        rw1,
-        known,
-        hl,
-        hw,
-        diag,
-    )
-    c3 = sat_gap(
-        abs(rx * ox + ry * oy),
-        abs(ry * ox - rx * oy),
-        abs(rx * ux[j] + ry * uy[j]),
-        abs(ry * ux[j] - rx * uy[j]),
-        rl,
-        rw,
-        known,
-        hl,
-        hw,
-        diag,
-    )
+    rl, rw = pair_reach(ux[j], uy[j], ox, oy, foot[0], foot[1])
+    rl1, rw1 = pair_reach(ux[j1], uy[j1], ox, oy, foot[0], foot[1])
+    c1 = _gap_at(cp, ux[j], uy[j], ox, oy, rl, rw, known, foot)
+    c2 = _gap_at(cp, ux[j1], uy[j1], ox, oy, rl1, rw1, known, foot)
+    c3 = _gap_at(rj, ux[j], uy[j], ox, oy, rl, rw, known, foot)
     return min(min(c1, c2), c3)
+
+
+@kernel
+def _gap_at(
+    r: complex,
+    ex: float,
+    ey: float,
+    ox: float,
+    oy: float,
+    rl: float,
+    rw: float,
+    known: bool,
+    foot: FloatArray,
+) -> float:
+    """:func:`~pcbf_filter.lookahead.footprint.sat_gap` at relative position
+    ``r``, the ego heading ``(ex, ey)``, the other's ``(ox, oy)`` and the
+    pair's reach ``(rl, rw)``."""
+    x, y = r.real, r.imag
+    return sat_gap(
+        abs(x * ox + y * oy),
+        abs(y * ox - x * oy),
+        abs(x * ex + y * ey),
+        abs(y * ex - x * ey),
+        rl,
+        rw,
+        known,
+        foot[0],
+        foot[1],
+        foot[2],
+    )
 
 
 def lateral_offsets(pred: _Prediction, acts: FloatArray) -> Any:
