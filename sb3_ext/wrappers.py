@@ -10,6 +10,7 @@ the state to one :class:`pcbf_filter.SafetyFilter` (rows, QP, look-ahead).
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Callable
 from typing import Any, SupportsFloat, cast
 
@@ -42,6 +43,32 @@ def _check_box(space: gym.Space[Any], what: str) -> gym.spaces.Box:
     if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
         raise InvalidTypeError(what, "the Box action space must have finite bounds")
     return space
+
+
+def _is_highway_env(env: Any) -> bool:
+    """Whether ``env.unwrapped`` is a highway-env env (without importing
+    highway-env: an env of it exists only once it is imported)."""
+    abstract = sys.modules.get("highway_env.envs.common.abstract")
+    base = getattr(env, "unwrapped", env)
+    return abstract is not None and isinstance(base, abstract.AbstractEnv)
+
+
+def _has_safety_state(env: gym.Env[Any, Any]) -> bool:
+    try:
+        return callable(env.get_wrapper_attr("safety_state"))
+    except AttributeError:
+        return False
+
+
+def adapted(env: gym.Env[Any, Any]) -> gym.Env[Any, Any]:
+    """``env``, or ``env`` behind :class:`envs.highway_adapter.HighwayEnvAdapter`
+    if it is a highway-env env without ``safety_state()`` in its chain (the
+    adapter raises, naming what to use, for what it cannot filter)."""
+    if _has_safety_state(env) or not _is_highway_env(env):
+        return env
+    from envs.highway_adapter import HighwayEnvAdapter
+
+    return HighwayEnvAdapter(env)
 
 
 def _safety_state_of(env: gym.Env[Any, Any]) -> Callable[[], SafetyState]:
@@ -166,7 +193,10 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
         An env exposing ``safety_state() -> SafetyState`` (itself or a wrapper
         in its chain: found with ``get_wrapper_attr``, so a wrapper that
         changes the state is seen) and whose action space is a finite 1-D
-        ``Box``.
+        ``Box``. A highway-env env without one is put behind
+        :class:`envs.highway_adapter.HighwayEnvAdapter` first (it needs
+        ``config={"action": {"type": "ContinuousAction", "lateral": False}}``
+        and says so otherwise); ``self.env`` is then the adapter.
     config : FilterConfig, optional
         Filter parameters; ``None`` is :class:`pcbf_filter.FilterConfig`'s
         defaults (order-2 rows, look-ahead guard, ``r_safe=8`` [m],
@@ -226,6 +256,7 @@ class PCBFWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorA
             noise_model=noise_model,
             **overrides,
         )
+        env = adapted(env)
         gym.ActionWrapper.__init__(self, env)
         box = _check_box(env.action_space, "env.action_space")
         # Looked up once: the chain below this wrapper does not change.
