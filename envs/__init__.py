@@ -28,4 +28,25 @@ for _env_id, (_entry, _kwargs, _steps) in _ENVS.items():
 
 ENV_IDS: tuple[str, ...] = tuple(_ENVS)
 
-__all__ = ["ENV_IDS"]
+#: highway-env's own envs behind the adapter, with the throttle-only action
+#: (``envs.highway_adapter``): ``pcbf/highway-v0``, ``pcbf/merge-v0``, ...
+HIGHWAY_ENV_IDS: tuple[str, ...] = (
+    "highway-v0",
+    "highway-fast-v0",
+    "merge-v0",
+    "roundabout-v0",
+    "intersection-v0",
+    "racetrack-v0",
+    "exit-v0",
+)
+
+for _env_id in HIGHWAY_ENV_IDS:
+    if f"pcbf/{_env_id}" not in registry:
+        register(
+            id=f"pcbf/{_env_id}",
+            entry_point="envs.highway_adapter:make_adapted",
+            kwargs={"env_id": _env_id},
+            disable_env_checker=False,
+        )
+
+__all__ = ["ENV_IDS", "HIGHWAY_ENV_IDS"]

@@ -16,7 +16,7 @@ from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from pcbf_filter import (
@@ -350,11 +350,34 @@ class InterventionCost(
         return obs, reward, terminated, truncated, info
 
 
+def _adapt_sub_envs(venv: VecEnv) -> None:
+    """Put highway-env sub-envs without ``safety_state()`` behind the adapter
+    (:func:`adapted`): in place for a ``DummyVecEnv``; a ``SubprocVecEnv``'s
+    live in other processes, so it raises, naming how to make them adapted."""
+    if venv.has_attr("safety_state"):
+        return
+    inner = venv.unwrapped
+    if isinstance(inner, DummyVecEnv):
+        inner.envs = [adapted(env) for env in inner.envs]
+        return
+    entries = [str(getattr(spec, "entry_point", "")) for spec in venv.get_attr("spec")]
+    if any(entry.startswith("highway_env") for entry in entries):
+        raise InvalidTypeError(
+            "venv",
+            "its sub-envs are highway-env envs without safety_state(); make each "
+            "behind the adapter: make_vec_env(id, wrapper_class=envs.highway_adapter."
+            "HighwayEnvAdapter, ...) or use the pcbf/<id> ids (e.g. 'pcbf/highway-v0')",
+        )
+
+
 class PCBFVecEnvFilter(VecEnvWrapper):
     """Filter all sub-envs' actions in one batched call per vector step.
 
     Works with ``DummyVecEnv`` and ``SubprocVecEnv``: the states are fetched with
-    ``env_method("safety_state")`` (through each sub-env's wrapper chain).
+    ``env_method("safety_state")`` (through each sub-env's wrapper chain). The
+    highway-env sub-envs of a ``DummyVecEnv`` get the adapter as with
+    :class:`PCBFWrapper`; a ``SubprocVecEnv``'s must be made with it
+    (``wrapper_class=HighwayEnvAdapter`` or the ``pcbf/<id>`` ids).
     Parameters are those of :class:`PCBFWrapper`; results equal the per-env
     wrapper's (padding rows for envs that see fewer vehicles are inactive).
     """
@@ -371,6 +394,7 @@ class PCBFVecEnvFilter(VecEnvWrapper):
     ) -> None:
         super().__init__(venv)
         box = _check_box(venv.action_space, "venv.action_space")
+        _adapt_sub_envs(venv)
         if not venv.has_attr("safety_state"):
             raise InvalidTypeError("venv", "every sub-env must expose safety_state()")
         self.safety_filter = _filter_parts(box, config, overrides, backend, strict)

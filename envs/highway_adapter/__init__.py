@@ -29,6 +29,7 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 from typing import Any
 
+from .. import HIGHWAY_ENV_IDS
 from .checks import LONGITUDINAL_ACTION, check_action_config, highway_base
 from .config import HighwayAdapterConfig
 from .ego import LaneKeptEgo
@@ -46,15 +47,7 @@ __all__ = [
 ]
 
 #: highway-env ids the adapter is tested on (registered as ``pcbf/<id>``).
-SUPPORTED: tuple[str, ...] = (
-    "highway-v0",
-    "highway-fast-v0",
-    "merge-v0",
-    "roundabout-v0",
-    "intersection-v0",
-    "racetrack-v0",
-    "exit-v0",
-)
+SUPPORTED: tuple[str, ...] = HIGHWAY_ENV_IDS
 
 
 def make_adapted(
@@ -81,5 +74,7 @@ def make_adapted(
 
     config = dict(config or {})
     config["action"] = {**LONGITUDINAL_ACTION, **dict(config.get("action") or {})}
-    env = gym.make(env_id, config=config, render_mode=render_mode)
+    env = gym.make(
+        env_id, config=config, render_mode=render_mode, disable_env_checker=True
+    )
     return HighwayEnvAdapter(env, **kwargs)
