@@ -223,9 +223,15 @@ def check_out(path: Path) -> Path:
 
 
 def check_env(env_id: str) -> str:
-    """``--env``: a registered Gymnasium id."""
+    """``--env``: a registered Gymnasium id (highway-env's ids too: it
+    registers them when imported, so an id not yet known imports it first)."""
+    import gymnasium as gym
+
     from sb3_ext.experiments.config import check_env_id
 
+    if isinstance(env_id, str) and env_id not in gym.registry:
+        with contextlib.suppress(ImportError):
+            import highway_env  # noqa: F401
     try:
         return check_env_id(env_id)
     except ValueError as exc:

@@ -29,3 +29,27 @@ NGSIMMerge-v0:
 SumoRampMerge-v0:
   <<: *ramp
   n_timesteps: 30000
+
+# highway-env's own envs behind the adapter (envs.highway_adapter; the
+# throttle-only action, highway-env's lane keeping; docs/highway.md).
+pcbf/highway-v0: &highway_env
+  <<: *ramp
+  n_timesteps: 50000
+
+pcbf/highway-fast-v0:
+  <<: *highway_env
+
+pcbf/merge-v0:
+  <<: *highway_env
+
+pcbf/roundabout-v0:
+  <<: *highway_env
+
+pcbf/intersection-v0:
+  <<: *highway_env
+
+pcbf/racetrack-v0:
+  <<: *highway_env
+
+pcbf/exit-v0:
+  <<: *highway_env

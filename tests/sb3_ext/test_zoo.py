@@ -22,7 +22,8 @@ def test_shipped_hyperparams_cover_every_env(algo, filtered):
             zoo.hyperparams_path(algo, filtered=True)
         return
     params = yaml.safe_load(zoo.hyperparams_path(algo, filtered=filtered).read_text())
-    assert set(params) == set(envs.ENV_IDS)
+    ids = {*envs.ENV_IDS, *(f"pcbf/{e}" for e in envs.HIGHWAY_ENV_IDS)}
+    assert set(params) == ids
     for env_id, hp in params.items():
         assert hp["policy"] == "MlpPolicy" and int(hp["n_timesteps"]) > 0, env_id
         assert eval(hp["policy_kwargs"])["net_arch"] == [64, 64]
