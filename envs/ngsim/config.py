@@ -141,6 +141,12 @@ class NGSIMMergeConfig(ConfigMixin):
         dataset heading. ``0`` is the paper's model (the action only accelerates
         along the heading, so the velocity direction is kept); ``1 / dt = 10``
         aligns it within one step, letting long rollouts follow the lane change.
+    start_spread : (float, float), default (0.0, 0.0), [m, m/s]
+        Standard deviations of the ego's start offset from the recorded state,
+        along the dataset heading: position, speed. ``(0, 0)`` starts on the
+        recorded ego (the paper); a spread lets short training rollouts see the
+        tracking errors a whole-episode rollout accumulates, so the policy
+        learns to correct them (docs/ngsim.md, "Offline SAPO-RM").
     """
 
     data_dir: str | None = None
@@ -156,6 +162,7 @@ class NGSIMMergeConfig(ConfigMixin):
     r_safe: float = 8.0
     collision_distance: float = 4.5
     heading_alignment: float = 0.0
+    start_spread: tuple[float, float] = (0.0, 0.0)
     host_noise_model: NoiseModel = field(init=False, repr=False)
     ego_noise_model: NoiseModel = field(init=False, repr=False)
 
@@ -183,6 +190,10 @@ class NGSIMMergeConfig(ConfigMixin):
                 "heading_alignment",
             ),
             allow_zero=True,
+        )
+        self._put(
+            "start_spread",
+            real_sequence("start_spread", self.start_spread, 2, low=0.0),
         )
         self._put(
             "collision_distance",

@@ -182,10 +182,27 @@ class NGSIMMergeEnv(MergeEnv):
                 clear = np.arange(last_start + 1)
             self._k = int(clear[self.np_random.integers(clear.size)])
         self._steps = 0
-        self._p = ep.ego_p[self._k].copy()
-        self._v = ep.ego_v[self._k].copy()
+        self._p, self._v = self._start_state()
         self._collided = False
         return self._observation(), self._info(truncated=False)
+
+    def _start_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The recorded ego state at ``_k``, offset along the dataset heading by
+        a ``start_spread`` draw (speed along it kept >= 0). A draw that would
+        start closer to the host than ``collision_distance`` is drawn again (up
+        to 10 times, then the recorded state is used)."""
+        ep, k, c = self._ep, self._k, self.config
+        p, v = ep.ego_p[k].copy(), ep.ego_v[k].copy()
+        sp, sv = c.start_spread
+        if sp == 0.0 and sv == 0.0:
+            return p, v
+        t = self._heading()
+        for _ in range(10):
+            dp, dv = self.np_random.standard_normal(2) * (sp, sv)
+            q = p + dp * t
+            if np.linalg.norm(ep.host_p[k] - q) >= c.collision_distance:
+                return q, v + max(dv, -max(float(v @ t), 0.0)) * t
+        return p, v
 
     def _episode_index(self, which: Any) -> int:
         if isinstance(which, str):

@@ -12,6 +12,7 @@ import pytest
 
 import envs  # noqa: F401  (registers the ids)
 from envs.ngsim.env import NGSIMMergeConfig, NGSIMMergeEnv, default_data_dir
+from envs.ngsim.storage import load_dataset
 from pcbf_filter import FilterConfig, SafetyState, constraints_from_state
 from pcbf_filter.noise import NoiseModel
 
@@ -32,7 +33,10 @@ def test_shipped_dataset_is_synthetic_and_small():
     d = default_data_dir()
     man = json.loads((d / "manifest.json").read_text())
     assert man["synthetic"] is True
-    assert sum(p.stat().st_size for p in d.iterdir()) < 400_000
+    # The paper-size set (~100,000 steps, 1,032 merges) stays a few MB.
+    assert sum(p.stat().st_size for p in d.iterdir()) < 4_000_000
+    assert man["splits"]["test"] >= 50
+    assert sum(e.n_steps for e in load_dataset(d).episodes) >= 100_000
     env = gym.make("NGSIMMerge-v0")
     assert env.unwrapped.data_dir == d
     assert len(env.unwrapped.episodes) == man["splits"]["train"]
@@ -434,3 +438,30 @@ def test_sb3_builds_from_the_env_id():
     assert model.env.render_mode == "rgb_array"
     frame = model.env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+
+
+def test_start_spread_offsets_the_start_along_the_heading(dataset_dir):
+    plain = NGSIMMergeEnv(data_dir=str(dataset_dir))
+    spread = NGSIMMergeEnv(data_dir=str(dataset_dir), start_spread=(2.0, 1.0))
+    again = NGSIMMergeEnv(data_dir=str(dataset_dir), start_spread=(2.0, 1.0))
+    dps, dvs = [], []
+    for seed in range(300):
+        plain.reset(seed=seed)
+        p0, v0 = plain.ego_state()
+        ep, k = plain.episode, plain.data_index
+        np.testing.assert_array_equal(p0, ep.ego_p[k])  # (0, 0): the recorded ego
+        _, info = spread.reset(seed=seed, options={"episode": plain._ep_index, "start": k})
+        again.reset(seed=seed, options={"episode": plain._ep_index, "start": k})
+        p, v = spread.ego_state()
+        np.testing.assert_array_equal(p, again.ego_state()[0])  # seeded
+        t = np.array([np.cos(ep.ego_psi[k]), np.sin(ep.ego_psi[k])])
+        n = np.array([-t[1], t[0]])
+        assert abs((p - p0) @ n) < 1e-9 and abs((v - v0) @ n) < 1e-9
+        assert v @ t >= -1e-12  # never starts reversing
+        assert info["min_distance"] >= spread.config.collision_distance
+        dps.append((p - p0) @ t)
+        dvs.append((v - v0) @ t)
+    assert 1.6 < np.std(dps) < 2.4 and 0.8 < np.std(dvs) < 1.2
+    for bad in ((-1.0, 0.0), (1.0,), (float("nan"), 0.0)):
+        with pytest.raises(ValueError, match="start_spread"):
+            NGSIMMergeEnv(data_dir=str(dataset_dir), start_spread=bad)
