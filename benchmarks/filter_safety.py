@@ -96,8 +96,22 @@ def settings(env_id: str) -> list[tuple[str, dict[str, Any]]]:
         return [("I-80 episodes (shipped data), whole", {"rollout_length": None})]
     if env_id == "SumoRampMerge-v0":
         return [("Krauss hosts, default flow", {})]
+    if env_id in HIGHWAY_ENVS:
+        return [("highway-env defaults, throttle only", {})]
     raise ValueError(f"env: no settings for {env_id!r}")
 
+
+#: highway-env's own envs behind the adapter (envs.highway_adapter): the
+#: unfiltered rows drive the same lane-kept ego.
+HIGHWAY_ENVS = (
+    "pcbf/highway-v0",
+    "pcbf/highway-fast-v0",
+    "pcbf/merge-v0",
+    "pcbf/roundabout-v0",
+    "pcbf/intersection-v0",
+    "pcbf/racetrack-v0",
+    "pcbf/exit-v0",
+)
 
 ENVS = (
     "RampMerge-v0",
@@ -106,6 +120,7 @@ ENVS = (
     "HighwayRampMerge-v0",
     "NGSIMMerge-v0",
     "SumoRampMerge-v0",
+    *HIGHWAY_ENVS,
 )
 
 
@@ -130,6 +145,44 @@ def train_ppo(env_id: str, steps: int, cache: Path) -> Path:
     return path
 
 
+def _highway_episodes(
+    policy: Any, job: dict[str, Any], form: dict[str, Any] | None
+) -> tuple[dict[str, float], int]:
+    """The metrics of ``job``'s episodes on a highway-env env (as
+    ``evaluate_agent`` computes them, from its per-episode statistics) and
+    how many ended in a crash with a vehicle changing into the ego's lane
+    (``info["collision_lane_change"]``)."""
+    from sb3_ext.experiments.config import FilterSettings
+    from sb3_ext.experiments.evaluate import _EpisodeStats, metrics_from_episodes
+    from sb3_ext.experiments.train import make_env
+
+    filtered = form is not None
+    env = make_env(
+        job["env_id"],
+        env_kwargs=job["env_kwargs"],
+        filtered=filtered,
+        filter_settings=None if form is None else FilterSettings(**form),
+    )
+    stats, lane_change = [], 0
+    for i in range(job["episodes"]):
+        _, info = env.reset(seed=SEED_BASE + i)
+        policy.reset(seed=SEED_BASE + i)
+        ep = _EpisodeStats(clear=float(info.get("cost", 0.0)) == 0.0)
+        done = False
+        while not done:
+            action = policy(env.unwrapped.safety_state())
+            _, reward, terminated, truncated, info = env.step(action)
+            done = bool(terminated or truncated)
+            ep.add_step(env.unwrapped.safety_state(), reward, info, filtered)
+        stats.append(ep)
+        lane_change += bool(info.get("collision_lane_change", False))
+    env.close()
+    metrics = metrics_from_episodes(stats, filtered)
+    metrics["episodes"] = float(job["episodes"])
+    metrics["steps"] = float(sum(e.steps for e in stats))
+    return metrics, lane_change
+
+
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """One (env, setting, driver, form) row."""
     import envs  # noqa: F401
@@ -137,6 +190,18 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     from sb3_ext.experiments.config import EvalConfig, FilterSettings
     from sb3_ext.experiments.evaluate import evaluate_agent
 
+    if job["env_id"] in HIGHWAY_ENVS:
+        t0 = time.perf_counter()
+        m, lane_change = _highway_episodes(
+            make_driver(job["driver"]), job, FORMS[job["form"]]
+        )
+        return {
+            **{k: job[k] for k in ("env_id", "setting", "driver", "form")},
+            "collisions": round(m["collision_rate"] * m["episodes"]),
+            "collisions_lane_change": lane_change,
+            **{k: float(v) for k, v in m.items()},
+            "wall_s": time.perf_counter() - t0,
+        }
     if job["driver"] == "ppo":
         from stable_baselines3 import PPO
 
@@ -181,8 +246,11 @@ def check_targets(
         # are out of any filter's reach (NGSIM's recorded starts): the
         # violation checks count the rest (both rates are reported).
         viol = r["cost_rate_after_clear"]
+        # A vehicle changing into the ego's lane: counted apart (shown in
+        # the tables), out of reach of longitudinal control when the ego is
+        # slow or beside it.
         checks = {
-            "no collision": r["collisions"] == 0,
+            "no collision": r["collisions"] - r.get("collisions_lane_change", 0) == 0,
             "violation <= 1 - eta": viol <= 1.0 - eta + 1e-12,
             "QP infeasible <= 1 %": r.get(
                 "qp_infeasible_rate_after_clear", r["qp_infeasible_rate"]
@@ -247,7 +315,9 @@ def summary(rows: list[dict[str, Any]], targets: list[dict[str, Any]]) -> list[s
             steps = sum(r["steps"] for r in sel)
             eps = int(sum(r["episodes"] for r in sel))
             viol = sum(r["cost_rate_after_clear"] * r["steps"] for r in sel) / steps
-            cell = f"{sum(r['collisions'] for r in sel)}/{eps} / {viol:.4f}"
+            cell = f"{sum(r['collisions'] for r in sel)}/{eps}"
+            cut_in = sum(r.get("collisions_lane_change", 0) for r in sel)
+            cell += f" ({cut_in} cut-in) / {viol:.4f}" if cut_in else f" / {viol:.4f}"
             if f != "none":
                 inf = sum(r["qp_infeasible_rate"] * r["steps"] for r in sel) / steps
                 cell += f" / {inf:.4f}"
@@ -294,7 +364,10 @@ def _row_tables(rows: list[dict[str, Any]], targets: list[dict[str, Any]]) -> li
 def _form_cell(r: dict[str, Any] | None, form: str) -> str:
     if r is None:
         return ""
-    c = f"{r['collisions']}/{int(r['episodes'])} / {_fmt(r['cost_rate'])}"
+    c = f"{r['collisions']}/{int(r['episodes'])}"
+    if r.get("collisions_lane_change"):
+        c += f" ({r['collisions_lane_change']} cut-in)"
+    c += f" / {_fmt(r['cost_rate'])}"
     if r["cost_rate"] > r["cost_rate_after_clear"]:
         c += f" ({_fmt(r['cost_rate_after_clear'])})"
     if form != "none":
@@ -323,6 +396,13 @@ def section(result: dict[str, Any]) -> str:
         "in brackets). Targets of each `order2` row: no collision; violation "
         "<= 1 - eta and <= unfiltered; QP infeasible <= 1 %; time to merge "
         "within 15 % of unfiltered for policies that merge safely unfiltered.",
+        "",
+        "highway-env's own envs (`pcbf/<id>`: the adapter, throttle only, "
+        "highway-env's lane keeping, unfiltered and filtered alike; "
+        "docs/highway.md): the violation is a vehicle's footprint within 1.5 m "
+        "of the ego's (`cost_clearance`), so traffic keeping its adjacent lane "
+        "does not count; a crash with a vehicle changing into the ego's lane "
+        "is shown as cut-in and left out of the no-collision target.",
         "",
         "Pooled per env id (violation after the first clear step):",
         "",
@@ -418,14 +498,18 @@ def main(argv: list[str] | None = None) -> int:
     ppo = {}
     if "ppo" in drivers:
         for env_id in env_ids:
-            ppo[env_id] = str(train_ppo(env_id, args.ppo_steps, args.cache))
+            if env_id not in HIGHWAY_ENVS:
+                ppo[env_id] = str(train_ppo(env_id, args.ppo_steps, args.cache))
     jobs = []
+    ppo_less = set(HIGHWAY_ENVS)
     for env_id in env_ids:
         sets = settings(env_id)
         if args.quick:
             sets = sets[-1:] if env_id.startswith("RampMerge") else sets[:1]
         for label, kwargs in sets:
-            for d in drivers:
+            # No PPO is trained on highway-env's envs here (their scripted
+            # drivers only; examples/highway_env_filter.py trains one).
+            for d in (d for d in drivers if d != "ppo" or env_id not in ppo_less):
                 for f in forms:
                     jobs.append(
                         {

@@ -12,8 +12,10 @@ Every field (:class:`pcbf_filter.SafetyState`), with its highway-env source:
 - ``others_speed_max``: each one's IDM desired speed, ``target_speed``
   clipped to its lane's speed limit (as ``IDMVehicle.acceleration`` does);
   a vehicle without a speed controller keeps its speed.
-- ``others_yield``: ``True`` for IDM drivers (they brake for a vehicle ahead
-  in their lane), ``False`` for anything else.
+- ``others_yield``: ``True`` for IDM drivers on the ego's lane (IDM brakes
+  for the vehicle ahead on its own lane only: one about to enter the ego's
+  lane at a merge, a roundabout or a junction does not see the ego yet),
+  ``False`` for anything else.
 - ``footprint``: the largest ``LENGTH x WIDTH`` among the ego and the
   vehicles in range (highway-env's collision rectangles; 5 x 2 m).
 - ``action_matrix``, ``action_offset``: ``ContinuousAction``'s map of the
@@ -44,7 +46,20 @@ from ..highway_merge.road import host_desired_speed
 from .config import HighwayAdapterConfig
 from .path import ego_path
 
-__all__ = ["clearances", "footprint_of", "policy_dt", "safety_state"]
+__all__ = [
+    "clearances",
+    "footprint_of",
+    "lane_change_crash",
+    "policy_dt",
+    "safety_state",
+]
+
+#: A crash partner this far off the ego's lane centre [m], heading along it
+#: within :data:`_ALONG` [rad], was changing into the ego's lane.
+_OFF_CENTRE = 1.0
+_ALONG = math.radians(30.0)
+#: Footprints closer than this [m] count as touching (the crash partner).
+_TOUCH = 0.5
 
 
 def policy_dt(config: dict[str, Any]) -> float:
@@ -82,6 +97,30 @@ def clearances(
     return out
 
 
+def _yields(vehicle: Any, ego: Any) -> bool:
+    """An IDM driver on the ego's lane (it brakes for the ego ahead)."""
+    return isinstance(vehicle, IDMVehicle) and vehicle.lane_index == ego.lane_index
+
+
+def lane_change_crash(ego: Any, others: list[Any], gaps: np.ndarray) -> bool:
+    """Whether the crashed ego was hit by a vehicle changing into its lane:
+    a crashed vehicle touching it (clearance below :data:`_TOUCH`) whose
+    centre is more than :data:`_OFF_CENTRE` off the ego's lane centre while
+    it heads along that lane (within :data:`_ALONG`). Longitudinal control
+    alone cannot always avoid these (one cutting in beside a slow ego)."""
+    if not ego.crashed:
+        return False
+    lane = ego.lane
+    for v, gap in zip(others, gaps, strict=True):
+        if not v.crashed or gap > _TOUCH:
+            continue
+        s, d = lane.local_coordinates(v.position)
+        off = abs(math.remainder(float(v.heading) - lane.heading_at(s), math.tau))
+        if abs(d) > _OFF_CENTRE and off < _ALONG:
+            return True
+    return False
+
+
 def safety_state(base: Any, cfg: HighwayAdapterConfig) -> SafetyState:
     """The filter's view of highway-env env ``base`` (its ego a
     :class:`.ego.LaneKeptEgo`): see the module docstring for every field."""
@@ -111,7 +150,7 @@ def safety_state(base: Any, cfg: HighwayAdapterConfig) -> SafetyState:
         accel_others=accel,
         path=ego_path(ego, base.road.network, cfg.path_time * speed_max),
         speed_max=speed_max,
-        others_yield=np.array([isinstance(v, IDMVehicle) for v in others], dtype=bool),
+        others_yield=np.array([_yields(v, ego) for v in others], dtype=bool),
         footprint=footprint_of([ego, *others]),
         accel_spread=cfg.accel_spread,
         others_speed_max=np.array(

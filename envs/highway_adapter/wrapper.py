@@ -14,7 +14,7 @@ from .._config import make_config
 from .checks import check_action_config, highway_base
 from .config import HighwayAdapterConfig
 from .ego import LaneKeptEgo, install_ego
-from .state import clearances, footprint_of, safety_state
+from .state import clearances, footprint_of, lane_change_crash, safety_state
 
 __all__ = ["HighwayEnvAdapter"]
 
@@ -53,7 +53,9 @@ class HighwayEnvAdapter(
     ``info`` gains, where the env does not set them: ``cost`` (1.0 while some
     vehicle's footprint is within ``cost_clearance`` of the ego's),
     ``min_distance`` (the smallest footprint clearance [m], ``inf`` with no
-    vehicle in range) and ``collision`` (highway-env's ``crashed``).
+    vehicle in range), ``collision`` (highway-env's ``crashed``) and
+    ``collision_lane_change`` (the crash partner was changing into the ego's
+    lane: :func:`.state.lane_change_crash`).
 
     Examples
     --------
@@ -118,8 +120,8 @@ class HighwayEnvAdapter(
         return safety_state(self.base, self.cfg)
 
     def _info(self, info: dict[str, Any]) -> dict[str, Any]:
-        """``info`` with ``cost``, ``min_distance`` and ``collision`` where the
-        env has none."""
+        """``info`` with ``cost``, ``min_distance``, ``collision`` and
+        ``collision_lane_change`` where the env has none."""
         ego = self.base.vehicle
         others = self.base.road.close_vehicles_to(
             ego, self.cfg.sensor_range, sort=False
@@ -130,5 +132,6 @@ class HighwayEnvAdapter(
             "cost": float(gap < self.cfg.cost_clearance),
             "min_distance": gap,
             "collision": bool(ego.crashed),
+            "collision_lane_change": lane_change_crash(ego, others, gaps),
         }
         return {**extra, **info}
