@@ -27,9 +27,13 @@ Usage::
 
     python benchmarks/filter_safety.py [--episodes 100] [--jobs 2]
         [--envs RampMerge-v0,...] [--drivers full_brake,...] [--forms none,...]
-        [--ppo-steps 50000] [--quick]
+        [--ppo-steps 50000] [--quick] [--name filter_safety]
 
-Writes ``benchmarks/results/filter_safety.json`` and
+highway-env's own envs (``pcbf/<id>``, :data:`HIGHWAY_ENVS`) run their
+scripted drivers only, with a crash with a vehicle changing into the ego's
+lane counted apart; their rows go in ``--name filter_safety_highway_env``.
+
+Writes ``benchmarks/results/filter_safety.json`` (``NAME.json``) and
 ``docs/figures/filter_safety_violation.png``, prints the tables; ``python
 benchmarks/report.py`` puts them in docs/results.md (:func:`section`).
 """
@@ -375,6 +379,17 @@ def _form_cell(r: dict[str, Any] | None, form: str) -> str:
     return c
 
 
+_HIGHWAY_NOTE = [
+    "highway-env's own envs (`pcbf/<id>`: the adapter, throttle only, "
+    "highway-env's lane keeping, unfiltered and filtered alike; "
+    "docs/highway.md): the violation is a vehicle's footprint within 1.5 m "
+    "of the ego's (`cost_clearance`), so traffic keeping its adjacent lane "
+    "does not count; a crash with a vehicle changing into the ego's lane "
+    "is shown as cut-in and left out of the no-collision target.",
+    "",
+]
+
+
 def section(result: dict[str, Any]) -> str:
     """The benchmark's part of docs/results.md, from its JSON ``result``."""
     rows, targets, meta = result["rows"], result["targets"], result["meta"]
@@ -397,13 +412,7 @@ def section(result: dict[str, Any]) -> str:
         "<= 1 - eta and <= unfiltered; QP infeasible <= 1 %; time to merge "
         "within 15 % of unfiltered for policies that merge safely unfiltered.",
         "",
-        "highway-env's own envs (`pcbf/<id>`: the adapter, throttle only, "
-        "highway-env's lane keeping, unfiltered and filtered alike; "
-        "docs/highway.md): the violation is a vehicle's footprint within 1.5 m "
-        "of the ego's (`cost_clearance`), so traffic keeping its adjacent lane "
-        "does not count; a crash with a vehicle changing into the ego's lane "
-        "is shown as cut-in and left out of the no-collision target.",
-        "",
+        *(_HIGHWAY_NOTE if any(r["env_id"] in HIGHWAY_ENVS for r in rows) else []),
         "Pooled per env id (violation after the first clear step):",
         "",
         *summary(rows, targets),
@@ -479,6 +488,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ppo-steps", type=int, default=50_000)
     p.add_argument("--cache", type=Path, default=ROOT / "runs" / "filter_safety")
     p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument(
+        "--name",
+        default="filter_safety",
+        help="the result file's name in --out (NAME.json), e.g. "
+        "filter_safety_highway_env for the highway-env rows",
+    )
     p.add_argument("--figure", type=Path, default=FIGURE)
     p.add_argument("--quick", action="store_true", help="one setting per env")
     p.add_argument(
@@ -553,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
         "ppo_steps": args.ppo_steps,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "filter_safety.json").write_text(
+    (args.out / f"{args.name}.json").write_text(
         json.dumps(
             {"meta": meta, "rows": rows, "targets": targets}, indent=1, default=float
         )
