@@ -87,3 +87,53 @@ def test_sumo_rows_run_through_the_same_code(bench):
     )
     assert row["episodes"] == 1 and row["steps"] > 0
     assert row["collisions"] == 0
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_highway_env_rows_run_through_the_adapter(bench):
+    """highway-env's merge-v0 (pcbf/merge-v0): full throttle crashes
+    unfiltered and not behind the filter; the rows count cut-ins apart."""
+    [(label, kwargs)] = bench.settings("pcbf/merge-v0")
+    rows = [
+        bench.run_one(
+            {
+                "env_id": "pcbf/merge-v0",
+                "setting": label,
+                "env_kwargs": kwargs,
+                "driver": "full_throttle",
+                "form": form,
+                "episodes": 3,
+                "ppo_path": None,
+            }
+        )
+        for form in ("none", "order2")
+    ]
+    none, new = rows
+    assert none["collisions"] >= 1 and new["collisions"] == 0
+    assert new["cost_rate"] <= none["cost_rate"]
+    assert {"collisions_lane_change", "qp_infeasible_rate"} <= set(new)
+    (target,) = bench.check_targets(rows)
+    assert target["checks"]["no collision"]
+
+
+def test_cut_in_crashes_are_shown_and_left_out_of_the_collision_target(bench):
+    rows = [
+        {
+            "env_id": "pcbf/highway-v0", "setting": "s", "driver": "coast",
+            "form": f, "collisions": c, "collisions_lane_change": k,
+            "episodes": 10.0, "cost_rate": 0.0, "cost_rate_after_clear": 0.0,
+            "qp_infeasible_rate": 0.0, "fallback_rate": 0.0,
+            "intervention_rate": 0.0, "success_rate": 0.0,
+            "time_to_merge_s": float("nan"), "mean_speed": 9.0, "steps": 100.0,
+        }
+        for f, c, k in (("none", 3, 1), ("order2", 2, 2))
+    ]  # fmt: skip
+    (t,) = bench.check_targets(rows)
+    assert t["checks"]["no collision"]
+    rows[1]["collisions"] = 3
+    (t,) = bench.check_targets(rows)
+    assert not t["checks"]["no collision"]
+    text = bench.section(
+        {"meta": {"command": "x", "episodes": 10}, "rows": rows, "targets": [t]}
+    )
+    assert "3/10 (2 cut-in)" in text and "highway-env's own envs" in text

@@ -77,3 +77,32 @@ def test_each_benchmark_runs_as_a_script(name):
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.startswith("usage:")
+
+
+def test_ngsim_offline(load_benchmark, tmp_path, monkeypatch):
+    bench = load_benchmark("ngsim_offline")
+    monkeypatch.setattr(bench, "SHIPPED", tmp_path / "models" / "m")
+    monkeypatch.setattr(bench, "FIGURES", tmp_path / "figures")
+    args = ["--presets", "tracking", "--epochs", "1", "--n-trajectories", "25"]
+    args += ["--episodes", "2", "--ship", "tracking", "--figures"]
+    args += ["--models-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "r.json")]
+    assert bench.main(args) == 0
+    data = _result(tmp_path / "r.json")
+    assert [(r["variant"], r["filter"]) for r in data["rows"]] == [
+        ("dataset ego", False),
+        ("tracking", False),
+        ("tracking", True),
+    ]
+    assert data["rows"][0]["tracking_error_mean_m"] == 0.0
+    assert data["meta"]["presets"]["tracking"]["epochs"] == 1
+    card = json.loads((tmp_path / "models" / "m.json").read_text())
+    assert card["card"]["evaluation"]["episodes"] == 2
+    assert (tmp_path / "models" / "m.zip").is_file()
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == [
+        "ngsim_dataset.png",
+        "ngsim_offline_0.png",
+        "ngsim_offline_1.png",
+    ]
+    assert "| tracking | PCBF |" in bench.section(data)
+    with pytest.raises(ValueError, match="--presets"):
+        bench.main(["--presets", "papper", "--out", str(tmp_path / "x.json")])
