@@ -14,7 +14,13 @@ from pcbf_filter.validation import choice, integer, positive_scalar, real, real_
 from .._config import ConfigMixin, real_sequence
 from ..noise_presets import resolve_noise
 
-__all__ = ["KMH", "SumoRampMergeConfig", "routes_xml", "sumo_options"]
+__all__ = [
+    "KMH",
+    "MEASURED_ACCEL_SPREAD",
+    "SumoRampMergeConfig",
+    "routes_xml",
+    "sumo_options",
+]
 
 KMH = 1.0 / 3.6
 _LANE_LIMIT = 16.67  # [m/s] speed limit of every lane (ramp.edg.xml)
@@ -60,6 +66,12 @@ class SumoRampMergeConfig(ConfigMixin):
         (it covers the one-step prediction error of the Krauss hosts, see
         docs/sumo.md). SUMO's hosts are random by their own models; this
         model is what the filter assumes.
+    host_accel_spread : float or None, default None, [m/s^2]
+        ``safety_state().accel_spread``: how much harder than they report the
+        hosts may accelerate along their lane in the next seconds. ``None``:
+        the bound measured for ``car_follow_model``
+        (:data:`MEASURED_ACCEL_SPREAD`); ``0`` counts on the reported
+        accelerations.
     merge_offset : float, default 30.0, [m]
         Distance into the acceleration lane where the ego's lane change starts.
     lane_change_duration : float, default 2.0, [s]
@@ -107,6 +119,7 @@ class SumoRampMergeConfig(ConfigMixin):
     car_follow_model: Literal["Krauss", "IDM"] = "Krauss"
     host_sigma: float = 0.5
     host_noise: Any = None
+    host_accel_spread: float | None = None
     merge_offset: float = 30.0
     lane_change_duration: float = 2.0
     dest_after_merge: float = 90.0
@@ -160,6 +173,13 @@ class SumoRampMergeConfig(ConfigMixin):
         self._put(
             "host_noise_model",
             resolve_noise(self.host_noise, NoiseModel.isotropic(0.25)),
+        )
+        spread = self.host_accel_spread
+        self._put(
+            "host_accel_spread",
+            MEASURED_ACCEL_SPREAD[self.car_follow_model]
+            if spread is None
+            else positive_scalar("host_accel_spread", spread, allow_zero=True),
         )
 
 
@@ -225,6 +245,16 @@ def sumo_options(
 
 
 #: Fields that must be > 0 and those that must be >= 0.
+#: How much harder than reported SUMO's hosts accelerate [m/s^2], per
+#: car-following model: the 99th percentile over every host and step of
+#: ``2 (x_real(t) - x_pred(t)) / t^2`` for 0.5 <= t <= 6 s, ``x`` the advance
+#: along the host's heading and ``x_pred`` the prediction at its reported speed
+#: and acceleration (stopping, not reversing), rounded up over flows x0.5, x1
+#: and x2 of the default (20 episodes each, random ego actions;
+#: ``benchmarks/sumo_spread.py``). Krauss's random braking ("dawdling") is reported
+#: as a deceleration the driver then takes back: hence its larger bound.
+MEASURED_ACCEL_SPREAD = {"Krauss": 1.4, "IDM": 0.6}
+
 _POSITIVE = (
     "dt",
     "u_max",

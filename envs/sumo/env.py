@@ -154,6 +154,7 @@ class SumoRampMergeEnv(SafetyInterface, MergeEnv):
         self._hp = np.zeros((0, 2))
         self._hh = np.zeros((0, 2))
         self._hv = np.zeros((0, 2))
+        self._hmax = np.zeros(0)
         self._ha = np.zeros((0, 2))
         self._hids: list[str] = []
         self._lc_requested = False
@@ -235,6 +236,7 @@ class SumoRampMergeEnv(SafetyInterface, MergeEnv):
             tc.VAR_LANEPOSITION,
             tc.VAR_SPEED_LAT,
             tc.VAR_DISTANCE,
+            tc.VAR_ALLOWED_SPEED,
         )
         api.vehicle.subscribeContext(
             EGO, tc.CMD_GET_VEHICLE_VARIABLE, c.sensor_range + 2 * c.vehicle_length,
@@ -251,7 +253,7 @@ class SumoRampMergeEnv(SafetyInterface, MergeEnv):
             raise RuntimeError("SUMO lost the ego (it left the network)")
         c, road = self.config, self._geometry()
         hl = 0.5 * c.vehicle_length
-        POS, ANG, SPD, ACC, LANE, LPOS, VLAT, DIST = self._vars
+        POS, ANG, SPD, ACC, LANE, LPOS, VLAT, DIST, VMAX = self._vars
         e = res[EGO]
         psi = math.radians(90.0 - e[ANG])
         self._h = h = np.array([math.cos(psi), math.sin(psi)])
@@ -270,12 +272,16 @@ class SumoRampMergeEnv(SafetyInterface, MergeEnv):
             hh = np.stack([np.cos(ang), np.sin(ang)], axis=1)
             spd = np.array([v[SPD] for v in vals])
             acc = np.array([v[ACC] for v in vals])
+            # The speed each driver keeps to: its lane's limit times its speed
+            # factor (SUMO's allowed speed), which it does not exceed.
+            self._hmax = np.array([v[VMAX] for v in vals])
             self._hp = front - hl * hh
             self._hh = hh
             self._hv = spd[:, None] * hh
             self._ha = acc[:, None] * hh
         else:
             self._hp = self._hh = self._hv = self._ha = np.zeros((0, 2))
+            self._hmax = np.zeros(0)
         d = np.hypot(*(self._hp - self._p).T) if k else np.zeros(0)
         self._hd = d
         seen = d <= c.sensor_range

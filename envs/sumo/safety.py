@@ -36,7 +36,9 @@ class SafetyInterface:
         ego's heading, ``M = t (u_max - u_min)/2``, ``u0 = t (u_max + u_min)/2``;
         ``action_low`` carries the no-reverse limit; ``path`` is the ego's
         route (:meth:`_path`); ``speed_max`` is ``ego_max_speed``; every host
-        yields (SUMO drivers brake for a vehicle ahead in their lane).
+        yields (SUMO drivers brake for a vehicle ahead in their lane);
+        ``accel_spread`` is ``host_accel_spread``, ``others_speed_max`` each
+        host's allowed speed (its lane's limit times its speed factor).
         """
         c, idx = self.config, self._safe_idx
         k = int(idx.size)
@@ -56,6 +58,8 @@ class SafetyInterface:
             mean_others=np.tile(self._host_mean, (k, 1)),
             cov_others=np.tile(self._host_cov, (k, 1, 1)),
             accel_others=self._ha[idx],
+            accel_spread=c.host_accel_spread,
+            others_speed_max=self._hmax[idx],
             path=self._path(),
             speed_max=c.ego_max_speed,
             others_yield=np.ones(k, dtype=bool),

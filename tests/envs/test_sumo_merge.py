@@ -72,11 +72,24 @@ def test_misspelt_keyword_raises_type_error_naming_it() -> None:
         ("backend", "ray"),
         ("n_obs_hosts", 0),
         ("host_noise", "no-such-preset"),
+        ("host_accel_spread", -0.5),
+        ("host_accel_spread", float("nan")),
     ],
 )
 def test_invalid_config_raises_value_error_naming_the_field(field, value) -> None:
     with pytest.raises(ValueError, match=field):
         SumoRampMergeConfig(**{field: value})
+
+
+def test_accel_spread_is_the_measured_bound_of_the_car_following_model() -> None:
+    from envs.sumo.config import MEASURED_ACCEL_SPREAD
+
+    for model in ("Krauss", "IDM"):
+        c = SumoRampMergeConfig(car_follow_model=model)
+        assert c.host_accel_spread == MEASURED_ACCEL_SPREAD[model] > 0
+    assert SumoRampMergeConfig(host_accel_spread=0.0).host_accel_spread == 0.0
+    # Krauss's random braking is taken back: a larger bound than IDM's.
+    assert MEASURED_ACCEL_SPREAD["Krauss"] > MEASURED_ACCEL_SPREAD["IDM"]
 
 
 # ----------------------------------------------------------- network
@@ -231,6 +244,10 @@ def test_safety_state_is_sumos_view_with_path_and_reactive_hosts(sumo) -> None:
         s = u.safety_state()
         k = s.n_others
         assert s.p_others.shape == (k, 2) and s.others_yield.all()
+        assert s.accel_spread == u.config.host_accel_spread
+        # Each host's allowed speed bounds the speed it reaches.
+        assert s.others_speed_max.shape == (k,)
+        assert np.all(np.hypot(*s.v_others.T) <= s.others_speed_max + 1e-6)
         assert s.speed_max == u.config.ego_max_speed
         # The path starts behind or at the ego and passes within 0.5 m of it.
         seg_a, seg_b = s.path[:-1], s.path[1:]
