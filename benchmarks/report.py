@@ -121,10 +121,13 @@ def _pct(x: float) -> str:
 
 
 def _models() -> str:
-    """The shipped models and what their cards measured (``pcbf evaluate``)."""
+    """The shipped RampMerge models and what their cards measured (``pcbf
+    evaluate``); the offline NGSIM model's card is its benchmark's row."""
     rows = []
     for card_path in sorted(MODELS.glob("*.json")):
         card = json.loads(card_path.read_text())
+        if card["env_id"] == "NGSIMMerge-v0":
+            continue
         ev = card["card"]["evaluation"]
         rows.append(
             [
@@ -177,19 +180,7 @@ def _paper_figures() -> str:
         ]
         for gain, r in data["alpha"]["rows"].items()
     ]
-    ngsim = data["ngsim"]
-    episodes = [
-        [
-            e["episode"],
-            e["steps"],
-            f"{e['tracking_error_mean_m']:.1f}",
-            f"{e['min_distance_policy_m']:.2f}",
-            f"{e['min_distance_data_m']:.2f}",
-        ]
-        for e in ngsim["episodes"]
-    ]
     commands = sorted(set(data["commands"].values()))
-    head = ["test episode", "frames", "tracking error [m]", "closest: policy [m]"]
     return "\n".join(
         [
             "Runs: " + "; ".join(f"`{c}`" for c in commands) + ".",
@@ -208,15 +199,6 @@ def _paper_figures() -> str:
             *table(["gain", "collisions", "min dist [m]", "return", "merges"], alpha),
             "",
             "![gain study](figures/saporm_alpha_study.png)",
-            "",
-            f"Offline NGSIM (Figs. 4, 8): {ngsim['epochs']} epochs of "
-            f"{ngsim['trajectories_per_epoch']} rollouts of "
-            f"{ngsim['rollout_length']} steps from dataset states, each test "
-            "episode rolled out whole, unfiltered:",
-            "",
-            *table([*head, "closest: dataset ego [m]"], episodes),
-            "",
-            "![NGSIM rollout](figures/saporm_ngsim_0.png)",
             "",
         ]
     )
@@ -283,6 +265,8 @@ SECTIONS: dict[str, Callable[[], str]] = {
     "models": _models,
     "paper_figures": _paper_figures,
     "ngsim_load": _from_benchmark("ngsim_load"),
+    "ngsim_offline": _from_benchmark("ngsim_offline"),
+    "sumo_spread": _from_benchmark("sumo_spread"),
 }
 
 

@@ -7,19 +7,16 @@
 ``--alpha``  Fig. 7: SAPORM retrained with the rows' first gain 0.75 and 15
              (hosts 20 km/h, the recipe of ``scripts/train_models.py``
              otherwise) -> ``docs/figures/saporm_alpha_study.png``.
-``--ngsim``  Figs. 4 and 8: SAPORM trained offline on NGSIMMerge-v0 (rollouts
-             of 4 steps from dataset states, as the paper; 5000 trajectories per
-             epoch, ``--ngsim-epochs`` epochs instead of 100) and rolled out
-             unfiltered over whole test episodes against the dataset ego ->
-             ``docs/figures/saporm_ngsim_*.png``.
+
+The offline NGSIM experiment (Figs. 4, 7, 8) is ``benchmarks/ngsim_offline.py``.
 
 Every part also writes its figures' numbers to
 ``benchmarks/results/paper_figures.json`` (merged with the parts not rerun).
 
 Usage::
 
-    python scripts/paper_figures.py [--cases] [--alpha] [--ngsim]
-        [--timesteps 200000] [--ngsim-epochs 10] [--episodes 200]
+    python scripts/paper_figures.py [--cases] [--alpha]
+        [--timesteps 200000] [--episodes 200]
 """
 
 from __future__ import annotations
@@ -33,7 +30,6 @@ from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ROOT / "docs" / "figures"
@@ -138,77 +134,15 @@ def alpha(timesteps: int, episodes: int) -> dict[str, Any]:
     return {"alpha": {"gain": gain, "timesteps": timesteps, "rows": table}}
 
 
-def ngsim(epochs: int) -> dict[str, Any]:
-    import gymnasium as gym
-    import torch
-
-    import envs  # noqa: F401
-    from envs.ngsim.plot import plot_policy, rollout_policy
-    from sb3_ext import SAPORM
-
-    torch.set_num_threads(1)
-    recipe, net = _recipe()
-    n_traj, length = 5000, 4
-    train_env = gym.make("NGSIMMerge-v0", rollout_length=length)
-    t0 = time.perf_counter()
-    model = SAPORM(
-        "MlpPolicy",
-        train_env,
-        seed=0,
-        policy_kwargs=net,
-        **{**recipe, "n_steps": n_traj * length},
-    )
-    model.learn(n_traj * length * epochs)
-    train_s = time.perf_counter() - t0
-    test = gym.make("NGSIMMerge-v0", split="test", rollout_length=None)
-    base = test.unwrapped
-    rows = []
-    for i, ep in enumerate(base.episodes):
-        p = rollout_policy(test, model, episode=i, start=0)
-        n = min(len(p), ep.n_steps)
-        track = np.linalg.norm(p[:n] - ep.ego_p[:n], axis=1)
-        d_policy = np.linalg.norm(p[:n] - ep.host_p[:n], axis=1)
-        d_data = np.linalg.norm(ep.ego_p[:n] - ep.host_p[:n], axis=1)
-        rows.append(
-            {
-                "episode": str(ep.episode_id),
-                "steps": int(n),
-                "tracking_error_mean_m": float(track.mean()),
-                "tracking_error_max_m": float(track.max()),
-                "min_distance_policy_m": float(d_policy.min()),
-                "min_distance_data_m": float(d_data.min()),
-            }
-        )
-        if i < 2:
-            plot_policy(
-                ep,
-                p,
-                FIGURES / f"saporm_ngsim_{i}.png",
-                title=f"episode {ep.episode_id} (test split): SAPORM, no filter "
-                "(black) vs dataset ego (green)",
-            )
-    return {
-        "ngsim": {
-            "epochs": epochs,
-            "trajectories_per_epoch": n_traj,
-            "rollout_length": length,
-            "train_s": train_s,
-            "episodes": rows,
-        }
-    }
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", action="store_true")
     p.add_argument("--alpha", action="store_true")
-    p.add_argument("--ngsim", action="store_true")
     p.add_argument("--timesteps", type=int, default=200_000)
-    p.add_argument("--ngsim-epochs", type=int, default=10)
     p.add_argument("--episodes", type=int, default=200)
     args = p.parse_args(argv)
-    if not (args.cases or args.alpha or args.ngsim):
-        p.error("choose at least one of --cases, --alpha, --ngsim")
+    if not (args.cases or args.alpha):
+        p.error("choose at least one of --cases, --alpha")
     from envs._io import atomic_write
     from sb3_ext.experiments.compare import dumps_json
 
@@ -219,10 +153,8 @@ def main(argv: list[str] | None = None) -> None:
         results.update(cases(args.episodes))
     if args.alpha:
         results.update(alpha(args.timesteps, args.episodes))
-    if args.ngsim:
-        results.update(ngsim(args.ngsim_epochs))
     results.setdefault("commands", {})
-    for part in ("cases", "alpha", "ngsim"):
+    for part in ("cases", "alpha"):
         if getattr(args, part):
             results["commands"][part] = "python scripts/paper_figures.py " + " ".join(
                 argv if argv is not None else __import__("sys").argv[1:]

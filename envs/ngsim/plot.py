@@ -15,7 +15,12 @@ from typing import Any
 import numpy as np
 
 from pcbf_filter.errors import InvalidArgumentError
-from pcbf_filter.validation import as_finite_array, check_shape, integer
+from pcbf_filter.validation import (
+    as_finite_array,
+    check_shape,
+    integer,
+    positive_scalar,
+)
 
 from .._io import atomic_write
 from .extract import MergeEpisode
@@ -122,6 +127,7 @@ def plot_policy(
     *,
     start: int = 0,
     title: str | None = None,
+    r_safe: float | None = None,
 ) -> Path:
     """A policy's ego trajectory (black) against the dataset's (green, Fig. 4/8).
 
@@ -134,6 +140,9 @@ def plot_policy(
         Output ``.png``.
     start : int
         Dataset index where the rollout began.
+    r_safe : float, optional, [m]
+        If given, a second panel: the distance to the host over time of the
+        policy's ego and of the dataset ego, with ``r_safe`` dashed.
     """
     p = as_finite_array("policy_p", policy_p)
     check_shape("policy_p", p, (None, 2))
@@ -141,25 +150,48 @@ def plot_policy(
         raise InvalidArgumentError("policy_p", "needs at least one position")
     integer("start", start, low=0, high=episode.n_steps - 1)
     end = min(start + len(p), episode.n_steps)
-    fig, ax = _figure()
+    p = p[: end - start]
+    fig, ax = _figure((8.0, 6.0) if r_safe is not None else (8.0, 4.0))
+    if r_safe is not None:
+        ax.remove()
+        ax, ax_d = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)
+        _distance_panel(ax_d, episode, p, start, positive_scalar("r_safe", r_safe))
+    for q, color, label, ls in (
+        (episode.host_p[start:end], HOST_COLOR, "host (data)", "-"),
+        (episode.ego_p[start:end], DATA_EGO_COLOR, "ego (data)", "-"),
+        (p, EGO_COLOR, "ego (policy)", "--"),
+    ):
+        ax.plot(q[:, 0], q[:, 1], color=color, ls=ls, label=label)
+    d = np.linalg.norm(episode.host_p[start:end] - p, axis=1)
+    title = title or f"{episode.episode_id}: min distance {d.min():.1f} m"
+    return _save_road_plot(fig, ax, title, path)
+
+
+def _distance_panel(
+    ax: Any, episode: MergeEpisode, p: np.ndarray, start: int, r_safe: float
+) -> None:
+    """Distance to the host over the dataset's time [s]: policy, dataset ego,
+    ``r_safe``."""
+    end = start + len(p)
+    t = episode.t[start:end]
+    host = episode.host_p[start:end]
     ax.plot(
-        episode.host_p[start:end, 0],
-        episode.host_p[start:end, 1],
-        color=HOST_COLOR,
-        label="host (data)",
-    )
-    ax.plot(
-        episode.ego_p[start:end, 0],
-        episode.ego_p[start:end, 1],
+        t,
+        np.linalg.norm(host - episode.ego_p[start:end], axis=1),
         color=DATA_EGO_COLOR,
         label="ego (data)",
     )
-    ax.plot(p[:, 0], p[:, 1], color=EGO_COLOR, ls="--", label="ego (policy)")
-    d = np.linalg.norm(
-        episode.host_p[start : start + len(p)][: end - start] - p[: end - start], axis=1
+    ax.plot(
+        t,
+        np.linalg.norm(host - p, axis=1),
+        color=EGO_COLOR,
+        ls="--",
+        label="ego (policy)",
     )
-    title = title or f"{episode.episode_id}: min distance {d.min():.1f} m"
-    return _save_road_plot(fig, ax, title, path)
+    ax.axhline(r_safe, color="tab:red", ls=":", label=f"R_safe = {r_safe:g} m")
+    ax.set_xlabel("time from the merge frame [s]")
+    ax.set_ylabel("distance to host [m]")
+    ax.legend(loc="best", fontsize=8)
 
 
 def rollout_policy(

@@ -1,7 +1,16 @@
-"""Offline SAPO-RM judged on NGSIMMerge-v0's test split (paper sec. 4.2).
+"""Offline SAPO-RM on NGSIMMerge-v0: the paper's protocol (sec. 4.2) and its
+figures on the test split.
 
-Each test episode is rolled out whole, from its first recorded frame, with the
-dataset host replayed, and compared with the dataset ego it should follow:
+Training (:func:`train_offline`, :data:`OFFLINE_PRESETS`): SAPORM on rollouts
+of ``rollout_length`` steps started at random dataset states,
+``n_trajectories`` rollouts per update, ``epochs`` updates; the ``"paper"``
+preset is the paper's protocol whole (4 steps, 5,000 trajectories, 100 epochs,
+actor 256-256, critic 256, ``alpha = 0.75``, ``eta = 0.99``, ``dt = 0.01``,
+``R_safe = 8`` m).
+
+Evaluation: each test episode is rolled out whole, from its first recorded
+frame, with the dataset host replayed, and compared with the dataset ego it
+should follow:
 
 1. :func:`rollout_positions`: the policy's ego positions (the ``"dataset"``
    reference replays the recorded ego instead); a collision ends the rollout.
@@ -21,7 +30,9 @@ dataset host replayed, and compared with the dataset ego it should follow:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import gymnasium as gym
@@ -31,11 +42,111 @@ import envs  # noqa: F401  (registers NGSIMMerge-v0)
 from envs.ngsim.episodes import MergeEpisode
 from envs.ngsim.loader import FRAME_DT
 from pcbf_filter.errors import InvalidArgumentError
-from pcbf_filter.validation import int_at_least
+from pcbf_filter.validation import choice, int_at_least
 
+from ..saporm.settings import PAPER_DEFAULTS
 from ..wrappers import PCBFWrapper
 
-__all__ = ["episode_row", "evaluate_offline", "rollout_positions", "summarize"]
+__all__ = [
+    "OFFLINE_PRESETS",
+    "OfflinePreset",
+    "episode_row",
+    "evaluate_offline",
+    "rollout_positions",
+    "summarize",
+    "train_offline",
+]
+
+_PAPER_NET = PAPER_DEFAULTS["policy_kwargs"]
+_PAPER_ROWS = {k: PAPER_DEFAULTS[k] for k in ("alpha", "eta", "cbf_dt", "r_safe")}
+
+
+@dataclass(frozen=True)
+class OfflinePreset:
+    """An offline training protocol on ``NGSIMMerge-v0``.
+
+    Parameters
+    ----------
+    name : str
+    env_kwargs : dict
+        ``NGSIMMerge-v0`` keywords of training *and* evaluation (the ego's
+        dynamics), besides ``rollout_length``.
+    train_env_kwargs : dict
+        Keywords of the training env only (e.g. ``start_spread``).
+    saporm_kwargs : dict
+        SAPORM keywords besides ``n_steps`` and ``policy_kwargs``.
+    n_trajectories, rollout_length, epochs : int
+        ``n_trajectories * rollout_length`` transitions per update, ``epochs``
+        updates.
+    """
+
+    name: str
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    train_env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    saporm_kwargs: Mapping[str, Any] = field(default_factory=lambda: _PAPER_ROWS)
+    n_trajectories: int = 5000
+    rollout_length: int = 4
+    epochs: int = 100
+
+    def __post_init__(self) -> None:
+        for name in ("n_trajectories", "rollout_length", "epochs"):
+            object.__setattr__(self, name, int_at_least(name, getattr(self, name), 1))
+        for name in ("env_kwargs", "train_env_kwargs", "saporm_kwargs"):
+            object.__setattr__(self, name, MappingProxyType(dict(getattr(self, name))))
+
+    @property
+    def timesteps(self) -> int:
+        return self.n_trajectories * self.rollout_length * self.epochs
+
+
+#: ``"paper"``: the paper's protocol (sec. 4.2.2) on the paper's ego model (the
+#: action only accelerates along the dataset heading). ``"tracking"``: the same
+#: protocol and rows with two changes to what the ego and its rollouts are: the
+#: ego's velocity turns onto the dataset heading (``heading_alignment`` 5 /s,
+#: the lane keeping a real car has), and training rollouts start up to a few
+#: metres and m/s off the recorded ego (``start_spread``), so the policy sees
+#: the tracking errors a whole episode accumulates (docs/ngsim.md).
+OFFLINE_PRESETS: dict[str, OfflinePreset] = {
+    "paper": OfflinePreset("paper"),
+    "tracking": OfflinePreset(
+        "tracking",
+        env_kwargs={"heading_alignment": 5.0},
+        train_env_kwargs={"start_spread": (2.0, 1.0)},
+    ),
+}
+
+
+def train_offline(
+    preset: str | OfflinePreset,
+    *,
+    epochs: int | None = None,
+    seed: int = 0,
+    data_dir: str | None = None,
+) -> Any:
+    """SAPORM trained by ``preset`` (a name of :data:`OFFLINE_PRESETS`).
+
+    ``epochs`` overrides the preset's; ``data_dir`` the env's dataset (default:
+    the shipped one). Returns the trained :class:`sb3_ext.SAPORM`.
+    """
+    from sb3_ext import SAPORM
+
+    if isinstance(preset, str):
+        preset = OFFLINE_PRESETS[choice("preset", preset, tuple(OFFLINE_PRESETS))]
+    n = preset.epochs if epochs is None else int_at_least("epochs", epochs, 1)
+    kw = {**preset.env_kwargs, **preset.train_env_kwargs}
+    if data_dir is not None:
+        kw["data_dir"] = data_dir
+    env = gym.make("NGSIMMerge-v0", rollout_length=preset.rollout_length, **kw)
+    model = SAPORM(
+        "MlpPolicy",
+        env,
+        seed=seed,
+        n_steps=preset.n_trajectories * preset.rollout_length,
+        policy_kwargs=_PAPER_NET,
+        **preset.saporm_kwargs,
+    )
+    return model.learn(preset.n_trajectories * preset.rollout_length * n)
+
 
 #: Lane_ID of the on-ramp and the auxiliary lane (``envs.ngsim.ExtractConfig``).
 _RAMP_LANE, _AUX_LANE = 7, 6
@@ -120,14 +231,12 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     track = np.concatenate([r["_track"] for r in rows])
     outside = [r for r in rows if not r["starts_inside_r_safe"]]
     merges = [r["time_to_merge_s"] for r in rows if r["time_to_merge_s"] is not None]
-    driven = sum(r["distance_driven_m"] for r in rows)
-    mean_track = [r["tracking_error_mean_m"] * (r["steps"] + 1) for r in rows]
+    driven = sum(r["distance_driven_m"] for r in rows) / len(rows)
     return {
         "episodes": len(rows),
         "tracking_error_mean_m": float(track.mean()),
         "tracking_error_p95_m": float(np.percentile(track, 95)),
-        "tracking_error_per_distance": float(sum(mean_track) / len(track))
-        / max(driven / len(rows), 1e-9),
+        "tracking_error_per_distance": float(track.mean()) / max(driven, 1e-9),
         "collisions": int(sum(r["collision"] for r in rows)),
         "starts_inside_r_safe": len(rows) - len(outside),
         "kept_r_safe_share": (

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 
@@ -106,3 +107,31 @@ def test_ngsim_offline(load_benchmark, tmp_path, monkeypatch):
     assert "| tracking | PCBF |" in bench.section(data)
     with pytest.raises(ValueError, match="--presets"):
         bench.main(["--presets", "papper", "--out", str(tmp_path / "x.json")])
+
+
+def test_sumo_spread(load_benchmark, tmp_path):
+    pytest.importorskip("sumo", reason="needs the extra pcbf-sb3[sumo]")
+    bench = load_benchmark("sumo_spread")
+    args = ["--episodes", "1", "--flows", "1", "--models", "IDM"]
+    assert bench.main([*args, "--out", str(tmp_path)]) == 0
+    data = _result(tmp_path / "sumo_spread.json")
+    (row,) = data["rows"]
+    assert row["samples"] > 0 and row["q50"] <= row["q99"] <= row["max"]
+    assert data["bound"] == {"IDM": row["q99"]}
+    assert "| IDM | x1 |" in bench.section(data)
+
+
+def test_required_spread_is_the_closed_form(load_benchmark):
+    bench = load_benchmark("sumo_spread")
+    h = np.array([1.0, 0.0])
+    # Reported: 10 m/s, no acceleration; realised: 1 m/s^2 from the start.
+    track = {
+        s: (np.array([10.0 * s * 0.1 + 0.5 * (s * 0.1) ** 2, 0.0]), 10.0, 0.0, h)
+        for s in range(80)
+    }
+    req = bench.required_spread(track, 0.1)
+    assert req[0] == pytest.approx(1.0)  # 2 (0.5 t^2) / t^2 at every t
+    # Reported braking to a stop within the horizon, realised standing still:
+    # the prediction stops too, so nothing is required beyond it.
+    still = {s: (np.zeros(2), 2.0 if s == 0 else 0.0, -4.0, h) for s in range(80)}
+    assert bench.required_spread(still, 0.1)[0] == pytest.approx(-2.0 * 0.5 / 36.0)

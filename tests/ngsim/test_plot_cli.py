@@ -27,6 +27,10 @@ def test_plot_dataset_and_policy(dataset_dir, tmp_path):
     np.testing.assert_array_equal(traj[0], env.episodes[0].ego_p[5])
     out = plot_policy(env.episodes[0], traj, tmp_path / "sub" / "fig8.png", start=5)
     assert out.read_bytes()[:8] == PNG_MAGIC
+    # With r_safe a distance panel goes below the road: a taller image.
+    both = plot_policy(env.episodes[0], traj, tmp_path / "f8d.png", start=5, r_safe=8)
+    height = [int.from_bytes(f.read_bytes()[20:24], "big") for f in (out, both)]
+    assert height[1] > 1.3 * height[0]
     assert not list(tmp_path.rglob("*.tmp.png"))
     assert not list(tmp_path.rglob("*.tmp"))
 
@@ -41,6 +45,8 @@ def test_plot_errors(dataset_dir, tmp_path):
         plot_policy(ds.episodes[0], np.zeros((3, 3)), tmp_path / "x.png")
     with pytest.raises(ValueError, match="policy_p"):
         plot_policy(ds.episodes[0], np.full((3, 2), np.nan), tmp_path / "x.png")
+    with pytest.raises(ValueError, match="r_safe"):
+        plot_policy(ds.episodes[0], np.zeros((3, 2)), tmp_path / "x.png", r_safe=-1.0)
     with pytest.raises(ValueError, match="max_episodes"):
         plot_dataset(ds.episodes, tmp_path / "x.png", max_episodes=0)
 

@@ -84,3 +84,23 @@ def test_a_distilled_model_names_its_source_and_keeps_its_settings(speed):
     for key in ("algo", "algo_kwargs", "env_kwargs", "policy_kwargs", "seed"):
         assert card[key] == source[key], key
     assert card["model_sha256"] != source["model_sha256"]
+
+
+def test_offline_ngsim_model_reproduces_its_card():
+    """``models/saporm_ngsim_offline.zip``: rolled out again over the test split
+    (``benchmarks/ngsim_offline.py``'s evaluation), it gives its card's figures."""
+    import hashlib
+
+    from sb3_ext import SAPORM
+    from sb3_ext.experiments.offline import evaluate_offline
+
+    card = _card("saporm_ngsim_offline")
+    path = MODELS / "saporm_ngsim_offline.zip"
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == card["model_sha256"]
+    model = SAPORM.load(path, device="cpu")
+    _, got = evaluate_offline(model, env_kwargs=card["env_kwargs"])
+    for key, value in card["card"]["evaluation"].items():
+        if isinstance(value, float):
+            assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+        else:  # counts and None: exact
+            assert got[key] == value, key

@@ -76,3 +76,25 @@ def test_row_and_summary_figures(episodes):
         evaluate_offline("dataset", split="val", filter_kwargs={})
     with pytest.raises(InvalidArgumentError, match="n_episodes"):
         evaluate_offline("dataset", split="val", n_episodes=0)
+
+
+def test_presets_and_their_checks():
+    from sb3_ext.experiments.offline import OFFLINE_PRESETS, OfflinePreset, train_offline
+
+    paper = OFFLINE_PRESETS["paper"]
+    assert paper.timesteps == 5000 * 4 * 100  # the paper's protocol, whole
+    assert dict(paper.env_kwargs) == {} and dict(paper.train_env_kwargs) == {}
+    tracking = OFFLINE_PRESETS["tracking"]
+    # The start spread is the training env's only: evaluation starts on the data.
+    assert "start_spread" not in tracking.env_kwargs
+    assert "start_spread" in tracking.train_env_kwargs
+    with pytest.raises(ValueError, match="n_trajectories"):
+        OfflinePreset("x", n_trajectories=0)
+    with pytest.raises(ValueError, match="preset"):
+        train_offline("papper")
+    with pytest.raises(ValueError, match="epochs"):
+        train_offline("paper", epochs=0)
+    tiny = OfflinePreset("tiny", n_trajectories=8, rollout_length=4, epochs=1)
+    model = train_offline(tiny)
+    assert model.num_timesteps == 32 and model.n_steps == 32
+    assert model.env.envs[0].unwrapped.config.rollout_length == 4
