@@ -2,6 +2,9 @@
 
 Each env exposes ``env.unwrapped.safety_state() -> pcbf_filter.SafetyState`` and
 puts the safety cost in ``info["cost"]``; it knows nothing about the filter.
+highway-env's own envs get both from :mod:`envs.highway_adapter`, registered
+as ``pcbf/<id>`` (:data:`HIGHWAY_ENV_IDS`; highway-env is imported only when
+one is made).
 """
 
 from gymnasium.envs.registration import register, registry
