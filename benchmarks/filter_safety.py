@@ -100,6 +100,9 @@ def settings(env_id: str) -> list[tuple[str, dict[str, Any]]]:
         return [("I-80 episodes (shipped data), whole", {"rollout_length": None})]
     if env_id == "SumoRampMerge-v0":
         return [("Krauss hosts, default flow", {})]
+    if env_id == "pcbf/racetrack-v0":
+        # highway-env's 300 s (1500 steps at 5 Hz) cut to 30 s.
+        return [("highway-env defaults, 30 s episodes", {"config": {"duration": 30}})]
     if env_id in HIGHWAY_ENVS:
         return [("highway-env defaults, throttle only", {})]
     raise ValueError(f"env: no settings for {env_id!r}")
