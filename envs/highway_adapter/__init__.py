@@ -29,6 +29,9 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 from typing import Any
 
+import gymnasium as gym
+from gymnasium.wrappers import TimeLimit
+
 from .. import HIGHWAY_ENV_IDS
 from .checks import LONGITUDINAL_ACTION, check_action_config, highway_base
 from .config import HighwayAdapterConfig
@@ -36,6 +39,7 @@ from .ego import LaneKeptEgo
 from .wrapper import HighwayEnvAdapter
 
 __all__ = [
+    "DEFAULT_DURATION",
     "LONGITUDINAL_ACTION",
     "SUPPORTED",
     "HighwayAdapterConfig",
@@ -50,12 +54,18 @@ __all__ = [
 SUPPORTED: tuple[str, ...] = HIGHWAY_ENV_IDS
 
 
+#: Episode length [s] of the ``pcbf/<id>`` envs that have no ``"duration"``
+#: of their own (merge-v0 ends only at the ramp's end or in a crash: an ego
+#: that stops would never finish).
+DEFAULT_DURATION = 40.0
+
+
 def make_adapted(
     env_id: str,
     config: dict[str, Any] | None = None,
     render_mode: str | None = None,
     **kwargs: Any,
-) -> HighwayEnvAdapter:
+) -> gym.Env[Any, Any]:
     """highway-env's ``env_id`` with the throttle-only action, adapted.
 
     Parameters
@@ -68,8 +78,13 @@ def make_adapted(
     render_mode : str, optional
     **kwargs
         :class:`HighwayAdapterConfig` fields.
+
+    Returns
+    -------
+    gym.Env
+        The :class:`HighwayEnvAdapter`; behind a ``TimeLimit`` of
+        :data:`DEFAULT_DURATION` seconds if the env has no ``"duration"``.
     """
-    import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-env's ids)
 
     config = dict(config or {})
@@ -77,4 +92,9 @@ def make_adapted(
     env = gym.make(
         env_id, config=config, render_mode=render_mode, disable_env_checker=True
     )
-    return HighwayEnvAdapter(env, **kwargs)
+    adapter = HighwayEnvAdapter(env, **kwargs)
+    base = adapter.unwrapped
+    if "duration" in base.config:
+        return adapter
+    steps = round(DEFAULT_DURATION * base.config["policy_frequency"])
+    return TimeLimit(adapter, max_episode_steps=steps)

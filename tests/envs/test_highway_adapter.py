@@ -353,3 +353,20 @@ def test_speed_is_not_a_nan_when_the_ego_stops():
         env.step(np.array([-1.0], np.float32))
     s = env.safety_state()
     assert np.all(np.isfinite(s.v_ego)) and math.hypot(*s.v_ego) == 0.0
+
+
+def test_pcbf_ids_without_a_duration_get_a_time_limit():
+    """merge-v0 ends only at the ramp's end or in a crash: a stopped ego
+    would never finish; pcbf/merge-v0 truncates after DEFAULT_DURATION."""
+    from envs.highway_adapter import DEFAULT_DURATION
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make("pcbf/merge-v0")
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        _, _, terminated, truncated, _ = env.step(np.array([-1.0], np.float32))
+        steps += 1
+        assert not terminated and steps <= DEFAULT_DURATION
+    assert steps == DEFAULT_DURATION * env.unwrapped.config["policy_frequency"]
