@@ -43,6 +43,7 @@ from _common import RESULTS, ROOT, run_meta, table, write_result
 FIGURES = ROOT / "docs" / "figures"
 SHIPPED = ROOT / "models" / "saporm_ngsim_offline"
 DISTILL_SEED = 50_000
+DIAG_ROLLOUTS = 1500
 
 
 def _model(preset: Any, models_dir: Path) -> tuple[Any, float]:
@@ -72,9 +73,14 @@ def _distill(model: Any, preset: str, models_dir: Path) -> tuple[Any, float]:
     from sb3_ext.distill import RECIPE
     from sb3_ext.experiments.offline import OFFLINE_PRESETS
 
-    path = models_dir / f"{preset}+distill.zip"
-    if path.is_file():
-        return SAPORM.load(path, device="cpu"), 0.0
+    path, meta = (
+        models_dir / f"{preset}+distill.zip",
+        models_dir / f"{preset}+distill.json",
+    )
+    if path.is_file() and meta.is_file():
+        return SAPORM.load(path, device="cpu"), json.loads(meta.read_text())[
+            "distill_s"
+        ]
     tmp = models_dir / f"{preset}.copy.zip"
     model.save(tmp)
     student = SAPORM.load(tmp, device="cpu")
@@ -83,8 +89,10 @@ def _distill(model: Any, preset: str, models_dir: Path) -> tuple[Any, float]:
     teacher = PCBFWrapper(gym.make("NGSIMMerge-v0", rollout_length=None, **env_kwargs))
     t0 = time.perf_counter()
     distill_filter(student, teacher, **{**RECIPE, "seed": DISTILL_SEED})
+    distill_s = time.perf_counter() - t0
     student.save(path)
-    return student, time.perf_counter() - t0
+    meta.write_text(json.dumps({"distill_s": distill_s}) + "\n")
+    return student, distill_s
 
 
 def _rows(
@@ -105,6 +113,60 @@ def _rows(
             s = summary(model, env_kwargs[name], {} if filt else None)
             out.append({"variant": name, "filter": filt, **s})
     return out
+
+
+def _diagnostics(model: Any, preset: Any, n: int = DIAG_ROLLOUTS) -> dict[str, float]:
+    """Why a preset tracks or not, from ``n`` rollouts of its training env
+    with the trained policy's stochastic actions (as in training): the critic's
+    explained variance of the bootstrapped returns, the share of steps with the
+    host inside R_safe (do 4-step rollouts see the conflict?), the share where
+    the policy's action violates its own CBF row (is the constraint active?),
+    and the mean tracking error the rollouts reach."""
+    import dataclasses
+
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    from pcbf_filter import CBFQP, SafetyFilter
+
+    kw = {**preset.env_kwargs, **preset.train_env_kwargs}
+    env = gym.make("NGSIMMerge-v0", rollout_length=preset.rollout_length, **kw)
+    base = env.unwrapped
+    rows = SafetyFilter(
+        dataclasses.replace(model.filter_config, lookahead="off"), CBFQP(1, -1.0, 1.0)
+    )
+    values, returns, inside, active, errors = [], [], 0, 0, []
+    for seed in range(n):
+        obs, _ = env.reset(seed=seed)
+        seen, rewards, done = [obs], [], False
+        while not done:
+            action, _ = model.predict(obs, deterministic=False)
+            state = base.safety_state()
+            active += rows.filter(state, action).intervened
+            inside += bool(np.linalg.norm(state.p_others[0] - state.p_ego) < 8.0)
+            obs, r, terminated, truncated, info = env.step(action)
+            seen.append(obs)
+            rewards.append(r)
+            errors.append(info["tracking_error"])
+            done = terminated or truncated
+        with torch.no_grad():
+            v = model.policy.predict_values(torch.as_tensor(np.array(seen)))
+        v = v.numpy().ravel()
+        g = 0.0 if terminated else float(v[-1])
+        for k in range(len(rewards) - 1, -1, -1):
+            g = rewards[k] + model.gamma * g
+            values.append(v[k])
+            returns.append(g)
+    env.close()
+    ret, val = np.asarray(returns), np.asarray(values)
+    return {
+        "rollouts": n,
+        "explained_variance": float(1.0 - np.var(ret - val) / np.var(ret)),
+        "inside_r_safe_share": inside / len(errors),
+        "row_active_share": active / len(errors),
+        "tracking_error_in_rollouts_m": float(np.mean(errors)),
+    }
 
 
 def _lower_bound() -> dict[str, float]:
@@ -210,6 +272,17 @@ def section(result: dict[str, Any]) -> str:
         f"env {p['train_env_kwargs'] or '{}'}, {p['train_s'] / 60:.0f} min"
         for name, p in meta["presets"].items()
     )
+    diag = [
+        [
+            f"`{name}`",
+            f"{d['explained_variance']:.3f}",
+            f"{d['inside_r_safe_share']:.3f}",
+            f"{d['row_active_share']:.3f}",
+            f"{d['tracking_error_in_rollouts_m']:.3f}",
+        ]
+        for name, p in meta["presets"].items()
+        for d in [p["diagnostics"]]
+    ]
     lb, ds = meta["lower_bound"], meta["dataset"]
     start = result["rows"][0]["starts_inside_r_safe"]
     return "\n".join(
@@ -233,6 +306,19 @@ def section(result: dict[str, Any]) -> str:
             f"host)`, {lb['mean_m']:.2f} m on average over the test steps "
             f"(p95 {lb['p95_m']:.2f} m).",
             "",
+            "What the training rollouts see (each preset's training env and "
+            "trained policy, stochastic actions as in training, "
+            f"{next(iter(meta['presets'].values()))['diagnostics']['rollouts']} "
+            "rollouts): the critic's explained variance of the bootstrapped "
+            "returns, the share of steps with the host inside R_safe, the share "
+            "where the policy's action violates its CBF row, the mean tracking "
+            "error reached:",
+            "",
+            *table(
+                ["preset", "critic EV", "inside R_safe", "row active", "tracking [m]"],
+                diag,
+            ),
+            "",
             *(f"![{Path(f).stem}](figures/{f})\n" for f in result["figures"]),
         ]
     )
@@ -250,28 +336,14 @@ def _dataset_meta() -> dict[str, int]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--presets", default="paper,tracking")
-    p.add_argument("--epochs", type=int, default=None, help="default: the preset's")
-    p.add_argument(
-        "--n-trajectories", type=int, default=None, help="default: the preset's"
-    )
-    p.add_argument("--episodes", type=int, default=None, help="default: all test")
-    p.add_argument("--models-dir", type=Path, default=ROOT / "runs" / "ngsim_offline")
-    p.add_argument("--distill", default=None, metavar="PRESET")
-    p.add_argument("--ship", default=None, metavar="VARIANT")
-    p.add_argument("--figures", action="store_true")
-    p.add_argument("--out", type=Path, default=RESULTS / "ngsim_offline.json")
-    args = p.parse_args(argv)
+def _trained(args: argparse.Namespace) -> tuple[dict, dict, dict, dict]:
+    """Steps 1-2 for the options: per variant its model, training wall time
+    [s] and env keywords, and per preset what the result records."""
     import dataclasses
-
-    import torch
 
     from pcbf_filter.validation import choice
     from sb3_ext.experiments.offline import OFFLINE_PRESETS
 
-    torch.set_num_threads(1)
     names = [n.strip() for n in args.presets.split(",") if n.strip()]
     models, train_s, env_kwargs, presets = {}, {}, {}, {}
     for name in names:
@@ -280,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         pr = dataclasses.replace(pr, **{k: v for k, v in given.items() if v})
         models[name], train_s[name] = _model(pr, args.models_dir)
         env_kwargs[name] = dict(pr.env_kwargs)
+        diagnostics = _diagnostics(models[name], pr, args.diag_rollouts)
         presets[name] = {
             "epochs": pr.epochs,
             "n_trajectories": pr.n_trajectories,
@@ -288,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
             "train_env_kwargs": dict(pr.train_env_kwargs),
             "saporm_kwargs": dict(pr.saporm_kwargs),
             "train_s": train_s[name],
+            "diagnostics": diagnostics,
         }
     if args.distill is not None:
         choice("--distill", args.distill, tuple(names))
@@ -296,6 +370,30 @@ def main(argv: list[str] | None = None) -> int:
             models[args.distill], args.distill, args.models_dir
         )
         env_kwargs[v], train_s[v] = env_kwargs[args.distill], train_s[args.distill]
+    return models, train_s, env_kwargs, presets
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", default="paper,tracking")
+    p.add_argument("--epochs", type=int, default=None, help="default: the preset's")
+    p.add_argument(
+        "--n-trajectories", type=int, default=None, help="default: the preset's"
+    )
+    p.add_argument("--episodes", type=int, default=None, help="default: all test")
+    p.add_argument("--diag-rollouts", type=int, default=DIAG_ROLLOUTS)
+    p.add_argument("--models-dir", type=Path, default=ROOT / "runs" / "ngsim_offline")
+    p.add_argument("--distill", default=None, metavar="PRESET")
+    p.add_argument("--ship", default=None, metavar="VARIANT")
+    p.add_argument("--figures", action="store_true")
+    p.add_argument("--out", type=Path, default=RESULTS / "ngsim_offline.json")
+    args = p.parse_args(argv)
+    import torch
+
+    from pcbf_filter.validation import choice
+
+    torch.set_num_threads(1)
+    models, train_s, env_kwargs, presets = _trained(args)
     meta = run_meta("ngsim_offline", argv)
     meta.update(presets=presets, lower_bound=_lower_bound(), dataset=_dataset_meta())
     result = {

@@ -85,7 +85,15 @@ def test_ngsim_offline(load_benchmark, tmp_path, monkeypatch):
     monkeypatch.setattr(bench, "SHIPPED", tmp_path / "models" / "m")
     monkeypatch.setattr(bench, "FIGURES", tmp_path / "figures")
     args = ["--presets", "tracking", "--epochs", "1", "--n-trajectories", "25"]
-    args += ["--episodes", "2", "--ship", "tracking", "--figures"]
+    args += [
+        "--episodes",
+        "2",
+        "--diag-rollouts",
+        "3",
+        "--ship",
+        "tracking",
+        "--figures",
+    ]
     args += ["--models-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "r.json")]
     assert bench.main(args) == 0
     data = _result(tmp_path / "r.json")
@@ -96,6 +104,8 @@ def test_ngsim_offline(load_benchmark, tmp_path, monkeypatch):
     ]
     assert data["rows"][0]["tracking_error_mean_m"] == 0.0
     assert data["meta"]["presets"]["tracking"]["epochs"] == 1
+    diag = data["meta"]["presets"]["tracking"]["diagnostics"]
+    assert diag["rollouts"] == 3 and 0.0 <= diag["row_active_share"] <= 1.0
     card = json.loads((tmp_path / "models" / "m.json").read_text())
     assert card["card"]["evaluation"]["episodes"] == 2
     assert (tmp_path / "models" / "m.zip").is_file()
