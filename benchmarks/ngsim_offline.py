@@ -8,8 +8,9 @@
    (:func:`sb3_ext.distill_filter`, DAgger on whole train-split episodes).
 3. Roll every model out over the whole test split, from each episode's first
    frame with the dataset host replayed, unfiltered and behind
-   ``PCBFWrapper`` (the default filter); the dataset ego replayed is the
-   reference (:func:`sb3_ext.experiments.offline.evaluate_offline`).
+   ``PCBFWrapper`` (the default filter); the references are the dataset ego
+   replayed and a PD tracker of it (no learning, :func:`pd_tracker`)
+   (:func:`sb3_ext.experiments.offline.evaluate_offline`).
 4. ``--ship VARIANT``: copy that model to ``models/saporm_ngsim_offline.zip``
    with its JSON card. ``--figures``: Fig. 7 (the dataset) and Figs. 4 / 8
    (the shipped variant on the test episodes where R_safe bites) under
@@ -44,6 +45,8 @@ FIGURES = ROOT / "docs" / "figures"
 SHIPPED = ROOT / "models" / "saporm_ngsim_offline"
 DISTILL_SEED = 50_000
 DIAG_ROLLOUTS = 1500
+#: The PD tracker's env: the ``"tracking"`` preset's ego (lane keeping).
+TRACKER_ENV = {"heading_alignment": 5.0}
 
 
 def _model(preset: Any, models_dir: Path) -> tuple[Any, float]:
@@ -95,11 +98,24 @@ def _distill(model: Any, preset: str, models_dir: Path) -> tuple[Any, float]:
     return student, distill_s
 
 
+def pd_tracker(obs: Any) -> Any:
+    """A reference without learning: a PD controller of the tracking error
+    along the dataset heading, ``u = -2 e - 3 (v - v_data)`` [m/s^2] (from
+    NGSIMMerge-v0's observation: error, velocity, dataset velocity, heading),
+    as the action of the env's default ``u_min, u_max = -6, 3``."""
+    import numpy as np
+
+    e, v, vd, t = obs[0:2], obs[2:4], obs[4:6], obs[6:8]
+    u = -2.0 * float(e @ t) - 3.0 * float((v - vd) @ t)
+    return np.array([np.clip((u + 1.5) / 4.5, -1.0, 1.0)])
+
+
 def _rows(
     models: dict[str, Any], env_kwargs: dict[str, dict], n: int | None
 ) -> list[dict]:
     """Step 3: the test-split summary of every variant, unfiltered and
-    filtered, after the dataset ego's (the first ``n`` episodes; all: None)."""
+    filtered, after the references': the dataset ego and :func:`pd_tracker`
+    (the first ``n`` episodes; all: None)."""
     from sb3_ext.experiments.offline import evaluate_offline
 
     def summary(policy: Any, kw: dict, filter_kwargs: dict | None = None) -> dict:
@@ -108,6 +124,9 @@ def _rows(
         )[1]
 
     out = [{"variant": "dataset ego", "filter": False, **summary("dataset", {})}]
+    for filt in (False, True):
+        s = summary(pd_tracker, TRACKER_ENV, {} if filt else None)
+        out.append({"variant": "PD tracker", "filter": filt, **s})
     for name, model in models.items():
         for filt in (False, True):
             s = summary(model, env_kwargs[name], {} if filt else None)

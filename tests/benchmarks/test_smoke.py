@@ -99,6 +99,8 @@ def test_ngsim_offline(load_benchmark, tmp_path, monkeypatch):
     data = _result(tmp_path / "r.json")
     assert [(r["variant"], r["filter"]) for r in data["rows"]] == [
         ("dataset ego", False),
+        ("PD tracker", False),
+        ("PD tracker", True),
         ("tracking", False),
         ("tracking", True),
     ]
