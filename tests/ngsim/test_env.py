@@ -450,8 +450,9 @@ def test_start_spread_offsets_the_start_along_the_heading(dataset_dir):
         p0, v0 = plain.ego_state()
         ep, k = plain.episode, plain.data_index
         np.testing.assert_array_equal(p0, ep.ego_p[k])  # (0, 0): the recorded ego
-        _, info = spread.reset(seed=seed, options={"episode": plain._ep_index, "start": k})
-        again.reset(seed=seed, options={"episode": plain._ep_index, "start": k})
+        where = {"episode": plain._ep_index, "start": k}
+        _, info = spread.reset(seed=seed, options=where)
+        again.reset(seed=seed, options=where)
         p, v = spread.ego_state()
         np.testing.assert_array_equal(p, again.ego_state()[0])  # seeded
         t = np.array([np.cos(ep.ego_psi[k]), np.sin(ep.ego_psi[k])])

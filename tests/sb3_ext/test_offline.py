@@ -79,7 +79,11 @@ def test_row_and_summary_figures(episodes):
 
 
 def test_presets_and_their_checks():
-    from sb3_ext.experiments.offline import OFFLINE_PRESETS, OfflinePreset, train_offline
+    from sb3_ext.experiments.offline import (
+        OFFLINE_PRESETS,
+        OfflinePreset,
+        train_offline,
+    )
 
     paper = OFFLINE_PRESETS["paper"]
     assert paper.timesteps == 5000 * 4 * 100  # the paper's protocol, whole
