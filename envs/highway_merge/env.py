@@ -173,7 +173,7 @@ class HighwayRampMergeEnv(SafetyInterface, MergeGenericEnv):
                 "offscreen_rendering": True,
                 "centering_position": [0.3, 0.5],
                 "scaling": 3.0,
-                "other_vehicles_type": "highway_env.vehicle.behavior.IDMVehicle",
+                "other_vehicles_type": "envs.highway_merge.vehicles.HostVehicle",
                 **highway_keys(HighwayRampMergeConfig()),
             }
         )

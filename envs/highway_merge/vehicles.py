@@ -15,7 +15,21 @@ from highway_env.vehicle.kinematics import Vehicle
 from .config import HighwayRampMergeConfig
 from .road import MERGE_LANE, PARALLEL_LANE, RAMP_LANE
 
-__all__ = ["LaneKeepingVehicle", "LongitudinalAction", "spawn"]
+__all__ = ["HostVehicle", "LaneKeepingVehicle", "LongitudinalAction", "spawn"]
+
+
+class HostVehicle(IDMVehicle):
+    """highway-env's IDM driver with its published parameters pinned here.
+
+    highway-env's ``intersection-v0`` overwrites ``IDMVehicle``'s class
+    attributes (jam distance, comfort accelerations) for every env of the
+    process once one is made; the hosts of HighwayRampMerge-v0 keep these
+    whatever ran before them, so a seed gives one episode.
+    """
+
+    DISTANCE_WANTED = 5.0 + ControlledVehicle.LENGTH  # [m]
+    COMFORT_ACC_MAX = 3.0  # [m/s^2]
+    COMFORT_ACC_MIN = -5.0  # [m/s^2]
 
 
 class LaneKeepingVehicle(ControlledVehicle):
@@ -93,7 +107,7 @@ class LongitudinalAction(ActionType):
 
 def spawn(
     road: Any, rng: np.random.Generator, c: HighwayRampMergeConfig
-) -> tuple[LaneKeepingVehicle, list[IDMVehicle]]:
+) -> tuple[LaneKeepingVehicle, list[HostVehicle]]:
     """Put the ego on the on-ramp and ``c.n_hosts`` IDM hosts on the main lanes.
 
     1. The ego starts at a uniform distance in ``ego_start_range`` along the
@@ -121,7 +135,7 @@ def spawn(
     for lane_id, x in _host_positions(rng, c):
         lane = road.network.get_lane(("a", "b", lane_id))
         speed = float(rng.uniform(*c.host_speed_range))
-        host = IDMVehicle(
+        host = HostVehicle(
             road,
             lane.position(x, 0.0),
             heading=lane.heading_at(x),

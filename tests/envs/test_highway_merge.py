@@ -524,3 +524,28 @@ def test_path_lane_change_is_where_the_lane_keeping_drives(speed) -> None:
     length = b[0] - a[0]
     assert length == pytest.approx(speed * 1.0)
     assert abs(half_way - path_half) <= 0.3 * 0.5 * length
+
+
+def test_hosts_do_not_change_after_highway_envs_that_reconfigure_idm() -> None:
+    """highway-env's intersection-v0 overwrites IDMVehicle's class attributes
+    for the whole process; the hosts keep their own, so a seed is one episode."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    def hosts_after(steps: int) -> np.ndarray:
+        env = gym.make("HighwayRampMerge-v0")
+        env.reset(seed=3)
+        for _ in range(steps):
+            env.step(np.array([0.5], dtype=np.float32))
+        out = np.array([[*h.position, h.speed] for h in env.unwrapped.hosts])
+        env.close()
+        return out
+
+    before = hosts_after(40)
+    saved = {k: getattr(IDMVehicle, k) for k in ("DISTANCE_WANTED", "COMFORT_ACC_MIN")}
+    try:
+        gym.make("intersection-v0").reset(seed=0)
+        assert IDMVehicle.COMFORT_ACC_MIN != saved["COMFORT_ACC_MIN"]  # it did
+        np.testing.assert_array_equal(hosts_after(40), before)
+    finally:
+        for k, v in saved.items():
+            setattr(IDMVehicle, k, v)
