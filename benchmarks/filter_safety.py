@@ -159,11 +159,14 @@ def _highway_episodes(
     ``evaluate_agent`` computes them, from its per-episode statistics) and
     how many ended in a crash with a vehicle changing into the ego's lane
     (``info["collision_lane_change"]``)."""
+    from envs.highway_adapter.state import restore_idm_defaults
     from sb3_ext.experiments.config import FilterSettings
     from sb3_ext.experiments.evaluate import _EpisodeStats, metrics_from_episodes
     from sb3_ext.experiments.train import make_env
 
     filtered = form is not None
+    # intersection-v0 changes IDMVehicle's class parameters for the process.
+    restore_idm_defaults()
     env = make_env(
         job["env_id"],
         env_kwargs=job["env_kwargs"],

@@ -47,12 +47,22 @@ from .config import HighwayAdapterConfig
 from .path import ego_path
 
 __all__ = [
+    "IDM_DEFAULTS",
     "clearances",
     "footprint_of",
     "lane_change_crash",
     "policy_dt",
+    "restore_idm_defaults",
     "safety_state",
 ]
+
+#: ``IDMVehicle``'s class parameters as highway-env defines them (read when
+#: this module is imported). highway-env's intersection-v0 overwrites them on
+#: the class, for every env of the process, whenever it makes its vehicles.
+IDM_DEFAULTS: dict[str, float] = {
+    name: float(getattr(IDMVehicle, name))
+    for name in ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
+}
 
 #: A crash partner this far off the ego's lane centre [m], heading along it
 #: within :data:`_ALONG` [rad], was changing into the ego's lane.
@@ -60,6 +70,14 @@ _OFF_CENTRE = 1.0
 _ALONG = math.radians(30.0)
 #: Footprints closer than this [m] count as touching (the crash partner).
 _TOUCH = 0.5
+
+
+def restore_idm_defaults() -> None:
+    """Put :data:`IDM_DEFAULTS` back on ``IDMVehicle`` (what intersection-v0
+    changed), so that an env made afterwards drives highway-env's default
+    IDM whatever ran before it in the process."""
+    for name, value in IDM_DEFAULTS.items():
+        setattr(IDMVehicle, name, value)
 
 
 def policy_dt(config: dict[str, Any]) -> float:

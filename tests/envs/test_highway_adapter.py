@@ -27,6 +27,18 @@ from pcbf_filter import InvalidArgumentError, InvalidTypeError, UnknownKeyError
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
+
+@pytest.fixture(autouse=True)
+def _idm_defaults():
+    """intersection-v0 changes IDMVehicle's class parameters for the whole
+    process (highway-env's own side effect): put them back after each test,
+    so the rest of the suite sees highway-env's IDM."""
+    from envs.highway_adapter.state import restore_idm_defaults
+
+    yield
+    restore_idm_defaults()
+
+
 THROTTLE_ONLY = {"action": dict(LONGITUDINAL_ACTION)}
 
 
@@ -370,3 +382,14 @@ def test_pcbf_ids_without_a_duration_get_a_time_limit():
         steps += 1
         assert not terminated and steps <= DEFAULT_DURATION
     assert steps == DEFAULT_DURATION * env.unwrapped.config["policy_frequency"]
+
+
+def test_restore_idm_defaults_undoes_intersection_v0():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    from envs.highway_adapter.state import IDM_DEFAULTS, restore_idm_defaults
+
+    adapted("intersection-v0").reset(seed=0)
+    assert IDMVehicle.COMFORT_ACC_MIN != IDM_DEFAULTS["COMFORT_ACC_MIN"]
+    restore_idm_defaults()
+    assert {n: getattr(IDMVehicle, n) for n in IDM_DEFAULTS} == IDM_DEFAULTS
