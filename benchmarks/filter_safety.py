@@ -103,6 +103,12 @@ def settings(env_id: str) -> list[tuple[str, dict[str, Any]]]:
     if env_id == "pcbf/racetrack-v0":
         # highway-env's 300 s (1500 steps at 5 Hz) cut to 30 s.
         return [("highway-env defaults, 30 s episodes", {"config": {"duration": 30}})]
+    if env_id == "pcbf/merge-v0":
+        # highway-env's 1 Hz policy step, and the filter deciding at 5 Hz.
+        return [
+            ("highway-env defaults, throttle only", {}),
+            ("policy_frequency 5 Hz", {"config": {"policy_frequency": 5}}),
+        ]
     if env_id in HIGHWAY_ENVS:
         return [("highway-env defaults, throttle only", {})]
     raise ValueError(f"env: no settings for {env_id!r}")

@@ -93,7 +93,7 @@ def test_sumo_rows_run_through_the_same_code(bench):
 def test_highway_env_rows_run_through_the_adapter(bench):
     """highway-env's merge-v0 (pcbf/merge-v0): full throttle crashes
     unfiltered and not behind the filter; the rows count cut-ins apart."""
-    [(label, kwargs)] = bench.settings("pcbf/merge-v0")
+    label, kwargs = bench.settings("pcbf/merge-v0")[0]
     rows = [
         bench.run_one(
             {
