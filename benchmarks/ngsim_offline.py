@@ -235,8 +235,7 @@ def _figures(model: Any, env_kwargs: dict) -> list[str]:
     episodes whose dataset ego comes closest to the host."""
     import gymnasium as gym
 
-    from envs.ngsim.plot import plot_dataset, plot_policy
-    from sb3_ext.experiments.offline import rollout_positions
+    from envs.ngsim.plot import plot_dataset, plot_policy, rollout_policy
 
     env = gym.make("NGSIMMerge-v0", split="test", rollout_length=None, **env_kwargs)
     base = env.unwrapped
@@ -247,7 +246,7 @@ def _figures(model: Any, env_kwargs: dict) -> list[str]:
     names = ["ngsim_dataset.png"]
     for j, i in enumerate(closest[:2]):
         ep = base.episodes[i]
-        p = rollout_positions(env, model, i, seed=i)
+        p = rollout_policy(env, model, episode=i, seed=i)
         name = f"ngsim_offline_{j}.png"
         plot_policy(
             ep,

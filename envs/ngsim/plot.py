@@ -201,6 +201,7 @@ def rollout_policy(
     episode: int | str = 0,
     start: int = 0,
     n_steps: int | None = None,
+    seed: int | None = None,
 ) -> np.ndarray:
     """Ego positions of one rollout of ``policy`` on an NGSIMMerge env.
 
@@ -216,12 +217,14 @@ def rollout_policy(
         Passed as ``reset(options=...)``.
     n_steps : int, optional
         Stop after this many steps (default: when the env ends the rollout).
+    seed : int, optional
+        Passed to ``reset`` (the ego's noise of the rollout).
 
     Returns
     -------
     ndarray, shape (n + 1, 2), [m]
     """
-    obs, _ = env.reset(options={"episode": episode, "start": start})
+    obs, _ = env.reset(seed=seed, options={"episode": episode, "start": start})
     base = env.unwrapped
     out = [base.ego_state()[0]]
     steps = 0

@@ -12,8 +12,9 @@ Evaluation: each test episode is rolled out whole, from its first recorded
 frame, with the dataset host replayed, and compared with the dataset ego it
 should follow:
 
-1. :func:`rollout_positions`: the policy's ego positions (the ``"dataset"``
-   reference replays the recorded ego instead); a collision ends the rollout.
+1. :func:`envs.ngsim.plot.rollout_policy`: the policy's ego positions (the
+   ``"dataset"`` reference replays the recorded ego instead); a collision ends
+   the rollout.
 2. :func:`episode_row`: per episode, the tracking error to the dataset ego,
    the closest approach to the host, whether the episode *starts* inside
    ``r_safe`` (no action undoes that: counted apart), and the time to merge
@@ -41,6 +42,7 @@ import numpy as np
 import envs  # noqa: F401  (registers NGSIMMerge-v0)
 from envs.ngsim.episodes import MergeEpisode
 from envs.ngsim.loader import FRAME_DT
+from envs.ngsim.plot import rollout_policy
 from pcbf_filter.errors import InvalidArgumentError
 from pcbf_filter.validation import choice, int_at_least
 
@@ -52,7 +54,6 @@ __all__ = [
     "OfflinePreset",
     "episode_row",
     "evaluate_offline",
-    "rollout_positions",
     "summarize",
     "train_offline",
 ]
@@ -150,30 +151,6 @@ def train_offline(
 
 #: Lane_ID of the on-ramp and the auxiliary lane (``envs.ngsim.ExtractConfig``).
 _RAMP_LANE, _AUX_LANE = 7, 6
-
-
-def rollout_positions(
-    env: gym.Env[Any, Any], policy: Any, episode: int, seed: int
-) -> np.ndarray:
-    """The ego positions of one whole-episode rollout, shape (n + 1, 2), [m].
-
-    ``env`` is an ``NGSIMMerge-v0`` built with ``rollout_length=None`` (possibly
-    wrapped); ``policy`` an SB3 model (deterministic ``predict``) or a callable
-    ``obs -> action``.
-    """
-    obs, _ = env.reset(seed=seed, options={"episode": episode, "start": 0})
-    base = env.unwrapped
-    out = [base.ego_state()[0]]
-    done = False
-    while not done:
-        if hasattr(policy, "predict"):
-            action, _ = policy.predict(obs, deterministic=True)
-        else:
-            action = policy(obs)
-        obs, _, terminated, truncated, _ = env.step(action)
-        out.append(base.ego_state()[0])
-        done = terminated or truncated
-    return np.asarray(out)
 
 
 def _merge_step(ep: MergeEpisode, y: np.ndarray) -> int | None:
@@ -303,7 +280,7 @@ def evaluate_offline(
                 raise InvalidArgumentError("policy", f"unknown reference {policy!r}")
             positions = ep.ego_p
         else:
-            positions = rollout_positions(env, policy, i, seed + i)
+            positions = rollout_policy(env, policy, episode=i, seed=seed + i)
         rows.append(
             episode_row(
                 ep,

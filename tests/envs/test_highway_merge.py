@@ -540,11 +540,14 @@ def test_hosts_do_not_change_after_highway_envs_that_reconfigure_idm() -> None:
         env.close()
         return out
 
-    before = hosts_after(40)
-    saved = {k: getattr(IDMVehicle, k) for k in ("DISTANCE_WANTED", "COMFORT_ACC_MIN")}
+    names = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
+    saved = {k: getattr(IDMVehicle, k) for k in names}
     try:
+        for k, v in zip(names, (5.0 + IDMVehicle.LENGTH, 3.0, -5.0), strict=True):
+            setattr(IDMVehicle, k, v)  # highway-env's published values
+        before = hosts_after(40)
         gym.make("intersection-v0").reset(seed=0)
-        assert IDMVehicle.COMFORT_ACC_MIN != saved["COMFORT_ACC_MIN"]  # it did
+        assert IDMVehicle.COMFORT_ACC_MIN == -3  # intersection-v0 overwrote it
         np.testing.assert_array_equal(hosts_after(40), before)
     finally:
         for k, v in saved.items():
