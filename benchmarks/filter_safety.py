@@ -407,6 +407,8 @@ def section(result: dict[str, Any]) -> str:
     rows, targets, meta = result["rows"], result["targets"], result["meta"]
     met = sum(t["met"] for t in targets)
     runs = [*meta.get("history", []), meta]
+    highway = any(r["env_id"] in HIGHWAY_ENVS for r in rows)
+    figure = "filter_safety_highway_env.png" if highway else FIGURE.name
     lines = [
         f"`{meta['command']}`, {meta['episodes']} episodes per row (seeds "
         f"{SEED_BASE}+); rows of earlier runs kept by `--update`: "
@@ -424,14 +426,14 @@ def section(result: dict[str, Any]) -> str:
         "<= 1 - eta and <= unfiltered; QP infeasible <= 1 %; time to merge "
         "within 15 % of unfiltered for policies that merge safely unfiltered.",
         "",
-        *(_HIGHWAY_NOTE if any(r["env_id"] in HIGHWAY_ENVS for r in rows) else []),
+        *(_HIGHWAY_NOTE if highway else []),
         "Pooled per env id (violation after the first clear step):",
         "",
         *summary(rows, targets),
         "",
         f"**Targets met in {met} of {len(targets)} rows.**",
         "",
-        "![violation-step rate per policy](figures/filter_safety_violation.png)",
+        f"![violation-step rate per policy](figures/{figure})",
         "",
         "<details><summary>Every row</summary>",
         "",

@@ -243,6 +243,9 @@ SECTIONS: dict[str, Callable[[], str]] = {
         + "\n\n![a filtered PPO episode](figures/episode_ppo_filtered.png)\n"
     ),
     "filter_safety": _from_benchmark("filter_safety"),
+    "filter_safety_highway_env": _from_benchmark(
+        "filter_safety", "filter_safety_highway_env"
+    ),
     "filter_speed": _from_benchmark("filter_speed"),
     "env_speed": _from_benchmark("env_speed"),
     "training_overhead": _from_benchmark(
