@@ -28,17 +28,6 @@ from pcbf_filter import InvalidArgumentError, InvalidTypeError, UnknownKeyError
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 
-@pytest.fixture(autouse=True)
-def _idm_defaults():
-    """intersection-v0 changes IDMVehicle's class parameters for the whole
-    process (highway-env's own side effect): put them back after each test,
-    so the rest of the suite sees highway-env's IDM."""
-    from envs.highway_adapter.state import restore_idm_defaults
-
-    yield
-    restore_idm_defaults()
-
-
 THROTTLE_ONLY = {"action": dict(LONGITUDINAL_ACTION)}
 
 

@@ -22,17 +22,6 @@ from sb3_ext import PCBFVecEnvFilter, PCBFWrapper
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 
-@pytest.fixture(autouse=True)
-def _idm_defaults():
-    """intersection-v0 changes IDMVehicle's class parameters for the whole
-    process (highway-env's own side effect): put them back after each test,
-    so the rest of the suite sees highway-env's IDM."""
-    from envs.highway_adapter.state import restore_idm_defaults
-
-    yield
-    restore_idm_defaults()
-
-
 CONFIG = {"action": {"type": "ContinuousAction", "lateral": False}}
 
 
