@@ -18,7 +18,7 @@
 
 Usage::
 
-    python benchmarks/ngsim_offline.py [--presets paper,tracking] [--epochs N]
+    python benchmarks/ngsim_offline.py [--presets paper,tracking,tracking-order2] [--epochs N]
         [--models-dir runs/ngsim_offline] [--distill tracking]
         [--ship tracking+distill] [--figures]
 
@@ -393,7 +393,7 @@ def _trained(args: argparse.Namespace) -> tuple[dict, dict, dict, dict]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--presets", default="paper,tracking")
+    p.add_argument("--presets", default="paper,tracking,tracking-order2")
     p.add_argument("--epochs", type=int, default=None, help="default: the preset's")
     p.add_argument(
         "--n-trajectories", type=int, default=None, help="default: the preset's"

@@ -60,6 +60,8 @@ __all__ = [
 
 _PAPER_NET = PAPER_DEFAULTS["policy_kwargs"]
 _PAPER_ROWS = {k: PAPER_DEFAULTS[k] for k in ("alpha", "eta", "cbf_dt", "r_safe")}
+#: The order-2 rows of the shipped RampMerge SAPORM models (scripts/train_models.py).
+_ORDER2_ROWS = {"order": 2, "mode": "coupled", "alpha1": 2.0, "alpha2": 2.0}
 
 
 @dataclass(frozen=True)
@@ -107,12 +109,20 @@ class OfflinePreset:
 #: the lane keeping a real car has), and training rollouts start up to a few
 #: metres and m/s off the recorded ego (``start_spread``), so the policy sees
 #: the tracking errors a whole episode accumulates (docs/ngsim.md).
+#: ``"tracking-order2"``: ``"tracking"`` with the project's order-2 rows (the
+#: RampMerge models' recipe) in place of the paper's one-step rows.
 OFFLINE_PRESETS: dict[str, OfflinePreset] = {
     "paper": OfflinePreset("paper"),
     "tracking": OfflinePreset(
         "tracking",
         env_kwargs={"heading_alignment": 5.0},
         train_env_kwargs={"start_spread": (2.0, 1.0)},
+    ),
+    "tracking-order2": OfflinePreset(
+        "tracking-order2",
+        env_kwargs={"heading_alignment": 5.0},
+        train_env_kwargs={"start_spread": (2.0, 1.0)},
+        saporm_kwargs={"filter_kwargs": _ORDER2_ROWS},
     ),
 }
 

@@ -92,6 +92,9 @@ def test_presets_and_their_checks():
     # The start spread is the training env's only: evaluation starts on the data.
     assert "start_spread" not in tracking.env_kwargs
     assert "start_spread" in tracking.train_env_kwargs
+    order2 = OFFLINE_PRESETS["tracking-order2"]
+    assert order2.saporm_kwargs["filter_kwargs"]["order"] == 2
+    assert order2.env_kwargs == tracking.env_kwargs
     with pytest.raises(ValueError, match="n_trajectories"):
         OfflinePreset("x", n_trajectories=0)
     with pytest.raises(ValueError, match="preset"):
