@@ -18,8 +18,8 @@
 
 Usage::
 
-    python benchmarks/ngsim_offline.py [--presets paper,tracking,tracking-order2] [--epochs N]
-        [--models-dir runs/ngsim_offline] [--distill tracking]
+    python benchmarks/ngsim_offline.py [--presets paper,tracking,tracking-order2]
+        [--epochs N] [--models-dir runs/ngsim_offline] [--distill tracking]
         [--ship tracking+distill] [--figures]
 
 Writes ``benchmarks/results/ngsim_offline.json`` and prints :func:`section`.
