@@ -50,6 +50,7 @@ class LaneKeptEgo(ControlledVehicle):
             Vehicle.act(self, {"steering": 0.0, "acceleration": 0.0})
             return
         self.follow_road()
+        self.update_target_lane()
         steering = min(
             max(
                 self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE
@@ -59,6 +60,10 @@ class LaneKeptEgo(ControlledVehicle):
         Vehicle.act(
             self, {"steering": steering, "acceleration": self.acceleration_command}
         )
+
+    def update_target_lane(self) -> None:
+        """Hook, called each frame before steering: none here (the lane the
+        ego is on); a subclass may switch lanes along its route."""
 
     def clip_actions(self) -> None:
         super().clip_actions()

@@ -10,8 +10,8 @@ from gymnasium import spaces
 from highway_env.envs.common.action import ActionType
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
-from highway_env.vehicle.kinematics import Vehicle
 
+from ..highway_adapter.ego import LaneKeptEgo
 from .config import HighwayRampMergeConfig
 from .road import MERGE_LANE, PARALLEL_LANE, RAMP_LANE
 
@@ -32,53 +32,25 @@ class HostVehicle(IDMVehicle):
     COMFORT_ACC_MIN = -5.0  # [m/s^2]
 
 
-class LaneKeepingVehicle(ControlledVehicle):
+class LaneKeepingVehicle(LaneKeptEgo):
     """Ego whose acceleration is commanded and whose steering keeps its lane.
 
-    The steering is highway-env's cascaded lateral controller towards
-    ``target_lane_index``; after ``merge_offset`` metres of the parallel lane the
-    target becomes the right main lane (the merge). The commanded acceleration is
-    held over the policy step and clamped so the speed stays in
-    ``[0, max_speed]``.
+    :class:`envs.highway_adapter.LaneKeptEgo` (highway-env's cascaded lateral
+    controller towards ``target_lane_index``, the commanded acceleration held
+    over the policy step and clamped so the speed stays in ``[0, max_speed]``);
+    after ``merge_offset`` metres of the parallel lane the target becomes the
+    right main lane (the merge).
     """
 
     def __init__(self, road: Any, position: Any, heading: float, speed: float) -> None:
-        super().__init__(road, position, heading=heading, speed=speed)
-        self.acceleration_command = 0.0
+        super().__init__(road, position, heading, speed, sim_dt=1.0 / 15.0)
         self.merge_offset = 0.0
-        self.sim_dt = 1.0 / 15.0
-        self.MAX_SPEED = Vehicle.MAX_SPEED
-        self.MIN_SPEED = 0.0
 
-    def act(self, action: Any = None) -> None:
-        if self.crashed:
-            Vehicle.act(self, {"steering": 0.0, "acceleration": 0.0})
-            return
-        self.follow_road()
+    def update_target_lane(self) -> None:
         if self.target_lane_index == PARALLEL_LANE:
             lane = self.road.network.get_lane(PARALLEL_LANE)
             if lane.local_coordinates(self.position)[0] >= self.merge_offset:
                 self.target_lane_index = MERGE_LANE
-        steering = float(
-            np.clip(
-                self.steering_control(self.target_lane_index),
-                -self.MAX_STEERING_ANGLE,
-                self.MAX_STEERING_ANGLE,
-            )
-        )
-        Vehicle.act(
-            self, {"steering": steering, "acceleration": self.acceleration_command}
-        )
-
-    def clip_actions(self) -> None:
-        super().clip_actions()
-        if not self.crashed:
-            # Clamp exactly at the speed bounds instead of highway-env's soft
-            # recovery, which would let the ego roll backwards after a stop.
-            low = (self.MIN_SPEED - self.speed) / self.sim_dt
-            high = (self.MAX_SPEED - self.speed) / self.sim_dt
-            acc = self.action["acceleration"]
-            self.action["acceleration"] = float(min(max(acc, low), high))
 
 
 class LongitudinalAction(ActionType):
