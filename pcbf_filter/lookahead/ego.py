@@ -84,7 +84,9 @@ class _Ego:
         (``ut_lo, ut_hi``) and over the path ahead (``fut_lo, fut_hi``).
 
         A 1-D action accelerates along its map, whose direction the env turns
-        with the path, so the range stays. A 2-D action has fixed axes and
+        with the path, so the range stays; the backups' braking is the smaller
+        of ``ut_lo`` and what the hardest braking realises over a step now
+        (:meth:`_realised_rate`: on a bend, less). A 2-D action has fixed axes and
         must also supply the lateral acceleration that keeps the ego on its
         path (``u_lat``, :meth:`_set_lateral`): its range is that of ``ut`` on
         the line ``M a + u0 = t ut + n u_lat`` inside the box, which changes
@@ -98,6 +100,8 @@ class _Ego:
             hi_t = float(self.hi[0]) * g + self.u0_t
             self.ut_lo, self.ut_hi = min(lo_t, hi_t), max(lo_t, hi_t)
             self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
+            hardest = self.lo if g >= 0.0 else self.hi
+            self.fut_lo = max(self.fut_lo, min(self._realised_rate(hardest), 0.0))
             self._set_divisors()
             return
         ahead: tuple[float, float] | None = None
@@ -116,6 +120,29 @@ class _Ego:
             self.fut_lo = min(self.fut_lo, 0.0)
             self.fut_hi = max(self.fut_hi, self.fut_lo)
         self._set_divisors()
+
+    def _realised_rate(self, a: FloatArray) -> float:
+        """The rate [m/s^2] at which action ``a`` changes the ego's speed over
+        one control step: ``(|v + u dt| - |v|) / dt`` with ``u = M a + u0``
+        held over the step, the state's contract (``-inf`` for an ego too slow
+        to have a heading).
+
+        On a bend, ``u`` also turns the ego (the path follower's lateral part
+        of ``u0``), and a world-frame acceleration held over a step turns it
+        less than the path does: braking along the path there slows the ego
+        by about ``dt u_n^2 / (2 v)`` less than ``u_t`` (plus the part of
+        ``u_n`` along a heading that lags the path). Counting on ``u_t``
+        overestimated full braking by 0.2 m/s^2 on RampMergeMulti-v0's last
+        bend at 23 m/s: enough to pass the point of no return. The loss
+        shrinks as the ego slows (``~ kappa^2 v^3``), so the rate now bounds
+        it for the rest of the bend; a bend the ego has not reached yet is
+        not counted."""
+        speed = math.hypot(*self.ve.tolist())
+        if speed <= _STOP_SPEED:
+            return -math.inf
+        ux, uy = (self.M @ a + self.u0).tolist()
+        vx, vy = self.ve.tolist()
+        return (math.hypot(vx + ux * self.dt, vy + uy * self.dt) - speed) / self.dt
 
     def _set_lateral(
         self, ahead: tuple[float, float] | None, pd_follower: bool

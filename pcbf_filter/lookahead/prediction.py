@@ -23,6 +23,17 @@ much, the part across its heading does not. So a plan that gets ahead of a
 vehicle coming from behind needs the room that vehicle could take, while a
 vehicle passing beside a stopped ego is as close as before
 (:func:`_spread_shift`).
+
+Step to step
+------------
+The noise margin of a point ``t`` seconds ahead is ``z sqrt(lambda dt t)``.
+One control step later the same point is ``t - dt`` ahead and the step's own
+noise, at most ``z sqrt(lambda) dt`` at the same confidence, has been drawn:
+as ``sqrt(dt) + sqrt(t - dt) >= sqrt(t)``, the plan's margin can be lower by
+up to ``z sqrt(lambda) dt`` than it was (:func:`_step_change`). An action kept
+at a margin below that may leave no recoverable action one step later, so the
+threshold every margin is measured from includes it: ``r_safe + margin +
+z sqrt(lambda_max) dt``.
 """
 
 from __future__ import annotations
@@ -103,6 +114,8 @@ class _Prediction:
             step,
         )
         self.noise = self.noise_for(TAIL)
+        cov_o = cast(FloatArray, state.cov_others)
+        self.threshold += _step_change(cov_o, state.cov_ego, z, ego.dt)
         spread = state.accel_spread if accel_spread is None else accel_spread
         self.ahead: Any = None
         if spread > 0.0:
@@ -276,16 +289,32 @@ def _noise_margins(
     and, last, at the end of its ``tail`` (scalar or (k,)) seconds long
     tail, (1, 1, k, J) [m]: ``z sqrt(lambda_max(dSigma) dt t)``, the velocity
     noise of Eq. 1 being redrawn every control step ``dt``."""
-    cov = cov_others + cov_ego
-    a, d = cov[:, 0, 0], cov[:, 1, 1]
-    b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
-    lam = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
+    lam = _lambda_max(cov_others + cov_ego)
     noise = z * np.sqrt(lam[:, None] * dt * t_abs[None, 1:])
     noise_tail = z * np.sqrt(lam * dt * (t_abs[-1] + tail))
     # The segments' later ends, then the tail's; broadcast over (C, B).
     out = np.concatenate([noise, noise_tail[:, None]], axis=1)[None, None]
     out.flags.writeable = False
     return out
+
+
+def _lambda_max(cov: FloatArray) -> FloatArray:
+    """The largest eigenvalue of each symmetric 2 x 2 covariance (k, 2, 2)."""
+    a, d = cov[:, 0, 0], cov[:, 1, 1]
+    b = 0.5 * (cov[:, 0, 1] + cov[:, 1, 0])
+    return np.asarray(
+        np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
+    )
+
+
+def _step_change(
+    cov_others: FloatArray, cov_ego: FloatArray, z: float, dt: float
+) -> float:
+    """How far [m] one control step's noise can lower a plan's margin:
+    ``z sqrt(lambda_max) dt``, the largest over the other vehicles (module
+    docstring, "Step to step")."""
+    lam = _lambda_max(cov_others + cov_ego)
+    return float(z * math.sqrt(float(lam.max())) * dt) if lam.size else 0.0
 
 
 # Cached: ~17 % of a PCBFWrapper step on RampMerge-v0 (uniform_random).

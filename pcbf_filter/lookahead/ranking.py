@@ -11,7 +11,10 @@ candidates by the clearance of the vehicles' rectangles first (separating-axis
 gap along the predicted headings, less the noise margin,
 :mod:`~pcbf_filter.lookahead.footprint`): every candidate whose best backup
 keeps the rectangles ``margin`` metres apart ranks above every one that does
-not, and among those the largest ``m`` wins. Yielding vehicles that can stop
+not, and among those the largest ``m`` wins. A vehicle the ego is ahead of
+in its own line (:func:`followers`) counts with the candidate's backup that
+keeps it off best, whichever backup keeps the others off: the vehicle ahead
+is never traded for one behind while braking keeps both apart. Yielding vehicles that can stop
 behind every backup (:func:`far_followers`) do not take part in that ranking,
 and its tail lasts :data:`RANK_TAIL` seconds: a plan whose margin is set by
 the end of the 4 s tail (a host still closing on an ego that brakes to a
@@ -29,7 +32,7 @@ then drives: candidates within :data:`_TIE` of the best key count as equal
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -97,14 +100,52 @@ def _keys(
     held_for: float = 0.0,
 ) -> FloatArray:
     """(C, B) ranking keys: the R_safe margin where the footprints stay
-    ``margin`` apart, else the clearance's shortfall less :data:`_APART`."""
+    ``margin`` apart, else the clearance's shortfall less :data:`_APART`.
+
+    Followers (:func:`followers`) are kept off by whichever backup of the
+    candidate keeps them off best: braking to the leader's speed and on to
+    a stop is, until the leader's speed, the same plan as braking to it and
+    holding it, so the backup that keeps the leader furthest need not be the
+    one that keeps the follower off. Scored by the same backup for both, the
+    ranking preferred braking less (its brake backup stopping the ego a
+    little further on, clear of a follower 140 m behind at the end of the
+    tail) and closed on the vehicle ahead until contact."""
+    behind = followers(state, ignore)
+    out = behind if ignore is None or behind is None else behind | ignore
     key, clear = sampled.evaluate(
-        pred, actions, state.footprint, ignore, tail=RANK_TAIL, held_for=held_for
+        pred, actions, state.footprint, out, tail=RANK_TAIL, held_for=held_for
     )
     if clear is None:
         return key
     gap = clear - margin
+    if behind is not None:
+        rest = ~behind if ignore is None else ~behind | ignore
+        key_f, clear_f = sampled.evaluate(
+            pred, actions, state.footprint, rest, tail=RANK_TAIL, held_for=held_for
+        )
+        key = np.minimum(key, key_f.max(axis=1, keepdims=True))
+        best_f = cast(FloatArray, clear_f).max(axis=1, keepdims=True)
+        gap = np.minimum(gap, best_f - margin)
     return np.asarray(np.where(gap >= 0.0, key, gap - _APART))
+
+
+def followers(state: SafetyState, ignore: Any = None) -> Any:
+    """Vehicles (k,) the ego is ahead of by more than a footprint length
+    along their own heading, moving, and not in ``ignore``; ``None`` without a
+    footprint or if there are none."""
+    if state.footprint is None:
+        return None
+    rel = state.p_ego - state.p_others
+    speed = np.hypot(state.v_others[:, 0], state.v_others[:, 1])
+    heading = state.v_others / np.maximum(speed, 1e-12)[:, None]
+    gap = np.einsum("ij,ij->i", rel, heading)  # > 0: the ego is ahead
+    # The ego's centre within a footprint's width of each one's heading line.
+    across = np.abs(rel[:, 1] * heading[:, 0] - rel[:, 0] * heading[:, 1])
+    behind = (speed > _STOP_SPEED) & (gap > state.footprint[0])
+    behind &= across < state.footprint[1]
+    if ignore is not None:
+        behind &= ~np.asarray(ignore, bool)
+    return behind if behind.any() else None
 
 
 def far_followers(pred: _Prediction, state: SafetyState) -> Any:

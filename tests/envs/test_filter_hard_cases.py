@@ -76,20 +76,18 @@ def test_once_colliding_episode_stays_clear(env_id, kwargs, driver, seed):
 
 def test_an_unrecoverable_ego_does_not_defer_its_braking(monkeypatch):
     # Why ties are checked held for ranking._TIE_HOLD. RampMerge2D-v0, hosts
-    # 60 km/h: the ego brakes for a host 60 m behind. Ranking unrecoverable
+    # 60 km/h: the ego brakes for a host behind. Ranking unrecoverable
     # candidates with the 5 cm tie band alone (not checked held for a second)
-    # it took 4.8 of its 6 m/s^2, a little less than the best braking, step
-    # after step, crept to 7.6 m from the main lane and was inside R_safe,
-    # the QP infeasible, when the host passed.
+    # it takes a little less than the best braking step after step and ends
+    # with the QP infeasible when the host passes (seed 5000 did so until the
+    # threshold kept one step's noise in hand; seeds 5010, 5018 and 5025 of
+    # 5000..5029 still do).
     from pcbf_filter.lookahead import ranking
 
-    case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5000)
+    case = ("RampMerge2D-v0", {"host_speed_kmh": 60.0}, "full_throttle", 5010)
     ep = _replay(*case)
     assert (ep.infeasible, ep.inside) == (0, 0)
     monkeypatch.setattr(ranking, "_TIE_HOLD", 0.0)
-    # (Since the box's corners are candidates too, the deferring ego brakes
-    # hard enough in the end to stay outside R_safe, but not to keep the QP
-    # feasible.)
     assert _replay(*case).infeasible >= 3
 
 
@@ -177,7 +175,7 @@ def test_a_host_that_speeds_up_again_is_allowed_for(seed):
     ep = _replay(*case)
     assert (ep.infeasible, ep.inside) == (0, 0)
     ep = _replay("HighwayRampMerge-v0", {"host_accel_spread": 0.0}, "coast", seed)
-    assert ep.inside >= 4 and ep.infeasible >= 5
+    assert ep.inside >= 1 and ep.infeasible >= 1
 
 
 def test_reactive_hosts_keep_the_short_tail_in_the_ranking(monkeypatch):
@@ -198,19 +196,16 @@ def test_reactive_hosts_keep_the_short_tail_in_the_ranking(monkeypatch):
     assert not held_back.success and held_back.steps > ep.steps
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open look-ahead defect (docs/envs.md, 'Measured conflict shares'): "
-    "the guard keeps actions at zero tolerance, then ranks a host behind "
-    "against the host ahead",
-)
 @pytest.mark.parametrize("seed", [54, 126])
 def test_full_throttle_behind_a_slower_host_on_the_three_host_ramp(seed):
     # benchmarks/env_speed.py's conflict shares (RampMergeMulti-v0, default
     # settings, action +1, seeds 0..199): the ego reaches 22 m/s on the ramp
-    # behind a host at 11 m/s and, behind the default filter, collides on
-    # these two seeds. When fixed, this passes and strict xfail fails it:
-    # then drop the marker.
+    # behind a host at 11 m/s. These two seeds collided behind the filter:
+    # on the ramp's last bend full braking slows the ego by 0.2 m/s^2 less
+    # than the action's tangential part (ego._Ego._realised_rate), which took
+    # it past the point of no return between two steps (seed 54); once no
+    # action kept R_safe, the ranking traded the host ahead for a host
+    # respawned 140 m behind (seed 126; ranking.followers).
     ep = _replay("RampMergeMulti-v0", {}, "full_throttle", seed)
     assert ep.steps > 20
     assert not ep.collided

@@ -6,9 +6,9 @@ fallbacks and margins) the default filter gave on a few hundred steps of each
 ramp env under a few scripted drivers, recorded before the speed-ups. Each
 episode is replayed here (the env stepped with the filtered action, as
 ``PCBFWrapper`` does) and must reproduce them to 1e-12 (they are bit-identical today).
-The margins were re-recorded once without any action or fallback changing: the
-look-ahead's broad phase (2026-12-24) reports its lower bound where it keeps
-the action (every changed margin stayed >= 0 and below the sampled one).
+Re-recorded when a change is meant to change actions, the reason in
+CHANGELOG.md (last: the backups' braking on a bend, followers in the ranking
+and the threshold's one-step noise, all three in the look-ahead).
 
 Re-record (only when a change is *meant* to change actions)::
 

@@ -25,7 +25,7 @@ KW = dict(r_safe=8.0, z=0.0, horizon=6.0, step=0.2, margin=0.0)
 BRAKE, HOLD, THROTTLE = 0, 1, 2
 
 
-def straight(p_o, v_o, v_e=10.0, a_o=None, **extra):
+def straight(p_o, v_o, v_e=10.0, a_o=None, dt=0.1, **extra):
     """Ego at the origin driving +x at ``v_e``; 1-D action a -> u = 4.5 a - 1.5
     (the RampMerge map: -6 .. 3 m/s^2)."""
     k = len(p_o)
@@ -39,7 +39,7 @@ def straight(p_o, v_o, v_e=10.0, a_o=None, **extra):
         action_offset=[-1.5, 0.0],
         action_low=[-1.0],
         action_high=[1.0],
-        dt=0.1,
+        dt=dt,
         **extra,
     )
 
@@ -52,6 +52,30 @@ def test_brake_margin_is_the_stopping_distance_oracle():
     assert m[HOLD] == pytest.approx(-8.0)  # drives into the standing host
     assert m[THROTTLE] == pytest.approx(-8.0)
     assert m[3] == pytest.approx(m[BRAKE])  # matching a standing host = stopping
+
+
+@pytest.mark.parametrize("u_n", [0.0, 5.0, -8.0])
+def test_braking_on_a_bend_counts_on_the_speed_it_keeps(u_n):
+    # The path follower's lateral u_n [m/s^2] is part of the action's offset
+    # (RampMerge-v0 on its bend): full braking, u = (-6, u_n) held over a
+    # step, changes the speed by (|v + u dt| - |v|) / dt, less than -6: the
+    # backup brakes at that rate after its first step. Closed form as in the
+    # stopping-distance oracle above, with that rate.
+    s = SafetyState(
+        p_ego=[0.0, 0.0],
+        v_ego=[10.0, 0.0],
+        p_others=[[50.0, 0.0]],
+        v_others=[[0.0, 0.0]],
+        action_matrix=[[4.5], [0.0]],
+        action_offset=[-1.5, u_n],
+        action_low=[-1.0],
+        action_high=[1.0],
+        dt=0.1,
+    )
+    rate = (np.hypot(10.0 - 0.6, 0.1 * u_n) - 10.0) / 0.1
+    assert rate == pytest.approx(-6.0) if u_n == 0.0 else rate > -6.0
+    m = lookahead_margins(s, [[-1.0]], **KW)[0, BRAKE]
+    assert m == pytest.approx(50.0 - (0.97 + 9.4**2 / (2.0 * -rate)) - 8.0)
 
 
 def test_held_candidate_is_the_constant_acceleration_oracle():
@@ -112,8 +136,29 @@ def test_noise_margin_grows_with_time():
     m0 = lookahead_margins(s, [[-1.0]], **KW)[0, BRAKE]
     m1 = lookahead_margins(s, [[-1.0]], **{**KW, "z": 2.0})[0, BRAKE]
     # The ego stops at ~1.6 s but the tail ends at 6.1 + TAIL s: the margin is
-    # taken at the closest approach's (latest) segment.
-    assert m0 - m1 == pytest.approx(2.0 * np.sqrt(0.25 * 0.1 * (6.1 + TAIL)), rel=1e-6)
+    # taken at the closest approach's (latest) segment; every margin is also
+    # measured from one step's noise further off, z sqrt(lambda) dt.
+    noise = np.sqrt(0.25 * 0.1 * (6.1 + TAIL))
+    step = np.sqrt(0.25) * 0.1
+    assert m0 - m1 == pytest.approx(2.0 * (noise + step), rel=1e-6)
+
+
+@pytest.mark.parametrize("dt", [0.05, 0.1, 0.5])
+def test_margin_keeps_one_steps_noise_in_hand(dt):
+    # Derivation (prediction.py, "Step to step"): one step later a plan's
+    # margin can be lower by z sqrt(lambda) dt; the threshold includes it.
+    # Shown on a stationary pair: the margin with noise is the margin without
+    # less the noise margin of the latest point less z sqrt(lambda_max) dt.
+    cov = np.array([[0.3, 0.1], [0.1, 0.2]])
+    s = straight([[50.0, 0.0]], [[0.0, 0.0]], cov_others=[cov], dt=dt)
+    quiet = straight([[50.0, 0.0]], [[0.0, 0.0]], cov_others=[cov * 0.0], dt=dt)
+    z = 2.0
+    lam = np.linalg.eigvalsh(cov).max()
+    m = lookahead_margins(s, [[-1.0]], **{**KW, "z": z})[0, BRAKE]
+    m_quiet = lookahead_margins(quiet, [[-1.0]], **{**KW, "z": z})[0, BRAKE]
+    t_last = KW["horizon"] + dt + TAIL  # the tail's end, from now
+    expected = z * np.sqrt(lam * dt * t_last) + z * np.sqrt(lam) * dt
+    assert m_quiet - m == pytest.approx(expected, rel=1e-9)
 
 
 HOLD_U0 = 1.0 / 3.0  # u = 4.5 a - 1.5 = 0: the ego keeps its 10 m/s
@@ -398,16 +443,20 @@ def test_margins_are_finite_at_the_limits(n_a):
         assert np.all(np.isfinite(c.action)) and np.isfinite(c.margin)
 
 
-def _sandwich_min_gap() -> float:
-    """Closed loop on a straight lane: a full-throttle ego at 19.3 m/s, 14.8 m
-    behind a leader at 11.1 m/s, a non-reactive host 90 m behind at 11.1 m/s
-    (RampMergeMulti-v0, seed 5033). Returns the smallest leader gap [m]
-    (centre to centre; the footprints touch below 4.5 m)."""
+_BRAKE_U = 4.474 * -1.0 - 0.854  # [m/s^2] the box's hardest braking
+
+
+def _sandwich_min_gap(v_e: float, lead: float, behind: float) -> float:
+    """Closed loop on a straight lane: a full-throttle ego at ``v_e`` [m/s],
+    ``lead`` [m] behind a leader at 11.1 m/s, a non-reactive host ``behind``
+    [m] behind at 11.1 m/s (RampMergeMulti-v0's map and noise). Returns the
+    smallest leader gap [m] (centre to centre; the footprints touch below
+    4.5 m)."""
     filt = SafetyFilter(FilterConfig(), CBFQP(1, -1.0, 1.0))
-    x_e, v_e, dt = 0.0, 19.3, 0.1
-    x_o, v_o = np.array([-90.0, 14.8]), np.array([11.1, 11.1])
+    x_e, dt = 0.0, 0.1
+    x_o, v_o = np.array([-behind, lead]), np.array([11.1, 11.1])
     gaps = []
-    for _ in range(80):
+    for _ in range(100):
         state = SafetyState(
             p_ego=[x_e, 0.0],
             v_ego=[v_e, 0.0],
@@ -432,17 +481,30 @@ def _sandwich_min_gap() -> float:
     return min(gaps)
 
 
-def test_a_sandwiched_ego_slows_to_the_leader_instead_of_deferring(monkeypatch):
+SANDWICHES = [(19.3, 14.8, 90.0), (17.7, 12.8, 140.0), (19.0, 14.0, 135.0)]
+
+
+@pytest.mark.parametrize(("v_e", "lead", "behind"), SANDWICHES)
+def test_a_sandwiched_ego_brakes_as_hard_as_the_leader_needs(v_e, lead, behind):
     """Too fast behind a slower leader with a host far behind, no action keeps
-    R_safe. Ranked with the 4 s tail, "brake a little now and to a stop later"
-    wins every step (the rear host reaching the stopped ego only at the tail's
-    end looks harmless), the braking never comes and the ego hits the leader;
-    ranked with RANK_TAIL it brakes to the leader's speed and keeps R_safe."""
+    R_safe: the ego brakes at once and as hard as it can, and comes as close
+    to the leader as that braking must (closed form: the gap less
+    ``dv^2 / (2 |u|)``), within 0.2 m."""
+    best = lead - (v_e - 11.1) ** 2 / (2.0 * -_BRAKE_U)
+    assert _sandwich_min_gap(v_e, lead, behind) >= best - 0.2
+
+
+def test_the_follower_does_not_trade_away_the_leader(monkeypatch):
+    """Why followers are ranked apart (ranking.followers): scored by the
+    same backup as the leader, braking to a stop ranks below braking less
+    whenever its stop lets the follower reach the ego at the end of the
+    ranking's tail, and the ego defers its braking step after step until it
+    hits the leader."""
     from pcbf_filter.lookahead import ranking
 
-    assert _sandwich_min_gap() > 8.0
-    monkeypatch.setattr(ranking, "RANK_TAIL", TAIL)
-    assert _sandwich_min_gap() < 4.5
+    monkeypatch.setattr(ranking, "followers", lambda state, ignore=None: None)
+    gaps = [_sandwich_min_gap(*case) for case in SANDWICHES]
+    assert min(gaps) < 4.5
 
 
 def _steering(e0, w0, lat=3.0):
@@ -539,3 +601,19 @@ def test_a_steering_ego_returns_to_its_path_no_faster_than_its_box(e0, w0, lat):
     assert demand <= lat * (1 + 1e-9)
     if omega < 2.0:
         assert demand == pytest.approx(lat)
+
+
+def test_followers_are_the_vehicles_behind_in_the_egos_line():
+    # Same lane 30 m behind: a follower. The next lane 3.6 m over, 30 m
+    # behind (a host the ego merges ahead of): not one, its R_safe counts.
+    # Ahead, beside (within a footprint length) or standing: not one.
+    from pcbf_filter.lookahead.ranking import followers
+
+    s = straight(
+        [[-30.0, 0.3], [-30.0, 3.6], [30.0, 0.0], [-3.0, 0.0], [-30.0, 0.0]],
+        [[11.0, 0.0], [11.0, 0.0], [11.0, 0.0], [11.0, 0.0], [0.0, 0.0]],
+        footprint=(4.5, 1.8),
+    )
+    assert followers(s).tolist() == [True, False, False, False, False]
+    assert followers(s, ignore=[True, False, False, False, False]) is None
+    assert followers(straight([[-30.0, 0.0]], [[11.0, 0.0]])) is None  # no footprint
