@@ -28,10 +28,20 @@ Usage::
     python benchmarks/filter_safety.py [--episodes 100] [--jobs 2]
         [--envs RampMerge-v0,...] [--drivers full_brake,...] [--forms none,...]
         [--ppo-steps 50000] [--quick] [--name filter_safety]
+    python benchmarks/filter_safety.py --conditions wide [--jobs 2]
 
 highway-env's own envs (``pcbf/<id>``, :data:`HIGHWAY_ENVS`) run their
 scripted drivers only, with a crash with a vehicle changing into the ego's
 lane counted apart; their rows go in ``--name filter_safety_highway_env``.
+
+``--conditions wide`` runs instead, per env id, the grid of conditions of
+``benchmarks/_conditions.py`` (host speeds, host counts, SUMO's drivers and
+flows, denser and lane-changing highway traffic, slower and faster ego
+starts) with the conflict-seeking drivers, unfiltered and behind ``order2``;
+each collision behind the filter is replayed and classed avoidable or not,
+and only the avoidable ones count against "no collision". Its rows go in
+``--name filter_safety_wide``; ``--episodes`` (per condition, driver and
+form) defaults to enough for 1,000 filtered episodes per env.
 
 Writes ``benchmarks/results/filter_safety.json`` (``NAME.json``) and
 ``docs/figures/filter_safety_violation.png``, prints the tables; ``python
@@ -52,6 +62,8 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
+
+import _conditions
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -201,6 +213,8 @@ def _highway_episodes(
 
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """One (env, setting, driver, form) row."""
+    if job.get("conditions") == "wide":
+        return _conditions.run_row(job, FORMS[job["form"]], SEED_BASE)
     import envs  # noqa: F401
     from envs.drivers import make_driver
     from sb3_ext.experiments.config import EvalConfig, FilterSettings
@@ -404,6 +418,8 @@ _HIGHWAY_NOTE = [
 
 def section(result: dict[str, Any]) -> str:
     """The benchmark's part of docs/results.md, from its JSON ``result``."""
+    if result["meta"].get("conditions") == "wide":
+        return _conditions.section(result)
     rows, targets, meta = result["rows"], result["targets"], result["meta"]
     met = sum(t["met"] for t in targets)
     runs = [*meta.get("history", []), meta]
@@ -492,48 +508,25 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("--envs", default=",".join(ENVS))
-    p.add_argument("--drivers", default=",".join(DRIVERS))
-    p.add_argument("--forms", default="none,paper,order2")
-    p.add_argument("--ppo-steps", type=int, default=50_000)
-    p.add_argument("--cache", type=Path, default=ROOT / "runs" / "filter_safety")
-    p.add_argument("--out", type=Path, default=RESULTS)
-    p.add_argument(
-        "--name",
-        default="filter_safety",
-        help="the result file's name in --out (NAME.json), e.g. "
-        "filter_safety_highway_env for the highway-env rows",
-    )
-    p.add_argument("--figure", type=Path, default=FIGURE)
-    p.add_argument("--quick", action="store_true", help="one setting per env")
-    p.add_argument(
-        "--update",
-        type=Path,
-        help="an earlier run's JSON: this run's rows replace its rows of the same "
-        "env, setting, driver and form (e.g. rerun one form after a change)",
-    )
-    args = p.parse_args(argv)
-    env_ids = [e for e in args.envs.split(",") if e]
-    drivers = [d for d in args.drivers.split(",") if d]
-    forms = [f for f in args.forms.split(",") if f]
-    for f in forms:
-        if f not in FORMS:
-            p.error(f"--forms: unknown form {f!r}; one of {list(FORMS)}")
-    t0 = time.perf_counter()
-    ppo = {}
-    if "ppo" in drivers:
-        for env_id in env_ids:
-            if env_id not in HIGHWAY_ENVS:
-                ppo[env_id] = str(train_ppo(env_id, args.ppo_steps, args.cache))
+def make_jobs(
+    env_ids: list[str],
+    drivers: list[str],
+    forms: list[str],
+    episodes: dict[str, int],
+    *,
+    quick: bool = False,
+    ppo: dict[str, str] | None = None,
+    wide: bool = False,
+) -> list[dict[str, Any]]:
+    """Every (env, setting, driver, form) job, the slow ones first:
+    :func:`settings` per env, or with ``wide`` its grid
+    (:func:`_conditions.grid`); ``episodes[env_id]`` per job."""
+    ppo = ppo or {}
     jobs = []
     ppo_less = set(HIGHWAY_ENVS)
     for env_id in env_ids:
-        sets = settings(env_id)
-        if args.quick:
+        sets = _conditions.grid(env_id) if wide else settings(env_id)
+        if quick:
             sets = sets[-1:] if env_id.startswith("RampMerge") else sets[:1]
         for label, kwargs in sets:
             # No PPO is trained on highway-env's envs here (their scripted
@@ -547,12 +540,121 @@ def main(argv: list[str] | None = None) -> int:
                             "env_kwargs": kwargs,
                             "driver": d,
                             "form": f,
-                            "episodes": args.episodes,
+                            "episodes": episodes[env_id],
                             "ppo_path": ppo.get(env_id),
                         }
                     )
+                    if wide:
+                        jobs[-1]["conditions"] = "wide"
     # Slow jobs first so the pool stays busy to the end.
     jobs.sort(key=lambda j: (j["env_id"] != "HighwayRampMerge-v0", j["form"] == "none"))
+    return jobs
+
+
+def _names(given: str | None, default: tuple[str, ...]) -> list[str]:
+    return [x for x in given.split(",") if x] if given is not None else list(default)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument(
+        "--conditions",
+        choices=("default", "wide"),
+        default="default",
+        help="default: the host-speed settings of settings(); wide: the grid of "
+        "benchmarks/_conditions.py, its drivers and forms none,order2",
+    )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        help="per (env, setting, driver, form); default 100, with --conditions "
+        "wide enough for 1,000 filtered episodes per env",
+    )
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--envs", help="comma-separated env ids (default: every one)")
+    p.add_argument("--drivers", help="comma-separated (default: every one)")
+    p.add_argument("--forms", help="comma-separated (default: none,paper,order2)")
+    p.add_argument("--ppo-steps", type=int, default=50_000)
+    p.add_argument("--cache", type=Path, default=ROOT / "runs" / "filter_safety")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument(
+        "--name",
+        help="the result file's name in --out (NAME.json; default filter_safety, "
+        "filter_safety_wide with --conditions wide), e.g. "
+        "filter_safety_highway_env for the highway-env rows",
+    )
+    p.add_argument(
+        "--figure",
+        type=Path,
+        help=f"default {FIGURE.relative_to(ROOT)}; none with --conditions wide",
+    )
+    p.add_argument("--quick", action="store_true", help="one setting per env")
+    p.add_argument(
+        "--update",
+        type=Path,
+        help="an earlier run's JSON: this run's rows replace its rows of the same "
+        "env, setting, driver and form (e.g. rerun one form after a change)",
+    )
+    return p
+
+
+def _selection(
+    p: argparse.ArgumentParser, args: argparse.Namespace
+) -> tuple[list[str], list[str], list[str], dict[str, int]]:
+    """The env ids, drivers, forms and episodes per row (per env id) of the
+    run; ``--conditions wide`` takes envs with a grid and scripted drivers."""
+    wide = args.conditions == "wide"
+    env_ids = _names(args.envs, _conditions.ENVS if wide else ENVS)
+    drivers = _names(args.drivers, _conditions.DRIVERS if wide else DRIVERS)
+    default_forms = _conditions.FORMS if wide else ("none", "paper", "order2")
+    forms = _names(args.forms, default_forms)
+    for f in forms:
+        if f not in FORMS:
+            p.error(f"--forms: unknown form {f!r}; one of {list(FORMS)}")
+    if wide and "ppo" in drivers:
+        p.error("--drivers: --conditions wide runs scripted drivers only (no ppo)")
+    for e in env_ids if wide else ():
+        if e not in _conditions.ENVS:
+            p.error(f"--envs: {e!r} has no wide conditions; one of {_conditions.ENVS}")
+    episodes = {}
+    for e in env_ids:
+        if args.episodes is not None:
+            episodes[e] = args.episodes
+        else:
+            episodes[e] = _conditions.default_episodes(e, len(drivers)) if wide else 100
+    return env_ids, drivers, forms, episodes
+
+
+def _updated(
+    path: Path, rows: list[dict[str, Any]]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The rows of the earlier run at ``path`` with ``rows`` in place of its
+    rows of the same env, setting, driver and form; and the run history."""
+    old = json.loads(path.read_text())
+    key = ("env_id", "setting", "driver", "form")
+    merged = {tuple(r[k] for k in key): r for r in old["rows"]}
+    merged.update({tuple(r[k] for k in key): r for r in rows})
+    before = {k: old["meta"][k] for k in ("command", "date", "wall_min")}
+    return list(merged.values()), [*old["meta"].get("history", []), before]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
+    args = p.parse_args(argv)
+    wide = args.conditions == "wide"
+    env_ids, drivers, forms, episodes = _selection(p, args)
+    t0 = time.perf_counter()
+    ppo = {}
+    if "ppo" in drivers:
+        for env_id in env_ids:
+            if env_id not in HIGHWAY_ENVS:
+                ppo[env_id] = str(train_ppo(env_id, args.ppo_steps, args.cache))
+    jobs = make_jobs(
+        env_ids, drivers, forms, episodes, quick=args.quick, ppo=ppo, wide=wide
+    )
+    for e in env_ids if wide else ():
+        n = sum(j["episodes"] for j in jobs if j["env_id"] == e and j["form"] != "none")
+        print(f"{e}: {n:,} filtered episodes ({episodes[e]} per row)", flush=True)
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as pool:
             rows = list(pool.map(run_one, jobs))
@@ -564,32 +666,32 @@ def main(argv: list[str] | None = None) -> int:
     wall_min = (time.perf_counter() - t0) / 60
     history: list[dict[str, Any]] = []
     if args.update is not None:
-        old = json.loads(args.update.read_text())
-        key = ("env_id", "setting", "driver", "form")
-        merged = {tuple(r[k] for k in key): r for r in old["rows"]}
-        merged.update({tuple(r[k] for k in key): r for r in rows})
-        rows = list(merged.values())
-        before = {k: old["meta"][k] for k in ("command", "date", "wall_min")}
-        history = [*old["meta"].get("history", []), before]
-    targets = check_targets(rows)
+        rows, history = _updated(args.update, rows)
+    targets = _conditions.check_targets(rows) if wide else check_targets(rows)
+    per_row = 100 if args.episodes is None else args.episodes
     meta = {
         "command": command,
         "history": history,
-        "episodes": args.episodes,
+        "episodes": episodes if wide else per_row,
         "date": time.strftime("%Y-%m-%d"),
         "wall_min": wall_min,
         "machine": f"{os.cpu_count()} cores, {platform.python_version()}",
         "ppo_steps": args.ppo_steps,
     }
+    if wide:
+        meta.update(conditions="wide", seed_base=SEED_BASE)
+    name = args.name or ("filter_safety_wide" if wide else "filter_safety")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.name}.json").write_text(
+    (args.out / f"{name}.json").write_text(
         json.dumps(
             {"meta": meta, "rows": rows, "targets": targets}, indent=1, default=float
         )
         + "\n"
     )
     result = {"meta": meta, "rows": rows, "targets": targets}
-    plot(rows, args.figure)
+    figure = args.figure if wide else args.figure or FIGURE
+    if figure is not None:
+        plot(rows, figure)
     print(section(result))
     return 0
 
