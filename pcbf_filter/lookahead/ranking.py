@@ -111,7 +111,10 @@ def _keys(
     little further on, clear of a follower 140 m behind at the end of the
     tail) and closed on the vehicle ahead until contact."""
     behind = followers(state, ignore)
-    out = behind if ignore is None or behind is None else behind | ignore
+    if behind is None:
+        out = ignore
+    else:
+        out = behind if ignore is None else behind | ignore
     key, clear = sampled.evaluate(
         pred, actions, state.footprint, out, tail=RANK_TAIL, held_for=held_for
     )

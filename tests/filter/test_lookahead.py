@@ -617,3 +617,29 @@ def test_followers_are_the_vehicles_behind_in_the_egos_line():
     assert followers(s).tolist() == [True, False, False, False, False]
     assert followers(s, ignore=[True, False, False, False, False]) is None
     assert followers(straight([[-30.0, 0.0]], [[11.0, 0.0]])) is None  # no footprint
+
+
+def test_vehicles_the_ranking_ignores_stay_ignored_without_followers():
+    # ranking._keys with an ``ignore`` mask (far yielding followers) and no
+    # follower in the ego's line: the ignored vehicle must not change a key
+    # (the keys equal those of the state without it).
+    from pcbf_filter.lookahead import ranking
+    from pcbf_filter.lookahead.prediction import _Prediction
+
+    kw = dict(r_safe=8.0, z=2.0, horizon=6.0, step=0.2, margin=1.0)
+    both = straight(
+        [[15.0, 0.0], [-20.0, 3.6]],
+        [[5.0, 0.0], [20.0, 0.0]],
+        footprint=(4.5, 1.8),
+        others_yield=[False, True],
+    )
+    alone = straight(
+        [[15.0, 0.0]], [[5.0, 0.0]], footprint=(4.5, 1.8), others_yield=[False]
+    )
+    acts = np.linspace(-1.0, 1.0, 7)[:, None]
+    assert ranking.followers(both) is None
+    keys = ranking._keys(
+        _Prediction(both, **kw), both, acts, np.array([False, True]), 1.0
+    )
+    ref = ranking._keys(_Prediction(alone, **kw), alone, acts, None, 1.0)
+    np.testing.assert_array_equal(keys[:, :4], ref[:, :4])
