@@ -14,9 +14,10 @@ keeps the rectangles ``margin`` metres apart ranks above every one that does
 not, and among those the largest ``m`` wins. A vehicle the ego is ahead of
 in its own line (:func:`followers`) counts with the candidate's backup that
 keeps it off best, whichever backup keeps the others off: the vehicle ahead
-is never traded for one behind while braking keeps both apart. Yielding vehicles that can stop
-behind every backup (:func:`far_followers`) do not take part in that ranking,
-and its tail lasts :data:`RANK_TAIL` seconds: a plan whose margin is set by
+is never traded for one behind while braking keeps both apart. Yielding
+vehicles that can stop behind every backup (:func:`far_followers`) do not
+take part in that ranking, and its tail lasts :data:`RANK_TAIL` seconds: a
+plan whose margin is set by
 the end of the 4 s tail (a host still closing on an ego that brakes to a
 stop) looks better than it is, and loses that host's speed times ``dt`` every
 step the window slides, so the ego chose "brake a little now, to a stop
