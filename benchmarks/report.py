@@ -246,12 +246,7 @@ SECTIONS: dict[str, Callable[[], str]] = {
     "filter_safety_highway_env": _from_benchmark(
         "filter_safety", "filter_safety_highway_env"
     ),
-    # Until its first run the section names the command that makes it.
-    "filter_safety_wide": lambda: (
-        _from_benchmark("filter_safety", "filter_safety_wide")()
-        if (RESULTS / "filter_safety_wide.json").is_file()
-        else "Not run yet: `python benchmarks/filter_safety.py --conditions wide`.\n"
-    ),
+    "filter_safety_wide": _from_benchmark("filter_safety", "filter_safety_wide"),
     "falsify": _from_benchmark("falsify"),
     "filter_speed": _from_benchmark("filter_speed"),
     "env_speed": _from_benchmark("env_speed"),
