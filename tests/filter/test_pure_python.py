@@ -16,6 +16,7 @@ HERE = Path(__file__).resolve().parent
 SAMPLE = ["test_lookahead.py", "test_lookahead_bound.py", "test_footprint.py"]
 SLOW = [
     "sandwiched",
+    "does_not_trade_away",
     "fallback_keeps",
     "filter_and_filter_batch",
     "infeasible_qp_falls",
