@@ -100,7 +100,7 @@ class _Ego:
             hi_t = float(self.hi[0]) * g + self.u0_t
             self.ut_lo, self.ut_hi = min(lo_t, hi_t), max(lo_t, hi_t)
             self.fut_lo, self.fut_hi = self.ut_lo, self.ut_hi
-            hardest = self.lo if g >= 0.0 else self.hi
+            hardest = float(self.lo[0]) if g >= 0.0 else float(self.hi[0])
             self.fut_lo = max(self.fut_lo, min(self._realised_rate(hardest), 0.0))
             self._set_divisors()
             return
@@ -121,8 +121,8 @@ class _Ego:
             self.fut_hi = max(self.fut_hi, self.fut_lo)
         self._set_divisors()
 
-    def _realised_rate(self, a: FloatArray) -> float:
-        """The rate [m/s^2] at which action ``a`` changes the ego's speed over
+    def _realised_rate(self, a: float) -> float:
+        """The rate [m/s^2] at which the 1-D action ``a`` changes the ego's speed over
         one control step: ``(|v + u dt| - |v|) / dt`` with ``u = M a + u0``
         held over the step, the state's contract (``-inf`` for an ego too slow
         to have a heading).
@@ -137,11 +137,14 @@ class _Ego:
         shrinks as the ego slows (``~ kappa^2 v^3``), so the rate now bounds
         it for the rest of the bend; a bend the ego has not reached yet is
         not counted."""
-        speed = math.hypot(*self.ve.tolist())
+        vx, vy = self.ve.tolist()
+        speed = math.hypot(vx, vy)
         if speed <= _STOP_SPEED:
             return -math.inf
-        ux, uy = (self.M @ a + self.u0).tolist()
-        vx, vy = self.ve.tolist()
+        (mx,), (my,) = self.M.tolist()
+        ux, uy = self.u0.tolist()
+        # (Plain floats: a numpy product costs more than the rest here.)
+        ux, uy = ux + mx * a, uy + my * a
         return (math.hypot(vx + ux * self.dt, vy + uy * self.dt) - speed) / self.dt
 
     def _set_lateral(

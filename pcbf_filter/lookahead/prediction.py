@@ -115,7 +115,13 @@ class _Prediction:
         )
         self.noise = self.noise_for(TAIL)
         cov_o = cast(FloatArray, state.cov_others)
-        self.threshold += _step_change(cov_o, state.cov_ego, z, ego.dt)
+        # Cached with the noise margins (an env hands out the same noise).
+        self.threshold += _memo(
+            "step_change",
+            (cov_o, state.cov_ego),
+            (float(z), ego.dt),
+            lambda: _step_change(cov_o, state.cov_ego, z, ego.dt),
+        )
         spread = state.accel_spread if accel_spread is None else accel_spread
         self.ahead: Any = None
         if spread > 0.0:
