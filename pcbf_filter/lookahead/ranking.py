@@ -17,11 +17,10 @@ keeps it off best, whichever backup keeps the others off: the vehicle ahead
 is never traded for one behind while braking keeps both apart. Yielding
 vehicles that can stop behind every backup (:func:`far_followers`) do not
 take part in that ranking, and its tail lasts :data:`RANK_TAIL` seconds: a
-plan whose margin is set by
-the end of the 4 s tail (a host still closing on an ego that brakes to a
-stop) looks better than it is, and loses that host's speed times ``dt`` every
-step the window slides, so the ego chose "brake a little now, to a stop
-later" step after step and never braked.
+plan whose margin is set by the end of the 4 s tail (a host still closing on
+an ego that brakes to a stop) looks better than it is, and loses that host's
+speed times ``dt`` every step the window slides, so the ego chose "brake a
+little now, to a stop later" step after step and never braked.
 
 Ties
 ----
@@ -133,16 +132,24 @@ def _keys(
     return np.asarray(np.where(gap >= 0.0, key, gap - _APART))
 
 
-def followers(state: SafetyState, ignore: Any = None) -> Any:
-    """Vehicles (k,) the ego is ahead of by more than a footprint length
-    along their own heading, moving, and not in ``ignore``; ``None`` without a
-    footprint or if there are none."""
-    if state.footprint is None:
-        return None
+def _along_headings(state: SafetyState) -> tuple[Any, Any, Any, Any]:
+    """Per other vehicle (k,): the ego's position relative to it (k, 2) [m],
+    its speed [m/s], its heading (k, 2) and how far the ego is ahead of it
+    along that heading [m] (``> 0``: ahead)."""
     rel = state.p_ego - state.p_others
     speed = np.hypot(state.v_others[:, 0], state.v_others[:, 1])
     heading = state.v_others / np.maximum(speed, 1e-12)[:, None]
-    gap = np.einsum("ij,ij->i", rel, heading)  # > 0: the ego is ahead
+    return rel, speed, heading, np.einsum("ij,ij->i", rel, heading)
+
+
+def followers(state: SafetyState, ignore: Any = None) -> Any:
+    """Vehicles (k,) the ego is ahead of in their own line: by more than a
+    footprint length along their heading, its centre within a footprint's
+    width of their heading line; moving, and not in ``ignore``. ``None``
+    without a footprint or if there are none."""
+    if state.footprint is None:
+        return None
+    rel, speed, heading, gap = _along_headings(state)
     # The ego's centre within a footprint's width of each one's heading line.
     across = np.abs(rel[:, 1] * heading[:, 0] - rel[:, 0] * heading[:, 1])
     behind = (speed > _STOP_SPEED) & (gap > state.footprint[0])
@@ -162,10 +169,7 @@ def far_followers(pred: _Prediction, state: SafetyState) -> Any:
     state that cannot keep ``R_safe``. ``None`` if there are none."""
     if not pred.any_yield or state.footprint is None:
         return None
-    rel = state.p_ego - state.p_others
-    v_f = np.hypot(state.v_others[:, 0], state.v_others[:, 1])
-    heading = state.v_others / np.maximum(v_f, 1e-12)[:, None]
-    gap = np.einsum("ij,ij->i", rel, heading)  # > 0: the ego is ahead
+    _, v_f, heading, gap = _along_headings(state)
     v_e = np.maximum(heading @ state.v_ego, 0.0)  # along each heading
     b_e = max(-pred.ego.fut_lo, 0.0)  # the ego's hardest braking [m/s^2]
     a_f = YIELD_DECEL
