@@ -84,8 +84,8 @@ class _Ego:
         (``ut_lo, ut_hi``) and over the path ahead (``fut_lo, fut_hi``).
 
         A 1-D action accelerates along its map, whose direction the env turns
-        with the path, so the range stays; the backups' braking is the smaller
-        of ``ut_lo`` and what the hardest braking realises over a step now
+        with the path, so the range stays; the backups brake at the weaker of
+        ``ut_lo`` and what the hardest braking realises over a step now
         (:meth:`_realised_rate`: on a bend, less). A 2-D action has fixed axes and
         must also supply the lateral acceleration that keeps the ego on its
         path (``u_lat``, :meth:`_set_lateral`): its range is that of ``ut`` on
@@ -131,9 +131,9 @@ class _Ego:
         of ``u0``), and a world-frame acceleration held over a step turns it
         less than the path does: braking along the path there slows the ego
         by about ``dt u_n^2 / (2 v)`` less than ``u_t`` (plus the part of
-        ``u_n`` along a heading that lags the path). Counting on ``u_t``
-        overestimated full braking by 0.2 m/s^2 on RampMergeMulti-v0's last
-        bend at 23 m/s: enough to pass the point of no return. The loss
+        ``u_n`` along a heading that lags the path). Counted as ``u_t``, full
+        braking on RampMergeMulti-v0's last bend at full throttle looked
+        strong enough a step after the point of no return. The loss
         shrinks as the ego slows (``~ kappa^2 v^3``), so the rate now bounds
         it for the rest of the bend; a bend the ego has not reached yet is
         not counted."""
