@@ -108,7 +108,7 @@ def _keys(
     holding it, so the backup that keeps the leader furthest need not be the
     one that keeps the follower off. Scored by the same backup for both, the
     ranking preferred braking less (its brake backup stopping the ego a
-    little further on, clear of a follower 140 m behind at the end of the
+    little further on, clear of a follower far behind at the end of the
     tail) and closed on the vehicle ahead until contact."""
     behind = followers(state, ignore)
     if behind is None:
