@@ -65,18 +65,20 @@ class _Ego:
             self._set_path(np.array([self.pe - t0, self.pe + t0]))
         tx, ty = self.t0.tolist()
         self.n0 = np.array([-ty, tx])
+        self.drive = self.t0 if s.path is None else _drive(self.M, self.t0, self.ve)
+        dx, dy = self.drive.tolist()
         # (Two-vector dot products in plain floats: the reference actions'
         # arithmetic; numpy's ``@`` saves no time here.)
         vx, vy = self.ve.tolist()
         ux, uy = self.u0.tolist()
         # Signed: an env whose action box lets the ego reverse (its action_low
         # does not stop it at zero) may already be rolling backwards.
-        self.v_t = float(vx * tx + vy * ty)
+        self.v_t = float(vx * dx + vy * dy)
         # A finite cap (no inf arithmetic downstream): 1 km/s is no cap here.
         self.v_max = min(max(float(s.speed_max), abs(self.v_t)), _V_CAP)
         # Tangential acceleration of an action: a @ gain_t + u0_t [m/s^2].
-        self.gain_t = self.M.T @ self.t0
-        self.u0_t = float(ux * tx + uy * ty)
+        self.gain_t = self.M.T @ self.drive
+        self.u0_t = float(ux * dx + uy * dy)
         self._set_range(pd_follower)
 
     def _set_range(self, pd_follower: bool) -> None:
@@ -298,8 +300,8 @@ class _Ego:
         """The action in the box whose acceleration best matches ``t0 ut`` (plus
         the path follower's lateral term for actions that steer)."""
         if self.M.shape[1] == 1:
-            gain = float(self.M[:, 0] @ self.t0)
-            a1 = (ut - float(self.u0 @ self.t0)) / gain if gain != 0.0 else 0.0
+            gain = float(self.M[:, 0] @ self.drive)
+            a1 = (ut - float(self.u0 @ self.drive)) / gain if gain != 0.0 else 0.0
             return np.asarray(np.clip(np.array([a1]), self.lo, self.hi))
         target = self.t0 * ut + self.n0 * self.u_lat - self.u0
         a, *_ = np.linalg.lstsq(self.M, target, rcond=None)
@@ -310,8 +312,8 @@ class _Ego:
         changed to ``ut`` (its lateral part kept), clipped to the box."""
         # d action / d ut (the box's cached pseudo-inverse: an SVD per call
         # cost more than the rest of a replacement scan's set-up).
-        direction = _box_geometry(self.M, self.lo, self.hi)[0] @ self.t0
-        ut_a = float((self.M @ a + self.u0) @ self.t0)
+        direction = _box_geometry(self.M, self.lo, self.hi)[0] @ self.drive
+        ut_a = float((self.M @ a + self.u0) @ self.drive)
 
         def line(ut: FloatArray) -> FloatArray:
             moved = a + (ut[:, None] - ut_a) * direction
@@ -322,6 +324,42 @@ class _Ego:
     def step_ut(self, goal: float) -> float:
         """Tangential acceleration of one control step towards speed ``goal``."""
         return min(max((goal - self.v_t) / self.dt, self.ut_lo), self.ut_hi)
+
+
+def _drive(M: FloatArray, t0: FloatArray, v: FloatArray) -> FloatArray:
+    """The direction, (2,), along which the look-ahead counts the ego's speed
+    and its actions' acceleration ``ut``: the path's ``t0``, or for a 1-D
+    action along the ego's velocity (a vehicle that accelerates along its
+    heading) the map's own direction, turned to ``t0``'s side.
+
+    Such an ego (highway-env's and SUMO's report ``speed * heading`` and
+    ``M = heading * scale``) carries its speed and its acceleration along the
+    map into the path as it steers; their projections on ``t0`` shrink with the
+    angle between the two for as long as the heading lags the path. Projected,
+    they are cut for the whole horizon where a lane change's path turns before
+    the ego does, so an ego speeding away from a host behind looks caught. An
+    ego whose velocity is not along its map (a point mass and a path follower,
+    the RampMerge family) moves along ``t0``; so does a 2-D action (fixed
+    axes), and a map already along ``t0``."""
+    if M.shape[1] != 1:
+        return t0
+    (mx,), (my,) = M.tolist()
+    tx, ty = t0.tolist()
+    vx, vy = v.tolist()
+    norm, speed = math.hypot(mx, my), math.hypot(vx, vy)
+    along = mx * tx + my * ty
+    # Parallel within rounding (1e-9 of the lengths): a map along t0, or one
+    # across it (no direction to carry it), keeps t0.
+    if (
+        norm == 0.0
+        or along == 0.0
+        or speed <= _STOP_SPEED
+        or abs(mx * vy - my * vx) > 1e-9 * norm * speed
+        or abs(mx * ty - my * tx) <= 1e-9 * norm
+    ):
+        return t0
+    sign = 1.0 if along > 0.0 else -1.0
+    return np.array([sign * mx / norm, sign * my / norm])
 
 
 @kernel

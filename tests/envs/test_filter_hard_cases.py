@@ -37,6 +37,11 @@ CASES = [
     # step (a 5 cm tie band among unrecoverable candidates) and was still
     # beside it when the host (MOBIL) changed lanes into it.
     ("HighwayRampMerge-v0", {"host_lane_change": True}, "throttle_0.3", 5043),
+    # Speeding away from a host behind into the lane change: the ego's speed
+    # and throttle projected on the path's turned direction (cos of a heading
+    # lag of several degrees, for the whole horizon) made every plan look
+    # caught from one step to the next (ego._drive).
+    ("HighwayRampMerge-v0", {"host_speed_range": (15.0, 20.0)}, "stop_and_go", 5048),
 ]
 
 

@@ -7,8 +7,8 @@ ramp env under a few scripted drivers, recorded before the speed-ups. Each
 episode is replayed here (the env stepped with the filtered action, as
 ``PCBFWrapper`` does) and must reproduce them to 1e-12 (they are bit-identical today).
 Re-recorded when a change is meant to change actions, the reason in
-CHANGELOG.md (last: the backups' braking on a bend, followers in the ranking
-and the threshold's one-step noise, all three in the look-ahead).
+CHANGELOG.md (last: a heading-driven ego's speed counted along its heading,
+not its path, in the look-ahead).
 
 Re-record (only when a change is *meant* to change actions)::
 

@@ -3,6 +3,8 @@ uses it choosing the only safe action."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -76,6 +78,38 @@ def test_braking_on_a_bend_counts_on_the_speed_it_keeps(u_n):
     assert rate == pytest.approx(-6.0) if u_n == 0.0 else rate > -6.0
     m = lookahead_margins(s, [[-1.0]], **KW)[0, BRAKE]
     assert m == pytest.approx(50.0 - (0.97 + 9.4**2 / (2.0 * -rate)) - 8.0)
+
+
+@pytest.mark.parametrize("deg", [0.0, 8.0, 25.0])
+def test_a_heading_that_lags_its_path_keeps_its_speed_and_range(deg):
+    # A vehicle that accelerates along its heading (v = speed * h, M = 4.5 h,
+    # u0 = -1.5 h; highway-env's and SUMO's ego) whose path has turned by
+    # ``deg`` before it: it carries its 10 m/s and its -6 .. 3 m/s^2 into the
+    # path, so its range and its stopping oracle are those of the straight
+    # ego (projected on the path they would shrink by cos(deg)).
+    h = np.array([np.cos(np.radians(deg)), np.sin(np.radians(deg))])
+    s = SafetyState(
+        p_ego=[0.0, 0.0],
+        v_ego=10.0 * h,
+        p_others=[[50.0, 0.0]],
+        v_others=[[0.0, 0.0]],
+        action_matrix=(4.5 * h)[:, None],
+        action_offset=-1.5 * h,
+        action_low=[-1.0],
+        action_high=[1.0],
+        dt=0.1,
+        path=[[-10.0, 0.0], [200.0, 0.0]],
+    )
+    assert tangential_range(s) == pytest.approx((-6.0, 3.0))
+    m = lookahead_margins(s, [[-1.0]], **KW)[0, BRAKE]
+    assert m == pytest.approx(50.0 - (0.97 + 9.4**2 / 12.0) - 8.0)
+    # A point mass whose velocity is not along its map (a path follower's
+    # lateral correction, the RampMerge family) moves along the path: its
+    # speed and range there are the projections.
+    s = dataclasses.replace(s, v_ego=[10.0, 0.0])
+    lo, hi = tangential_range(s)
+    c = np.cos(np.radians(deg))
+    assert (lo, hi) == pytest.approx((-6.0 * c, 3.0 * c))
 
 
 def test_held_candidate_is_the_constant_acceleration_oracle():
