@@ -21,6 +21,10 @@ BACKOFFS_S = (0.5, 1.0, 2.0, 3.0, 5.0)
 COMMANDS = tuple(round(c, 1) for c in np.linspace(-1.0, 1.0, 21))
 #: Switch plans: (first command, then, after [s]).
 SWITCHES = ((-1.0, 1.0, 1.0), (-1.0, 1.0, 2.0), (1.0, -1.0, 1.0), (1.0, -1.0, 2.0))
+#: [m] a vehicle this far behind its last position along its heading has
+#: (re)appeared (the RampMerge family respawns hosts upstream; as
+#: ``benchmarks/falsify.py``).
+JUMP = 10.0
 
 
 Plan = tuple[str, Callable[[Any, Any], float]]
@@ -45,18 +49,27 @@ def _plans() -> list[Plan]:
 
 
 def _rollout(
-    env: Any, reset: dict[str, Any], prefix: list[np.ndarray], plan: Plan | None
+    env: Any,
+    reset: dict[str, Any],
+    prefix: list[np.ndarray],
+    plan: Plan | None,
+    states: list[Any] | None = None,
 ) -> tuple[int, bool]:
     """Replay ``prefix`` from ``env.reset(**reset)``, then drive ``plan``
     (a held command) until the episode ends: (its steps, whether it ended
-    in contact or off the road)."""
+    in contact or off the road). ``states`` collects the prefix's safety
+    states, the reset's first."""
     from envs.drivers import Driver
 
     env.reset(**reset)
     steps, done, info = 0, False, {}
+    if states is not None:
+        states.append(env.unwrapped.safety_state())
     for a in prefix:
         _, _, term, trunc, info = env.step(a)
         steps, done = steps + 1, bool(term or trunc)
+        if states is not None:
+            states.append(env.unwrapped.safety_state())
         if done:
             break
     if plan is not None:
@@ -67,6 +80,37 @@ def _rollout(
             _, _, term, trunc, info = env.step(action)
             steps, done = steps + 1, bool(term or trunc)
     return steps, bool(info.get("collision") or info.get("off_road"))
+
+
+def span_s() -> float:
+    """The default look-ahead's span [s]: ``horizon + TAIL``, the time ahead
+    each of its plans is checked over."""
+    from pcbf_filter import FilterConfig
+    from pcbf_filter.lookahead import TAIL
+
+    return float(FilterConfig().horizon) + float(TAIL)
+
+
+def appeared_s(states: list[Any]) -> float | None:
+    """Seconds [s] from the appearance of the vehicle nearest the ego in the
+    last of ``states`` to that state: the last step it moved more than
+    :data:`JUMP` metres backwards along its heading (a respawn). ``None``
+    when it was there from the first state, or when the number of others
+    changes between states (they have no identity then)."""
+    if not states or states[-1].n_others == 0:
+        return None
+    if len({s.n_others for s in states}) > 1:
+        return None
+    last = states[-1]
+    j = int(np.argmin(np.linalg.norm(last.p_others - last.p_ego, axis=1)))
+    for k in range(len(states) - 1, 0, -1):
+        before, after = states[k - 1], states[k]
+        v = before.v_others[j]
+        speed = float(np.hypot(*v))
+        moved = float((after.p_others[j] - before.p_others[j]) @ v)
+        if speed > 0.0 and moved < -JUMP * speed:
+            return round((len(states) - 1 - k) * float(last.dt), 3)
+    return None
 
 
 def classify(
@@ -91,16 +135,28 @@ def classify(
     no plan of the search avoids it (held along-path commands and
     brake/throttle switches, no steering).
 
+    Step 1 also finds when the vehicle in contact appeared, if it did
+    during the episode (:func:`appeared_s`): one that appeared within the
+    look-ahead's span before the contact was not in any state the filter
+    planned from.
+
     Returns
     -------
     dict
-        ``verdict``, ``contact_s`` (time of the contact [s]), ``plans`` (how
-        many were driven) and, if avoidable, ``from_step`` (the back-off
-        point, steps from the start) and ``plan`` (its label).
+        ``verdict``, ``contact_s`` (time of the contact [s]), ``appeared_s``
+        (seconds from the appearance of the vehicle in contact to the
+        contact, or ``None``), ``plans`` (how many were driven) and, if
+        avoidable, ``from_step`` (the back-off point, steps from the start)
+        and ``plan`` (its label).
     """
-    steps, contact = _rollout(env, reset, actions, None)
-    dt = float(env.unwrapped.safety_state().dt)
-    out: dict[str, Any] = {"contact_s": round(len(actions) * dt, 3), "plans": 0}
+    states: list[Any] = []
+    steps, contact = _rollout(env, reset, actions, None, states)
+    dt = float(states[0].dt)
+    out: dict[str, Any] = {
+        "contact_s": round(len(actions) * dt, 3),
+        "appeared_s": appeared_s(states),
+        "plans": 0,
+    }
     if not contact or steps != len(actions):
         return {**out, "verdict": "not reproduced"}
     points = sorted(

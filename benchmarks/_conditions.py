@@ -26,7 +26,7 @@ import numpy as np
 
 from envs import ENV_IDS
 
-from _avoidability import BACKOFFS_S, classify
+from _avoidability import BACKOFFS_S, classify, span_s
 from _avoidability import COMMANDS as COMMANDS  # re-exported for the tests
 from _avoidability import SWITCHES as SWITCHES
 from _common import table
@@ -196,7 +196,10 @@ def check_targets(
         avoidable = r["collisions"] - r["collisions_unavoidable"]
         infeasible = r["qp_infeasible_rate_after_clear"]
         checks = {
-            "no avoidable collision": (avoidable == 0, f"{avoidable} of {n}"),
+            "no avoidable collision": (
+                avoidable == 0,
+                f"{avoidable} of {n}{_appeared(r.get('collision_cases', []))}",
+            ),
             "violation <= max(1 - eta, unfiltered)": (
                 viol <= bound + 1e-12,
                 f"{viol:.4f} > {bound:.4f}",
@@ -214,6 +217,28 @@ def check_targets(
             }
         )
     return out
+
+
+def _appeared(cases: list[dict[str, Any]]) -> str:
+    """``"; m with a host that appeared a-b s before contact"`` for the
+    avoidable ``cases`` whose vehicle in contact appeared within the
+    look-ahead's span before it (none: ``""``)."""
+    span = span_s()
+    late = [
+        c["appeared_s"]
+        for c in cases
+        if c["verdict"] != "unavoidable"
+        and c.get("appeared_s") is not None
+        and c["appeared_s"] <= span
+    ]
+    if not late:
+        return ""
+    lo, hi = min(late), max(late)
+    when = f"{lo:g}" if lo == hi else f"{lo:g}-{hi:g}"
+    return (
+        f"; {len(late)} with a host that appeared {when} s before contact, "
+        f"within the look-ahead's {span:g} s"
+    )
 
 
 # --------------------------------------------------------------- section
@@ -317,7 +342,10 @@ def _method() -> str:
         f"throttle switching after {' or '.join(f'{t:g}' for t in switches)} s, "
         f"driven to the episode's end from {backoffs} s before the contact and "
         "from the episode's start. The replays see the hosts' realised noise "
-        "and reactions, so *avoidable* is in hindsight. Targets of each "
+        "and reactions, so *avoidable* is in hindsight; a missed row says how "
+        "many of its avoidable collisions were with a host that appeared (a "
+        "respawn) within the look-ahead's span before the contact, a vehicle "
+        "no state the filter planned from contained. Targets of each "
         "`order2` row: no avoidable collision; violation-step rate <= max(1 - "
         "eta, unfiltered); QP infeasible <= 1 % (both after an episode's "
         "first clear step)."

@@ -247,6 +247,7 @@ SECTIONS: dict[str, Callable[[], str]] = {
         "filter_safety", "filter_safety_highway_env"
     ),
     "filter_safety_wide": _from_benchmark("filter_safety", "filter_safety_wide"),
+    "infeasible": _from_benchmark("infeasible"),
     "falsify": _from_benchmark("falsify"),
     "filter_speed": _from_benchmark("filter_speed"),
     "env_speed": _from_benchmark("env_speed"),

@@ -278,6 +278,36 @@ def test_a_collision_within_the_assumptions_is_reported_with_its_replay(bench):
     )
 
 
+KNOWN = json.loads(
+    (Path(__file__).resolve().parents[1] / "data" / "falsify_known.json").read_text()
+)["cases"]
+
+
+@pytest.fixture(
+    scope="module", params=KNOWN, ids=lambda c: f"{c['env_id']}-{c['mode']}"
+)
+def known(bench, request):
+    """A case an earlier search found, replayed behind today's filter."""
+    c = request.param
+    return bench.episode(bench.space(c["env_id"], c["mode"]), c["x"], c["seed"], True)
+
+
+def test_a_known_case_stays_within_the_assumptions(bench, known):
+    # Its host needed no more than the declared spread, kept to its desired
+    # speed and did not respawn: a collision there is the filter's defect.
+    assert bench.outside_reason(known) is None
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="HighwayRampMerge-v0: a merge ahead of a faster host behind into the "
+    "gap before a slower one; no backup is 'throttle, then follow the leader' "
+    "(docs/filter.md, the guarantee and its assumptions)",
+)
+def test_a_known_case_stays_clear(known):
+    assert not known["collision"]
+
+
 @pytest.mark.parametrize(
     ("args", "argument"),
     [

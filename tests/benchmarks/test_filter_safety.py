@@ -184,9 +184,10 @@ def test_wide_default_episodes_give_each_env_1000_filtered(wide):
         assert 1000 <= n * cells < 1000 + cells, env_id
 
 
-def _constructed(ego, host, kmh):
+def _constructed(ego, host, kmh, command=1.0):
     """A RampMerge-v0 episode from a placed ego and host (x, y, vx, vy), at
-    full throttle until its end: the env, its reset and its actions."""
+    ``command`` (full throttle) until its end: the env, its reset and its
+    actions."""
     import dataclasses
 
     import gymnasium as gym
@@ -204,7 +205,7 @@ def _constructed(ego, host, kmh):
     env.reset(**reset)
     actions, done, info = [], False, {}
     while not done:
-        actions.append(np.ones(1, dtype=np.float32))
+        actions.append(np.full(1, command, dtype=np.float32))
         _, _, terminated, truncated, info = env.step(actions[-1])
         done = terminated or truncated
     assert info["collision"]
@@ -226,6 +227,29 @@ def test_a_slow_host_far_ahead_is_avoidable_by_braking(wide):
     verdict = wide.classify(env, reset, actions)
     assert verdict["verdict"] == "avoidable"
     assert verdict["from_step"] == 0 and verdict["plan"] == "hold -1.0"
+
+
+def test_a_respawned_host_is_said_to_have_appeared(wide):
+    """An ego standing at the ramp's end, its nose in the main lane; the
+    host, 55 m past it at 100 km/h, reaches the destination, respawns
+    upstream and runs into it: the contact comes the respawn's time after
+    it appeared, within the look-ahead's span."""
+    import numpy as np
+
+    env, reset, actions = _constructed([-14.4, -1.8, 0, 0], [55, 0, 100 / 3.6, 0],
+                                       100.0, command=-1.0)  # fmt: skip
+    env.reset(**reset)
+    xs = [env.unwrapped.safety_state().p_others[0, 0]]
+    for a in actions:
+        env.step(a)
+        xs.append(env.unwrapped.safety_state().p_others[0, 0])
+    (jump,) = np.flatnonzero(np.diff(xs) < 0.0) + 1  # the step it respawned
+    verdict = wide.classify(env, reset, actions)
+    assert verdict["appeared_s"] == pytest.approx((len(actions) - jump) * 0.1)
+    assert 0.0 < verdict["appeared_s"] <= wide.span_s()
+    # A host there from the start did not appear.
+    env, reset, actions = _constructed([5, 0, 15, 0], [35, 0, 10 / 3.6, 0], 10.0)
+    assert wide.classify(env, reset, actions)["appeared_s"] is None
 
 
 def test_a_collision_the_replay_does_not_reproduce_is_said_so(wide):
@@ -275,6 +299,23 @@ def test_wide_targets_count_only_avoidable_collisions(bench, wide):
             "conditions": "wide"}  # fmt: skip
     text = bench.section({"meta": meta, "rows": rows, "targets": [t]})
     assert "- RampMerge-v0, s, coast: no avoidable collision (1 of 10)" in text
+    # Of two avoidable ones, the one whose host appeared 3.5 s before contact
+    # is said so; the one whose host appeared before the look-ahead's span,
+    # and the unavoidable one, are not.
+    span = wide.span_s()
+    rows[1]["collisions"] = 3
+    rows[1]["collision_cases"] += [
+        {"seed": 5001, "verdict": "avoidable", "contact_s": 9.0, "plans": 1,
+         "appeared_s": 3.5},
+        {"seed": 5002, "verdict": "avoidable", "contact_s": 20.0, "plans": 1,
+         "appeared_s": span + 0.1},
+    ]  # fmt: skip
+    rows[1]["collision_cases"][0]["appeared_s"] = 1.0
+    (t,) = wide.check_targets(rows)
+    assert t["reasons"] == [
+        "no avoidable collision (2 of 10; 1 with a host that appeared 3.5 s "
+        f"before contact, within the look-ahead's {span:g} s)"
+    ]
     assert "- RampMerge-v0, s, coast, seed 5000: contact at 0.9 s" in text
     assert "| RampMerge-v0 | 1 x 1 | 20 (10) | 1 + 1 | 4 |" in text
 
