@@ -175,14 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     import json
 
     from pcbf_filter import FilterConfig
+    from pcbf_filter.validation import int_at_least
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--rows", type=Path, default=RESULTS / "filter_safety_wide.json")
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
-    if args.episodes < 1:
-        raise SystemExit("--episodes: at least 1")
+    int_at_least("--episodes", args.episodes, 1)
     rows = [
         measure(r, args.episodes)
         for r in missed_rows(json.loads(args.rows.read_text()))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from pcbf_filter import SafetyState
+from pcbf_filter.errors import InvalidArgumentError
 
 
 @pytest.fixture(scope="module")
@@ -109,3 +110,9 @@ def test_the_section_pools_the_rows(bench):
     assert "Pooled, 75% of the infeasible steps" in text
     assert "50% beside with no recoverable action" in text
     assert "| E | s | d | 3.00% | 100% | 67% | 67% | 0% | 4.0 |" in text
+
+
+def test_bad_episodes_raise_naming_the_option(bench, tmp_path):
+    with pytest.raises(InvalidArgumentError, match="--episodes"):
+        bench.main(["--episodes", "0", "--out", str(tmp_path)])
+    assert not list(tmp_path.iterdir())
