@@ -1,6 +1,6 @@
 """Episodes of ``benchmarks/filter_safety.py`` that once ended in a collision
 behind the default filter, each replayed with its seed: the mechanism named in
-each case is what the look-ahead now handles (docs/filter_safety.md)."""
+each case is what the look-ahead now handles (docs/results.md, filter safety)."""
 
 from __future__ import annotations
 
