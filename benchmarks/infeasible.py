@@ -165,7 +165,7 @@ def section(result: dict[str, Any]) -> str:
             "beside with no recoverable action: a pass inside `R_safe` that no "
             "acceleration along the path avoids.",
             "",
-            *table(head, body, "llll" + "r" * 6),
+            *table(head, body, "lll" + "r" * 6),
             "",
         ]
     )

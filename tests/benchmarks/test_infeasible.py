@@ -110,6 +110,8 @@ def test_the_section_pools_the_rows(bench):
     assert "Pooled, 75% of the infeasible steps" in text
     assert "50% beside with no recoverable action" in text
     assert "| E | s | d | 3.00% | 100% | 67% | 67% | 0% | 4.0 |" in text
+    head, rule = [line for line in text.splitlines() if line.startswith("|")][:2]
+    assert head.count("|") == rule.count("|") == 10  # 9 columns
 
 
 def test_bad_episodes_raise_naming_the_option(bench, tmp_path):
