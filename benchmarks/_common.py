@@ -47,6 +47,8 @@ def table(
     """A markdown table; ``align`` has one letter per column, ``l`` or ``r``
     (default: the first column left, the others right)."""
     align = align or "l" + "r" * (len(head) - 1)
+    if len(align) != len(head):
+        raise ValueError(f"align: {len(align)} letters for {len(head)} columns")
     rule = ["---:" if a == "r" else "---" for a in align]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(rule) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]

@@ -147,3 +147,11 @@ def test_required_spread_is_the_closed_form(load_benchmark):
     # the prediction stops too, so nothing is required beyond it.
     still = {s: (np.zeros(2), 2.0 if s == 0 else 0.0, -4.0, h) for s in range(80)}
     assert bench.required_spread(still, 0.1)[0] == pytest.approx(-2.0 * 0.5 / 36.0)
+
+
+def test_a_table_has_one_alignment_per_column(load_benchmark):
+    common = load_benchmark("_common")
+    lines = common.table(["a", "b"], [[1, 2]], "lr")
+    assert lines[1] == "|---|---:|"
+    with pytest.raises(ValueError, match="align: 3 letters for 2 columns"):
+        common.table(["a", "b"], [[1, 2]], "lrr")
