@@ -297,8 +297,9 @@ class _Ego:
         )
 
     def realise(self, ut: float) -> FloatArray:
-        """The action in the box whose acceleration best matches ``t0 ut`` (plus
-        the path follower's lateral term for actions that steer)."""
+        """The action in the box whose acceleration best matches ``ut`` along
+        :attr:`drive` (a 1-D action) or ``t0 ut`` plus the path follower's
+        lateral term (actions that steer)."""
         if self.M.shape[1] == 1:
             gain = float(self.M[:, 0] @ self.drive)
             a1 = (ut - float(self.u0 @ self.drive)) / gain if gain != 0.0 else 0.0
@@ -348,8 +349,9 @@ def _drive(M: FloatArray, t0: FloatArray, v: FloatArray) -> FloatArray:
     vx, vy = v.tolist()
     norm, speed = math.hypot(mx, my), math.hypot(vx, vy)
     along = mx * tx + my * ty
-    # Parallel within rounding (1e-9 of the lengths): a map along t0, or one
-    # across it (no direction to carry it), keeps t0.
+    # t0 for a map across the path (no direction to carry), an ego too slow
+    # to tell its heading, a velocity off the map, or a map already along t0
+    # (within rounding: 1e-9 of the lengths).
     if (
         norm == 0.0
         or along == 0.0
