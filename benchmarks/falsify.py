@@ -23,6 +23,9 @@ comes closest to a collision behind ``sb3_ext.PCBFWrapper(env)`` (the default
    processes (deferred updating: the same result for any ``--jobs``).
 5. The best vector is replayed behind the filter (it must give the search's
    objective again) and without it, for contrast.
+6. The episodes earlier searches found to collide within the assumptions
+   (:data:`KNOWN`, a regression corpus: a search need not find them again)
+   are replayed behind today's filter (:func:`known_cases`).
 
 Modes, the bounds on the hosts:
 
@@ -80,7 +83,7 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, run_meta, table, write_result
+from _common import RESULTS, ROOT, run_meta, table, write_result
 from _falsify_hosts import (
     ACCEL_KNOTS,
     NOISE_KNOTS,
@@ -109,6 +112,9 @@ HIGHWAY_HOST_SPEED = (15.0, 30.0)  # [m/s] and HighwayRampMerge-v0 at
 TRAFFIC_SEEDS = 1000  # SumoRampMerge-v0: episode seeds the search picks from
 MIN_POPULATION = 5
 GENERATIONS = 8  # the population is budget / GENERATIONS (at most 2 x dims)
+#: Step 6's corpus: each case's env, mode, episode seed and vector, and the
+#: run that found it.
+KNOWN = ROOT / "benchmarks" / "falsify_known.json"
 
 
 class Space(NamedTuple):
@@ -573,6 +579,36 @@ def _row(r: dict[str, Any]) -> list[Any]:
     ]
 
 
+def known_cases(env_ids: list[str], modes: list[str]) -> list[dict[str, Any]]:
+    """Step 6: the cases of :data:`KNOWN` of ``env_ids`` and ``modes``, each
+    with its episode behind today's filter (``best``)."""
+    out = []
+    for c in json.loads(KNOWN.read_text())["cases"]:
+        if c["env_id"] in env_ids and c["mode"] in modes:
+            sp = space(c["env_id"], c["mode"])
+            best = episode(sp, c["x"], c["seed"], filtered=True)
+            out.append(
+                {**{k: c[k] for k in ("env_id", "mode", "found_by")}, "best": best}
+            )
+    return out
+
+
+def _known(result: dict[str, Any]) -> list[str]:
+    """A line per replayed known case: still a defect, or now clear."""
+    lines = []
+    for c in result.get("known", []):
+        b, where = c["best"], f"{c['env_id']} ({c['mode']}, found by `{c['found_by']}`)"
+        if b["collision"] and outside_reason(b) is None:
+            lines.append(
+                f"**Known defect, still there: a collision within the assumptions "
+                f"on {where}**, replayed from `benchmarks/falsify_known.json` "
+                "(docs/filter.md names its mechanism)."
+            )
+        else:
+            lines.append(f"Known case {where}: now clear, gap {b['min_gap_m']:.2f} m.")
+    return lines
+
+
 def _verdict(result: dict[str, Any]) -> list[str]:
     """The defects: collisions within the assumptions (with the command that
     replays them) and replays that did not reproduce the search."""
@@ -595,8 +631,8 @@ def _verdict(result: dict[str, Any]) -> list[str]:
                 f"{b['objective']!r}, the search {r['objective']!r}.**"
             )
     if not defects:
-        lines.insert(0, "No collision within the assumptions.")
-    return [*(f"- {line}" for line in lines), ""]
+        lines.insert(0, "The search found no collision within the assumptions.")
+    return [*(f"- {line}" for line in [*lines, *_known(result)]), ""]
 
 
 def section(result: dict[str, Any]) -> str:
@@ -713,7 +749,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = [
         falsify(e, m, args.budget, args.seed, args.jobs) for e in env_ids for m in modes
     ]
-    result = {"meta": meta, "runs": runs}
+    result = {"meta": meta, "runs": runs, "known": known_cases(env_ids, modes)}
     write_result(path, result)
     print(section(result))
     return 0

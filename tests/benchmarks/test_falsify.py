@@ -273,14 +273,12 @@ def test_a_collision_within_the_assumptions_is_reported_with_its_replay(bench):
     text = bench.section({**result, "runs": [harder]})
     assert "Defect" not in text and "yes (its host needed a spread of 0.70)" in text
     outside = {**run, "mode": "outside"}
-    assert "No collision within the assumptions." in bench.section(
+    assert "The search found no collision within the assumptions." in bench.section(
         {**result, "runs": [outside]}
     )
 
 
-KNOWN = json.loads(
-    (Path(__file__).resolve().parents[1] / "data" / "falsify_known.json").read_text()
-)["cases"]
+KNOWN = json.loads((SCRIPT.parent / "falsify_known.json").read_text())["cases"]
 
 
 @pytest.fixture(
@@ -306,6 +304,20 @@ def test_a_known_case_stays_within_the_assumptions(bench, known):
 )
 def test_a_known_case_stays_clear(known):
     assert not known["collision"]
+
+
+def test_a_known_case_is_replayed_and_reported(bench, known):
+    # Step 6 replays the corpus's case as the test above does, and the
+    # section says whether it is still a defect.
+    (case,) = bench.known_cases(["HighwayRampMerge-v0"], ["within"])
+    assert case["best"] == known
+    result = {"meta": {"command": "x", "name": "falsify"}, "runs": [], "known": [case]}
+    verdict = bench._verdict(result)
+    if known["collision"]:
+        assert "Known defect, still there" in verdict[1]
+    else:
+        assert f"now clear, gap {known['min_gap_m']:.2f} m" in verdict[1]
+    assert bench.known_cases(["RampMerge-v0"], ["within", "outside"]) == []
 
 
 @pytest.mark.parametrize(
