@@ -22,8 +22,8 @@ COMMANDS = tuple(round(c, 1) for c in np.linspace(-1.0, 1.0, 21))
 #: Switch plans: (first command, then, after [s]).
 SWITCHES = ((-1.0, 1.0, 1.0), (-1.0, 1.0, 2.0), (1.0, -1.0, 1.0), (1.0, -1.0, 2.0))
 #: [m] a vehicle this far behind its last position along its heading has
-#: (re)appeared (the RampMerge family respawns hosts upstream; as
-#: ``benchmarks/falsify.py``).
+#: (re)appeared (the RampMerge family respawns hosts upstream); also
+#: ``benchmarks/falsify.py``'s respawn audit.
 JUMP = 10.0
 
 

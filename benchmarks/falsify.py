@@ -83,6 +83,7 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _avoidability import JUMP  # [m] a host this far back has respawned
 from _common import RESULTS, ROOT, run_meta, table, write_result
 from _falsify_hosts import (
     ACCEL_KNOTS,
@@ -105,7 +106,6 @@ MODES = ("within", "outside")
 KNOTS = 8  # ego action knots over the episode, per action dimension
 W_INSIDE = 0.05  # [m per s] weight of the time inside R_safe in the objective
 FAR = 100.0  # [m] gaps beyond it count as FAR (no host near)
-JUMP = 10.0  # [m] a host this far behind its last position has respawned
 SPREAD_TOL = 1e-3  # [m/s^2, m/s] rounding allowed in the audit of a host
 RAMP_HOST_KMH = (20.0, 60.0)  # host speeds filter_safety validates RampMerge at
 HIGHWAY_HOST_SPEED = (15.0, 30.0)  # [m/s] and HighwayRampMerge-v0 at
